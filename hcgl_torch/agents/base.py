@@ -1,0 +1,96 @@
+"""The agent protocol every learning block drives.
+
+An agent learns R independent runs at once. Every tensor it sees has the batch layout
+``[R, E, ...]``: R runs (leading dim of all its parameters) times E parallel elements
+(environments) per run. The learning block owns the induced-environment bookkeeping
+(when a sub-episode starts/ends, which transitions are stored, when to fit); the agent
+owns the statistics and the update.
+
+Call order within one control cycle, per learning block (see ``docs/semantics.md``)::
+
+    store(transition, mask)          # masked elements produced a transition this cycle
+    fit(run_mask)                    # runs whose fit trigger fired (uses what was stored)
+    start_episode(obs, mask)         # masked elements begin a new sub-episode
+    act(obs)                         # actions for all elements (the block holds/uses them)
+
+Randomness comes only from ``self.rng`` (a :class:`~hcgl_torch.rng.RunRNG`), so that R
+batched runs equal R separate runs with the same seeds. Draws pass the per-run ``active``
+mask when they happen conditionally.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor, nn
+
+from hcgl_torch.rng import RunRNG, seeds_for_runs
+
+#: Keys of a transition tensordict passed to :meth:`Agent.store` (batch ``[R, E]``).
+TRANSITION_KEYS = ("observation", "action", "reward", "next_observation", "absorbing", "last")
+
+
+class Agent(nn.Module, ABC):
+    """Base class of batched agents.
+
+    Parameters
+    ----------
+    runs:
+        R, the number of independent runs whose parameters this agent holds.
+    gamma:
+        the agent's own discount in its induced environment.
+    """
+
+    def __init__(self, runs: int = 1, gamma: float = 1.0) -> None:
+        super().__init__()
+        self.runs = int(runs)
+        self.gamma = float(gamma)
+        self.deterministic = False  # True: act with the mean (no exploration noise)
+        self.obs_dim: int | None = None
+        self.action_dim: int | None = None
+        self.envs: int | None = None
+        self.rng = RunRNG(seeds_for_runs(0, self.runs))
+
+    # ------------------------------------------------------------------ set-up
+    def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
+        """Called once by the learning block when the batch shape is known.
+
+        Allocates per-element state (E = ``envs``); subclasses extend and call super.
+        """
+        if rng.runs != self.runs:
+            raise ValueError(f"{type(self).__name__}: rng has {rng.runs} runs, agent has {self.runs}")
+        self.obs_dim, self.action_dim, self.envs, self.rng = obs_dim, action_dim, envs, rng
+
+    # ------------------------------------------------------------------ protocol
+    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
+        """Elements in ``mask`` ``[R, E]`` start a new sub-episode with observation ``obs``."""
+
+    @abstractmethod
+    def act(self, obs: Tensor) -> Tensor:
+        """Actions ``[R, E, action_dim]`` for observations ``[R, E, obs_dim]``."""
+
+    @abstractmethod
+    def store(self, transition: TensorDict, mask: Tensor) -> None:
+        """Accumulate the transitions of the elements in ``mask`` ``[R, E]``.
+
+        ``transition`` holds :data:`TRANSITION_KEYS`; ``absorbing`` and ``last`` are bool
+        ``[R, E]``; ``last`` ends the element's sub-episode (it was cut by the horizon,
+        the termination predicate or the env episode end).
+        """
+
+    @abstractmethod
+    def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        """Update the runs in ``run_mask`` ``[R]`` from what they stored since their last
+        fit, then forget it. Returns per-run diagnostics (``[R]`` tensors) for logging."""
+
+    def clear(self) -> None:
+        """Drop everything stored since the last fit (a new learn/evaluate call starts)."""
+
+    def parameter_norm(self) -> Tensor:
+        """Per-run norm ``[R]`` of the learned parameters (for logging)."""
+        norms = [p.detach().reshape(self.runs, -1).norm(dim=-1) ** 2 for p in self.parameters()]
+        if not norms:
+            return torch.zeros(self.runs)
+        return torch.stack(norms).sum(0).sqrt()

@@ -1,0 +1,136 @@
+"""Search distributions over policy parameters, batched over runs (``mu, sigma [R, d]``)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from hcgl_torch.rng import RunRNG
+
+_LOG_2PI = 1.8378770664093453
+
+
+def _expand(p: Tensor, theta: Tensor) -> Tensor:
+    """``p [R, d]`` viewed to broadcast against ``theta [R, ..., d]``."""
+    return p.reshape(p.shape[0], *([1] * (theta.dim() - 2)), p.shape[-1])
+
+
+def gaussian_grad_log_prob(theta: Tensor, mu: Tensor, sigma: Tensor) -> Tensor:
+    """``[d/dmu, d/dsigma] log N(theta; mu, diag sigma^2)`` for ``theta [R, ..., d]``, ``mu, sigma [R, d]``.
+
+    ``d/dmu = (theta - mu) / sigma^2``; ``d/dsigma = (theta - mu)^2 / sigma^3 - 1 / sigma``.
+    """
+    mu, sigma = _expand(mu, theta), _expand(sigma, theta)
+    delta = theta - mu
+    return torch.cat([delta / sigma**2, delta**2 / sigma**3 - 1.0 / sigma], dim=-1)
+
+
+def weighted_mle(theta: Tensor, weights: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Weighted Gaussian MLE of the original (unbiased normaliser), per run.
+
+    ``mu = sum d theta / sum d``; ``sigma = sqrt(sum d (theta - mu)^2 / Z)`` with
+    ``Z = sum d - sum d^2 / sum d``. Slots with zero weight do not count.
+
+    :param theta: samples ``[R, N, d]``.
+    :param weights: non-negative weights ``[R, N]``.
+    :return: ``mu [R, d]``, ``sigma [R, d]`` (NaN where ``Z <= 0``) and ``Z [R]``.
+    """
+    w = weights.unsqueeze(-1)
+    sum_d = weights.sum(-1)
+    z = sum_d - (weights**2).sum(-1) / sum_d
+    mu = (w * theta).sum(1) / sum_d.unsqueeze(-1)
+    var = (w * (theta - mu.unsqueeze(1)) ** 2).sum(1) / z.unsqueeze(-1)
+    return mu, var.sqrt(), z
+
+
+class GaussianDiagonalDistribution(nn.Module):
+    """``theta ~ N(mu, diag(sigma^2))`` per run; ``sigma`` is raw (it may cross zero).
+
+    The parameter vector is ``[mu, sigma]`` (size ``2 d``).
+
+    :param mu: initial mean ``[d]`` (or ``[R, d]``).
+    :param sigma: initial std ``[d]`` (or ``[R, d]``, or a scalar).
+    """
+
+    def __init__(self, mu: Tensor | list[float], sigma: Tensor | list[float] | float) -> None:
+        super().__init__()
+        self._mu_init = torch.as_tensor(mu)
+        self._sigma_init = torch.as_tensor(sigma)
+        self.dim = int(self._mu_init.shape[-1]) if self._mu_init.dim() else 1
+        self.runs = 0
+        self.build(1)
+
+    def build(self, runs: int, dtype: torch.dtype = torch.float32) -> None:
+        """(Re)allocate ``mu, sigma [R, d]`` from the init values (called by the agent)."""
+
+        def per_run(v: Tensor) -> Tensor:
+            v = v.to(dtype)
+            if v.dim() == 2:
+                if v.shape[0] != runs:
+                    raise ValueError(f"distribution init has {v.shape[0]} runs, agent has {runs}")
+                return v.clone()
+            return v.reshape(-1).expand(runs, self.dim).clone()
+
+        self.mu = nn.Parameter(per_run(self._mu_init), requires_grad=False)
+        self.sigma = nn.Parameter(per_run(self._sigma_init), requires_grad=False)
+        self.runs = int(runs)
+
+    # ------------------------------------------------------------------ draws
+    def sample(self, rng: RunRNG, envs: int, active: Tensor | None = None) -> Tensor:
+        """``theta [R, envs, d]``; run r's stream advances iff ``active[r]`` (default all)."""
+        z = rng.normal((self.runs, envs, self.dim), active, dtype=self.mu.dtype)
+        return self.mu.unsqueeze(1) + self.sigma.unsqueeze(1) * z.to(self.mu.device)
+
+    # ------------------------------------------------------------------ densities
+    def log_prob(self, theta: Tensor) -> Tensor:
+        """``log p(theta)`` ``[R, ...]`` for ``theta [R, ..., d]``."""
+        mu, sigma = _expand(self.mu, theta), _expand(self.sigma, theta)
+        return (-0.5 * _LOG_2PI - torch.log(sigma.abs()) - (theta - mu) ** 2 / (2 * sigma**2)).sum(-1)
+
+    def grad_log_prob(self, theta: Tensor) -> Tensor:
+        """``[d/dmu, d/dsigma] log p(theta)`` ``[R, ..., 2d]``.
+
+        ``d/dmu = (theta - mu) / sigma^2``; ``d/dsigma = (theta - mu)^2 / sigma^3 - 1 / sigma``.
+        """
+        return gaussian_grad_log_prob(theta, self.mu, self.sigma)
+
+    # ------------------------------------------------------------------ parameters
+    def get_flat(self) -> Tensor:
+        """``[mu, sigma]`` ``[R, 2d]``."""
+        return torch.cat([self.mu.detach(), self.sigma.detach()], dim=-1).clone()
+
+    def set_flat(self, flat: Tensor, run_mask: Tensor | None = None) -> None:
+        """Set ``[mu, sigma]`` of the runs in ``run_mask`` from ``flat [R, 2d]``."""
+        self._assign(flat[:, : self.dim], flat[:, self.dim :], run_mask)
+
+    def _assign(self, mu: Tensor, sigma: Tensor, run_mask: Tensor | None) -> None:
+        mu, sigma = mu.to(self.mu.dtype), sigma.to(self.sigma.dtype)
+        if run_mask is not None:
+            m = run_mask.reshape(-1, 1).to(self.mu.device)
+            mu = torch.where(m, mu, self.mu.data)
+            sigma = torch.where(m, sigma, self.sigma.data)
+        self.mu.data.copy_(mu)
+        self.sigma.data.copy_(sigma)
+
+    def mle(self, theta: Tensor, weights: Tensor, run_mask: Tensor | None = None) -> Tensor:
+        """Weighted MLE update (see :func:`weighted_mle`), computed in float64.
+
+        Runs outside ``run_mask`` or with no positive weight keep their parameters; where the
+        normaliser ``Z`` is not positive (a single effective sample; NaN in the original) the run
+        keeps its ``sigma`` and only ``mu`` moves.
+
+        :param theta: samples ``[R, N, d]``.
+        :param weights: weights ``[R, N]`` (zero for empty slots).
+        :param run_mask: runs to update ``[R]`` (default all).
+        :return: ``Z [R]``.
+        """
+        w = weights.to(torch.float64)
+        mu, sigma, z = weighted_mle(theta.to(torch.float64), w)
+        ok = w.sum(-1) > 0
+        if run_mask is not None:
+            ok = ok & run_mask.to(ok.device)
+        sigma_ok = (z > 0).unsqueeze(-1) & torch.isfinite(sigma)
+        sigma = torch.where(sigma_ok, sigma, self.sigma.data.to(torch.float64))
+        mu = torch.where(torch.isfinite(mu), mu, self.mu.data.to(torch.float64))
+        self._assign(mu, sigma, ok)
+        return z

@@ -1,0 +1,209 @@
+"""GPOMDP with the per-step componentwise baseline, memory-bounded for long episodes.
+
+For segment i (a sub-episode, or the part of one between fits) and its step t (counted from
+the segment start): ``rho_it = gamma^t r_it``, ``G_it = sum_{k<=t} grad log pi(a_ik | s_ik)``,
+``b_t = sum_i rho_it G_it^2 / sum_i G_it^2`` (over segments that reached t; non-finite -> 0).
+
+``estimator="correct"``: ``grad = (1/N) sum_i sum_t G_it (rho_it - b_t)``, accumulated online
+per run and step index as ``A_t = sum_i rho_it G_it^2``, ``B_t = sum_i G_it^2``,
+``C_t = sum_i G_it`` and ``P = sum_it G_it rho_it``, so that
+``grad = (P - sum_t (A_t / B_t) C_t) / N``. Memory: ``3 R T_max d`` numbers (``T_max``: the
+longest segment of the batch, grown lazily), never ``R N T d``.
+
+``estimator="2018"``: the estimator the original executed (a missing array copy made every
+stored partial score alias the final one): ``grad = (1/N) sum_i G_{i,T_i} sum_t (rho_it - b_t)``;
+per segment ``G_{i,T_i}``, ``sum_t rho_it`` and ``T_i`` are kept and ``sum_{t<T_i} b_t`` is a
+cumulative sum of ``b`` once the batch is complete. ``b_t`` still uses the correct partial
+scores (``A_t``, ``B_t``), as in the original.
+
+``N`` counts the segments of the batch: finished sub-episodes, plus in-flight ones cut by the
+fit (these continue as fresh segments: score, step index and discount restart).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor
+
+from hcgl_torch.agents.base import Agent
+from hcgl_torch.agents.black_box import as_mask, transition_reward
+from hcgl_torch.agents.policies import DiagonalGaussianPolicy
+from hcgl_torch.agents.steps import StepRule, as_step
+from hcgl_torch.rng import RunRNG
+
+ESTIMATORS = ("correct", "2018")
+
+
+class GPOMDP(Agent):
+    """GPOMDP policy gradient with a per-step baseline and a step rule on ``[W, std]``.
+
+    :param policy: the Gaussian policy whose ``[W, std]`` is learned.
+    :param step: step rule, or a float ``eps`` for :class:`~hcgl_torch.agents.steps.AdaptiveStep`.
+    :param runs: R, number of independent runs.
+    :param gamma: the agent's discount.
+    :param estimator: ``"correct"`` (default) or ``"2018"`` (the original's executed estimator).
+    :param dtype: dtype of the parameters and accumulators.
+    """
+
+    def __init__(
+        self,
+        policy: DiagonalGaussianPolicy,
+        step: StepRule | float,
+        runs: int = 1,
+        gamma: float = 1.0,
+        estimator: str = "correct",
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__(runs, gamma)
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"GPOMDP: estimator must be one of {ESTIMATORS}, got {estimator!r}")
+        policy.build(self.runs, dtype)
+        self.policy = policy
+        self.step = as_step(step)
+        self.estimator = estimator
+        self.dtype = dtype
+        self._ready = False
+
+    # ------------------------------------------------------------------ set-up
+    def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
+        super().setup(obs_dim, action_dim, envs, rng)
+        if action_dim != self.policy.action_dim:
+            raise ValueError(f"GPOMDP: action_dim {action_dim} != policy's {self.policy.action_dim}")
+        self._ready = True
+        self.clear()
+
+    def _device(self) -> torch.device:
+        return self.policy.weights.device
+
+    def clear(self) -> None:
+        if not self._ready:
+            return
+        R, E, d, dev, dt = self.runs, self.envs, self.policy.n_params, self._device(), self.dtype
+        self._g = torch.zeros(R, E, d, dtype=dt, device=dev)  # running score G per element
+        self._t = torch.zeros(R, E, dtype=torch.int64, device=dev)  # step index in the segment
+        self._disc = torch.ones(R, E, dtype=dt, device=dev)
+        self._s = torch.zeros(R, E, dtype=dt, device=dev)  # sum_t rho_t of the segment
+        self._segments = torch.zeros(R, dtype=torch.int64, device=dev)
+        self._a = torch.zeros(R, 0, d, dtype=dt, device=dev)
+        self._b = torch.zeros(R, 0, d, dtype=dt, device=dev)
+        self._c = torch.zeros(R, 0, d, dtype=dt, device=dev) if self.estimator == "correct" else None
+        self._p = torch.zeros(R, d, dtype=dt, device=dev)
+        self._cap = 0  # 2018: per-segment buffers
+        self._seg_g = torch.zeros(R, 0, d, dtype=dt, device=dev)
+        self._seg_s = torch.zeros(R, 0, dtype=dt, device=dev)
+        self._seg_t = torch.zeros(R, 0, dtype=torch.int64, device=dev)
+
+    # ------------------------------------------------------------------ protocol
+    def act(self, obs: Tensor) -> Tensor:
+        return self.policy.sample(obs, self.rng, self.deterministic)
+
+    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
+        mask = as_mask(mask, self.runs, self.envs)
+        self._close(mask & (self._t > 0))  # an unfinished segment still counts
+
+    def store(self, transition: TensorDict, mask: Tensor) -> None:
+        R, E = self.runs, self.envs
+        mask = as_mask(mask, R, E)
+        r = transition_reward(transition, R, E).to(self.dtype)
+        g = self.policy.grad_log_prob(transition["observation"], transition["action"])
+        m = mask.unsqueeze(-1)
+        self._g = torch.where(m, self._g + g, self._g)
+        rho = torch.where(mask, self._disc * r, torch.zeros_like(r))
+        if bool(mask.any()):
+            self._grow(int(self._t[mask].max()) + 1)
+        t = torch.where(mask, self._t, torch.zeros_like(self._t)).reshape(-1)
+        run = torch.arange(R, device=t.device).repeat_interleave(E)
+        g_m = torch.where(m, self._g, torch.zeros_like(self._g))
+        g2 = g_m**2
+        self._a.index_put_((run, t), (rho.unsqueeze(-1) * g2).reshape(R * E, -1), accumulate=True)
+        self._b.index_put_((run, t), g2.reshape(R * E, -1), accumulate=True)
+        if self._c is not None:
+            self._c.index_put_((run, t), g_m.reshape(R * E, -1), accumulate=True)
+            self._p = self._p + (g_m * rho.unsqueeze(-1)).sum(1)
+        self._s = self._s + rho
+        self._t = self._t + mask.to(torch.int64)
+        self._disc = torch.where(mask, self._disc * self.gamma, self._disc)
+        self._close(mask & as_mask(transition["last"], R, E))
+
+    def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        run_mask = run_mask.reshape(self.runs).to(torch.bool).to(self._t.device)
+        self._close((self._t > 0) & run_mask.unsqueeze(1))  # cut segments restart
+        n = self._segments.to(self.dtype)
+        do = run_mask & (self._segments > 0)
+        grad = self.gradient()
+        grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
+        self.policy.set_flat(self.policy.get_flat() + self.step(grad), do)
+        info = {"segments": torch.where(run_mask, n, torch.zeros_like(n)), "grad_norm": grad.norm(dim=-1)}
+        self._reset_runs(run_mask)
+        return info
+
+    def gradient(self) -> Tensor:
+        """The current batch's gradient estimate ``[R, d]`` (without closing segments)."""
+        n = self._segments.to(self.dtype).unsqueeze(-1)
+        if self._a.shape[1] == 0:
+            return torch.zeros_like(self._p)
+        base = self._a / self._b
+        base = torch.where(torch.isfinite(base), base, torch.zeros_like(base))
+        if self._c is not None:
+            return (self._p - (base * self._c).sum(1)) / n
+        valid = torch.arange(self._cap, device=n.device).unsqueeze(0) < self._segments.unsqueeze(1)
+        cum = torch.cumsum(base, 1)  # cum[t] = sum_{k<=t} b_k
+        idx = (self._seg_t - 1).clamp(0, cum.shape[1] - 1).unsqueeze(-1).expand_as(self._seg_g)
+        inner = self._seg_s.unsqueeze(-1) - torch.gather(cum, 1, idx)
+        terms = torch.where(valid.unsqueeze(-1), self._seg_g * inner, torch.zeros_like(self._seg_g))
+        return terms.sum(1) / n
+
+    def parameter_norm(self) -> Tensor:
+        return self.policy.get_flat().norm(dim=-1)
+
+    # ------------------------------------------------------------------ helpers
+    def _grow(self, length: int) -> None:
+        """Grow the per-step accumulators to at least ``length`` step indices (doubling)."""
+        have = self._a.shape[1]
+        if length <= have:
+            return
+        new = max(length, 2 * have, 16)
+        pad = (self.runs, new - have, self._a.shape[-1])
+        self._a = torch.cat([self._a, self._a.new_zeros(pad)], 1)
+        self._b = torch.cat([self._b, self._b.new_zeros(pad)], 1)
+        if self._c is not None:
+            self._c = torch.cat([self._c, self._c.new_zeros(pad)], 1)
+
+    def _close(self, end: Tensor) -> None:
+        """End the segments of the elements in ``end [R, E]`` and restart their statistics."""
+        if self._c is None:  # 2018: keep (G_T, sum rho, T) per segment
+            k = end.sum(1)
+            need = int((self._segments + k).max())
+            if need > self._cap:
+                new = max(need, 2 * self._cap, 8)
+                pad = new - self._cap
+                self._seg_g = torch.cat([self._seg_g, self._seg_g.new_zeros(self.runs, pad, self._g.shape[-1])], 1)
+                self._seg_s = torch.cat([self._seg_s, self._seg_s.new_zeros(self.runs, pad)], 1)
+                self._seg_t = torch.cat([self._seg_t, self._seg_t.new_zeros(self.runs, pad)], 1)
+                self._cap = new
+            pos = self._segments.unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
+            r_idx, e_idx = end.nonzero(as_tuple=True)
+            p = pos[r_idx, e_idx]
+            self._seg_g[r_idx, p] = self._g[r_idx, e_idx]
+            self._seg_s[r_idx, p] = self._s[r_idx, e_idx]
+            self._seg_t[r_idx, p] = self._t[r_idx, e_idx]
+        self._segments = self._segments + end.sum(1)
+        m = end.unsqueeze(-1)
+        self._g = torch.where(m, torch.zeros_like(self._g), self._g)
+        self._t = torch.where(end, torch.zeros_like(self._t), self._t)
+        self._s = torch.where(end, torch.zeros_like(self._s), self._s)
+        self._disc = torch.where(end, torch.ones_like(self._disc), self._disc)
+
+    def _reset_runs(self, run_mask: Tensor) -> None:
+        keep = (~run_mask).to(self.dtype).reshape(-1, 1, 1)
+        self._a = self._a * keep
+        self._b = self._b * keep
+        if self._c is not None:
+            self._c = self._c * keep
+        self._p = self._p * keep[:, 0]
+        self._segments = torch.where(run_mask, torch.zeros_like(self._segments), self._segments)
+        if not bool((self._t > 0).any()) and not bool((self._segments > 0).any()):
+            self._a, self._b = self._a[:, :0], self._b[:, :0]  # free the per-step arrays
+            if self._c is not None:
+                self._c = self._c[:, :0]

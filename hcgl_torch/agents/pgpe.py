@@ -1,0 +1,54 @@
+"""PGPE: policy gradient with parameter-based exploration (componentwise optimal baseline)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from hcgl_torch.agents.black_box import BlackBoxAgent, masked_mean
+from hcgl_torch.agents.distributions import GaussianDiagonalDistribution, gaussian_grad_log_prob
+from hcgl_torch.agents.policies import LinearPolicy
+from hcgl_torch.agents.steps import StepRule, as_step
+
+
+class PGPE(BlackBoxAgent):
+    """PGPE with the componentwise baseline of the original.
+
+    With ``g_i = grad log p(theta_i)`` (w.r.t. ``[mu, sigma]``, at the current parameters):
+    ``b = mean(J_i g_i^2) / mean(g_i^2)`` (non-finite -> 0), ``grad = mean(g_i (J_i - b))``,
+    ``[mu, sigma] += step(grad)``. Computed in float64.
+
+    :param policy: policy bound to each element's ``theta`` (``act_with``).
+    :param distribution: Gaussian search distribution.
+    :param step: step rule, or a float ``eps`` for :class:`~hcgl_torch.agents.steps.AdaptiveStep`.
+    :param runs: R, number of independent runs.
+    :param gamma: the agent's discount for ``J``.
+    :param fit_partial: see :class:`~hcgl_torch.agents.black_box.BlackBoxAgent`.
+    :param dtype: dtype of the parameters.
+    """
+
+    def __init__(
+        self,
+        policy: LinearPolicy,
+        distribution: GaussianDiagonalDistribution,
+        step: StepRule | float,
+        runs: int = 1,
+        gamma: float = 1.0,
+        fit_partial: bool = True,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
+        self.step = as_step(step)
+
+    def _update(self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor) -> dict[str, Tensor]:
+        omega = self.distribution.get_flat().to(torch.float64)
+        d = self.distribution.dim
+        g = gaussian_grad_log_prob(theta.to(torch.float64), omega[:, :d], omega[:, d:])  # [R, C, 2d]
+        g2 = g**2
+        jj = j.unsqueeze(-1)
+        baseline = masked_mean(jj * g2, valid) / masked_mean(g2, valid)
+        baseline = torch.where(torch.isfinite(baseline), baseline, torch.zeros_like(baseline))
+        grad = masked_mean(g * (jj - baseline.unsqueeze(1)), valid)
+        grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
+        self.distribution.set_flat(omega + self.step(grad), do)
+        return {"grad_norm": grad.norm(dim=-1)}

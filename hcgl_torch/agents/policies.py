@@ -1,0 +1,240 @@
+"""Policies batched over runs: parameters ``[R, ...]``, observations ``[R, E, obs_dim]``.
+
+Linear policies hold weights ``[R, action_dim, n_features]`` (zero init, no bias) and act with
+them (:meth:`LinearPolicy.act`). A black-box agent instead binds a per-element parameter
+vector ``theta [R, E, n_params]`` at each call: :meth:`LinearPolicy.act_with` (``theta`` is the
+row-major flattening of an ``[action_dim, n_features]`` weight matrix, as the original's
+``get_weights``), so the policy's own weights are not used by black-box agents.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from hcgl_torch.agents.features import FeatureMap, as_features
+from hcgl_torch.rng import RunRNG
+
+_LOG_2PI = 1.8378770664093453
+
+ArrayLike = Tensor | Sequence[float] | float
+
+
+def _per_run(value: Tensor, runs: int, shape: tuple[int, ...], name: str) -> Tensor:
+    """Broadcast an init value of ``shape`` (or ``[R, *shape]``, or flat) to ``[R, *shape]``."""
+    if value.dim() == len(shape) + 1:
+        if value.shape[0] != runs:
+            raise ValueError(f"{name}: leading dim {value.shape[0]} is not the run count {runs}")
+        return value.reshape(runs, *shape).clone()
+    return value.reshape(shape).expand(runs, *shape).clone()
+
+
+class LinearPolicy(nn.Module):
+    """Base of policies linear in their weights ``W [R, action_dim, n_features]``.
+
+    :param features: feature map, or an ``int`` input size (identity features).
+    :param action_dim: action size.
+    :param weights_init: initial ``W`` (``[A, F]``, ``[R, A, F]`` or flat); default zeros.
+    """
+
+    def __init__(
+        self, features: FeatureMap | int, action_dim: int = 1, weights_init: ArrayLike | None = None
+    ) -> None:
+        super().__init__()
+        self.features = as_features(features)
+        self.action_dim = int(action_dim)
+        self.n_features = self.features.n_features
+        self._weights_init = None if weights_init is None else torch.as_tensor(weights_init)
+        self.runs = 0
+        self.build(1)
+
+    @property
+    def n_params(self) -> int:
+        """Size of the parameter vector ``theta`` a black-box agent binds (``A * F``)."""
+        return self.action_dim * self.n_features
+
+    def build(self, runs: int, dtype: torch.dtype = torch.float32) -> None:
+        """(Re)allocate the per-run parameters from the init values (called by the agent)."""
+        shape = (self.action_dim, self.n_features)
+        if self._weights_init is None:
+            w = torch.zeros(runs, *shape, dtype=dtype)
+        else:
+            w = _per_run(self._weights_init.to(dtype), runs, shape, "weights_init")
+        self.weights = nn.Parameter(w, requires_grad=False)
+        self.runs = int(runs)
+
+    def _linear(self, w: Tensor, obs: Tensor) -> Tensor:
+        """``w [R, (E,) A, F]`` times ``phi(obs) [R, E, F]`` -> ``[R, E, A]``."""
+        if w.dim() == 3:
+            w = w.unsqueeze(1)
+        return (w * self.features(obs).unsqueeze(-2)).sum(-1)
+
+    def _theta_weights(self, theta: Tensor) -> Tensor:
+        if theta.shape[-1] != self.n_params:
+            raise ValueError(f"{type(self).__name__}: theta has {theta.shape[-1]} params, need {self.n_params}")
+        return theta.reshape(*theta.shape[:-1], self.action_dim, self.n_features)
+
+    def act(self, obs: Tensor) -> Tensor:
+        """Actions ``[R, E, A]`` with the policy's own weights."""
+        return self.act_with(self.weights.reshape(self.runs, 1, -1), obs)
+
+    def act_with(self, theta: Tensor, obs: Tensor) -> Tensor:  # pragma: no cover - abstract
+        """Actions ``[R, E, A]`` with per-element parameters ``theta [R, E or 1, n_params]``."""
+        raise NotImplementedError
+
+    def get_flat(self) -> Tensor:
+        """The learned parameters as one vector per run ``[R, n]``."""
+        return self.weights.detach().reshape(self.runs, -1).clone()
+
+    def set_flat(self, flat: Tensor, run_mask: Tensor | None = None) -> None:
+        """Set the parameters of the runs in ``run_mask`` from ``flat [R, n]``."""
+        new = flat.reshape(self.weights.shape).to(self.weights.dtype)
+        if run_mask is not None:
+            new = torch.where(run_mask.reshape(-1, 1, 1), new, self.weights.data)
+        self.weights.data.copy_(new)
+
+
+class DeterministicPolicy(LinearPolicy):
+    """``a = W phi(s)`` (linear, no bias).
+
+    :param features: feature map, or an ``int`` input size (identity features).
+    :param action_dim: action size.
+    :param weights_init: initial ``W``; default zeros.
+    """
+
+    def act_with(self, theta: Tensor, obs: Tensor) -> Tensor:
+        return self._linear(self._theta_weights(theta), obs)
+
+
+class DeterministicControlPolicy(LinearPolicy):
+    """``a = |W| phi(s)``: positive gains (the original's "forced stable" low level).
+
+    Not differentiable in a useful way, so meant for black-box agents.
+
+    :param features: feature map, or an ``int`` input size (identity: ``a = |w| . x``).
+    :param action_dim: action size.
+    :param weights_init: initial ``W``; default zeros.
+    """
+
+    def act_with(self, theta: Tensor, obs: Tensor) -> Tensor:
+        return self._linear(self._theta_weights(theta).abs(), obs)
+
+
+class DiagonalGaussianPolicy(LinearPolicy):
+    """``a ~ N(W phi(s), diag(std^2))`` with ``std`` a raw learned parameter (may cross zero).
+
+    The parameter vector (for :meth:`get_flat`, :meth:`grad_log_prob`) is ``[W.flatten(), std]``.
+
+    :param features: feature map, or an ``int`` input size.
+    :param mean_init: initial mean ``[A]`` on a single constant feature (``PolynomialBasis()``):
+        sets ``W[:, 0]``; needs ``n_features == 1`` (use ``weights_init`` otherwise).
+    :param std_init: initial std, scalar or ``[A]`` (or ``[R, A]``).
+    :param action_dim: action size (default: inferred from ``mean_init`` / ``std_init``, else 1).
+    :param weights_init: initial ``W`` ``[A, F]``; default zeros.
+    """
+
+    def __init__(
+        self,
+        features: FeatureMap | int,
+        mean_init: ArrayLike | None = None,
+        std_init: ArrayLike = 1.0,
+        action_dim: int | None = None,
+        weights_init: ArrayLike | None = None,
+    ) -> None:
+        std0 = torch.as_tensor(std_init)
+        if action_dim is None:
+            if mean_init is not None:
+                action_dim = torch.as_tensor(mean_init).shape[-1] if torch.as_tensor(mean_init).dim() else 1
+            else:
+                action_dim = std0.shape[-1] if std0.dim() else 1
+        self._std_init = std0
+        feats = as_features(features)
+        if mean_init is not None:
+            if weights_init is not None:
+                raise ValueError("DiagonalGaussianPolicy: give mean_init or weights_init, not both")
+            if feats.n_features != 1:
+                raise ValueError("DiagonalGaussianPolicy: mean_init needs a single (constant) feature")
+            m = torch.as_tensor(mean_init)
+            weights_init = m.reshape(int(action_dim), 1) if m.dim() <= 1 else m.unsqueeze(-1)
+        super().__init__(feats, int(action_dim), weights_init)
+
+    @property
+    def n_params(self) -> int:
+        return self.action_dim * self.n_features + self.action_dim
+
+    def build(self, runs: int, dtype: torch.dtype = torch.float32) -> None:
+        super().build(runs, dtype)
+        std0 = self._std_init.to(dtype)
+        shape = (self.action_dim,)
+        std = std0.expand(runs, *shape).clone() if std0.dim() == 0 else _per_run(std0, runs, shape, "std_init")
+        self.std = nn.Parameter(std, requires_grad=False)
+
+    def mean(self, obs: Tensor) -> Tensor:
+        """Mean action ``[R, E, A]``."""
+        return self._linear(self.weights, obs)
+
+    def act(self, obs: Tensor) -> Tensor:
+        return self.mean(obs)
+
+    def sample(self, obs: Tensor, rng: RunRNG, deterministic: bool = False) -> Tensor:
+        """``a = mean + std * z`` with ``z`` from ``rng`` (every run draws); mean if deterministic."""
+        mu = self.mean(obs)
+        if deterministic:
+            return mu
+        z = rng.normal(tuple(mu.shape), dtype=mu.dtype)
+        return mu + self.std.unsqueeze(1) * z
+
+    def log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
+        """``log pi(a | s)`` ``[R, E]``."""
+        std = self.std.unsqueeze(1)
+        delta = action - self.mean(obs)
+        return (-0.5 * _LOG_2PI - torch.log(std.abs()) - delta**2 / (2 * std**2)).sum(-1)
+
+    def grad_log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
+        """Closed-form ``d log pi / d [W, std]`` ``[R, E, A*F + A]``.
+
+        ``dW_kf = (a_k - mu_k) / std_k^2 * phi_f``; ``dstd_k = (a_k - mu_k)^2 / std_k^3 - 1/std_k``.
+        """
+        std = self.std.unsqueeze(1)
+        phi = self.features(obs)
+        delta = action - self._linear(self.weights, obs)
+        g_w = (delta / std**2).unsqueeze(-1) * phi.unsqueeze(-2)
+        g_std = delta**2 / std**3 - 1.0 / std
+        return torch.cat([g_w.flatten(-2), g_std], dim=-1)
+
+    def get_flat(self) -> Tensor:
+        return torch.cat([self.weights.detach().reshape(self.runs, -1), self.std.detach()], dim=-1)
+
+    def set_flat(self, flat: Tensor, run_mask: Tensor | None = None) -> None:
+        n_w = self.action_dim * self.n_features
+        super().set_flat(flat[:, :n_w], run_mask)
+        new = flat[:, n_w:].to(self.std.dtype)
+        if run_mask is not None:
+            new = torch.where(run_mask.reshape(-1, 1), new, self.std.data)
+        self.std.data.copy_(new)
+
+
+class EpsilonGreedy:
+    """Epsilon-greedy over action values, greedy ties broken uniformly at random.
+
+    :param epsilon: exploration probability, a float or a per-run tensor ``[R]``; settable.
+    """
+
+    def __init__(self, epsilon: float | Tensor = 0.1) -> None:
+        self.epsilon = epsilon
+
+    def sample(self, q: Tensor, rng: RunRNG, epsilon: float | Tensor | None = None) -> Tensor:
+        """Actions ``[R, E]`` (int64) for values ``q [R, E, A]``; every run draws."""
+        eps = self.epsilon if epsilon is None else epsilon
+        runs, envs, n_actions = q.shape
+        explore = rng.uniform((runs, envs), dtype=torch.float64)
+        random_action = rng.integers(n_actions, (runs, envs))
+        tie = rng.uniform((runs, envs, n_actions), dtype=torch.float64)
+        is_max = q == q.max(-1, keepdim=True).values
+        greedy = torch.where(is_max, tie, torch.full_like(tie, -1.0)).argmax(-1)
+        eps_t = torch.as_tensor(eps, dtype=torch.float64, device=q.device)
+        if eps_t.dim() == 1:
+            eps_t = eps_t.unsqueeze(1)
+        return torch.where(explore < eps_t, random_action.to(q.device), greedy)

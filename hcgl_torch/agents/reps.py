@@ -1,0 +1,113 @@
+"""Episodic REPS: KL-bounded reweighting of the search distribution.
+
+The dual ``g(eta) = eta eps + eta log mean exp((J_i - Jmax) / eta) + Jmax`` is convex in
+``eta`` with ``g'(eta) = eps + log mean w - sum w r / (eta sum w)`` (``r = J - Jmax``,
+``w = exp(r / eta)``) increasing from ``eps + log(k / N)`` (``k`` = number of maxima) at
+``0+`` to ``eps`` at infinity. The original minimises it with scipy's L-BFGS-B from
+``eta0 = 1`` over ``eta >= 1.19e-7`` (float32 eps); here the same minimiser is found batched
+over runs by bisection on ``log eta`` of the sign of ``g'`` (to float64 precision): the
+bound if ``g'(bound) >= 0``, else the root ``g'(eta*) = 0``, where
+``KL(p || uniform) = eps`` for ``p_i ∝ w_i``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from hcgl_torch.agents.black_box import BlackBoxAgent
+from hcgl_torch.agents.distributions import GaussianDiagonalDistribution
+from hcgl_torch.agents.policies import LinearPolicy
+
+#: The lower bound of eta used by the original (``np.finfo(np.float32).eps``).
+ETA_MIN = 1.1920928955078125e-07
+
+
+def _stats(eta: Tensor, r: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``mean w``, ``sum w``, ``sum w r`` per run for ``eta [R]`` and ``r [R, N] <= 0``."""
+    w = torch.where(valid, torch.exp(r / eta.unsqueeze(1)), torch.zeros_like(r))
+    n = valid.sum(1).to(r.dtype)
+    sum_w = w.sum(1)
+    return sum_w / n, sum_w, (w * torch.where(valid, r, torch.zeros_like(r))).sum(1)
+
+
+def reps_dual(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
+    """The dual ``g(eta)`` ``[R]`` for returns ``j [R, N]`` (``valid`` slots)."""
+    j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).max(1).values
+    r = torch.where(valid, j - j_max.unsqueeze(1), torch.zeros_like(j))
+    mean_w, _, _ = _stats(eta, r, valid)
+    return eta * eps + eta * torch.log(mean_w) + j_max
+
+
+def reps_dual_grad(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
+    """``g'(eta)`` ``[R]``."""
+    j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).max(1).values
+    r = torch.where(valid, j - j_max.unsqueeze(1), torch.zeros_like(j))
+    mean_w, sum_w, sum_wr = _stats(eta, r, valid)
+    return eps + torch.log(mean_w) - sum_wr / (eta * sum_w)
+
+
+def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, iters: int = 100) -> Tensor:
+    """The minimiser ``eta* [R]`` (float64) of the REPS dual, batched over runs.
+
+    :param j: returns ``[R, N]``.
+    :param valid: which slots hold a return ``[R, N]`` (runs with none get ``eta = 1``).
+    :param eps: the KL bound.
+    :param eta_min: lower bound of ``eta``.
+    :param iters: bisection steps on ``log eta``.
+    """
+    j = j.to(torch.float64)
+    has = valid.any(1)
+    valid = valid | ~has.unsqueeze(1)  # dummy slot for empty runs (result overwritten)
+    grad = lambda e: reps_dual_grad(e, j, valid, eps)  # noqa: E731
+    lo = torch.full(j.shape[:1], math.log(eta_min), dtype=torch.float64, device=j.device)
+    at_bound = grad(lo.exp()) >= 0
+    spread = torch.where(valid, j, torch.zeros_like(j)).amax(1) - torch.where(valid, j, torch.zeros_like(j)).amin(1)
+    hi = torch.log(spread.clamp_min(1.0))
+    for _ in range(200):  # g' -> eps > 0 at infinity: expand until the root is bracketed
+        low_hi = grad(hi.exp()) < 0
+        if not bool(low_hi.any()):
+            break
+        hi = torch.where(low_hi, hi + math.log(8.0), hi)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        neg = grad(mid.exp()) < 0
+        lo = torch.where(neg, mid, lo)
+        hi = torch.where(neg, hi, mid)
+    eta = torch.where(at_bound, torch.full_like(lo, eta_min), (0.5 * (lo + hi)).exp())
+    return torch.where(has, eta, torch.ones_like(eta))
+
+
+class REPS(BlackBoxAgent):
+    """Episodic REPS: ``eta* = argmin g(eta)`` (see :func:`solve_eta`), weights
+    ``d_i = exp((J_i - Jmax) / eta*)``, then the weighted MLE of the distribution.
+
+    :param policy: policy bound to each element's ``theta`` (``act_with``).
+    :param distribution: Gaussian search distribution.
+    :param eps: KL bound of the update.
+    :param runs: R, number of independent runs.
+    :param gamma: the agent's discount for ``J``.
+    :param fit_partial: see :class:`~hcgl_torch.agents.black_box.BlackBoxAgent`.
+    :param dtype: dtype of the parameters.
+    """
+
+    def __init__(
+        self,
+        policy: LinearPolicy,
+        distribution: GaussianDiagonalDistribution,
+        eps: float,
+        runs: int = 1,
+        gamma: float = 1.0,
+        fit_partial: bool = True,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
+        self.eps = float(eps)
+
+    def _update(self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor) -> dict[str, Tensor]:
+        eta = solve_eta(j, valid & do.unsqueeze(1), self.eps)
+        w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
+        z = self.distribution.mle(theta, w, do)
+        return {"eta": torch.where(do, eta, torch.full_like(eta, torch.nan)), "mle_z": z}

@@ -1,0 +1,42 @@
+"""RWR: reward-weighted regression of the search distribution."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from hcgl_torch.agents.black_box import BlackBoxAgent
+from hcgl_torch.agents.distributions import GaussianDiagonalDistribution
+from hcgl_torch.agents.policies import LinearPolicy
+
+
+class RWR(BlackBoxAgent):
+    """Episodic RWR: weights ``d_i = exp(beta (J_i - max J))``, then the weighted MLE
+    (:meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`).
+
+    :param policy: policy bound to each element's ``theta`` (``act_with``).
+    :param distribution: Gaussian search distribution.
+    :param beta: inverse temperature.
+    :param runs: R, number of independent runs.
+    :param gamma: the agent's discount for ``J``.
+    :param fit_partial: see :class:`~hcgl_torch.agents.black_box.BlackBoxAgent`.
+    :param dtype: dtype of the parameters.
+    """
+
+    def __init__(
+        self,
+        policy: LinearPolicy,
+        distribution: GaussianDiagonalDistribution,
+        beta: float,
+        runs: int = 1,
+        gamma: float = 1.0,
+        fit_partial: bool = True,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
+        self.beta = float(beta)
+
+    def _update(self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor) -> dict[str, Tensor]:
+        w = torch.where(valid, torch.exp(self.beta * (j - j_max.unsqueeze(1))), torch.zeros_like(j))
+        z = self.distribution.mle(theta, w, do)
+        return {"mle_z": z}

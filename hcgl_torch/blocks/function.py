@@ -1,0 +1,79 @@
+"""Stateless function blocks."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor, nn
+
+from hcgl_torch.blocks.base import Block, Cycle, GraphError
+from hcgl_torch.keys import NestedKey, key_str
+
+
+class FunctionBlock(Block):
+    """A stateless block ``outputs = fn(*inputs)``.
+
+    ========== =====================================================================
+    keys       meaning
+    ========== =====================================================================
+    in_keys    read in the current cycle, passed positionally to ``fn`` (a nested
+               key whose value is a sub-tensordict passes that tensordict)
+    out_keys   one per returned value; a returned ``dict`` becomes a sub-tensordict
+    alarm_keys optional: evaluate only where an alarm fired on the previous cycle (or
+               at episode start/end), hold the last output elsewhere
+    ========== =====================================================================
+
+    Parameters
+    ----------
+    fn:
+        a callable or ``nn.Module`` (registered, so its parameters are the block's).
+    name:
+        defaults to ``fn.__name__``.
+    """
+
+    def __init__(
+        self,
+        fn: Callable[..., Tensor | tuple | Mapping],
+        in_keys: list[NestedKey] | NestedKey,
+        out_keys: list[NestedKey] | NestedKey,
+        name: str | None = None,
+        alarm_keys: list[NestedKey] | NestedKey | None = None,
+    ) -> None:
+        name = name or getattr(fn, "__name__", None) or type(fn).__name__
+        if name == "<lambda>":
+            name = "fn_" + "_".join(key_str(k).replace(".", "_") for k in ([out_keys] if isinstance(
+                out_keys, str) else out_keys))
+        super().__init__(name, in_keys, out_keys, alarm_keys)
+        if isinstance(fn, nn.Module):
+            self.fn = fn
+        else:
+            self._fn = fn
+
+    def _call(self, *args):
+        fn = self.fn if "fn" in self._modules else self._fn
+        return fn(*args)
+
+    def compute(self, td: TensorDictBase, state: TensorDictBase | None, cycle: Cycle) -> None:
+        result = self._call(*(td.get(k) for k in self.inputs))
+        if not isinstance(result, tuple):
+            result = (result,)
+        if len(result) != len(self.outputs):
+            raise GraphError(
+                f"block '{self.name}' returned {len(result)} value(s) for {len(self.outputs)} out_keys "
+                f"{[key_str(k) for k in self.outputs]}"
+            )
+        for key, value in zip(self.outputs, result):
+            if isinstance(value, Mapping) and not isinstance(value, TensorDictBase):
+                value = TensorDict(dict(value), batch_size=td.batch_size, device=td.device)
+            if not isinstance(value, (Tensor, TensorDictBase)):
+                raise GraphError(f"block '{self.name}' returned a {type(value).__name__} for '{key_str(key)}'")
+            if value.shape[: td.batch_dims] != td.batch_size:
+                raise GraphError(
+                    f"block '{self.name}' wrote '{key_str(key)}' with shape {tuple(value.shape)}, which does "
+                    f"not start with the batch shape {tuple(td.batch_size)}"
+                )
+            td.set(key, value)
+
+    def describe(self) -> str:
+        return f"f: {getattr(self, '_fn', getattr(self, 'fn', None)).__class__.__name__}"

@@ -1,0 +1,296 @@
+"""The control graph: validated blocks in topological order, one control cycle per call."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torch import Tensor
+
+from hcgl_torch.blocks.base import Block, GraphError
+from hcgl_torch.blocks.learning import LearningBlock
+from hcgl_torch.blocks.selector import Selector
+from hcgl_torch.keys import (
+    ACTION,
+    DONE_KEYS,
+    LAST_ACTION,
+    OBSERVATION,
+    REWARD,
+    STATE,
+    NestedKey,
+    as_key,
+    key_overlaps,
+    key_str,
+    where,
+)
+
+
+def _all_blocks(blocks: Iterable[Block]) -> list[Block]:
+    out: list[Block] = []
+    for b in blocks:
+        out.append(b)
+        if isinstance(b, Selector):
+            out.extend(_all_blocks(b.inner_blocks))
+    return out
+
+
+def _writes(block: Block) -> list[tuple[str, ...]]:
+    keys = list(block.outputs)
+    if isinstance(block, Selector):
+        for inner in _all_blocks(block.inner_blocks):
+            keys.extend(inner.outputs)
+    return keys
+
+
+def _env_keys(env) -> list[tuple[str, ...]]:
+    if env is None:
+        return [as_key(OBSERVATION), as_key(REWARD), *(as_key(k) for k in DONE_KEYS)]
+    keys = [as_key(k) for k in env.observation_spec.keys(True, True)]
+    keys += [as_key(k) for k in env.reward_keys] + [as_key(k) for k in env.done_keys]
+    return keys
+
+
+class ControlGraph(TensorDictSequential):
+    """A hierarchical controller as a graph of blocks wired by tensordict keys.
+
+    Building it validates the graph: unique block names, one writer per key, every read
+    key written by a block or provided by the environment (its observation keys,
+    ``reward``, done keys and ``last_action``), alarm keys written by some block, some block
+    writing ``action``, and no cycle through data/reward edges (alarm edges and
+    ``last_action`` read the previous cycle, so they never close a loop). Blocks are then
+    run in a topological order.
+
+    Calling the graph on a tensordict runs one pass (see ``docs/semantics.md``); the
+    :class:`~hcgl_torch.runner.Runner` drives the control cycle. Used directly as a TorchRL
+    policy (``env.rollout(policy=graph)``) the graph only acts: its state is carried in the
+    tensordict under ``"hcgl"``, a missing state (or ``is_init``) means episode start.
+
+    Parameters
+    ----------
+    blocks:
+        the blocks, in any order.
+    env:
+        optional TorchRL env: its specs give the interface keys and the action shape
+        checked on the first pass.
+    action_key:
+        the action interface key (default ``"action"``).
+    check_finite:
+        raise if the action written to the environment is not finite (one host sync).
+    """
+
+    def __init__(
+        self,
+        blocks: Sequence[Block],
+        env=None,
+        action_key: NestedKey = ACTION,
+        check_finite: bool = True,
+    ) -> None:
+        blocks = list(blocks)
+        for b in blocks:
+            if not isinstance(b, Block):
+                raise GraphError(f"{b!r} is not a Block")
+        self.action_key = as_key(action_key)
+        everything = _all_blocks(blocks)
+        self._validate(blocks, everything, _env_keys(env))
+        ordered = self._topological_order(blocks)
+        super().__init__(*ordered)
+        self.blocks = ordered
+        self.all_blocks = everything
+        self.learning_blocks: list[LearningBlock] = [b for b in everything if isinstance(b, LearningBlock)]
+        self.alarm_keys = self._collect_alarm_keys(everything)
+        self.check_finite = check_finite
+        self.learning = False
+        self._action_spec = env.full_action_spec if env is not None else None
+        self._env_batch_dims = len(env.batch_size) if env is not None else 0
+        self._checked_action = False
+
+    # ------------------------------------------------------------------ validation
+    def _validate(self, top: list[Block], everything: list[Block], env_keys: list[tuple[str, ...]]) -> None:
+        names: dict[str, Block] = {}
+        for b in everything:
+            if b.name in names:
+                raise GraphError(f"two blocks are named '{b.name}'")
+            names[b.name] = b
+        writer: dict[tuple[str, ...], Block] = {}
+        for b in everything:
+            for k in b.outputs:
+                for other_key, other in writer.items():
+                    if key_overlaps(k, other_key):
+                        raise GraphError(
+                            f"blocks '{other.name}' and '{b.name}' both write key '{key_str(k)}'"
+                            + ("" if k == other_key else f" (overlapping '{key_str(other_key)}')")
+                        )
+                if any(key_overlaps(k, e) for e in env_keys):
+                    raise GraphError(f"block '{b.name}' writes '{key_str(k)}', an environment key")
+                writer[k] = b
+        provided = [*env_keys, as_key(LAST_ACTION)]
+        for b in everything:
+            for k in b.read_keys:
+                if not any(key_overlaps(k, w) for w in writer) and not any(key_overlaps(k, e) for e in provided):
+                    raise GraphError(
+                        f"block '{b.name}' reads key '{key_str(k)}', which no block writes and the "
+                        f"environment does not provide (env keys: {[key_str(e) for e in provided]})"
+                    )
+            for k in [*b.alarm_keys, *b.reset_keys]:
+                if k not in writer:
+                    raise GraphError(f"block '{b.name}' has alarm key '{key_str(k)}', which no block writes")
+        if self.action_key not in writer:
+            raise GraphError(f"no block writes the action key '{key_str(self.action_key)}'")
+        self._writer = writer
+
+    def _topological_order(self, blocks: list[Block]) -> list[Block]:
+        writes = {b.name: _writes(b) for b in blocks}
+        deps: dict[str, dict[str, list[str]]] = {b.name: {} for b in blocks}
+        for b in blocks:
+            reads = b.read_keys
+            own = writes[b.name]
+            for a in blocks:
+                if a is b:
+                    continue
+                via = [key_str(k) for k in reads if not any(key_overlaps(k, o) for o in own)
+                       and any(key_overlaps(k, w) for w in writes[a.name])]
+                if via:
+                    deps[b.name][a.name] = via
+        order: list[Block] = []
+        remaining = {b.name: b for b in blocks}
+        while remaining:
+            ready = [b for n, b in remaining.items() if all(d not in remaining for d in deps[n])]
+            if not ready:
+                raise GraphError("the graph has an algebraic loop: " + self._describe_cycle(remaining, deps))
+            for b in ready:  # keep the user's order among independent blocks
+                order.append(b)
+                del remaining[b.name]
+        return order
+
+    @staticmethod
+    def _describe_cycle(remaining: dict[str, Block], deps: dict[str, dict[str, list[str]]]) -> str:
+        start = next(iter(remaining))
+        path, seen = [start], {start}
+        while True:
+            nxt = next(d for d in deps[path[-1]] if d in remaining)
+            if nxt in seen:
+                cyc = path[path.index(nxt):] + [nxt]
+                break
+            path.append(nxt)
+            seen.add(nxt)
+        hops = [f"'{cyc[i]}' reads {deps[cyc[i]][cyc[i + 1]]} from '{cyc[i + 1]}'" for i in range(len(cyc) - 1)]
+        return "; ".join(hops) + " (break it with an alarm edge or last_action)"
+
+    @staticmethod
+    def _collect_alarm_keys(everything: list[Block]) -> list[tuple[str, ...]]:
+        keys: list[tuple[str, ...]] = []
+        for b in everything:
+            for k in [*b.alarm_keys, *b.reset_keys]:
+                if k not in keys:
+                    keys.append(k)
+        return keys
+
+    # ------------------------------------------------------------------ passes
+    def set_learning(self, learning: bool) -> ControlGraph:
+        """Enable (runner's learn) or disable (evaluate, rollout) storing and fitting."""
+        self.learning = bool(learning)
+        return self
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        """One acting pass, as a TorchRL policy: episode start where the state is missing or
+        ``is_init`` is set; learning only if :meth:`set_learning` enabled it."""
+        ones = torch.ones(td.batch_size, dtype=torch.bool, device=td.device)
+        if td.get(STATE, None) is None:
+            first = ones
+        else:
+            init = td.get("is_init", None)
+            first = init.reshape(td.batch_size) if init is not None else ~ones
+        return self.step(td, first=first, last=~ones, live=ones)
+
+    def step(self, td: TensorDictBase, first: Tensor, last: Tensor, live: Tensor) -> TensorDictBase:
+        """One pass over all blocks with explicit masks (bool ``[*batch]``): ``first`` = episode
+        start (reset semantics), ``last`` = the env episode ended this cycle, ``live`` = the
+        element takes part (elsewhere every block holds)."""
+        batch = td.batch_size
+        state = td.get(STATE, None)
+        if state is None:
+            state = TensorDict({}, batch_size=batch, device=td.device)
+            td.set(STATE, state)
+        first = first & live
+        zeros = torch.zeros(batch, dtype=torch.bool, device=td.device)
+        prev = state.get("prev_alarms", None)
+        if prev is None:
+            prev = TensorDict({key_str(k): zeros for k in self.alarm_keys}, batch_size=batch, device=td.device)
+            state.set("prev_alarms", prev)
+        for k in self.alarm_keys:
+            prev.set(key_str(k), prev.get(key_str(k)) & ~first)
+        reward = td.get(REWARD, None)
+        if reward is None:
+            td.set(REWARD, torch.zeros(*batch, 1, device=td.device))
+        elif bool(first.any()):
+            td.set(REWARD, where(first, torch.zeros_like(reward), reward))
+        last_action = state.get("last_action", None)
+        if last_action is None and self._action_spec is not None:
+            last_action = self._action_spec[self.action_key].zero(batch).to(td.device)
+        if last_action is not None:
+            td.set(LAST_ACTION, where(first, torch.zeros_like(last_action), last_action))
+        for block in self.blocks:
+            block.run(td, first, last, live, self.learning)
+        for k in self.alarm_keys:
+            value = td.get(k).reshape(batch)
+            prev.set(key_str(k), torch.where(live, value, prev.get(key_str(k))))
+        action = td.get(self.action_key)
+        self._check_action(action, batch)
+        state.set("last_action", action if last_action is None else where(live, action, last_action))
+        return td
+
+    def _check_action(self, action: Tensor, batch: torch.Size) -> None:
+        writer = self._writer[self.action_key].name
+        if not self._checked_action and self._action_spec is not None:
+            spec = self._action_spec[self.action_key]
+            want = tuple(spec.shape[self._env_batch_dims:])
+            got = tuple(action.shape[len(batch):])
+            if got != want:
+                raise GraphError(f"block '{writer}' writes '{key_str(self.action_key)}' with per-element shape "
+                                 f"{got}, the environment expects {want}")
+            if action.dtype != spec.dtype:
+                raise GraphError(f"block '{writer}' writes '{key_str(self.action_key)}' as {action.dtype}, "
+                                 f"the environment expects {spec.dtype}")
+            self._checked_action = True
+        if self.check_finite and not bool(torch.isfinite(action).all()):
+            raise GraphError(f"block '{writer}' wrote a non-finite (NaN/inf) action to '{key_str(self.action_key)}'")
+
+    # ------------------------------------------------------------------ state
+    @staticmethod
+    def get_state(td: TensorDictBase) -> TensorDictBase:
+        """A copy of the per-element graph state carried by ``td``."""
+        return td.get(STATE).clone()
+
+    @staticmethod
+    def set_state(td: TensorDictBase, state: TensorDictBase) -> None:
+        """Restore a state taken with :meth:`get_state`."""
+        td.set(STATE, state.clone())
+
+    def seed(self, seed: int) -> None:
+        """Seed every learning block (run r of block b uses ``seed + r`` salted by b's name)."""
+        for b in self.learning_blocks:
+            b.seed(seed)
+
+    def block(self, name: str) -> Block:
+        for b in self.all_blocks:
+            if b.name == name:
+                return b
+        raise KeyError(f"no block named '{name}'")
+
+    def edges(self) -> list[tuple[str, str, str, str]]:
+        """(source, target, key, kind) for every edge; kind is data, reward or alarm;
+        sources ``env`` and targets ``env`` stand for the environment interfaces."""
+        out = []
+        for b in self.all_blocks:
+            reward_keys = [b.reward_key] if isinstance(b, LearningBlock) else []
+            for k in b.read_keys:
+                kind = "reward" if k in reward_keys else "data"
+                src = next((w.name for wk, w in self._writer.items() if key_overlaps(k, wk)), "env")
+                out.append((src, b.name, key_str(k), kind))
+            for k in [*b.alarm_keys, *b.reset_keys]:
+                out.append((self._writer[k].name, b.name, key_str(k), "alarm"))
+        out.append((self._writer[self.action_key].name, "env", key_str(self.action_key), "data"))
+        return out
+

@@ -1,0 +1,122 @@
+"""Counter-based random streams, one per run, vectorised over the run dimension.
+
+Why not ``torch.Generator``: R runs batched in one process must draw exactly the numbers
+that R separate processes (one run each, same seeds) would draw. One generator per run
+would need a Python loop over runs at every draw; a shared generator mixes the runs.
+Instead every number is a hash of ``(seed of the run, counter of the run, salt, index)``.
+
+Counter rule (what keeps batched == separate): a draw takes a per-run ``active`` mask
+(default: every run). Run r's counter advances by one iff ``active[r]``. Code that draws
+only when ``mask.any()`` is therefore consistent, provided the mask it passes is the
+per-run reduction of that same condition (see :meth:`RunRNG.active_from`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+_MASK32 = 0xFFFFFFFF
+
+
+def _mul32(x: Tensor, c: int) -> Tensor:
+    """(x * c) mod 2**32 for int64 x in [0, 2**32), without int64 overflow."""
+    lo = x & 0xFFFF
+    hi = x >> 16
+    return (lo * c + (((hi * (c & 0xFFFF)) & 0xFFFF) << 16)) & _MASK32
+
+
+def hash32(x: Tensor) -> Tensor:
+    """The 'lowbias32' integer hash on int64 tensors holding 32-bit values."""
+    x = x & _MASK32
+    x = x ^ (x >> 16)
+    x = _mul32(x, 0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = _mul32(x, 0x846CA68B)
+    x = x ^ (x >> 16)
+    return x
+
+
+def seeds_for_runs(seed: int, runs: int) -> Tensor:
+    """The per-run seeds used by a process started with ``seed`` and ``runs`` runs:
+    run r gets ``seed + r``, so run r of a batched process equals a one-run process
+    started with ``seed + r``."""
+    return torch.arange(runs, dtype=torch.int64) + int(seed)
+
+
+class RunRNG:
+    """Independent random streams for R runs.
+
+    Parameters
+    ----------
+    seeds:
+        int64 tensor ``[R]``, one seed per run.
+    salt:
+        any int; distinguishes components (env, each agent) sharing the run seeds.
+    """
+
+    def __init__(self, seeds: Tensor, salt: int = 0) -> None:
+        self.seeds = torch.as_tensor(seeds, dtype=torch.int64).reshape(-1) & _MASK32
+        self.salt = int(salt) & _MASK32
+        self.counter = torch.zeros_like(self.seeds)
+
+    @property
+    def runs(self) -> int:
+        return self.seeds.numel()
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Tensor | int]:
+        return {"seeds": self.seeds.clone(), "salt": self.salt, "counter": self.counter.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.seeds = state["seeds"].clone()
+        self.salt = int(state["salt"])
+        self.counter = state["counter"].clone()
+
+    @staticmethod
+    def active_from(mask: Tensor, runs: int) -> Tensor:
+        """Per-run ``any`` of a mask whose leading dim is the run dim (or has no run dim)."""
+        if mask.dim() == 0:
+            return mask.expand(runs)
+        return mask.reshape(runs, -1).any(-1) if mask.shape[0] == runs else mask.any().expand(runs)
+
+    # ------------------------------------------------------------------ draws
+    def bits(self, shape: tuple[int, ...], active: Tensor | None = None) -> Tensor:
+        """Uniform 32-bit integers (int64) of ``shape``; ``shape[0]`` must be R."""
+        shape = tuple(shape)
+        if shape[0] != self.runs:
+            raise ValueError(f"RunRNG: leading dim {shape[0]} of {shape} is not the run count {self.runs}")
+        device = self.seeds.device
+        per_run = math.prod(shape[1:])
+        idx = torch.arange(per_run, dtype=torch.int64, device=device)
+        key = hash32(self.seeds * 0x9E3779B9 ^ hash32(self.counter + self.salt * 0x85EBCA6B))
+        out = hash32(key[:, None] ^ hash32(idx[None, :] + 0x632BE5AB))
+        if active is None:
+            self.counter = self.counter + 1
+        else:
+            self.counter = self.counter + active.to(torch.int64).reshape(-1)
+        return out.reshape(shape)
+
+    def uniform(
+        self, shape: tuple[int, ...], active: Tensor | None = None, dtype: torch.dtype = torch.float32
+    ) -> Tensor:
+        """Uniform in (0, 1) of ``shape``."""
+        b = self.bits(shape, active)
+        return ((b.to(torch.float64) + 0.5) / 4294967296.0).to(dtype)
+
+    def normal(
+        self, shape: tuple[int, ...], active: Tensor | None = None, dtype: torch.dtype = torch.float32
+    ) -> Tensor:
+        """Standard normal of ``shape`` (Box-Muller on two uniform draws of one counter step)."""
+        shape = tuple(shape)
+        u = self.uniform((shape[0], 2, *shape[1:]), active, dtype=torch.float64)
+        z = torch.sqrt(-2.0 * torch.log(u[:, 0])) * torch.cos(2.0 * math.pi * u[:, 1])
+        return z.to(dtype)
+
+    def integers(self, high: int | Tensor, shape: tuple[int, ...], active: Tensor | None = None) -> Tensor:
+        """Integers uniform in [0, high) of ``shape`` (``high`` may broadcast)."""
+        u = self.uniform(shape, active, dtype=torch.float64)
+        high_t = torch.as_tensor(high, dtype=torch.float64)
+        return torch.minimum(torch.floor(u * high_t), high_t - 1).to(torch.int64)

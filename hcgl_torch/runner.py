@@ -1,0 +1,169 @@
+"""The runner: owns the control cycle over a batched TorchRL environment."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from hcgl_torch.graph import ControlGraph
+from hcgl_torch.keys import STATE
+
+
+@dataclass
+class EpisodeStats:
+    """Per-run results of a learn/evaluate call (all ``[R]``).
+
+    ``J``: mean discounted return (env gamma) of the counted episodes; ``L``: mean length;
+    ``episodes``: episodes counted; ``steps``: env steps taken by live elements.
+    """
+
+    J: Tensor
+    L: Tensor
+    episodes: Tensor
+    steps: Tensor
+
+
+class Runner:
+    """Drives ``graph`` on ``env`` with batch ``[R, E]`` (or ``[E]``/``[]``: R = 1).
+
+    Each :meth:`learn` / :meth:`evaluate` call resets every environment, drops partial fit
+    batches, and runs until every run has finished ``n_episodes`` episodes (a run that has
+    finished idles: its graph is frozen, its episodes are not counted).
+
+    Parameters
+    ----------
+    env:
+        a batched TorchRL ``EnvBase`` with partial resets.
+    graph:
+        the :class:`~hcgl_torch.graph.ControlGraph`.
+    gamma:
+        discount of the reported J (default ``env.gamma`` or 1).
+    seed:
+        run r uses seed ``seed + r`` for the env and every learning block.
+    log_dir:
+        TensorBoard folder (``None``: no logging).
+    log_per_run:
+        also log J/L of each run (``J/run_007``) besides the mean.
+    """
+
+    def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
+                 log_dir: str | Path | None = None, log_per_run: bool = False) -> None:
+        self.env, self.graph = env, graph
+        bs = env.batch_size
+        self.runs = bs[0] if len(bs) >= 2 else 1
+        self.gamma = float(gamma if gamma is not None else getattr(env, "gamma", 1.0))
+        self.seed = int(seed)
+        env.set_seed(self.seed)
+        graph.seed(self.seed)
+        self.epoch = 0
+        self.log_per_run = log_per_run
+        self.writer = None
+        if log_dir is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(log_dir))
+        self.total_steps = 0
+
+    # ------------------------------------------------------------------ public
+    def learn(self, n_episodes: int) -> EpisodeStats:
+        """Run ``n_episodes`` episodes per run with learning on."""
+        stats = self._run(n_episodes, learning=True)
+        if self.writer is not None:
+            for block in self.graph.learning_blocks:
+                mean, count = block.pop_returns()
+                has = count > 0
+                if bool(has.any()):
+                    self.writer.add_scalar(f"{block.name}/return", mean[has].mean().item(), self.epoch)
+                self.writer.add_scalar(f"{block.name}/param_norm", block.agent.parameter_norm().mean().item(),
+                                       self.epoch)
+                self.writer.add_scalar(f"{block.name}/fits", block.n_fits.float().mean().item(), self.epoch)
+            self.writer.add_scalar("learn/J", stats.J.mean().item(), self.epoch)
+            self.writer.add_scalar("learn/L", stats.L.mean().item(), self.epoch)
+        return stats
+
+    def evaluate(self, n_episodes: int) -> EpisodeStats:
+        """Run ``n_episodes`` episodes per run with learning off; logs J/L at the current
+        epoch, then advances the epoch counter."""
+        stats = self._run(n_episodes, learning=False)
+        if self.writer is not None:
+            self.writer.add_scalar("J/mean", stats.J.mean().item(), self.epoch)
+            self.writer.add_scalar("L/mean", stats.L.mean().item(), self.epoch)
+            if self.log_per_run:
+                for r in range(self.runs):
+                    self.writer.add_scalar(f"J/run_{r:03d}", stats.J[r].item(), self.epoch)
+                    self.writer.add_scalar(f"L/run_{r:03d}", stats.L[r].item(), self.epoch)
+            self.writer.flush()
+        self.epoch += 1
+        return stats
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+    # ------------------------------------------------------------------ loop
+    def _run(self, n_episodes: int, learning: bool) -> EpisodeStats:
+        env, graph, R = self.env, self.graph, self.runs
+        graph.set_learning(learning)
+        for block in graph.learning_blocks:
+            block.reset_counters()
+        td = env.reset()
+        batch = td.batch_size
+        dev = td.device
+        ones = torch.ones(batch, dtype=torch.bool, device=dev)
+        graph.step(td, first=ones, last=~ones, live=ones)
+        per_run = (R, -1)
+        counts = torch.zeros(R, dtype=torch.int64, device=dev)
+        sum_j = torch.zeros(R, dtype=torch.float64, device=dev)
+        sum_l = torch.zeros(R, dtype=torch.float64, device=dev)
+        steps = torch.zeros(R, dtype=torch.int64, device=dev)
+        ret = torch.zeros(batch, dtype=torch.float64, device=dev)
+        disc = torch.ones(batch, dtype=torch.float64, device=dev)
+        length = torch.zeros(batch, dtype=torch.int64, device=dev)
+        while True:
+            live_runs = counts < n_episodes
+            if not bool(live_runs.any()):
+                break
+            live = live_runs.reshape(R, *([1] * (len(batch) - 1))).expand(batch) if batch else live_runs[0]
+            td = self._cycle(td, live)
+            nxt = td
+            done = nxt.get("done").reshape(batch)
+            r = nxt.get("reward").reshape(batch).to(torch.float64)
+            ret = ret + disc * r
+            disc = disc * self.gamma
+            length = length + 1
+            ended = (done & live).reshape(per_run)
+            rank = torch.cumsum(ended.to(torch.int64), dim=1)
+            accept = ended & (counts[:, None] + rank <= n_episodes)
+            sum_j += torch.where(accept, ret.reshape(per_run), torch.zeros_like(sum_j[:, None])).sum(1)
+            sum_l += torch.where(accept, length.reshape(per_run), torch.zeros_like(length.reshape(per_run))).sum(1)
+            counts += accept.sum(1)
+            steps += live.reshape(per_run).sum(1)
+            ret = torch.where(done, torch.zeros_like(ret), ret)
+            disc = torch.where(done, torch.ones_like(disc), disc)
+            length = torch.where(done, torch.zeros_like(length), length)
+            if bool(done.any()):
+                td = self._reset_done(td, done, live)
+        self.total_steps += int(steps.sum())
+        n = counts.clamp(min=1).to(torch.float64)
+        return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=counts, steps=steps)
+
+    def _cycle(self, td: TensorDictBase, live: Tensor) -> TensorDictBase:
+        """Step the env with the current action, then evaluate the graph on what it returned."""
+        td = self.env.step(td)
+        nxt = td.get("next")
+        nxt.set(STATE, td.get(STATE))
+        batch = nxt.batch_size
+        done = nxt.get("done").reshape(batch)
+        self.graph.step(nxt, first=torch.zeros_like(done), last=done, live=live)
+        return nxt
+
+    def _reset_done(self, td: TensorDictBase, done: Tensor, live: Tensor) -> TensorDictBase:
+        """Partial env reset of the done elements, then the graph's reset pass on them."""
+        td.set("_reset", done.reshape(*td.batch_size, 1))
+        td = self.env.reset(td)
+        self.graph.step(td, first=done, last=torch.zeros_like(done), live=live & done)
+        return td
