@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterable, Sequence
 
 import torch
@@ -9,7 +10,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import Tensor
 
-from hcgl_torch.blocks.base import Block, GraphError
+from hcgl_torch.blocks.base import Block, GraphError, Pass
 from hcgl_torch.blocks.learning import LearningBlock
 from hcgl_torch.blocks.selector import Selector
 from hcgl_torch.keys import (
@@ -19,12 +20,16 @@ from hcgl_torch.keys import (
     OBSERVATION,
     REWARD,
     STATE,
+    Frame,
     NestedKey,
     as_key,
     key_overlaps,
     key_str,
     where,
 )
+
+REWARD_KEY = (REWARD,)
+LAST_ACTION_KEY = (LAST_ACTION,)
 
 
 def _all_blocks(blocks: Iterable[Block]) -> list[Block]:
@@ -205,41 +210,55 @@ class ControlGraph(TensorDictSequential):
         return self.step(td, first=first, last=~ones, live=ones)
 
     def step(self, td: TensorDictBase, first: Tensor, last: Tensor, live: Tensor) -> TensorDictBase:
-        """One pass over all blocks with explicit masks (bool ``[*batch]``): ``first`` = episode
-        start (reset semantics), ``last`` = the env episode ended this cycle, ``live`` = the
-        element takes part (elsewhere every block holds)."""
-        batch = td.batch_size
-        state = td.get(STATE, None)
-        if state is None:
-            state = TensorDict({}, batch_size=batch, device=td.device)
-            td.set(STATE, state)
-        first = first & live
-        zeros = torch.zeros(batch, dtype=torch.bool, device=td.device)
-        prev = state.get("prev_alarms", None)
-        if prev is None:
-            prev = TensorDict({key_str(k): zeros for k in self.alarm_keys}, batch_size=batch, device=td.device)
-            state.set("prev_alarms", prev)
-        for k in self.alarm_keys:
-            prev.set(key_str(k), prev.get(key_str(k)) & ~first)
-        reward = td.get(REWARD, None)
-        if reward is None:
-            td.set(REWARD, torch.zeros(*batch, 1, device=td.device))
-        elif bool(first.any()):
-            td.set(REWARD, where(first, torch.zeros_like(reward), reward))
-        last_action = state.get("last_action", None)
-        if last_action is None and self._action_spec is not None:
-            last_action = self._action_spec[self.action_key].zero(batch).to(td.device)
-        if last_action is not None:
-            td.set(LAST_ACTION, where(first, torch.zeros_like(last_action), last_action))
-        for block in self.blocks:
-            block.run(td, first, last, live, self.learning)
-        for k in self.alarm_keys:
-            value = td.get(k).reshape(batch)
-            prev.set(key_str(k), torch.where(live, value, prev.get(key_str(k))))
-        action = td.get(self.action_key)
-        self._check_action(action, batch)
-        state.set("last_action", action if last_action is None else where(live, action, last_action))
+        """One pass over all blocks on a tensordict, with explicit masks (bool ``[*batch]``):
+        ``first`` = episode start (reset semantics), ``last`` = the env episode ended this
+        cycle, ``live`` = the element takes part (elsewhere every block holds). Block outputs
+        and the graph state (under ``"hcgl"``) are written into ``td``."""
+        frame, states, prev = frame_state_from_td(td)
+        state = {"blocks": states, "prev_alarms": prev, "last_action": states.pop("__last_action__", None)}
+        self.run_pass(frame, state, first, last, live, any_first=True, all_live=False)
+        write_back(td, frame, state, [k for b in self.all_blocks for k in b.outputs])
         return td
+
+    def new_state(self) -> dict:
+        """An empty graph state (filled on the first pass, which must be an episode start)."""
+        return {"blocks": {}, "prev_alarms": {}, "last_action": None}
+
+    def run_pass(self, frame: Frame, state: dict, first: Tensor, last: Tensor, live: Tensor,
+                 any_first: bool = True, all_live: bool = False) -> None:
+        """The fast path of :meth:`step`: ``frame`` holds the env interfaces, ``state`` is a
+        dict from :meth:`new_state`. ``any_first=False`` promises ``first`` is all False and
+        ``all_live=True`` that ``live`` is all True (both let blocks skip masking)."""
+        batch = frame.batch_size
+        if any_first:
+            first = first & live
+        prev = state["prev_alarms"]
+        if not prev:
+            zeros = torch.zeros(batch, dtype=torch.bool, device=frame.device)
+            prev.update({k: zeros for k in self.alarm_keys})
+        elif any_first:
+            for k in self.alarm_keys:
+                prev[k] = prev[k] & ~first
+        reward = frame.get(REWARD_KEY)
+        if reward is None:
+            frame[REWARD_KEY] = torch.zeros(*batch, 1, device=frame.device)
+        elif any_first:
+            frame[REWARD_KEY] = where(first, torch.zeros_like(reward), reward)
+        last_action = state["last_action"]
+        if last_action is None and self._action_spec is not None:
+            last_action = self._action_spec[self.action_key].zero().to(frame.device)
+        if last_action is not None:
+            frame[LAST_ACTION_KEY] = where(first, torch.zeros_like(last_action), last_action) if any_first \
+                else last_action
+        p = Pass(frame, state["blocks"], prev, self.learning, any_first, all_live)
+        for block in self.blocks:
+            block.run(p, first, last, live, any_first, all_live)
+        for k in self.alarm_keys:
+            value = frame[k].reshape(batch)
+            prev[k] = value if all_live else torch.where(live, value, prev[k])
+        action = frame[self.action_key]
+        self._check_action(action, batch)
+        state["last_action"] = action if (last_action is None or all_live) else where(live, action, last_action)
 
     def _check_action(self, action: Tensor, batch: torch.Size) -> None:
         writer = self._writer[self.action_key].name
@@ -260,13 +279,24 @@ class ControlGraph(TensorDictSequential):
     # ------------------------------------------------------------------ state
     @staticmethod
     def get_state(td: TensorDictBase) -> TensorDictBase:
-        """A copy of the per-element graph state carried by ``td``."""
+        """A copy of the per-element graph state carried by ``td`` (held outputs, alarms,
+        accumulators, learning-block bookkeeping)."""
         return td.get(STATE).clone()
 
     @staticmethod
     def set_state(td: TensorDictBase, state: TensorDictBase) -> None:
         """Restore a state taken with :meth:`get_state`."""
         td.set(STATE, state.clone())
+
+    def snapshot(self, td: TensorDictBase) -> dict:
+        """Everything needed to resume mid-episode: the per-element state in ``td`` plus the
+        module state (agent parameters and buffers, fit counters, random streams)."""
+        return {"state": self.get_state(td), "modules": copy.deepcopy(self.state_dict())}
+
+    def restore(self, td: TensorDictBase, snapshot: dict) -> None:
+        """Undo everything since :meth:`snapshot` (the environment is restored separately)."""
+        self.set_state(td, snapshot["state"])
+        self.load_state_dict(copy.deepcopy(snapshot["modules"]))
 
     def seed(self, seed: int) -> None:
         """Seed every learning block (run r of block b uses ``seed + r`` salted by b's name)."""
@@ -294,3 +324,42 @@ class ControlGraph(TensorDictSequential):
         out.append((self._writer[self.action_key].name, "env", key_str(self.action_key), "data"))
         return out
 
+
+
+# ---------------------------------------------------------------------- tensordict bridge
+def frame_state_from_td(td: TensorDictBase) -> tuple[Frame, dict, dict]:
+    """Split a tensordict into a :class:`Frame` (its data) and the graph state it carries
+    (block states by name, previous alarms; the last action under ``"__last_action__"``)."""
+    frame = Frame.from_tensordict(td)
+    states: dict = {}
+    prev: dict = {}
+    st = td.get(STATE, None)
+    if st is not None:
+        raw = st.to_dict()
+        for name, bstate in raw.get("blocks", {}).items():
+            if "held" in bstate:
+                bstate["held"] = {tuple(k.split(".")): v for k, v in bstate["held"].items()}
+            states[name] = bstate
+        prev = {tuple(k.split(".")): v for k, v in raw.get("prev_alarms", {}).items()}
+        if "last_action" in raw:
+            states["__last_action__"] = raw["last_action"]
+    return frame, states, prev
+
+
+def write_back(td: TensorDictBase, frame: Frame, state: dict, out_keys: list[tuple[str, ...]]) -> None:
+    """Write the block outputs of a pass and the graph state into ``td``."""
+    batch = td.batch_size
+    for k in out_keys:
+        v = frame[k]
+        td.set(k, TensorDict(v, batch_size=batch, device=td.device) if isinstance(v, dict) else v)
+    blocks = {}
+    for name, bstate in state["blocks"].items():
+        b = dict(bstate)
+        held = b.get("held")
+        if isinstance(held, dict):
+            b["held"] = {key_str(k): v for k, v in held.items()}
+        blocks[name] = b
+    out = {"blocks": blocks, "prev_alarms": {key_str(k): v for k, v in state["prev_alarms"].items()}}
+    if state.get("last_action") is not None:
+        out["last_action"] = state["last_action"]
+    td.set(STATE, TensorDict(out, batch_size=batch, device=td.device))

@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-NestedKey = Union[str, tuple[str, ...]]
+NestedKey = Union[str, tuple[str, ...]]  # noqa: UP007
 
 #: Root of all per-element graph state inside the cycle tensordict.
 STATE = "hcgl"
@@ -71,14 +71,89 @@ def where(mask: Tensor, new: Tensor, old: Tensor) -> Tensor:
     return torch.where(expand_mask(mask, new), new, old)
 
 
-def masked_assign(target: TensorDictBase, mask: Tensor, source: TensorDictBase) -> None:
-    """In place: every leaf ``k`` of ``source`` sets ``target[k] = where(mask, source[k], target[k])``."""
-    for key, value in source.items(include_nested=True, leaves_only=True):
-        target.set(key, where(mask, value, target.get(key)))
-
-
 def flat_cat(values: Sequence[Tensor], batch_shape: torch.Size) -> Tensor:
     """Concatenate values ``[*batch]`` or ``[*batch, ...]`` into ``[*batch, n]``."""
     nb = len(batch_shape)
     parts = [v.reshape(*batch_shape, -1) if v.dim() > nb else v.unsqueeze(-1) for v in values]
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
+
+
+Value = Union[Tensor, dict]  # noqa: UP007
+
+
+def where_value(mask: Tensor, new: Value, old: Value) -> Value:
+    """:func:`where` on a tensor or on a (nested) dict of tensors."""
+    if isinstance(new, Tensor):
+        return where(mask, new, old)
+    return {k: where_value(mask, v, old[k]) for k, v in new.items()}
+
+
+def clone_value(value):
+    """Deep copy of a tensor or a nested dict of tensors."""
+    if isinstance(value, Tensor):
+        return value.clone()
+    return {k: clone_value(v) for k, v in value.items()}
+
+
+class Frame(dict):
+    """The data of one graph pass: a flat ``dict`` from key tuples to tensors.
+
+    Plain dict look-ups keep the per-cycle overhead low (a ``TensorDict`` get costs
+    microseconds). A block output that is a dict (a sub-tree such as ``err`` with
+    ``heading`` and ``distance``) is stored under its own key *and* under each leaf key.
+    """
+
+    def __init__(self, batch_size: torch.Size, device: torch.device | None = None) -> None:
+        super().__init__()
+        self.batch_size = torch.Size(batch_size)
+        self.device = device
+
+    def read(self, key: tuple[str, ...]) -> Value:
+        value = dict.get(self, key)
+        if value is not None:
+            return value
+        n = len(key)
+        sub = {k[n:]: v for k, v in self.items() if len(k) > n and k[:n] == key}
+        if not sub:
+            raise KeyError(key)
+        return _nest(sub)
+
+    def write(self, key: tuple[str, ...], value: Value) -> None:
+        self[key] = value
+        if isinstance(value, dict) or isinstance(value, TensorDictBase):
+            items = value.items(True, True) if isinstance(value, TensorDictBase) else _flatten(value)
+            for k, v in items:
+                self[key + as_key(k)] = v
+
+    @classmethod
+    def from_tensordict(cls, td: TensorDictBase, exclude: tuple[str, ...] = (STATE, "next")) -> Frame:
+        frame = cls(td.batch_size, td.device)
+        for k, v in td.items(include_nested=True, leaves_only=True):
+            k = as_key(k)
+            if k[0] not in exclude:
+                frame[k] = v
+        return frame
+
+
+def _flatten(d: dict, prefix: tuple[str, ...] = ()):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flatten(v, prefix + (k,))
+        else:
+            yield prefix + (k,), v
+
+
+def _nest(flat: dict) -> dict:
+    out: dict = {}
+    for k, v in flat.items():
+        node = out
+        for part in k[:-1]:
+            node = node.setdefault(part, {})
+        node[k[-1]] = v
+    return out
+
+
+def nested_to_tensordict(d: dict, batch_size: torch.Size, device=None) -> TensorDictBase:
+    from tensordict import TensorDict
+
+    return TensorDict(d, batch_size=batch_size, device=device)

@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from hcgl_torch.graph import ControlGraph
-from hcgl_torch.keys import STATE
+from hcgl_torch.keys import Frame
+
+DONE = ("done",)
+REWARD_KEY = ("reward",)
+
+
+Callback = Callable[[TensorDictBase], None]
 
 
 @dataclass
@@ -69,9 +76,13 @@ class Runner:
         self.total_steps = 0
 
     # ------------------------------------------------------------------ public
-    def learn(self, n_episodes: int) -> EpisodeStats:
-        """Run ``n_episodes`` episodes per run with learning on."""
-        stats = self._run(n_episodes, learning=True)
+    def learn(self, n_episodes: int, callback: Callback | None = None) -> EpisodeStats:
+        """Run ``n_episodes`` episodes per run with learning on.
+
+        ``callback(td)`` is called after every control cycle with the cycle tensordict
+        (observation, reward, done flags and every block output, before the partial reset).
+        """
+        stats = self._run(n_episodes, learning=True, callback=callback)
         if self.writer is not None:
             for block in self.graph.learning_blocks:
                 mean, count = block.pop_returns()
@@ -85,10 +96,10 @@ class Runner:
             self.writer.add_scalar("learn/L", stats.L.mean().item(), self.epoch)
         return stats
 
-    def evaluate(self, n_episodes: int) -> EpisodeStats:
+    def evaluate(self, n_episodes: int, callback: Callback | None = None) -> EpisodeStats:
         """Run ``n_episodes`` episodes per run with learning off; logs J/L at the current
-        epoch, then advances the epoch counter."""
-        stats = self._run(n_episodes, learning=False)
+        epoch, then advances the epoch counter. ``callback`` as in :meth:`learn`."""
+        stats = self._run(n_episodes, learning=False, callback=callback)
         if self.writer is not None:
             self.writer.add_scalar("J/mean", stats.J.mean().item(), self.epoch)
             self.writer.add_scalar("L/mean", stats.L.mean().item(), self.epoch)
@@ -105,7 +116,7 @@ class Runner:
             self.writer.close()
 
     # ------------------------------------------------------------------ loop
-    def _run(self, n_episodes: int, learning: bool) -> EpisodeStats:
+    def _run(self, n_episodes: int, learning: bool, callback: Callback | None = None) -> EpisodeStats:
         env, graph, R = self.env, self.graph, self.runs
         graph.set_learning(learning)
         for block in graph.learning_blocks:
@@ -114,7 +125,10 @@ class Runner:
         batch = td.batch_size
         dev = td.device
         ones = torch.ones(batch, dtype=torch.bool, device=dev)
-        graph.step(td, first=ones, last=~ones, live=ones)
+        self.state = graph.new_state()
+        frame = Frame.from_tensordict(td)
+        graph.run_pass(frame, self.state, first=ones, last=~ones, live=ones)
+        td.set(graph.action_key, frame[graph.action_key])
         per_run = (R, -1)
         counts = torch.zeros(R, dtype=torch.int64, device=dev)
         sum_j = torch.zeros(R, dtype=torch.float64, device=dev)
@@ -123,47 +137,68 @@ class Runner:
         ret = torch.zeros(batch, dtype=torch.float64, device=dev)
         disc = torch.ones(batch, dtype=torch.float64, device=dev)
         length = torch.zeros(batch, dtype=torch.int64, device=dev)
-        while True:
-            live_runs = counts < n_episodes
-            if not bool(live_runs.any()):
-                break
-            live = live_runs.reshape(R, *([1] * (len(batch) - 1))).expand(batch) if batch else live_runs[0]
-            td = self._cycle(td, live)
-            nxt = td
-            done = nxt.get("done").reshape(batch)
-            r = nxt.get("reward").reshape(batch).to(torch.float64)
-            ret = ret + disc * r
+        live_runs = counts < n_episodes
+        while bool(live_runs.any()):
+            all_live = bool(live_runs.all())
+            live = ones if all_live else live_runs.reshape(R, *([1] * (len(batch) - 1))).expand(batch)
+            td, frame = self._cycle(td, live, all_live)
+            if callback is not None:
+                callback(frame_to_tensordict(frame))
+            done = frame[DONE].reshape(batch)
+            ret = ret + disc * frame[REWARD_KEY].reshape(batch)
             disc = disc * self.gamma
             length = length + 1
             ended = (done & live).reshape(per_run)
-            rank = torch.cumsum(ended.to(torch.int64), dim=1)
+            rank = torch.cumsum(ended, dim=1)
             accept = ended & (counts[:, None] + rank <= n_episodes)
-            sum_j += torch.where(accept, ret.reshape(per_run), torch.zeros_like(sum_j[:, None])).sum(1)
-            sum_l += torch.where(accept, length.reshape(per_run), torch.zeros_like(length.reshape(per_run))).sum(1)
+            sum_j += torch.where(accept, ret.reshape(per_run), 0.0).sum(1)
+            sum_l += torch.where(accept, length.reshape(per_run), 0).sum(1)
             counts += accept.sum(1)
             steps += live.reshape(per_run).sum(1)
-            ret = torch.where(done, torch.zeros_like(ret), ret)
-            disc = torch.where(done, torch.ones_like(disc), disc)
-            length = torch.where(done, torch.zeros_like(length), length)
-            if bool(done.any()):
+            ret = torch.where(done, 0.0, ret)
+            disc = torch.where(done, 1.0, disc)
+            length = torch.where(done, 0, length)
+            live_runs = counts < n_episodes
+            if bool(done.any()) and bool(live_runs.any()):
                 td = self._reset_done(td, done, live)
         self.total_steps += int(steps.sum())
         n = counts.clamp(min=1).to(torch.float64)
         return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=counts, steps=steps)
 
-    def _cycle(self, td: TensorDictBase, live: Tensor) -> TensorDictBase:
-        """Step the env with the current action, then evaluate the graph on what it returned."""
-        td = self.env.step(td)
-        nxt = td.get("next")
-        nxt.set(STATE, td.get(STATE))
-        batch = nxt.batch_size
-        done = nxt.get("done").reshape(batch)
-        self.graph.step(nxt, first=torch.zeros_like(done), last=done, live=live)
-        return nxt
+    def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool) -> tuple[TensorDictBase, Frame]:
+        """Step the env with the current action, then run the graph pass on what it returned."""
+        nxt = self.env.step(td).get("next")
+        frame = Frame.from_tensordict(nxt)
+        done = frame[DONE].reshape(nxt.batch_size)
+        self.graph.run_pass(frame, self.state, first=self._no, last=done, live=live,
+                            any_first=False, all_live=all_live)
+        nxt.set(self.graph.action_key, frame[self.graph.action_key])
+        return nxt, frame
 
     def _reset_done(self, td: TensorDictBase, done: Tensor, live: Tensor) -> TensorDictBase:
         """Partial env reset of the done elements, then the graph's reset pass on them."""
         td.set("_reset", done.reshape(*td.batch_size, 1))
         td = self.env.reset(td)
-        self.graph.step(td, first=done, last=torch.zeros_like(done), live=live & done)
+        frame = Frame.from_tensordict(td)
+        self.graph.run_pass(frame, self.state, first=done, last=torch.zeros_like(done), live=live & done)
+        td.set(self.graph.action_key, frame[self.graph.action_key])
         return td
+
+    @property
+    def _no(self) -> Tensor:
+        no = getattr(self, "_no_cache", None)
+        if no is None or no.shape != self.env.batch_size:
+            no = torch.zeros(self.env.batch_size, dtype=torch.bool)
+            self._no_cache = no
+        return no
+
+
+def frame_to_tensordict(frame: Frame) -> TensorDict:
+    """A nested TensorDict view of a pass's data (for callbacks and recording)."""
+    td = TensorDict({}, batch_size=frame.batch_size, device=frame.device)
+    for key in sorted(frame, key=len):
+        value = frame[key]
+        if isinstance(value, dict):
+            continue
+        td.set(key, value)
+    return td

@@ -79,11 +79,11 @@ class RecordingAgent(Agent):
         self.stores: list[tuple[TensorDict, torch.Tensor]] = []
         self.fits: list[torch.Tensor] = []
         self.starts: list[torch.Tensor] = []
-        self.started: torch.Tensor | None = None
+        self.register_buffer("started", None)
 
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng) -> None:
         super().setup(obs_dim, self.action_dim, envs, rng)
-        self.started = torch.zeros(self.runs, envs)
+        self.register_buffer("started", torch.zeros(self.runs, envs))
 
     def start_episode(self, obs: torch.Tensor, mask: torch.Tensor) -> None:
         self.starts.append(mask.clone())

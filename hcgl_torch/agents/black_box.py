@@ -59,7 +59,8 @@ class BlackBoxAgent(Agent):
         super().__init__(runs, gamma)
         if distribution.dim != policy.n_params:
             raise ValueError(
-                f"{type(self).__name__}: distribution dim {distribution.dim} != policy params {policy.n_params}"
+                f"{type(self).__name__}: distribution dim {distribution.dim} "
+                f"!= policy params {policy.n_params}"
             )
         policy.build(self.runs, dtype)
         distribution.build(self.runs, dtype)
@@ -73,7 +74,9 @@ class BlackBoxAgent(Agent):
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
         super().setup(obs_dim, action_dim, envs, rng)
         if action_dim != self.policy.action_dim:
-            raise ValueError(f"{type(self).__name__}: action_dim {action_dim} != policy's {self.policy.action_dim}")
+            raise ValueError(
+                f"{type(self).__name__}: action_dim {action_dim} != policy's {self.policy.action_dim}"
+            )
         dev = self.distribution.mu.device
         R, E, d = self.runs, envs, self.distribution.dim
         self.theta = self.distribution.mu.detach().unsqueeze(1).expand(R, E, d).clone()
@@ -137,7 +140,9 @@ class BlackBoxAgent(Agent):
         return self.distribution.get_flat().norm(dim=-1)
 
     # ------------------------------------------------------------------ to override
-    def _update(self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor) -> dict[str, Tensor]:
+    def _update(
+        self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor
+    ) -> dict[str, Tensor]:
         """Update the distribution of the runs in ``do`` from ``theta [R, C, d]``, ``j [R, C]``
         (float64; ``j_max [R]`` its max over the ``valid [R, C]`` slots). Returns diagnostics."""
         raise NotImplementedError
@@ -157,7 +162,9 @@ class BlackBoxAgent(Agent):
             while new_cap < need:
                 new_cap *= 2
             pad = new_cap - self._capacity
-            self._buf_theta = torch.cat([self._buf_theta, self._buf_theta.new_zeros(self.runs, pad, self._buf_theta.shape[-1])], 1)
+            self._buf_theta = torch.cat(
+                [self._buf_theta, self._buf_theta.new_zeros(self.runs, pad, self._buf_theta.shape[-1])], 1
+            )
             self._buf_j = torch.cat([self._buf_j, self._buf_j.new_zeros(self.runs, pad)], 1)
             self._capacity = new_cap
         pos = self._count.unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1

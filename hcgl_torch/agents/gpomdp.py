@@ -178,7 +178,9 @@ class GPOMDP(Agent):
             if need > self._cap:
                 new = max(need, 2 * self._cap, 8)
                 pad = new - self._cap
-                self._seg_g = torch.cat([self._seg_g, self._seg_g.new_zeros(self.runs, pad, self._g.shape[-1])], 1)
+                self._seg_g = torch.cat(
+                    [self._seg_g, self._seg_g.new_zeros(self.runs, pad, self._g.shape[-1])], 1
+                )
                 self._seg_s = torch.cat([self._seg_s, self._seg_s.new_zeros(self.runs, pad)], 1)
                 self._seg_t = torch.cat([self._seg_t, self._seg_t.new_zeros(self.runs, pad)], 1)
                 self._cap = new
@@ -196,12 +198,12 @@ class GPOMDP(Agent):
         self._disc = torch.where(end, torch.ones_like(self._disc), self._disc)
 
     def _reset_runs(self, run_mask: Tensor) -> None:
-        keep = (~run_mask).to(self.dtype).reshape(-1, 1, 1)
-        self._a = self._a * keep
-        self._b = self._b * keep
+        m = run_mask.reshape(-1, 1, 1)
+        self._a.masked_fill_(m, 0.0)
+        self._b.masked_fill_(m, 0.0)
         if self._c is not None:
-            self._c = self._c * keep
-        self._p = self._p * keep[:, 0]
+            self._c.masked_fill_(m, 0.0)
+        self._p.masked_fill_(m[:, 0], 0.0)
         self._segments = torch.where(run_mask, torch.zeros_like(self._segments), self._segments)
         if not bool((self._t > 0).any()) and not bool((self._segments > 0).any()):
             self._a, self._b = self._a[:, :0], self._b[:, :0]  # free the per-step arrays

@@ -40,7 +40,9 @@ class PGPE(BlackBoxAgent):
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
         self.step = as_step(step)
 
-    def _update(self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor) -> dict[str, Tensor]:
+    def _update(
+        self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor
+    ) -> dict[str, Tensor]:
         omega = self.distribution.get_flat().to(torch.float64)
         d = self.distribution.dim
         g = gaussian_grad_log_prob(theta.to(torch.float64), omega[:, :d], omega[:, d:])  # [R, C, 2d]

@@ -73,7 +73,9 @@ class LinearPolicy(nn.Module):
 
     def _theta_weights(self, theta: Tensor) -> Tensor:
         if theta.shape[-1] != self.n_params:
-            raise ValueError(f"{type(self).__name__}: theta has {theta.shape[-1]} params, need {self.n_params}")
+            raise ValueError(
+                f"{type(self).__name__}: theta has {theta.shape[-1]} params, need {self.n_params}"
+            )
         return theta.reshape(*theta.shape[:-1], self.action_dim, self.n_features)
 
     def act(self, obs: Tensor) -> Tensor:
@@ -168,7 +170,9 @@ class DiagonalGaussianPolicy(LinearPolicy):
         super().build(runs, dtype)
         std0 = self._std_init.to(dtype)
         shape = (self.action_dim,)
-        std = std0.expand(runs, *shape).clone() if std0.dim() == 0 else _per_run(std0, runs, shape, "std_init")
+        std = (
+            std0.expand(runs, *shape).clone() if std0.dim() == 0 else _per_run(std0, runs, shape, "std_init")
+        )
         self.std = nn.Parameter(std, requires_grad=False)
 
     def mean(self, obs: Tensor) -> Tensor:
@@ -183,7 +187,7 @@ class DiagonalGaussianPolicy(LinearPolicy):
         mu = self.mean(obs)
         if deterministic:
             return mu
-        z = rng.normal(tuple(mu.shape), dtype=mu.dtype)
+        z = rng.normal(tuple(mu.shape), dtype=mu.dtype).to(mu.device)
         return mu + self.std.unsqueeze(1) * z
 
     def log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
@@ -229,12 +233,12 @@ class EpsilonGreedy:
         """Actions ``[R, E]`` (int64) for values ``q [R, E, A]``; every run draws."""
         eps = self.epsilon if epsilon is None else epsilon
         runs, envs, n_actions = q.shape
-        explore = rng.uniform((runs, envs), dtype=torch.float64)
-        random_action = rng.integers(n_actions, (runs, envs))
-        tie = rng.uniform((runs, envs, n_actions), dtype=torch.float64)
+        explore = rng.uniform((runs, envs), dtype=torch.float64).to(q.device)
+        random_action = rng.integers(n_actions, (runs, envs)).to(q.device)
+        tie = rng.uniform((runs, envs, n_actions), dtype=torch.float64).to(q.device)
         is_max = q == q.max(-1, keepdim=True).values
         greedy = torch.where(is_max, tie, torch.full_like(tie, -1.0)).argmax(-1)
         eps_t = torch.as_tensor(eps, dtype=torch.float64, device=q.device)
         if eps_t.dim() == 1:
             eps_t = eps_t.unsqueeze(1)
-        return torch.where(explore < eps_t, random_action.to(q.device), greedy)
+        return torch.where(explore < eps_t, random_action, greedy)

@@ -25,55 +25,61 @@ from hcgl_torch.agents.policies import LinearPolicy
 ETA_MIN = 1.1920928955078125e-07
 
 
-def _stats(eta: Tensor, r: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """``mean w``, ``sum w``, ``sum w r`` per run for ``eta [R]`` and ``r [R, N] <= 0``."""
+def _centre(j: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """``Jmax [R]`` over the valid slots and ``r = J - Jmax`` (0 on empty slots)."""
+    j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).max(1).values
+    return j_max, torch.where(valid, j - j_max.unsqueeze(1), torch.zeros_like(j))
+
+
+def _grad_r(eta: Tensor, r: Tensor, valid: Tensor, n: Tensor, eps: float) -> Tensor:
+    """``g'(eta)`` from centred returns ``r [R, N]`` (``n [R]`` valid slots per run)."""
     w = torch.where(valid, torch.exp(r / eta.unsqueeze(1)), torch.zeros_like(r))
-    n = valid.sum(1).to(r.dtype)
     sum_w = w.sum(1)
-    return sum_w / n, sum_w, (w * torch.where(valid, r, torch.zeros_like(r))).sum(1)
+    return eps + torch.log(sum_w / n) - (w * r).sum(1) / (eta * sum_w)
 
 
 def reps_dual(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
     """The dual ``g(eta)`` ``[R]`` for returns ``j [R, N]`` (``valid`` slots)."""
-    j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).max(1).values
-    r = torch.where(valid, j - j_max.unsqueeze(1), torch.zeros_like(j))
-    mean_w, _, _ = _stats(eta, r, valid)
-    return eta * eps + eta * torch.log(mean_w) + j_max
+    j_max, r = _centre(j, valid)
+    w = torch.where(valid, torch.exp(r / eta.unsqueeze(1)), torch.zeros_like(r))
+    return eta * eps + eta * torch.log(w.sum(1) / valid.sum(1)) + j_max
 
 
 def reps_dual_grad(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
     """``g'(eta)`` ``[R]``."""
-    j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).max(1).values
-    r = torch.where(valid, j - j_max.unsqueeze(1), torch.zeros_like(j))
-    mean_w, sum_w, sum_wr = _stats(eta, r, valid)
-    return eps + torch.log(mean_w) - sum_wr / (eta * sum_w)
+    _, r = _centre(j, valid)
+    return _grad_r(eta, r, valid, valid.sum(1).to(r.dtype), eps)
 
 
-def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, iters: int = 100) -> Tensor:
+def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, iters: int = 64) -> Tensor:
     """The minimiser ``eta* [R]`` (float64) of the REPS dual, batched over runs.
 
     :param j: returns ``[R, N]``.
     :param valid: which slots hold a return ``[R, N]`` (runs with none get ``eta = 1``).
     :param eps: the KL bound.
     :param eta_min: lower bound of ``eta``.
-    :param iters: bisection steps on ``log eta``.
+    :param iters: bisection steps on ``log eta`` (64 reach float64 resolution).
     """
     j = j.to(torch.float64)
     has = valid.any(1)
     valid = valid | ~has.unsqueeze(1)  # dummy slot for empty runs (result overwritten)
-    grad = lambda e: reps_dual_grad(e, j, valid, eps)  # noqa: E731
+    _, r = _centre(j, valid)
+    n = valid.sum(1).to(torch.float64)
+
+    def grad(log_eta: Tensor) -> Tensor:
+        return _grad_r(log_eta.exp(), r, valid, n, eps)
+
     lo = torch.full(j.shape[:1], math.log(eta_min), dtype=torch.float64, device=j.device)
-    at_bound = grad(lo.exp()) >= 0
-    spread = torch.where(valid, j, torch.zeros_like(j)).amax(1) - torch.where(valid, j, torch.zeros_like(j)).amin(1)
-    hi = torch.log(spread.clamp_min(1.0))
+    at_bound = grad(lo) >= 0
+    hi = torch.log((-r.amin(1)).clamp_min(1.0))  # r spans [min, 0]
     for _ in range(200):  # g' -> eps > 0 at infinity: expand until the root is bracketed
-        low_hi = grad(hi.exp()) < 0
+        low_hi = grad(hi) < 0
         if not bool(low_hi.any()):
             break
         hi = torch.where(low_hi, hi + math.log(8.0), hi)
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
-        neg = grad(mid.exp()) < 0
+        neg = grad(mid) < 0
         lo = torch.where(neg, mid, lo)
         hi = torch.where(neg, hi, mid)
     eta = torch.where(at_bound, torch.full_like(lo, eta_min), (0.5 * (lo + hi)).exp())
@@ -106,7 +112,9 @@ class REPS(BlackBoxAgent):
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
         self.eps = float(eps)
 
-    def _update(self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor) -> dict[str, Tensor]:
+    def _update(
+        self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor
+    ) -> dict[str, Tensor]:
         eta = solve_eta(j, valid & do.unsqueeze(1), self.eps)
         w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
         z = self.distribution.mle(theta, w, do)

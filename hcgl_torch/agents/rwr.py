@@ -36,7 +36,9 @@ class RWR(BlackBoxAgent):
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
         self.beta = float(beta)
 
-    def _update(self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor) -> dict[str, Tensor]:
+    def _update(
+        self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor
+    ) -> dict[str, Tensor]:
         w = torch.where(valid, torch.exp(self.beta * (j - j_max.unsqueeze(1))), torch.zeros_like(j))
         z = self.distribution.mle(theta, w, do)
         return {"mle_z": z}

@@ -1,16 +1,18 @@
 """Block base class and the alarm-gated hold wrapper.
 
-A block reads ``in_keys`` from the cycle tensordict and writes ``out_keys``. Its
-per-element state lives in the tensordict under ``("hcgl", "blocks", <name>)`` so that
-the whole graph state is explicit, batched, resettable per element and saveable.
+A block reads ``in_keys`` and writes ``out_keys``. Inside a graph pass the data is a
+:class:`~hcgl_torch.keys.Frame` (a flat dict of tensors) and every block's per-element
+state is a plain dict of tensors, owned by the graph; in a tensordict the same state
+lives under ``("hcgl", "blocks", <name>)``. Blocks never modify a tensor in place: they
+bind new tensors, so a shallow copy of a state dict is a snapshot.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
@@ -20,11 +22,12 @@ from hcgl_torch.keys import (
     LAST,
     LIVE,
     PREV_ALARMS,
+    Frame,
     NestedKey,
     as_keys,
     key_str,
-    masked_assign,
     where,
+    where_value,
 )
 
 
@@ -33,18 +36,50 @@ class GraphError(ValueError):
 
 
 @dataclass
+class Pass:
+    """What one graph pass shares between blocks.
+
+    ``states``: block name -> state dict; ``prev_alarms``: alarm key -> bool ``[*batch]``
+    of the previous cycle; ``any_first`` / ``all_live``: Python-level facts about the masks
+    that let blocks skip work (no host sync needed).
+    """
+
+    frame: Frame
+    states: dict[str, dict]
+    prev_alarms: dict[tuple[str, ...], Tensor]
+    learning: bool
+    any_first: bool = True
+    all_live: bool = False
+
+
+@dataclass
 class Cycle:
-    """Masks of one pass over the graph, all bool ``[*batch]``.
+    """Masks of one block evaluation, all bool ``[*batch]``.
 
     ``first``: reset semantics (env episode start, or a selector chain's first activation);
     ``last``: the env episode ended at this cycle; ``active``: the block is evaluated
-    (elsewhere it holds); ``learning``: learning blocks store and fit.
+    (elsewhere it holds); ``learning``: learning blocks store and fit;
+    ``prev_alarms``: alarm values of the previous cycle.
     """
 
     first: Tensor
     last: Tensor
     active: Tensor
     learning: bool
+    prev_alarms: dict = field(default_factory=dict)
+    any_first: bool = True
+
+    def alarm(self, keys: list[tuple[str, ...]]) -> Tensor:
+        """OR of the previous cycle's values of ``keys``."""
+        return any_alarm(self.prev_alarms, keys)
+
+
+def any_alarm(prev_alarms: dict, keys: list[tuple[str, ...]]) -> Tensor:
+    """OR of the previous cycle's values of alarm ``keys``."""
+    out = prev_alarms[keys[0]]
+    for k in keys[1:]:
+        out = out | prev_alarms[k]
+    return out
 
 
 class Block(TensorDictModuleBase):
@@ -55,7 +90,7 @@ class Block(TensorDictModuleBase):
     name:
         unique block name (used in errors, state keys and logs).
     in_keys / out_keys:
-        data edges: keys read from / written to the cycle tensordict.
+        data edges: keys read from / written to the cycle data.
     alarm_keys:
         alarm edges (bool keys). With alarms, the block is evaluated only where one of them
         was True on the previous cycle, or at episode start/end, and holds its outputs
@@ -64,6 +99,8 @@ class Block(TensorDictModuleBase):
 
     #: True for blocks that mask their own state and outputs (learning blocks, selectors).
     masks_itself: bool = False
+    #: True for blocks with state of their own (besides held outputs).
+    has_state: bool = False
 
     def __init__(
         self,
@@ -94,13 +131,13 @@ class Block(TensorDictModuleBase):
         """Alarm keys read (previous cycle) that do not gate the block (e.g. accumulator resets)."""
         return []
 
-    def init_state(self, td: TensorDictBase) -> dict[str, Tensor]:
-        """Initial per-element state for the batch of ``td`` (empty for stateless blocks)."""
+    def init_state(self, frame: Frame) -> dict[str, Tensor]:
+        """Initial per-element state for the batch of ``frame`` (blocks with ``has_state``)."""
         return {}
 
-    def compute(self, td: TensorDictBase, state: TensorDictBase, cycle: Cycle) -> None:
-        """Read inputs from ``td``, write ``out_keys`` into ``td`` for all elements, and
-        update ``state`` in place. Values where ``~cycle.active`` are discarded (held)."""
+    def compute(self, frame: Frame, state: dict | None, cycle: Cycle) -> None:
+        """Read inputs from ``frame``, write ``outputs`` for all elements, rebind entries of
+        ``state``. Values where ``~cycle.active`` are discarded (held) by the wrapper."""
         raise NotImplementedError
 
     def describe(self) -> str:
@@ -112,76 +149,87 @@ class Block(TensorDictModuleBase):
     def gated(self) -> bool:
         return bool(self.alarm_keys)
 
-    @property
-    def stateful(self) -> bool:
-        return self.gated or self._has_state
-
-    _has_state: bool = False
-
-    def prev_alarm(self, td: TensorDictBase, keys: list[tuple[str, ...]]) -> Tensor:
-        """OR of the previous cycle's values of ``keys``."""
-        prev = td.get(PREV_ALARMS)
-        out = None
-        for key in keys:
-            v = prev.get(key_str(key))
-            out = v if out is None else out | v
-        return out
-
-    def run(self, td: TensorDictBase, first: Tensor, last: Tensor, live: Tensor, learning: bool) -> None:
+    def run(self, p: Pass, first: Tensor, last: Tensor, live: Tensor, any_first: bool, all_live: bool) -> None:
         """One evaluation with alarm gating and holds (the hold wrapper)."""
         if self.gated:
-            active = live & (first | last | self.prev_alarm(td, self.alarm_keys))
+            active = live & (first | last | any_alarm(p.prev_alarms, self.alarm_keys))
         else:
             active = live
-        cycle = Cycle(first=first & live, last=last, active=active, learning=learning)
-        if not self.stateful and not self.masks_itself:
-            self._compute_checked(td, None, cycle)
+        cycle = Cycle(first & live, last, active, p.learning, p.prev_alarms, any_first)
+        frame = p.frame
+        if not (self.has_state or self.gated or self.masks_itself):
+            self._compute_checked(frame, None, cycle)
             return
-        skey = (*BLOCK_STATE, self.name)
-        state = td.get(skey, None)
+        state = p.states.get(self.name)
         if state is None:
-            state = self._fresh_state(td)
-            td.set(skey, state)
-        elif not self.masks_itself:
-            # reset semantics where first: state starts from its initial value
-            masked_assign(state, cycle.first, TensorDict(self.init_state(td), batch_size=td.batch_size))
+            state = self._fresh_state(frame)
+            p.states[self.name] = state
+        elif any_first and not self.masks_itself:
+            for k, v in self.init_state(frame).items():
+                state[k] = where(cycle.first, v, state[k])
         if self.masks_itself:
-            self._compute_checked(td, state, cycle)
+            self._compute_checked(frame, state, cycle)
             return
-        old = state.clone()
-        self._compute_checked(td, state, cycle)
-        masked_assign(state, ~active, old)
-        held = state.get("held")
-        for key in self.outputs:
-            value = where(active, td.get(key), held.get(key_str(key)))
-            td.set(key, value)
-            held.set(key_str(key), value)
-
-    def _fresh_state(self, td: TensorDictBase) -> TensorDictBase:
-        state = TensorDict(self.init_state(td), batch_size=td.batch_size, device=td.device)
-        if not self.masks_itself:
-            state.set("held", TensorDict({}, batch_size=td.batch_size, device=td.device))
-            probe = td.clone(recurse=False)
-            cycle = Cycle(*(torch.ones(td.batch_size, dtype=torch.bool, device=td.device),) * 3, False)
-            self._compute_checked(probe, state.clone(), cycle)
+        held = state["held"]
+        if all_live and not self.gated:
+            self._compute_checked(frame, state, cycle)
             for key in self.outputs:
-                state.get("held").set(key_str(key), torch.zeros_like(probe.get(key)))
+                held[key] = frame[key]
+            return
+        old = dict(state)
+        self._compute_checked(frame, state, cycle)
+        for k, v in old.items():
+            if k != "held":
+                state[k] = where(active, state[k], v)
+        for key in self.outputs:
+            value = where_value(active, frame[key], held[key])
+            frame.write(key, value)
+            held[key] = value
+
+    def _fresh_state(self, frame: Frame) -> dict:
+        state = dict(self.init_state(frame))
+        if not self.masks_itself:
+            probe = Frame(frame.batch_size, frame.device)
+            probe.update(frame)
+            ones = torch.ones(frame.batch_size, dtype=torch.bool, device=frame.device)
+            cycle = Cycle(ones, ~ones, ones, False, {k: ~ones for k in self.alarm_keys + self.reset_keys})
+            self._compute_checked(probe, dict(state), cycle)
+            state["held"] = {k: probe[k] for k in self.outputs}
         return state
 
-    def _compute_checked(self, td: TensorDictBase, state: TensorDictBase | None, cycle: Cycle) -> None:
+    def _compute_checked(self, frame: Frame, state: dict | None, cycle: Cycle) -> None:
         try:
-            self.compute(td, state, cycle)
+            self.compute(frame, state, cycle)
         except KeyError as err:
-            missing = [key_str(k) for k in self.read_keys if td.get(k, None) is None]
+            missing = [key_str(k) for k in self.read_keys if not _readable(frame, k)]
             raise GraphError(
-                f"block '{self.name}' could not read key(s) {missing or err}: not written by any "
+                f"block '{self.name}' could not read key(s) {missing or [str(err)]}: not written by any "
                 f"earlier block nor provided by the environment"
             ) from err
         for key in self.outputs:
-            if td.get(key, None) is None:
+            if key not in frame:
                 raise GraphError(f"block '{self.name}' did not write its output key '{key_str(key)}'")
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        """Evaluate the block on a cycle tensordict carrying the runner's flags."""
-        self.run(td, td.get(FIRST), td.get(LAST), td.get(LIVE), learning=False)
+        """Evaluate this block alone on a tensordict carrying the runner's flags and state."""
+        from hcgl_torch.graph import frame_state_from_td, write_back
+
+        frame, states, prev = frame_state_from_td(td)
+        last_action = states.pop("__last_action__", None)
+        for k in self.alarm_keys + self.reset_keys:
+            prev.setdefault(k, torch.zeros(td.batch_size, dtype=torch.bool, device=td.device))
+        p = Pass(frame, states, prev, learning=False)
+        self.run(p, td.get(FIRST), td.get(LAST), td.get(LIVE), any_first=True, all_live=False)
+        write_back(td, frame, {"blocks": states, "prev_alarms": prev, "last_action": last_action}, self.outputs)
         return td
+
+
+def _readable(frame: Frame, key: tuple[str, ...]) -> bool:
+    try:
+        frame.read(key)
+        return True
+    except KeyError:
+        return False
+
+
+__all__ = ["Block", "Cycle", "GraphError", "Pass", "BLOCK_STATE", "PREV_ALARMS"]

@@ -5,17 +5,14 @@ from __future__ import annotations
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase
 from torch import Tensor
 
 from hcgl_torch.blocks.base import Block, Cycle, GraphError
-from hcgl_torch.keys import NestedKey, as_key, as_keys, expand_mask
+from hcgl_torch.keys import Frame, NestedKey, as_keys, expand_mask
 
 
-def _zeros_like_input(td: TensorDictBase, key: tuple[str, ...]) -> Tensor:
-    value = td.get(key, None)
-    if value is None:
-        raise GraphError(f"input key '{'.'.join(key)}' is missing")
+def _zeros_like_input(frame: Frame, key: tuple[str, ...]) -> Tensor:
+    value = frame.read(key)
     return torch.zeros_like(value, dtype=value.dtype if value.is_floating_point() else torch.float32)
 
 
@@ -45,9 +42,9 @@ class SampleHold(Block):
         if not self.alarm_keys:
             raise GraphError(f"block '{name}': SampleHold needs alarm_keys (when to latch)")
 
-    def compute(self, td: TensorDictBase, state: TensorDictBase, cycle: Cycle) -> None:
+    def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
         for src, dst in zip(self.inputs, self.outputs):
-            td.set(dst, td.get(src))
+            frame.write(dst, frame.read(src))
 
     def describe(self) -> str:
         return "sample & hold"
@@ -64,20 +61,20 @@ class Integrator(Block):
     ======== ===========================
     """
 
-    _has_state = True
+    has_state = True
 
     def __init__(self, name: str, in_key: NestedKey, out_key: NestedKey, dt: float = 1.0,
                  init: float = 0.0, alarm_keys: list[NestedKey] | None = None) -> None:
         super().__init__(name, in_key, out_key, alarm_keys)
         self.dt, self.init = float(dt), float(init)
 
-    def init_state(self, td: TensorDictBase) -> dict[str, Tensor]:
-        return {"x": _zeros_like_input(td, self.inputs[0]) + self.init}
+    def init_state(self, frame: Frame) -> dict[str, Tensor]:
+        return {"x": _zeros_like_input(frame, self.inputs[0]) + self.init}
 
-    def compute(self, td: TensorDictBase, state: TensorDictBase, cycle: Cycle) -> None:
-        x = state.get("x") + self.dt * td.get(self.inputs[0])
-        state.set("x", x)
-        td.set(self.outputs[0], x)
+    def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
+        x = state["x"] + self.dt * frame.read(self.inputs[0])
+        state["x"] = x
+        frame.write(self.outputs[0], x)
 
     def describe(self) -> str:
         return f"integrator dt={self.dt:g}"
@@ -87,7 +84,7 @@ class PID(Block):
     """Discrete PID ``u_k = kp e_k + ki I_k + kd (e_k - e_{k-1}) / dt`` with
     ``I_k = I_{k-1} + e_k dt``; at episode start ``I_{-1} = 0`` and ``e_{-1} = e_0``."""
 
-    _has_state = True
+    has_state = True
 
     def __init__(self, name: str, in_key: NestedKey, out_key: NestedKey, kp: float = 1.0,
                  ki: float = 0.0, kd: float = 0.0, dt: float = 1.0,
@@ -95,18 +92,18 @@ class PID(Block):
         super().__init__(name, in_key, out_key, alarm_keys)
         self.kp, self.ki, self.kd, self.dt = float(kp), float(ki), float(kd), float(dt)
 
-    def init_state(self, td: TensorDictBase) -> dict[str, Tensor]:
-        z = _zeros_like_input(td, self.inputs[0])
+    def init_state(self, frame: Frame) -> dict[str, Tensor]:
+        z = _zeros_like_input(frame, self.inputs[0])
         return {"integral": z, "prev_error": z.clone()}
 
-    def compute(self, td: TensorDictBase, state: TensorDictBase, cycle: Cycle) -> None:
-        e = td.get(self.inputs[0])
-        prev = torch.where(expand_mask(cycle.first, e), e, state.get("prev_error"))
-        integral = state.get("integral") + e * self.dt
+    def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
+        e = frame.read(self.inputs[0])
+        prev = torch.where(expand_mask(cycle.first, e), e, state["prev_error"])
+        integral = state["integral"] + e * self.dt
         u = self.kp * e + self.ki * integral + self.kd * (e - prev) / self.dt
-        state.set("integral", integral)
-        state.set("prev_error", e)
-        td.set(self.outputs[0], u)
+        state["integral"] = integral
+        state["prev_error"] = e
+        frame.write(self.outputs[0], u)
 
     def describe(self) -> str:
         return f"PID kp={self.kp:g} ki={self.ki:g} kd={self.kd:g}"
@@ -132,7 +129,7 @@ class RewardAccumulator(Block):
     mode ``"option"``: ``df = 1`` again after each alarm (discount counted from the option start).
     """
 
-    _has_state = True
+    has_state = True
 
     def __init__(self, name: str, in_key: NestedKey = "reward", out_key: NestedKey | None = None,
                  reset_keys: list[NestedKey] | NestedKey | None = None, gamma: float = 1.0,
@@ -147,23 +144,23 @@ class RewardAccumulator(Block):
     def reset_keys(self) -> list[tuple[str, ...]]:
         return self._reset_keys
 
-    def init_state(self, td: TensorDictBase) -> dict[str, Tensor]:
-        z = _zeros_like_input(td, as_key(self.inputs[0]))
+    def init_state(self, frame: Frame) -> dict[str, Tensor]:
+        z = _zeros_like_input(frame, self.inputs[0])
         return {"acc": z, "df": torch.ones_like(z)}
 
-    def compute(self, td: TensorDictBase, state: TensorDictBase, cycle: Cycle) -> None:
-        r = td.get(self.inputs[0])
+    def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
+        r = frame.read(self.inputs[0])
         first = expand_mask(cycle.first, r)
-        acc = torch.where(first, torch.zeros_like(r), state.get("acc") + state.get("df") * r)
-        df = torch.where(first, torch.ones_like(r), state.get("df") * self.gamma)
-        td.set(self.outputs[0], acc)
+        acc = torch.where(first, torch.zeros_like(r), state["acc"] + state["df"] * r)
+        df = torch.where(first, torch.ones_like(r), state["df"] * self.gamma)
+        frame.write(self.outputs[0], acc)
         if self._reset_keys:
-            alarm = expand_mask(self.prev_alarm(td, self._reset_keys), r)
+            alarm = expand_mask(cycle.alarm(self._reset_keys), r)
             acc = torch.where(alarm, torch.zeros_like(acc), acc)
             if self.mode == "option":
                 df = torch.where(alarm, torch.ones_like(df), df)
-        state.set("acc", acc)
-        state.set("df", df)
+        state["acc"] = acc
+        state["df"] = df
 
     def describe(self) -> str:
         return f"accumulator gamma={self.gamma:g} ({self.mode})"

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import Tensor, nn
 
 from hcgl_torch.blocks.base import Block, Cycle, GraphError
-from hcgl_torch.keys import NestedKey, key_str
+from hcgl_torch.keys import Frame, NestedKey, key_str
 
 
 class FunctionBlock(Block):
@@ -54,8 +54,8 @@ class FunctionBlock(Block):
         fn = self.fn if "fn" in self._modules else self._fn
         return fn(*args)
 
-    def compute(self, td: TensorDictBase, state: TensorDictBase | None, cycle: Cycle) -> None:
-        result = self._call(*(td.get(k) for k in self.inputs))
+    def compute(self, frame: Frame, state: dict | None, cycle: Cycle) -> None:
+        result = self._call(*(frame.read(k) for k in self.inputs))
         if not isinstance(result, tuple):
             result = (result,)
         if len(result) != len(self.outputs):
@@ -64,16 +64,18 @@ class FunctionBlock(Block):
                 f"{[key_str(k) for k in self.outputs]}"
             )
         for key, value in zip(self.outputs, result):
-            if isinstance(value, Mapping) and not isinstance(value, TensorDictBase):
-                value = TensorDict(dict(value), batch_size=td.batch_size, device=td.device)
-            if not isinstance(value, (Tensor, TensorDictBase)):
-                raise GraphError(f"block '{self.name}' returned a {type(value).__name__} for '{key_str(key)}'")
-            if value.shape[: td.batch_dims] != td.batch_size:
-                raise GraphError(
-                    f"block '{self.name}' wrote '{key_str(key)}' with shape {tuple(value.shape)}, which does "
-                    f"not start with the batch shape {tuple(td.batch_size)}"
-                )
-            td.set(key, value)
+            if isinstance(value, TensorDictBase):
+                value = value.to_dict()
+            leaves = list(value.values()) if isinstance(value, Mapping) else [value]
+            for leaf in leaves:
+                if not isinstance(leaf, Tensor):
+                    raise GraphError(f"block '{self.name}' returned a {type(leaf).__name__} for '{key_str(key)}'")
+                if leaf.shape[: len(frame.batch_size)] != frame.batch_size:
+                    raise GraphError(
+                        f"block '{self.name}' wrote '{key_str(key)}' with shape {tuple(leaf.shape)}, which does "
+                        f"not start with the batch shape {tuple(frame.batch_size)}"
+                    )
+            frame.write(key, dict(value) if isinstance(value, Mapping) else value)
 
     def describe(self) -> str:
-        return f"f: {getattr(self, '_fn', getattr(self, 'fn', None)).__class__.__name__}"
+        return "function"

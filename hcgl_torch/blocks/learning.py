@@ -5,12 +5,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.blocks.base import Block, Cycle, GraphError
-from hcgl_torch.keys import NestedKey, as_key, flat_cat, key_str, where
+from hcgl_torch.keys import Frame, NestedKey, as_key, flat_cat, key_str, where
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 
 
@@ -52,6 +52,8 @@ class LearningBlock(Block):
         fit trigger per run: finished sub-episodes or stored transitions since the last fit.
     frozen:
         a frozen (masked) block acts and collects but never fits.
+    check_nan:
+        raise if the agent emits a NaN action (one host sync per cycle).
     """
 
     masks_itself = True
@@ -69,6 +71,7 @@ class LearningBlock(Block):
         episodes_per_fit: int | None = None,
         steps_per_fit: int | None = None,
         frozen: bool = False,
+        check_nan: bool = True,
     ) -> None:
         super().__init__(name, in_keys, [out_key, (name, "alarm")], alarm_keys)
         if (episodes_per_fit is None) == (steps_per_fit is None):
@@ -82,10 +85,12 @@ class LearningBlock(Block):
         self.episodes_per_fit = episodes_per_fit
         self.steps_per_fit = steps_per_fit
         self.frozen = frozen
-        self.n_fits = torch.zeros(agent.runs, dtype=torch.int64)
-        self._since_fit = torch.zeros(agent.runs, dtype=torch.int64)
-        self._returns_sum = torch.zeros(agent.runs, dtype=torch.float64)
-        self._returns_count = torch.zeros(agent.runs, dtype=torch.int64)
+        self.check_nan = check_nan
+        # per-run counters are buffers, so they travel with the graph's state_dict
+        self.register_buffer("n_fits", torch.zeros(agent.runs, dtype=torch.int64))
+        self.register_buffer("since_fit", torch.zeros(agent.runs, dtype=torch.int64))
+        self.register_buffer("returns_sum", torch.zeros(agent.runs, dtype=torch.float64))
+        self.register_buffer("returns_count", torch.zeros(agent.runs, dtype=torch.int64))
         self._bound = False
         self.seed(0)
 
@@ -105,6 +110,12 @@ class LearningBlock(Block):
         if self._bound:
             self.agent.rng = self._rng
 
+    def get_extra_state(self) -> dict:
+        return {"rng": self._rng.state_dict()}
+
+    def set_extra_state(self, state: dict) -> None:
+        self._rng.load_state_dict(state["rng"])
+
     def _bind(self, obs: Tensor) -> None:
         obs_dim = obs.shape[-1]
         envs = obs.numel() // (obs_dim * self.runs)
@@ -117,105 +128,109 @@ class LearningBlock(Block):
 
     def reset_counters(self) -> None:
         """Drop partial fit batches and logging sums (a new learn/evaluate call starts)."""
-        self._since_fit.zero_()
-        self._returns_sum.zero_()
-        self._returns_count.zero_()
+        self.since_fit.zero_()
+        self.returns_sum.zero_()
+        self.returns_count.zero_()
         self.agent.clear()
 
     def pop_returns(self) -> tuple[Tensor, Tensor]:
         """Mean sub-episode return (own gamma) per run since the last call, and the counts."""
-        mean = self._returns_sum / self._returns_count.clamp(min=1)
-        counts = self._returns_count.clone()
-        self._returns_sum.zero_()
-        self._returns_count.zero_()
+        mean = self.returns_sum / self.returns_count.clamp(min=1)
+        counts = self.returns_count.clone()
+        self.returns_sum.zero_()
+        self.returns_count.zero_()
         return mean, counts
 
     # ------------------------------------------------------------------ cycle
     def _runs_view(self, x: Tensor) -> Tensor:
         return x.reshape(self.runs, -1, *x.shape[self._nb:])
 
-    def compute(self, td: TensorDictBase, state: TensorDictBase, cycle: Cycle) -> None:
-        self._nb = td.batch_dims
-        batch = td.batch_size
-        obs = flat_cat([td.get(k) for k in self.inputs], batch)
+    def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
+        batch = frame.batch_size
+        self._nb = len(batch)
+        obs = flat_cat([frame.read(k) for k in self.inputs], batch)
         if not self._bound:
             self._bind(obs)
-        if state.get("steps", None) is None:
-            self._init_state(td, state, obs)
-        r = td.get(self.reward_key, None)
-        if r is None:
-            raise GraphError(f"block '{self.name}' could not read its reward key '{key_str(self.reward_key)}'")
-        r = r.reshape(batch)
+        if "steps" not in state:
+            self._init_state(state, obs, batch)
+        try:
+            r = frame.read(self.reward_key).reshape(batch)
+        except KeyError as err:
+            raise GraphError(f"block '{self.name}' could not read its reward key '{key_str(self.reward_key)}'") from err
         active, first, last = cycle.active, cycle.first, cycle.last
-        need_start = state.get("need_start")
+        need_start = state["need_start"]
         start = active & (first | (need_start & ~last))
         cont = active & ~first & ~need_start
-        steps = state.get("steps") + cont.to(torch.int64)
-        local_abs = torch.zeros_like(cont)
+        steps = state["steps"] + cont.to(torch.int64)
+        local_abs = None
         if self.termination is not None:
             local_abs = self.termination(obs).reshape(batch).to(torch.bool)
-        local_last = cont & (local_abs | (steps >= self.horizon))
-        ends = cont & (last | local_last)
+            local_last = cont & (local_abs | (steps >= self.horizon))
+        else:
+            local_last = cont & (steps >= self.horizon)
+        sub_last = last | local_last
+        ends = cont & sub_last
         if cycle.learning:
-            absorbing = td.get("terminated", torch.zeros_like(cont)).reshape(batch) | local_abs
+            absorbing = frame.get(("terminated",))
+            absorbing = (absorbing.reshape(batch) if absorbing is not None else torch.zeros_like(cont))
+            if local_abs is not None:
+                absorbing = absorbing | local_abs
+            view = self._runs_view
             transition = TensorDict(
-                observation=self._runs_view(state.get("prev_obs")),
-                action=self._runs_view(state.get("action")),
-                reward=self._runs_view(r),
-                next_observation=self._runs_view(obs),
-                absorbing=self._runs_view(absorbing),
-                last=self._runs_view(last | local_last),
+                observation=view(state["prev_obs"]), action=view(state["action"]), reward=view(r),
+                next_observation=view(obs), absorbing=view(absorbing), last=view(sub_last),
                 batch_size=(self.runs, obs.numel() // (obs.shape[-1] * self.runs)),
             )
-            self.agent.store(transition, self._runs_view(cont))
-            self._maybe_fit(self._runs_view(cont), self._runs_view(ends))
+            self.agent.store(transition, view(cont))
+            self._maybe_fit(view(cont), view(ends))
         self._log_returns(state, r, cont, ends, start)
         self.agent.start_episode(self._runs_view(obs), self._runs_view(start))
         new_action = self.agent.act(self._runs_view(obs)).reshape(*batch, -1)
-        if torch.isnan(new_action).any():
-            raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
         emit = start | (cont & ~last)
-        action = where(emit, new_action.to(state.get("action").dtype), state.get("action"))
-        state.set("action", action)
-        state.set("prev_obs", where(emit, obs, state.get("prev_obs")))
-        state.set("steps", torch.where(start, torch.zeros_like(steps), torch.where(cont, steps, state.get("steps"))))
-        state.set("need_start", torch.where(start, torch.zeros_like(need_start), need_start | local_last))
-        td.set(self.out_key, action)
-        td.set(self.alarm_key, local_last)
+        action = where(emit, new_action.to(state["action"].dtype), state["action"])
+        if self.check_nan and bool(torch.isnan(action).any()):
+            raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
+        state["action"] = action
+        state["prev_obs"] = where(emit, obs, state["prev_obs"])
+        state["steps"] = torch.where(start, 0, torch.where(cont, steps, state["steps"]))
+        state["need_start"] = (need_start | local_last) & ~start
+        frame.write(self.out_key, action)
+        frame.write(self.alarm_key, local_last)
 
-    def _init_state(self, td: TensorDictBase, state: TensorDictBase, obs: Tensor) -> None:
-        batch = td.batch_size
+    def _init_state(self, state: dict, obs: Tensor, batch: torch.Size) -> None:
         probe = self.agent.act(self._runs_view(obs)).reshape(*batch, -1)
-        state.set("prev_obs", torch.zeros_like(obs))
-        state.set("action", torch.zeros_like(probe))
-        state.set("steps", torch.zeros(batch, dtype=torch.int64, device=obs.device))
-        state.set("need_start", torch.zeros(batch, dtype=torch.bool, device=obs.device))
-        state.set("ret", torch.zeros(batch, dtype=torch.float64, device=obs.device))
-        state.set("disc", torch.ones(batch, dtype=torch.float64, device=obs.device))
+        dev = obs.device
+        state["prev_obs"] = torch.zeros_like(obs)
+        state["action"] = torch.zeros_like(probe)
+        state["steps"] = torch.zeros(batch, dtype=torch.int64, device=dev)
+        state["need_start"] = torch.zeros(batch, dtype=torch.bool, device=dev)
+        state["ret"] = torch.zeros(batch, dtype=torch.float64, device=dev)
+        state["disc"] = torch.ones(batch, dtype=torch.float64, device=dev)
 
     def _maybe_fit(self, cont: Tensor, ends: Tensor) -> None:
         if self.episodes_per_fit is not None:
-            self._since_fit += ends.sum(-1)
-            ready = self._since_fit >= self.episodes_per_fit
+            self.since_fit += ends.sum(-1)
+            ready = self.since_fit >= self.episodes_per_fit
         else:
-            self._since_fit += cont.sum(-1)
-            ready = self._since_fit >= self.steps_per_fit
+            self.since_fit += cont.sum(-1)
+            ready = self.since_fit >= self.steps_per_fit
         if bool(ready.any()):
             if not self.frozen:
                 self.agent.fit(ready)
                 self.n_fits += ready.to(torch.int64)
             else:
                 self.agent.clear()
-            self._since_fit = torch.where(ready, torch.zeros_like(self._since_fit), self._since_fit)
+            self.since_fit.masked_fill_(ready, 0)
 
-    def _log_returns(self, state: TensorDictBase, r: Tensor, cont: Tensor, ends: Tensor, start: Tensor) -> None:
-        disc = state.get("disc")
-        ret = state.get("ret") + torch.where(cont, disc * r.to(torch.float64), torch.zeros_like(disc))
+    def _log_returns(self, state: dict, r: Tensor, cont: Tensor, ends: Tensor, start: Tensor) -> None:
+        disc = state["disc"]
+        ret = state["ret"] + torch.where(cont, disc * r.to(torch.float64), 0.0)
         disc = torch.where(cont, disc * self.agent.gamma, disc)
-        self._returns_sum += self._runs_view(torch.where(ends, ret, torch.zeros_like(ret))).sum(-1)
-        self._returns_count += self._runs_view(ends).sum(-1)
-        state.set("ret", torch.where(start | ends, torch.zeros_like(ret), ret))
-        state.set("disc", torch.where(start | ends, torch.ones_like(disc), disc))
+        self.returns_sum += self._runs_view(torch.where(ends, ret, 0.0)).sum(-1)
+        self.returns_count += self._runs_view(ends).sum(-1)
+        restart = start | ends
+        state["ret"] = torch.where(restart, 0.0, ret)
+        state["disc"] = torch.where(restart, 1.0, disc)
 
     def describe(self) -> str:
         return f"{type(self.agent).__name__} H={self.horizon}" + (" (frozen)" if self.frozen else "")

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
 from torch import Tensor, nn
 
-from hcgl_torch.blocks.base import Block, Cycle, GraphError
-from hcgl_torch.keys import NestedKey, as_key, key_overlaps, key_str, where
+from hcgl_torch.blocks.base import Block, Cycle, GraphError, Pass
+from hcgl_torch.keys import Frame, NestedKey, as_key, key_overlaps, key_str, where_value
 
 
 class Selector(Block):
@@ -55,9 +54,14 @@ class Selector(Block):
     def inner_blocks(self) -> list[Block]:
         return list(self.blocks)
 
-    def compute(self, td: TensorDictBase, state: TensorDictBase, cycle: Cycle) -> None:
-        idx = td.get(self.index_key)
-        idx = idx.reshape(td.batch_size).to(torch.int64)
+    def run(self, p: Pass, first: Tensor, last: Tensor, live: Tensor, any_first: bool, all_live: bool) -> None:
+        self._pass = p
+        super().run(p, first, last, live, any_first, all_live)
+
+    def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
+        p = self._pass
+        idx = frame.read(self.index_key)
+        idx = idx.reshape(frame.batch_size).to(torch.int64)
         n = len(self.chains)
         bad = cycle.active & ((idx < 0) | (idx >= n))
         if bool(bad.any()):
@@ -65,24 +69,24 @@ class Selector(Block):
                 f"selector '{self.name}': index key '{key_str(self.index_key)}' has value(s) "
                 f"{sorted(set(idx[bad].tolist()))[:5]} outside [0, {n})"
             )
-        out: Tensor | None = None
+        out = None
         for c, chain in enumerate(self.chains):
             sel = cycle.active & (idx == c)
-            activated = state.get(f"activated_{c}", None)
+            activated = state.get(f"activated_{c}")
             if activated is None:
                 activated = torch.zeros_like(sel)
             activated = activated & ~cycle.first
             chain_first = sel & (cycle.first | ~activated)
             for block in chain:
-                block.run(td, chain_first, cycle.last & sel, sel, cycle.learning)
-            state.set(f"activated_{c}", activated | sel)
-            value = td.get(chain[-1].outputs[0])
-            out = value if out is None else where(sel, value, out)
-        held = state.get("held", None)
+                block.run(p, chain_first, cycle.last & sel, sel, any_first=True, all_live=False)
+            state[f"activated_{c}"] = activated | sel
+            value = frame[chain[-1].outputs[0]]
+            out = value if out is None else where_value(sel, value, out)
+        held = state.get("held")
         if held is not None:
-            out = where(cycle.active, out, held)
-        state.set("held", out)
-        td.set(self.out_key, out)
+            out = where_value(cycle.active, out, held)
+        state["held"] = out
+        frame.write(self.out_key, out)
 
     def describe(self) -> str:
         return f"selector ({len(self.chains)} chains)"

@@ -1,0 +1,184 @@
+"""Tabular Q(lambda) with replacing traces, epsilon-greedy with random tie-breaks.
+
+Q is shared per run ``[R, S, A]``; traces are per element ``[R, E, S, A]``. Observations are
+integer state indices ``[R, E, 1]`` (int or float holding an integer); actions are returned as
+``[R, E, 1]`` float (integer values) so they can be concatenated with other signals.
+
+One transition per fit (the block fits every step): :meth:`QLambda.store` keeps the latest
+transition of each element (overwriting; a frozen or evaluating block stores without fitting)
+and :meth:`QLambda.fit` applies, for each element of a masked run holding one::
+
+    a* = argmax_a Q(s', a)                     (first maximum, as np.argmax)
+    delta = r + gamma * (0 if absorbing else Q(s', a*)) - Q(s, a)
+    e(s, a) = 1                                (replacing trace)
+    Q += alpha * delta * e                     (elements of a run add their updates)
+    if not absorbing: trace rule
+
+Trace rules:
+
+- ``"reference"`` (the original's, **quirk**): ``e *= gamma * lambda`` if the *current* action
+  ``a == a*``, else ``e = 0``.
+- ``"watkins"``: ``e *= gamma * lambda`` if the *next* action ``a'`` is greedy
+  (``Q(s', a') == max Q(s', .)``, ties count as greedy as in Sutton & Barto), else ``e = 0``.
+  ``a'`` is the action :meth:`QLambda.act` returns next for the element (in the same control
+  cycle, after the fit), so the decay is applied lazily there, with the updated Q.
+
+Traces reset at :meth:`QLambda.start_episode`.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor, nn
+
+from hcgl_torch.agents.base import Agent
+from hcgl_torch.agents.black_box import as_mask, transition_reward
+from hcgl_torch.agents.policies import EpsilonGreedy
+from hcgl_torch.rng import RunRNG
+
+TRACE_RULES = ("reference", "watkins")
+
+
+def _index(x: Tensor) -> Tensor:
+    """Integer index ``[R, E]`` from ``[R, E, 1]`` (int, or float holding an integer)."""
+    x = x[..., 0]
+    return x.long() if not torch.is_floating_point(x) else torch.round(x).long()
+
+
+class QLambda(Agent):
+    """Tabular Q(lambda).
+
+    :param n_states: number of states S.
+    :param n_actions: number of actions A.
+    :param alpha: learning rate (constant).
+    :param lambda_: trace decay.
+    :param runs: R, number of independent runs.
+    :param gamma: discount.
+    :param epsilon: exploration probability (float or ``[R]``); settable via ``agent.epsilon``.
+    :param trace_rule: ``"reference"`` (default, the original) or ``"watkins"``.
+    :param q_init: initial value of every Q entry.
+    :param dtype: dtype of Q, traces and returned actions.
+    """
+
+    def __init__(
+        self,
+        n_states: int,
+        n_actions: int,
+        alpha: float,
+        lambda_: float,
+        runs: int = 1,
+        gamma: float = 1.0,
+        epsilon: float | Tensor = 0.1,
+        trace_rule: str = "reference",
+        q_init: float = 0.0,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__(runs, gamma)
+        if trace_rule not in TRACE_RULES:
+            raise ValueError(f"QLambda: trace_rule must be one of {TRACE_RULES}, got {trace_rule!r}")
+        self.n_states, self.n_actions = int(n_states), int(n_actions)
+        self.alpha, self.lambda_ = float(alpha), float(lambda_)
+        self.trace_rule = trace_rule
+        self.dtype = dtype
+        self.policy = EpsilonGreedy(epsilon)
+        self.q = nn.Parameter(
+            torch.full((self.runs, self.n_states, self.n_actions), float(q_init), dtype=dtype),
+            requires_grad=False,
+        )
+
+    @property
+    def epsilon(self) -> float | Tensor:
+        """Exploration probability of the epsilon-greedy policy (float or ``[R]``)."""
+        return self.policy.epsilon
+
+    @epsilon.setter
+    def epsilon(self, value: float | Tensor) -> None:
+        self.policy.epsilon = value
+
+    # ------------------------------------------------------------------ set-up
+    def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
+        super().setup(obs_dim, action_dim, envs, rng)
+        if obs_dim != 1 or action_dim != 1:
+            raise ValueError("QLambda: observations and actions are single indices ([R, E, 1])")
+        R, E, dev = self.runs, envs, self.q.device
+        self.traces = torch.zeros(R, E, self.n_states, self.n_actions, dtype=self.dtype, device=dev)
+        self._decay_pending = torch.zeros(R, E, dtype=torch.bool, device=dev)
+        self._decay = torch.tensor(self.gamma * self.lambda_, dtype=self.dtype, device=dev)
+        self.clear()
+
+    def clear(self) -> None:
+        if self.envs is None:
+            return
+        R, E, dev = self.runs, self.envs, self.q.device
+        self._has = torch.zeros(R, E, dtype=torch.bool, device=dev)
+        self._s = torch.zeros(R, E, dtype=torch.int64, device=dev)
+        self._a = torch.zeros(R, E, dtype=torch.int64, device=dev)
+        self._r = torch.zeros(R, E, dtype=self.dtype, device=dev)
+        self._s_next = torch.zeros(R, E, dtype=torch.int64, device=dev)
+        self._absorbing = torch.zeros(R, E, dtype=torch.bool, device=dev)
+        self.traces.zero_()
+        self._decay_pending.zero_()
+
+    # ------------------------------------------------------------------ protocol
+    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
+        mask = as_mask(mask, self.runs, self.envs)
+        self.traces.masked_fill_(mask.reshape(self.runs, self.envs, 1, 1), 0.0)
+        self._decay_pending = self._decay_pending & ~mask
+
+    def _values(self, s: Tensor) -> Tensor:
+        """``Q[r, s[r, e], :]`` ``[R, E, A]``."""
+        return torch.gather(self.q.detach(), 1, s.unsqueeze(-1).expand(*s.shape, self.n_actions))
+
+    def act(self, obs: Tensor) -> Tensor:
+        s = _index(obs).to(self.q.device)
+        q = self._values(s)
+        eps = 0.0 if self.deterministic else None
+        a = self.policy.sample(q, self.rng, eps).to(self.q.device)
+        if bool(self._decay_pending.any()):  # Watkins: the next action decides the decay
+            greedy = torch.gather(q, -1, a.unsqueeze(-1))[..., 0] == q.max(-1).values
+            factor = torch.where(greedy, self._decay, torch.zeros_like(self._decay))
+            factor = torch.where(self._decay_pending, factor, torch.ones_like(factor))
+            self.traces.mul_(factor.reshape(self.runs, self.envs, 1, 1))
+            self._decay_pending = torch.zeros_like(self._decay_pending)
+        return a.to(self.dtype).unsqueeze(-1)
+
+    def store(self, transition: TensorDict, mask: Tensor) -> None:
+        R, E = self.runs, self.envs
+        mask = as_mask(mask, R, E).to(self.q.device)
+        self._s = torch.where(mask, _index(transition["observation"]).to(self.q.device), self._s)
+        self._a = torch.where(mask, _index(transition["action"]).to(self.q.device), self._a)
+        self._r = torch.where(mask, transition_reward(transition, R, E).to(self.dtype), self._r)
+        self._s_next = torch.where(
+            mask, _index(transition["next_observation"]).to(self.q.device), self._s_next
+        )
+        self._absorbing = torch.where(mask, as_mask(transition["absorbing"], R, E), self._absorbing)
+        self._has = self._has | mask
+
+    def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        R, E, S, A = self.runs, self.envs, self.n_states, self.n_actions
+        m = self._has & run_mask.reshape(R, 1).to(torch.bool).to(self.q.device)
+        q = self.q.data
+        q_cur = torch.gather(self._values(self._s), -1, self._a.unsqueeze(-1))[..., 0]
+        q_next_all = self._values(self._s_next)
+        a_star = q_next_all.argmax(-1)
+        q_next = torch.gather(q_next_all, -1, a_star.unsqueeze(-1))[..., 0]
+        q_next = torch.where(self._absorbing, torch.zeros_like(q_next), q_next)
+        delta = self._r + self.gamma * q_next - q_cur
+        delta = torch.where(m, delta, torch.zeros_like(delta))
+        flat = self.traces.view(R, E, S * A)
+        idx = (self._s * A + self._a).unsqueeze(-1)
+        cur = torch.gather(flat, -1, idx)
+        flat.scatter_(-1, idx, torch.where(m.unsqueeze(-1), torch.ones_like(cur), cur))
+        q.add_(self.alpha * (delta.reshape(R, E, 1, 1) * self.traces).sum(1))
+        cont = m & ~self._absorbing
+        if self.trace_rule == "reference":
+            factor = torch.where(self._a == a_star, self._decay, torch.zeros_like(self._decay))
+            factor = torch.where(cont, factor, torch.ones_like(factor))
+            self.traces.mul_(factor.reshape(R, E, 1, 1))
+        else:
+            self._decay_pending = self._decay_pending | cont
+        n = m.sum(1)
+        self._has = self._has & ~m
+        td = delta.abs().sum(1) / n.clamp_min(1).to(self.dtype)
+        return {"td_error": td, "transitions": n.to(self.dtype)}

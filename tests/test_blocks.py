@@ -1,0 +1,85 @@
+"""Hand-checked semantics of the selector, dynamical blocks and TensorBoard logging."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from hcgl_torch import PID, ControlGraph, FunctionBlock, Integrator, LearningBlock, Runner, Selector
+from hcgl_torch.testing import CounterEnv, RecordingAgent
+
+
+def zero_action():
+    return FunctionBlock(lambda o: o * 0, ["observation"], ["action"], name="zero")
+
+
+def test_selector_runs_only_the_selected_chain():
+    env = CounterEnv((1, 1), horizon=8)
+    s_agent, d_agent = RecordingAgent(scale=0.0), RecordingAgent(scale=1.0)
+    s = LearningBlock("s", s_agent, ["observation"], "a0", "reward", episodes_per_fit=100)
+    d = LearningBlock("d", d_agent, ["observation"], "a1", "reward", episodes_per_fit=100)
+    graph = ControlGraph([
+        FunctionBlock(lambda o: torch.div(o[..., 0], 3, rounding_mode="floor").long() % 2, ["observation"], ["idx"],
+                      name="index"),
+        Selector("mux", "idx", [[s], [d]], out_key="action"),
+    ], env=env)
+    log = []
+    Runner(env, graph).learn(1, callback=lambda td: log.append(
+        (td["action"].item(), td["s", "alarm"].item(), td["d", "alarm"].item())))
+    # idx: t=0..2 -> 0, 3..5 -> 1, 6..8 -> 0. d's first activation (t=3) is a reset: it starts a
+    # sub-episode and acts (t + 1); s holds meanwhile and steps again at t=6 (no reset).
+    assert [a for a, _, _ in log] == [1, 1, 4, 5, 6, 1, 1, 1]
+    assert not any(al for _, al, _ in log) and not any(al for _, _, al in log)
+    s_cycles = [i for i, (_, m) in enumerate(s_agent.stores) if m.any()]
+    d_cycles = [i for i, (_, m) in enumerate(d_agent.stores) if m.any()]
+    # store is called on every pass (index = t; index 0 is the reset pass), masked where selected
+    assert s_cycles == [1, 2, 6, 7, 8]
+    assert d_cycles == [4, 5]
+    # passes: reset, cycles t=1..8 (no reset pass once every run has finished)
+    assert [m.sum().item() for m in d_agent.starts] == [0, 0, 0, 1, 0, 0, 0, 0, 0]
+
+
+def test_integrator_hand_values():
+    env = CounterEnv((1, 1), horizon=3)
+    graph = ControlGraph([Integrator("int", "observation", "x", dt=0.5), zero_action()], env=env)
+    seen = []
+    Runner(env, graph).evaluate(1, callback=lambda td: seen.append(td["x"].item()))
+    assert seen == [0.5, 1.5, 3.0]  # x_k = x_{k-1} + 0.5 t_k, x at reset = 0.5 * 0
+
+
+def test_pid_hand_values():
+    env = CounterEnv((1, 1), horizon=2)
+    graph = ControlGraph([PID("pid", "observation", "u", kp=1.0, ki=0.5, kd=2.0, dt=1.0), zero_action()], env=env)
+    seen = []
+    Runner(env, graph).evaluate(1, callback=lambda td: seen.append(td["u"].item()))
+    assert seen == pytest.approx([1 + 0.5 * 1 + 2 * 1, 2 + 0.5 * 3 + 2 * 1])
+
+
+def test_dynamical_state_resets_per_element():
+    env = CounterEnv((1, 2), horizon=4, terminate_at=torch.tensor([[2, 0]]))
+    graph = ControlGraph([Integrator("int", "observation", "x"), zero_action()], env=env)
+    seen = []
+    Runner(env, graph).evaluate(2, callback=lambda td: seen.append(td["x"][0, :, 0].tolist()))
+    # element 0 restarts at t=2 (x = 0 at its reset), element 1 runs 1, 3, 6, 10
+    assert [row[0] for row in seen[:4]] == [1, 3, 1, 3]
+    assert [row[1] for row in seen[:4]] == [1, 3, 6, 10]
+
+
+def test_tensorboard_event_files(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    env = CounterEnv((2, 1), horizon=5)
+    lo = RecordingAgent(runs=2)
+    graph = ControlGraph([LearningBlock("low", lo, ["observation"], "action", "reward", horizon=2,
+                                        episodes_per_fit=1)], env=env)
+    runner = Runner(env, graph, log_dir=tmp_path, log_per_run=True)
+    for _ in range(2):
+        runner.learn(2)
+        runner.evaluate(1)
+    runner.close()
+    acc = EventAccumulator(str(tmp_path))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"J/mean", "L/mean", "J/run_001", "low/return", "low/param_norm", "learn/J"} <= tags
+    assert [e.step for e in acc.Scalars("J/mean")] == [0, 1]
+    assert acc.Scalars("L/mean")[0].value == 5.0
