@@ -303,6 +303,18 @@ class ControlGraph(TensorDictSequential):
         for b in self.learning_blocks:
             b.seed(seed)
 
+    def to_dot(self) -> str:
+        """The block diagram in Graphviz DOT."""
+        from hcgl_torch.diagram import to_dot
+
+        return to_dot(self)
+
+    def render(self, path) -> list:
+        """Write the diagram: ``path.dot`` always, SVG/PNG (Graphviz or matplotlib)."""
+        from hcgl_torch.diagram import render
+
+        return render(self, path)
+
     def block(self, name: str) -> Block:
         for b in self.all_blocks:
             if b.name == name:

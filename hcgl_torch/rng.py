@@ -21,20 +21,19 @@ from torch import Tensor
 _MASK32 = 0xFFFFFFFF
 
 
-def _mul32(x: Tensor, c: int) -> Tensor:
-    """(x * c) mod 2**32 for int64 x in [0, 2**32), without int64 overflow."""
-    lo = x & 0xFFFF
-    hi = x >> 16
-    return (lo * c + (((hi * (c & 0xFFFF)) & 0xFFFF) << 16)) & _MASK32
+# Both multipliers are below 2**31, so a 32-bit value times one fits in int64 (no overflow).
+_C1 = 0x7FEB352D
+_C2 = 0x5BD1E995
 
 
 def hash32(x: Tensor) -> Tensor:
-    """The 'lowbias32' integer hash on int64 tensors holding 32-bit values."""
+    """An xor-shift-multiply integer hash (lowbias32 structure) on int64 tensors holding
+    32-bit values."""
     x = x & _MASK32
     x = x ^ (x >> 16)
-    x = _mul32(x, 0x7FEB352D)
+    x = (x * _C1) & _MASK32
     x = x ^ (x >> 15)
-    x = _mul32(x, 0x846CA68B)
+    x = (x * _C2) & _MASK32
     x = x ^ (x >> 16)
     return x
 
@@ -61,6 +60,7 @@ class RunRNG:
         self.seeds = torch.as_tensor(seeds, dtype=torch.int64).reshape(-1) & _MASK32
         self.salt = int(salt) & _MASK32
         self.counter = torch.zeros_like(self.seeds)
+        self._idx_cache: dict[int, Tensor] = {}
 
     @property
     def runs(self) -> int:
@@ -74,6 +74,7 @@ class RunRNG:
         self.seeds = state["seeds"].clone()
         self.salt = int(state["salt"])
         self.counter = state["counter"].clone()
+        self._idx_cache = {}
 
     @staticmethod
     def active_from(mask: Tensor, runs: int) -> Tensor:
@@ -88,11 +89,13 @@ class RunRNG:
         shape = tuple(shape)
         if shape[0] != self.runs:
             raise ValueError(f"RunRNG: leading dim {shape[0]} of {shape} is not the run count {self.runs}")
-        device = self.seeds.device
         per_run = math.prod(shape[1:])
-        idx = torch.arange(per_run, dtype=torch.int64, device=device)
-        key = hash32(self.seeds * 0x9E3779B9 ^ hash32(self.counter + self.salt * 0x85EBCA6B))
-        out = hash32(key[:, None] ^ hash32(idx[None, :] + 0x632BE5AB))
+        idx_hash = self._idx_cache.get(per_run)
+        if idx_hash is None:
+            idx = torch.arange(per_run, dtype=torch.int64, device=self.seeds.device)
+            idx_hash = self._idx_cache.setdefault(per_run, hash32(idx[None, :] + 0x632BE5AB))
+        key = hash32((self.seeds * 0x61C88647) ^ hash32(self.counter + self.salt * 0x27D4EB2F))
+        out = hash32(key[:, None] ^ idx_hash)
         if active is None:
             self.counter = self.counter + 1
         else:

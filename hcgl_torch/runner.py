@@ -96,10 +96,13 @@ class Runner:
             self.writer.add_scalar("learn/L", stats.L.mean().item(), self.epoch)
         return stats
 
-    def evaluate(self, n_episodes: int, callback: Callback | None = None) -> EpisodeStats:
+    def evaluate(self, n_episodes: int, callback: Callback | None = None, log: bool = True) -> EpisodeStats:
         """Run ``n_episodes`` episodes per run with learning off; logs J/L at the current
-        epoch, then advances the epoch counter. ``callback`` as in :meth:`learn`."""
+        epoch, then advances the epoch counter (``log=False``: neither). ``callback`` as in
+        :meth:`learn`."""
         stats = self._run(n_episodes, learning=False, callback=callback)
+        if not log:
+            return stats
         if self.writer is not None:
             self.writer.add_scalar("J/mean", stats.J.mean().item(), self.epoch)
             self.writer.add_scalar("L/mean", stats.L.mean().item(), self.epoch)

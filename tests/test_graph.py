@@ -65,6 +65,7 @@ def test_two_level_timeline_option_lasts_low_horizon_plus_one():
     assert stored(hi, "observation") == [[[0.0]], [[4.0]], [[8.0]]]
     assert stored(hi, "reward") == [[4.0], [8.0], [6.0]]   # options of 4, 4 and 2 steps
     assert stored(hi, "last") == [[False], [False], [True]]
+    assert stored(hi, "duration") == [[4], [4], [2]]   # env steps each option's action was held
     # low: 3 transitions per full option (horizon 3), the env end cuts the third at 2
     assert sum(int(m.sum()) for _, m in lo.stores) == 8
     assert stored(lo, "last") == [[False], [False], [True], [False], [False], [True], [False], [True]]

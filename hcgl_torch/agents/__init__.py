@@ -15,7 +15,9 @@ from hcgl_torch.agents.policies import (
     DeterministicPolicy,
     DiagonalGaussianPolicy,
     EpsilonGreedy,
+    FunctionPolicy,
     LinearPolicy,
+    ParametricPolicy,
 )
 from hcgl_torch.agents.q_lambda import QLambda
 from hcgl_torch.agents.reps import REPS, reps_dual, reps_dual_grad, solve_eta
@@ -41,7 +43,9 @@ __all__ = [
     "DeterministicPolicy",
     "DiagonalGaussianPolicy",
     "EpsilonGreedy",
+    "FunctionPolicy",
     "LinearPolicy",
+    "ParametricPolicy",
     "QLambda",
     "REPS",
     "reps_dual",

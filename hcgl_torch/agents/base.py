@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 
 #: Keys of a transition tensordict passed to :meth:`Agent.store` (batch ``[R, E]``).
-TRANSITION_KEYS = ("observation", "action", "reward", "next_observation", "absorbing", "last")
+TRANSITION_KEYS = ("observation", "action", "reward", "next_observation", "absorbing", "last", "duration")
 
 
 class Agent(nn.Module, ABC):
@@ -77,7 +77,8 @@ class Agent(nn.Module, ABC):
 
         ``transition`` holds :data:`TRANSITION_KEYS`; ``absorbing`` and ``last`` are bool
         ``[R, E]``; ``last`` ends the element's sub-episode (it was cut by the horizon,
-        the termination predicate or the env episode end).
+        the termination predicate or the env episode end); ``duration`` (int ``[R, E]``) is
+        the number of env steps the action was held (semi-Markov discount ``gamma**duration``).
         """
 
     @abstractmethod

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.distributions import GaussianDiagonalDistribution
-from hcgl_torch.agents.policies import LinearPolicy
+from hcgl_torch.agents.policies import ParametricPolicy
 from hcgl_torch.rng import RunRNG
 
 
@@ -36,7 +36,7 @@ def transition_reward(transition: TensorDict, runs: int, envs: int) -> Tensor:
 class BlackBoxAgent(Agent):
     """Shared base of PGPE, REPS and RWR.
 
-    :param policy: a :class:`~hcgl_torch.agents.policies.LinearPolicy` (``act_with`` binds theta).
+    :param policy: a :class:`~hcgl_torch.agents.policies.ParametricPolicy` (``act_with`` binds theta).
     :param distribution: search distribution with ``dim == policy.n_params``.
     :param runs: R, number of independent runs.
     :param gamma: the agent's discount for ``J``.
@@ -49,7 +49,7 @@ class BlackBoxAgent(Agent):
 
     def __init__(
         self,
-        policy: LinearPolicy,
+        policy: ParametricPolicy,
         distribution: GaussianDiagonalDistribution,
         runs: int = 1,
         gamma: float = 1.0,

@@ -7,8 +7,9 @@ the segment start): ``rho_it = gamma^t r_it``, ``G_it = sum_{k<=t} grad log pi(a
 ``estimator="correct"``: ``grad = (1/N) sum_i sum_t G_it (rho_it - b_t)``, accumulated online
 per run and step index as ``A_t = sum_i rho_it G_it^2``, ``B_t = sum_i G_it^2``,
 ``C_t = sum_i G_it`` and ``P = sum_it G_it rho_it``, so that
-``grad = (P - sum_t (A_t / B_t) C_t) / N``. Memory: ``3 R T_max d`` numbers (``T_max``: the
-longest segment of the batch, grown lazily), never ``R N T d``.
+``grad = (P - sum_t (A_t / B_t) C_t) / N``. Memory: ``3 R T_max d`` numbers plus one such
+temporary at the fit (``T_max``: the longest segment of the batch, grown lazily by doubling up
+to 1024 steps, then in steps of 1024), never ``R N T d``.
 
 ``estimator="2018"``: the estimator the original executed (a missing array copy made every
 stored partial score alias the final one): ``grad = (1/N) sum_i G_{i,T_i} sum_t (rho_it - b_t)``;
@@ -17,7 +18,10 @@ cumulative sum of ``b`` once the batch is complete. ``b_t`` still uses the corre
 scores (``A_t``, ``B_t``), as in the original.
 
 ``N`` counts the segments of the batch: finished sub-episodes, plus in-flight ones cut by the
-fit (these continue as fresh segments: score, step index and discount restart).
+fit (these continue as fresh segments: score, step index and discount restart). The original
+kept such a cut head only in the baseline sums, not in the gradient or ``N``; with the online
+sums it is counted as a segment. The paper's settings (fit on episode counts, one element)
+never cut a segment, so both agree there.
 """
 
 from __future__ import annotations
@@ -105,13 +109,14 @@ class GPOMDP(Agent):
     def store(self, transition: TensorDict, mask: Tensor) -> None:
         R, E = self.runs, self.envs
         mask = as_mask(mask, R, E)
+        if not bool(mask.any()):
+            return  # nothing stored (e.g. a reset pass)
         r = transition_reward(transition, R, E).to(self.dtype)
         g = self.policy.grad_log_prob(transition["observation"], transition["action"])
         m = mask.unsqueeze(-1)
         self._g = torch.where(m, self._g + g, self._g)
         rho = torch.where(mask, self._disc * r, torch.zeros_like(r))
-        if bool(mask.any()):
-            self._grow(int(self._t[mask].max()) + 1)
+        self._grow(int(torch.where(mask, self._t, 0).max()) + 1)
         t = torch.where(mask, self._t, torch.zeros_like(self._t)).reshape(-1)
         run = torch.arange(R, device=t.device).repeat_interleave(E)
         g_m = torch.where(m, self._g, torch.zeros_like(self._g))
@@ -143,12 +148,12 @@ class GPOMDP(Agent):
         n = self._segments.to(self.dtype).unsqueeze(-1)
         if self._a.shape[1] == 0:
             return torch.zeros_like(self._p)
-        base = self._a / self._b
-        base = torch.where(torch.isfinite(base), base, torch.zeros_like(base))
+        base = self._a / self._b  # the only [R, T, d] temporary
+        base.masked_fill_(~torch.isfinite(base), 0.0)
         if self._c is not None:
-            return (self._p - (base * self._c).sum(1)) / n
+            return (self._p - base.mul_(self._c).sum(1)) / n
         valid = torch.arange(self._cap, device=n.device).unsqueeze(0) < self._segments.unsqueeze(1)
-        cum = torch.cumsum(base, 1)  # cum[t] = sum_{k<=t} b_k
+        cum = base.cumsum_(1)  # cum[t] = sum_{k<=t} b_k
         idx = (self._seg_t - 1).clamp(0, cum.shape[1] - 1).unsqueeze(-1).expand_as(self._seg_g)
         inner = self._seg_s.unsqueeze(-1) - torch.gather(cum, 1, idx)
         terms = torch.where(valid.unsqueeze(-1), self._seg_g * inner, torch.zeros_like(self._seg_g))
@@ -163,7 +168,7 @@ class GPOMDP(Agent):
         have = self._a.shape[1]
         if length <= have:
             return
-        new = max(length, 2 * have, 16)
+        new = max(length, min(2 * have, have + 1024), 16)
         pad = (self.runs, new - have, self._a.shape[-1])
         self._a = torch.cat([self._a, self._a.new_zeros(pad)], 1)
         self._b = torch.cat([self._b, self._b.new_zeros(pad)], 1)

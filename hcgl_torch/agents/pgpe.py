@@ -7,7 +7,7 @@ from torch import Tensor
 
 from hcgl_torch.agents.black_box import BlackBoxAgent, masked_mean
 from hcgl_torch.agents.distributions import GaussianDiagonalDistribution, gaussian_grad_log_prob
-from hcgl_torch.agents.policies import LinearPolicy
+from hcgl_torch.agents.policies import ParametricPolicy
 from hcgl_torch.agents.steps import StepRule, as_step
 
 
@@ -29,7 +29,7 @@ class PGPE(BlackBoxAgent):
 
     def __init__(
         self,
-        policy: LinearPolicy,
+        policy: ParametricPolicy,
         distribution: GaussianDiagonalDistribution,
         step: StepRule | float,
         runs: int = 1,

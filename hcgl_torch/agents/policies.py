@@ -9,7 +9,7 @@ row-major flattening of an ``[action_dim, n_features]`` weight matrix, as the or
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -31,7 +31,49 @@ def _per_run(value: Tensor, runs: int, shape: tuple[int, ...], name: str) -> Ten
     return value.reshape(shape).expand(runs, *shape).clone()
 
 
-class LinearPolicy(nn.Module):
+class ParametricPolicy(nn.Module):
+    """What a black-box agent needs of a policy: ``action_dim``, ``n_params`` and
+    :meth:`act_with` (actions from a per-element parameter vector)."""
+
+    action_dim: int
+
+    @property
+    def n_params(self) -> int:  # pragma: no cover - abstract
+        """Size of the parameter vector ``theta`` a black-box agent binds."""
+        raise NotImplementedError
+
+    def build(self, runs: int, dtype: torch.dtype = torch.float32) -> None:
+        """(Re)allocate per-run parameters (called by the agent); none by default."""
+
+    def act_with(self, theta: Tensor, obs: Tensor) -> Tensor:  # pragma: no cover - abstract
+        """Actions ``[R, E, A]`` with per-element parameters ``theta [R, E or 1, n_params]``."""
+        raise NotImplementedError
+
+
+class FunctionPolicy(ParametricPolicy):
+    """A policy given by a function ``fn(theta [R, E, n], obs [R, E, obs_dim]) -> [R, E, A]``
+    (e.g. the flat Segway policy ``|w1| wrap(alpha - w0 x) + |w2| alpha_dot + |w3| beta_dot``).
+
+    :param fn: the vectorised action function.
+    :param n_params: size of theta.
+    :param action_dim: action size.
+    """
+
+    def __init__(self, fn: Callable[[Tensor, Tensor], Tensor], n_params: int, action_dim: int = 1) -> None:
+        super().__init__()
+        self.fn = fn
+        self._n_params = int(n_params)
+        self.action_dim = int(action_dim)
+
+    @property
+    def n_params(self) -> int:
+        return self._n_params
+
+    def act_with(self, theta: Tensor, obs: Tensor) -> Tensor:
+        return self.fn(theta, obs)
+
+
+class LinearPolicy(ParametricPolicy):
     """Base of policies linear in their weights ``W [R, action_dim, n_features]``.
 
     :param features: feature map, or an ``int`` input size (identity features).
@@ -67,9 +109,13 @@ class LinearPolicy(nn.Module):
 
     def _linear(self, w: Tensor, obs: Tensor) -> Tensor:
         """``w [R, (E,) A, F]`` times ``phi(obs) [R, E, F]`` -> ``[R, E, A]``."""
+        return self._linear_phi(w, self.features(obs))
+
+    @staticmethod
+    def _linear_phi(w: Tensor, phi: Tensor) -> Tensor:
         if w.dim() == 3:
             w = w.unsqueeze(1)
-        return (w * self.features(obs).unsqueeze(-2)).sum(-1)
+        return (w * phi.unsqueeze(-2)).sum(-1)
 
     def _theta_weights(self, theta: Tensor) -> Tensor:
         if theta.shape[-1] != self.n_params:
@@ -81,10 +127,6 @@ class LinearPolicy(nn.Module):
     def act(self, obs: Tensor) -> Tensor:
         """Actions ``[R, E, A]`` with the policy's own weights."""
         return self.act_with(self.weights.reshape(self.runs, 1, -1), obs)
-
-    def act_with(self, theta: Tensor, obs: Tensor) -> Tensor:  # pragma: no cover - abstract
-        """Actions ``[R, E, A]`` with per-element parameters ``theta [R, E or 1, n_params]``."""
-        raise NotImplementedError
 
     def get_flat(self) -> Tensor:
         """The learned parameters as one vector per run ``[R, n]``."""
@@ -203,7 +245,7 @@ class DiagonalGaussianPolicy(LinearPolicy):
         """
         std = self.std.unsqueeze(1)
         phi = self.features(obs)
-        delta = action - self._linear(self.weights, obs)
+        delta = action - self._linear_phi(self.weights, phi)
         g_w = (delta / std**2).unsqueeze(-1) * phi.unsqueeze(-2)
         g_std = delta**2 / std**3 - 1.0 / std
         return torch.cat([g_w.flatten(-2), g_std], dim=-1)

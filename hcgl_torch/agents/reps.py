@@ -19,7 +19,7 @@ from torch import Tensor
 
 from hcgl_torch.agents.black_box import BlackBoxAgent
 from hcgl_torch.agents.distributions import GaussianDiagonalDistribution
-from hcgl_torch.agents.policies import LinearPolicy
+from hcgl_torch.agents.policies import ParametricPolicy
 
 #: The lower bound of eta used by the original (``np.finfo(np.float32).eps``).
 ETA_MIN = 1.1920928955078125e-07
@@ -101,7 +101,7 @@ class REPS(BlackBoxAgent):
 
     def __init__(
         self,
-        policy: LinearPolicy,
+        policy: ParametricPolicy,
         distribution: GaussianDiagonalDistribution,
         eps: float,
         runs: int = 1,

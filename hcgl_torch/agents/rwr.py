@@ -7,7 +7,7 @@ from torch import Tensor
 
 from hcgl_torch.agents.black_box import BlackBoxAgent
 from hcgl_torch.agents.distributions import GaussianDiagonalDistribution
-from hcgl_torch.agents.policies import LinearPolicy
+from hcgl_torch.agents.policies import ParametricPolicy
 
 
 class RWR(BlackBoxAgent):
@@ -25,7 +25,7 @@ class RWR(BlackBoxAgent):
 
     def __init__(
         self,
-        policy: LinearPolicy,
+        policy: ParametricPolicy,
         distribution: GaussianDiagonalDistribution,
         beta: float,
         runs: int = 1,

@@ -59,7 +59,8 @@ class Cycle:
     ``first``: reset semantics (env episode start, or a selector chain's first activation);
     ``last``: the env episode ended at this cycle; ``active``: the block is evaluated
     (elsewhere it holds); ``learning``: learning blocks store and fit;
-    ``prev_alarms``: alarm values of the previous cycle.
+    ``prev_alarms``: alarm values of the previous cycle; ``live``: elements taking part in
+    this pass at all.
     """
 
     first: Tensor
@@ -68,6 +69,7 @@ class Cycle:
     learning: bool
     prev_alarms: dict = field(default_factory=dict)
     any_first: bool = True
+    live: Tensor | None = None
 
     def alarm(self, keys: list[tuple[str, ...]]) -> Tensor:
         """OR of the previous cycle's values of ``keys``."""
@@ -155,7 +157,7 @@ class Block(TensorDictModuleBase):
             active = live & (first | last | any_alarm(p.prev_alarms, self.alarm_keys))
         else:
             active = live
-        cycle = Cycle(first & live, last, active, p.learning, p.prev_alarms, any_first)
+        cycle = Cycle(first & live, last, active, p.learning, p.prev_alarms, any_first, live)
         frame = p.frame
         if not (self.has_state or self.gated or self.masks_itself):
             self._compute_checked(frame, None, cycle)

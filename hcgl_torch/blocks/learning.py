@@ -28,6 +28,10 @@ class LearningBlock(Block):
     (name,alarm) written: True on the cycle its sub-episode ended
     ============ ===============================================================
 
+    Stored transitions also carry ``duration``: the env steps since the stored action was
+    emitted (1 for a block running every cycle; the option length for an alarm-gated one),
+    so semi-Markov learners can discount by ``gamma ** duration``.
+
     Per element, when evaluated (see ``docs/semantics.md``):
 
     * episode start, or the cycle after its sub-episode ended: start a sub-episode
@@ -122,8 +126,8 @@ class LearningBlock(Block):
         if obs.numel() != envs * obs_dim * self.runs:
             raise GraphError(f"block '{self.name}': batch {tuple(obs.shape[:-1])} has no leading run dim "
                              f"of size R={self.runs}")
-        probe = getattr(self.agent, "action_dim", None)
-        self.agent.setup(obs_dim, probe if probe else 0, envs, self._rng)
+        action_dim = self.agent.action_dim or getattr(getattr(self.agent, "policy", None), "action_dim", None) or 1
+        self.agent.setup(obs_dim, int(action_dim), envs, self._rng)
         self._bound = True
 
     def reset_counters(self) -> None:
@@ -162,6 +166,8 @@ class LearningBlock(Block):
         start = active & (first | (need_start & ~last))
         cont = active & ~first & ~need_start
         steps = state["steps"] + cont.to(torch.int64)
+        # env steps since this block's action was emitted (k of a semi-Markov transition)
+        held = state["held_for"] + cycle.live.to(torch.int64)
         local_abs = None
         if self.termination is not None:
             local_abs = self.termination(obs).reshape(batch).to(torch.bool)
@@ -179,6 +185,7 @@ class LearningBlock(Block):
             transition = TensorDict(
                 observation=view(state["prev_obs"]), action=view(state["action"]), reward=view(r),
                 next_observation=view(obs), absorbing=view(absorbing), last=view(sub_last),
+                duration=view(held),
                 batch_size=(self.runs, obs.numel() // (obs.shape[-1] * self.runs)),
             )
             self.agent.store(transition, view(cont))
@@ -191,6 +198,7 @@ class LearningBlock(Block):
         if self.check_nan and bool(torch.isnan(action).any()):
             raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
         state["action"] = action
+        state["held_for"] = torch.where(emit, 0, held)
         state["prev_obs"] = where(emit, obs, state["prev_obs"])
         state["steps"] = torch.where(start, 0, torch.where(cont, steps, state["steps"]))
         state["need_start"] = (need_start | local_last) & ~start
@@ -203,6 +211,7 @@ class LearningBlock(Block):
         state["prev_obs"] = torch.zeros_like(obs)
         state["action"] = torch.zeros_like(probe)
         state["steps"] = torch.zeros(batch, dtype=torch.int64, device=dev)
+        state["held_for"] = torch.zeros(batch, dtype=torch.int64, device=dev)
         state["need_start"] = torch.zeros(batch, dtype=torch.bool, device=dev)
         state["ret"] = torch.zeros(batch, dtype=torch.float64, device=dev)
         state["disc"] = torch.ones(batch, dtype=torch.float64, device=dev)

@@ -1,0 +1,287 @@
+"""Experiment harness for recipes: run folders, metrics, plots, checkpoints and resume.
+
+A recipe builds the env and the graph, then hands them to :class:`Experiment`, which runs
+the paper's protocol: evaluate before learning (epoch 0), then per epoch learn and
+evaluate. Every run writes a new folder with::
+
+    config.json      the full configuration, package versions, git commit
+    events.*         TensorBoard (per-run and mean J, L; block returns, norms)
+    metrics.csv      epoch, run, J, L
+    summary.json     per epoch: mean and 95% t-interval of J and L over runs
+    J.png, L.png     mean with 95% CI bands
+    graph.dot (+ .svg/.png)   the control-graph diagram
+    checkpoint.pt    after every epoch (``--resume FOLDER`` continues from it)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import platform
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+import torch
+
+from hcgl_torch.graph import ControlGraph
+from hcgl_torch.runner import Runner
+
+
+@dataclass
+class ExperimentConfig:
+    """What a recipe run is: the setting, its budget and its switches."""
+
+    experiment: str
+    setting: str
+    runs: int = 100
+    envs: int = 1
+    epochs: int = 25
+    episodes: int = 200
+    eval_episodes: int = 50
+    seed: int = 0
+    out: str = "runs"
+    options: dict = field(default_factory=dict)
+
+
+def t_interval(values: torch.Tensor, confidence: float = 0.95) -> tuple[float, float]:
+    """Mean and half-width of the t-interval over the first dim."""
+    v = values.double()
+    n = v.numel()
+    mean = float(v.mean())
+    if n < 2:
+        return mean, 0.0
+    from scipy.stats import t
+
+    half = float(t.ppf(0.5 + confidence / 2, n - 1)) * float(v.std(unbiased=True)) / math.sqrt(n)
+    return mean, half
+
+
+def package_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for name in ("torch", "torchrl", "tensordict", "gymnasium", "stable-baselines3", "tensorboard", "hcgl_torch"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def git_commit() -> str:
+    try:
+        here = Path(__file__).resolve().parent
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def new_run_dir(root: str | Path, name: str) -> Path:
+    """A fresh folder ``root/name_YYYYmmdd-HHMMSS[_k]`` (never an existing one)."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = root / f"{name}_{stamp}"
+    k = 1
+    while path.exists():
+        path = root / f"{name}_{stamp}_{k}"
+        k += 1
+    path.mkdir()
+    return path
+
+
+class Experiment:
+    """Runs a recipe's protocol with logging, checkpoints and resume.
+
+    Parameters
+    ----------
+    config:
+        the :class:`ExperimentConfig`.
+    env, graph:
+        the batched env (batch ``[runs, envs]``) and the control graph.
+    before_epoch:
+        optional ``fn(epoch, graph)`` called before each learning epoch (e.g. freezing a
+        level for the first epochs, an epsilon schedule).
+    trajectories:
+        optional ``fn(runner, folder)`` called once at the end to draw a few evaluation
+        trajectories.
+    learn_callback:
+        optional ``fn(td)`` called after every learning cycle (e.g. an exploration schedule).
+    run_dir:
+        resume into this folder (its ``checkpoint.pt``) instead of making a new one.
+    progress:
+        show a progress bar.
+    """
+
+    def __init__(self, config: ExperimentConfig, env, graph: ControlGraph,
+                 before_epoch: Callable[[int, ControlGraph], None] | None = None,
+                 trajectories: Callable[[Runner, Path], None] | None = None,
+                 learn_callback: Callable | None = None, run_dir: str | Path | None = None, progress: bool = True) -> None:
+        self.config, self.env, self.graph = config, env, graph
+        self.before_epoch, self.trajectories, self.progress = before_epoch, trajectories, progress
+        self.learn_callback = learn_callback
+        if run_dir is None:
+            self.dir = new_run_dir(config.out, f"{config.experiment}_{config.setting}")
+            self.resumed = False
+        else:
+            self.dir = Path(run_dir)
+            self.resumed = (self.dir / "checkpoint.pt").exists()
+        self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True)
+        self.metrics: list[tuple[int, int, float, float]] = []
+        self.epoch_seconds: list[float] = []
+
+    # ------------------------------------------------------------------ protocol
+    def run(self) -> dict:
+        """Run (or continue) all epochs; returns the summary."""
+        cfg = self.config
+        start = 0
+        if self.resumed:
+            start = self._load_checkpoint()
+        else:
+            self._write_config()
+            self.graph.render(self.dir / "graph")
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.epochs + 1, initial=start, desc=f"{cfg.experiment}/{cfg.setting}", unit="epoch")
+        for epoch in range(start, cfg.epochs + 1):
+            t0 = time.perf_counter()
+            steps0 = self.runner.total_steps
+            if epoch > 0:
+                if self.before_epoch is not None:
+                    self.before_epoch(epoch, self.graph)
+                self.runner.learn(cfg.episodes, callback=self.learn_callback)
+            stats = self._evaluate(cfg.eval_episodes)
+            for r in range(stats.J.numel()):
+                self.metrics.append((epoch, r, float(stats.J[r]), float(stats.L[r])))
+            dt = time.perf_counter() - t0
+            self.epoch_seconds.append(dt)
+            self._save_checkpoint(epoch + 1)
+            if bar is not None:
+                rate = (self.runner.total_steps - steps0) / max(dt, 1e-9)
+                bar.set_postfix(J=f"{stats.J.mean():.2f}", L=f"{stats.L.mean():.0f}", steps_s=f"{rate:,.0f}")
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        summary = self._write_results()
+        if self.trajectories is not None:
+            self.trajectories(self.runner, self.dir)
+        self.runner.close()
+        return summary
+
+    def _evaluate(self, n_episodes: int):
+        deterministic = self.config.options.get("evaluation") == "deterministic"
+        agents = [b.agent for b in self.graph.learning_blocks]
+        for a in agents:
+            a.deterministic = deterministic
+        try:
+            return self.runner.evaluate(n_episodes)
+        finally:
+            for a in agents:
+                a.deterministic = False
+
+    # ------------------------------------------------------------------ outputs
+    def _write_config(self) -> None:
+        data = asdict(self.config)
+        data.update(versions=package_versions(), git_commit=git_commit(), started=datetime.now().isoformat(),
+                    batch_size=list(self.env.batch_size),
+                    blocks=[f"{b.name}: {b.describe()}" for b in self.graph.all_blocks])
+        (self.dir / "config.json").write_text(json.dumps(data, indent=2, default=str))
+
+    def _write_results(self) -> dict:
+        with open(self.dir / "metrics.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["epoch", "run", "J", "L"])
+            w.writerows(self.metrics)
+        summary = summarize(self.metrics)
+        summary["wall_clock_s"] = sum(self.epoch_seconds)
+        summary["env_steps"] = self.runner.total_steps
+        (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        plot_curves({self.config.setting: summary}, self.dir)
+        return summary
+
+    # ------------------------------------------------------------------ checkpoints
+    def _save_checkpoint(self, next_epoch: int) -> None:
+        ckpt = {
+            "next_epoch": next_epoch,
+            "graph": self.graph.state_dict(),
+            "env_rng": env_rng_state(self.env),
+            "runner": {"epoch": self.runner.epoch, "total_steps": self.runner.total_steps},
+            "metrics": self.metrics,
+            "epoch_seconds": self.epoch_seconds,
+        }
+        tmp = self.dir / "checkpoint.pt.tmp"
+        torch.save(ckpt, tmp)
+        tmp.replace(self.dir / "checkpoint.pt")
+
+    def _load_checkpoint(self) -> int:
+        ckpt = torch.load(self.dir / "checkpoint.pt", weights_only=False)
+        self.graph.load_state_dict(ckpt["graph"])
+        set_env_rng_state(self.env, ckpt["env_rng"])
+        self.runner.epoch = ckpt["runner"]["epoch"]
+        self.runner.total_steps = ckpt["runner"]["total_steps"]
+        self.metrics = [tuple(m) for m in ckpt["metrics"]]
+        self.epoch_seconds = list(ckpt["epoch_seconds"])
+        return int(ckpt["next_epoch"])
+
+
+def env_rng_state(env) -> dict | None:
+    """The env's per-run random stream state (``env.rng``), if it has one."""
+    rng = getattr(env, "rng", None)
+    return rng.state_dict() if rng is not None else None
+
+
+def set_env_rng_state(env, state: dict | None) -> None:
+    if state is not None and getattr(env, "rng", None) is not None:
+        env.rng.load_state_dict(state)
+
+
+def summarize(metrics: list[tuple[int, int, float, float]]) -> dict:
+    """Per epoch mean and 95% t-interval of J and L over runs."""
+    epochs = sorted({m[0] for m in metrics})
+    out: dict = {"epochs": epochs, "J_mean": [], "J_ci": [], "L_mean": [], "L_ci": [], "runs": 0}
+    for e in epochs:
+        rows = [m for m in metrics if m[0] == e]
+        j, jc = t_interval(torch.tensor([m[2] for m in rows]))
+        length, lc = t_interval(torch.tensor([m[3] for m in rows]))
+        out["J_mean"].append(j)
+        out["J_ci"].append(jc)
+        out["L_mean"].append(length)
+        out["L_ci"].append(lc)
+        out["runs"] = len(rows)
+    return out
+
+
+def plot_curves(summaries: dict[str, dict], folder: Path, suffix: str = "") -> list[Path]:
+    """J and L per epoch, mean with 95% CI band, one line per summary."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for metric in ("J", "L"):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for label, s in summaries.items():
+            x = s["epochs"]
+            m = torch.tensor(s[f"{metric}_mean"])
+            c = torch.tensor(s[f"{metric}_ci"])
+            ax.plot(x, m, label=label)
+            ax.fill_between(x, m - c, m + c, alpha=0.25)
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(metric)
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        path = Path(folder) / f"{metric}{suffix}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths

@@ -1,0 +1,63 @@
+"""What the recipes share: the command line and the ship-steering error block."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import torch
+
+# recipes run as scripts from anywhere: make the repository importable
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from hcgl_torch.experiment import ExperimentConfig  # noqa: E402
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Angle wrapped to (-pi, pi]."""
+    return a - 2 * math.pi * torch.ceil((a - math.pi) / (2 * math.pi))
+
+
+def heading_and_distance(setpoint: torch.Tensor, observation: torch.Tensor) -> dict[str, torch.Tensor]:
+    """f1 of the ship graphs: bearing error and distance from the ship to the setpoint.
+
+    ``dtheta = wrap(atan2(y_ref - y, x_ref - x) - theta)``, ``distance = ||(x, y) - setpoint||``.
+    """
+    dx = setpoint[..., 0:1] - observation[..., 0:1]
+    dy = setpoint[..., 1:2] - observation[..., 1:2]
+    dtheta = wrap_angle(torch.atan2(dy, dx) - observation[..., 2:3])
+    return {"dtheta": dtheta, "distance": torch.sqrt(dx * dx + dy * dy)}
+
+
+def base_parser(description: str, settings: list[str], epochs: int, episodes: int, eval_episodes: int,
+                default_setting: str) -> argparse.ArgumentParser:
+    """The CLI every recipe shares; defaults reproduce the paper."""
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--setting", choices=settings, default=default_setting, help="which agent/graph to run")
+    p.add_argument("--runs", type=int, default=100, help="independent runs R, batched in one process")
+    p.add_argument("--envs", type=int, default=1, help="parallel environments E per run")
+    p.add_argument("--epochs", type=int, default=epochs)
+    p.add_argument("--episodes", type=int, default=episodes, help="learning episodes per epoch and run")
+    p.add_argument("--eval-episodes", type=int, default=eval_episodes, help="evaluation episodes per run")
+    p.add_argument("--seed", type=int, default=0, help="run r uses seed + r")
+    p.add_argument("--out", default=str(ROOT / "runs"), help="folder receiving the run folder")
+    p.add_argument("--resume", default=None, metavar="FOLDER", help="continue an interrupted run")
+    p.add_argument("--evaluation", choices=["stochastic", "deterministic"], default="stochastic",
+                   help="evaluation policy: the paper's (stochastic) or the mean")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return p
+
+
+def config_from_args(experiment: str, args: argparse.Namespace, **options) -> ExperimentConfig:
+    """The ExperimentConfig of parsed arguments (recipe-specific switches in ``options``)."""
+    return ExperimentConfig(experiment=experiment, setting=args.setting, runs=args.runs, envs=args.envs,
+                            epochs=args.epochs, episodes=args.episodes, eval_episodes=args.eval_episodes,
+                            seed=args.seed, out=args.out,
+                            options={"evaluation": args.evaluation, "threads": args.threads, **options})
+
+

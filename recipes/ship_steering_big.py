@@ -1,0 +1,201 @@
+"""Ship steering, big field (paper §4.3 and §4.4).
+
+    python recipes/ship_steering_big.py --setting H_GPOMDP_PGPE --runs 100
+
+H_GPOMDP_PGPE: the small-field hierarchy scaled to the 1000 m field. ghavamzadeh: a
+tabular Q(lambda) high level picks one of 8 options (4 straight, 4 diagonal moves of 100 m);
+a selector runs the straight or the diagonal GPOMDP low level, which sees the ship in the
+option's local frame (a sample-and-hold latches the option's origin, a rototranslation maps
+the state).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from common import base_parser, config_from_args, heading_and_distance, wrap_angle
+from ship_steering_small import draw_trajectories
+
+from envs import ShipSteering
+from hcgl_torch import ControlGraph, FunctionBlock, LearningBlock, RewardAccumulator, SampleHold, Selector
+from hcgl_torch.agents import (
+    GPOMDP,
+    PGPE,
+    AdaptiveStep,
+    DeterministicControlPolicy,
+    DiagonalGaussianPolicy,
+    GaussianDiagonalDistribution,
+    PolynomialBasis,
+    QLambda,
+    Tiles,
+)
+from hcgl_torch.experiment import Experiment
+
+SETTINGS = ["H_GPOMDP_PGPE", "ghavamzadeh"]
+LOW_ALARMS = [("straight", "alarm"), ("diagonal", "alarm")]
+
+
+def hierarchical_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
+    """§4.3: as the small-field graph, with F = 1000 and the low level terminating within 2 m."""
+    high = LearningBlock(
+        "high",
+        GPOMDP(DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[500.0, 500.0], std_init=[255.0, 255.0]),
+               AdaptiveStep(50.0), runs=runs, gamma=1.0, estimator=args.gpomdp_estimator),
+        in_keys=["observation"], out_key="setpoint", reward_key="option_reward",
+        alarm_keys=[("low", "alarm")], horizon=100, episodes_per_fit=80)
+    low = LearningBlock(
+        "low",
+        PGPE(DeterministicControlPolicy(PolynomialBasis([0], [1])),
+             GaussianDiagonalDistribution(mu=[0.0], sigma=[1e-3]), AdaptiveStep(5e-4), runs=runs, gamma=0.99),
+        in_keys=[("err", "dtheta"), ("err", "distance")], out_key="action", reward_key="low_reward",
+        termination=lambda obs: obs[..., 1] <= 2.0, horizon=100, episodes_per_fit=10)
+    return ControlGraph([
+        RewardAccumulator("option_reward", in_key="reward", reset_keys=[("low", "alarm")], gamma=0.99,
+                          mode=args.accumulator_mode),
+        high,
+        FunctionBlock(heading_and_distance, ["setpoint", "observation"], ["err"], name="f1"),
+        FunctionBlock(torch.cos, [("err", "dtheta")], ["low_reward"], name="f2"),
+        low,
+    ], env=env)
+
+
+# ------------------------------------------------------------------------ ghavamzadeh
+def grid_state(observation: torch.Tensor) -> torch.Tensor:
+    """20x20 grid index of (x, y) over [0, 1000 + 1e-8] (50 m cells): ix + 20 iy."""
+    cell = (1000.0 + 1e-8) / 20
+    ix = torch.clamp(torch.floor(observation[..., 0:1].double() / cell), 0, 19)
+    iy = torch.clamp(torch.floor(observation[..., 1:2].double() / cell), 0, 19)
+    return (ix + 20 * iy).to(observation.dtype)
+
+
+def option_bonus(reward: torch.Tensor) -> torch.Tensor:
+    """High-level reward: the env reward plus 100 at the step the gate is passed (reward 0)."""
+    return reward + 100.0 * (reward == 0)
+
+
+def rototranslation(observation: torch.Tensor, origin: torch.Tensor, option: torch.Tensor) -> torch.Tensor:
+    """The ship in the option's local frame: options 0-3 move R, D, L, U (local start (40, 75)),
+    4-7 move UR, DR, DL, UL (local start (40, 40)); the frame is rotated by k pi/2, k = option % 4."""
+    a = option[..., 0].long()
+    k = a % 4
+    dx = observation[..., 0] - origin[..., 0]
+    dy = observation[..., 1] - origin[..., 1]
+    xs = torch.stack([dx, -dy, -dx, dy], -1)
+    ys = torch.stack([dy, dx, -dy, -dx], -1)
+    x_l = xs.gather(-1, k.unsqueeze(-1)).squeeze(-1) + 40.0
+    y_l = ys.gather(-1, k.unsqueeze(-1)).squeeze(-1) + torch.where(a < 4, 75.0, 40.0)
+    theta_l = wrap_angle(observation[..., 2] + k.to(observation.dtype) * (math.pi / 2))
+    return torch.stack([x_l, y_l, theta_l], -1)
+
+
+def low_reward_fn(goal: tuple[float, float], heading: str):
+    """expm1(-dtheta^2 / (pi/6)^2) + 100 within 10 m of the local goal, -100 outside the box."""
+
+    def reward(local: torch.Tensor) -> torch.Tensor:
+        x, y, th = local.unbind(-1)
+        theta_ref = torch.atan2(goal[1] - y, goal[0] - x)
+        own = wrap_angle(math.pi / 2 - th) if heading == "original" else th
+        dtheta = wrap_angle(theta_ref - own)
+        r = torch.expm1(-dtheta**2 / (math.pi / 6) ** 2)
+        close = torch.hypot(goal[0] - x, goal[1] - y) <= 10.0
+        out = (x < 0) | (x > 150) | (y < 0) | (y > 150)
+        return r + 100.0 * close - 100.0 * (out & ~close)
+
+    return reward
+
+
+def low_termination(goal: tuple[float, float]):
+    def done(local: torch.Tensor) -> torch.Tensor:
+        x, y = local[..., 0], local[..., 1]
+        return (torch.hypot(goal[0] - x, goal[1] - y) <= 10.0) | (x < 0) | (x > 150) | (y < 0) | (y > 150)
+
+    return done
+
+
+def low_level(name: str, goal: tuple[float, float], runs: int, args) -> list:
+    """A chain of the selector: the option's reward, then its GPOMDP learner."""
+    tiles = Tiles(3, [5, 5, 10], [0.0, 0.0, -math.pi], [150.0, 150.0, math.pi], uniform=False)
+    agent = GPOMDP(DiagonalGaussianPolicy(tiles, std_init=3e-2, action_dim=1), AdaptiveStep(1e-2), runs=runs,
+                   gamma=0.99, estimator=args.gpomdp_estimator)
+    heading = args.heading
+    return [
+        FunctionBlock(low_reward_fn(goal, heading), ["local"], [f"{name}_reward"], name=f"{name}_reward"),
+        LearningBlock(name, agent, in_keys=["local"], out_key=f"{name}_action", reward_key=f"{name}_reward",
+                      termination=low_termination(goal), horizon=5000, episodes_per_fit=50),
+    ]
+
+
+def ghavamzadeh_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
+    """§4.4: Q(lambda) over 8 options; selector over the straight and diagonal chains."""
+    high = LearningBlock("high", QLambda(400, 8, alpha=0.08, lambda_=0.9, runs=runs, gamma=1.0, epsilon=0.1),
+                         in_keys=["grid"], out_key="option", reward_key="option_reward", alarm_keys=LOW_ALARMS,
+                         horizon=env.horizon, steps_per_fit=1)
+    straight = low_level("straight", (140.0, 75.0), runs, args)
+    diagonal = low_level("diagonal", (140.0, 140.0), runs, args)
+    return ControlGraph([
+        FunctionBlock(grid_state, ["observation"], ["grid"], name="grid"),
+        FunctionBlock(option_bonus, ["reward"], ["bonus_reward"], name="bonus"),
+        RewardAccumulator("option_reward", in_key="bonus_reward", reset_keys=LOW_ALARMS, gamma=1.0),
+        high,
+        SampleHold("origin", [("observation",)], ["origin"], alarm_keys=LOW_ALARMS),
+        FunctionBlock(rototranslation, ["observation", "origin", "option"], ["local"], name="rototranslation"),
+        FunctionBlock(lambda option: (option[..., 0] >= 4).long(), ["option"], ["chain"], name="which"),
+        Selector("mux", "chain", [straight, diagonal], out_key="action"),
+    ], env=env)
+
+
+class EpsilonSchedule:
+    """epsilon = 0.1 for the first ``hold_epochs`` learning epochs, then divided by 1.01 every
+    50 learning episodes, per run. Derived from the epoch number and the episodes finished in
+    the current epoch, so a resumed run gets the same schedule."""
+
+    def __init__(self, runs: int, episodes_per_epoch: int, hold_epochs: int = 5) -> None:
+        self.runs, self.per_epoch, self.hold_epochs = runs, episodes_per_epoch, hold_epochs
+        self.base = 0
+        self.in_epoch = torch.zeros(runs, dtype=torch.int64)
+        self.q = None
+
+    def before_epoch(self, epoch: int, graph: ControlGraph) -> None:
+        self.q = graph.block("high").agent
+        self.base = max(0, epoch - self.hold_epochs - 1) * self.per_epoch
+        self.decaying = epoch > self.hold_epochs
+        self.in_epoch.zero_()
+        self._apply()
+
+    def on_cycle(self, td) -> None:
+        if self.decaying:
+            self.in_epoch += td["done"].reshape(self.runs, -1).sum(-1)
+            self._apply()
+
+    def _apply(self) -> None:
+        episodes = self.base + torch.clamp(self.in_epoch, max=self.per_epoch) if self.decaying else self.in_epoch * 0
+        self.q.epsilon = 0.1 / 1.01 ** torch.div(episodes, 50, rounding_mode="floor").double()
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = base_parser(__doc__, SETTINGS, epochs=50, episodes=800, eval_episodes=50,
+                         default_setting="H_GPOMDP_PGPE")
+    parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018")
+    parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode")
+    parser.add_argument("--heading", choices=["original", "fixed"], default="original",
+                        help="ghavamzadeh low-level heading error: the original's stale convention or fixed")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    env = ShipSteering(small=False, batch_size=[args.runs, args.envs], seed=args.seed)
+    schedule = None
+    if args.setting == "ghavamzadeh":
+        graph = ghavamzadeh_graph(env, args.runs, args)
+        schedule = EpsilonSchedule(args.runs, args.episodes)
+    else:
+        graph = hierarchical_graph(env, args.runs, args)
+    config = config_from_args("ship_big", args, gpomdp_estimator=args.gpomdp_estimator,
+                              accumulator_mode=args.accumulator_mode, heading=args.heading)
+    Experiment(config, env, graph, before_epoch=schedule.before_epoch if schedule else None,
+               learn_callback=schedule.on_cycle if schedule else None, trajectories=draw_trajectories,
+               run_dir=args.resume, progress=not args.no_progress).run()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""Ship steering, small field (paper §4.1 and §4.2).
+
+    python recipes/ship_steering_small.py --setting H_GPOMDP_PGPE --runs 100
+
+Settings: the hierarchical H_GPOMDP_PGPE graph (a GPOMDP high level picks a position
+setpoint, held until the PGPE low level's sub-episode ends) and the flat GPOMDP, PGPE,
+REPS and RWR baselines on a 5x5x8 tiling.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from common import base_parser, config_from_args, heading_and_distance
+
+from envs import ShipSteering
+from envs.render import render_ship_trajectories
+from hcgl_torch import ControlGraph, FunctionBlock, LearningBlock, RewardAccumulator
+from hcgl_torch.agents import (
+    GPOMDP,
+    PGPE,
+    REPS,
+    RWR,
+    AdaptiveStep,
+    DeterministicControlPolicy,
+    DeterministicPolicy,
+    DiagonalGaussianPolicy,
+    GaussianDiagonalDistribution,
+    PolynomialBasis,
+    Tiles,
+)
+from hcgl_torch.experiment import Experiment
+
+SETTINGS = ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
+
+
+def hierarchical_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
+    """Fig. 1: accumulator -> high (GPOMDP setpoint) -> f1 (bearing, distance) -> low (PGPE gain)."""
+    f = env.field_size
+    high = LearningBlock(
+        "high",
+        GPOMDP(DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[f / 2, f / 2], std_init=[40.0, 40.0]),
+               AdaptiveStep(10.0), runs=runs, gamma=1.0, estimator=args.gpomdp_estimator),
+        in_keys=["observation"], out_key="setpoint", reward_key="option_reward",
+        alarm_keys=[("low", "alarm")], horizon=100, episodes_per_fit=20)
+    low = LearningBlock(
+        "low",
+        PGPE(DeterministicControlPolicy(PolynomialBasis([0], [1])),
+             GaussianDiagonalDistribution(mu=[0.0], sigma=[1e-3]), AdaptiveStep(5e-4), runs=runs, gamma=0.99),
+        in_keys=[("err", "dtheta"), ("err", "distance")], out_key="action", reward_key="low_reward",
+        termination=lambda obs: obs[..., 1] <= 0.2, horizon=100, episodes_per_fit=10)
+    return ControlGraph([
+        RewardAccumulator("option_reward", in_key="reward", reset_keys=[("low", "alarm")], gamma=0.99,
+                          mode=args.accumulator_mode),
+        high,
+        FunctionBlock(heading_and_distance, ["setpoint", "observation"], ["err"], name="f1"),
+        FunctionBlock(torch.cos, [("err", "dtheta")], ["low_reward"], name="f2"),
+        low,
+    ], env=env)
+
+
+def ship_tiles() -> Tiles:
+    """One tiling of 5x5x8 over (x, y, theta) in [0,150]^2 x [-pi, pi]: 200 one-hot features."""
+    return Tiles(1, [5, 5, 8], [0.0, 0.0, -math.pi], [150.0, 150.0, math.pi], dims=[0, 1, 2])
+
+
+def flat_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
+    """One learning block from the state to the action (§4.2)."""
+    setting = args.setting
+    if setting == "GPOMDP":
+        agent = GPOMDP(DiagonalGaussianPolicy(ship_tiles(), std_init=0.1, action_dim=1), AdaptiveStep(1e-5),
+                       runs=runs, gamma=0.99, estimator=args.gpomdp_estimator)
+        episodes = 40
+    else:
+        policy = DeterministicPolicy(ship_tiles())
+        dist = GaussianDiagonalDistribution(mu=torch.zeros(policy.n_params), sigma=0.4)
+        if setting == "PGPE":
+            agent = PGPE(policy, dist, AdaptiveStep(1.5), runs=runs, gamma=0.99)
+        elif setting == "REPS":
+            agent = REPS(policy, dist, eps=1.0, runs=runs, gamma=0.99)
+        else:
+            agent = RWR(policy, dist, beta=0.7, runs=runs, gamma=0.99)
+        episodes = 20
+    agent_block = LearningBlock(setting.lower(), agent, in_keys=["observation"], out_key="action",
+                                reward_key="reward", horizon=env.horizon, episodes_per_fit=episodes)
+    return ControlGraph([agent_block], env=env)
+
+
+def draw_trajectories(runner, folder) -> None:
+    """Record one evaluation episode per run and draw up to 10 ship paths."""
+    paths: list[torch.Tensor] = []
+    runner.evaluate(1, callback=lambda td: paths.append(td["observation"][..., :2].reshape(-1, 2).clone()),
+                    log=False)
+    traj = torch.stack(paths, dim=1)[:10]  # [elements, T, 2]
+    render_ship_trajectories(traj, runner.env, folder / "trajectories.png")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=200, eval_episodes=50,
+                         default_setting="H_GPOMDP_PGPE")
+    parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
+                        help="GPOMDP gradient: the original's executed estimator or the correct one")
+    parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",
+                        help="high-level reward discount counted from the episode (original) or option start")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=args.seed)
+    build = hierarchical_graph if args.setting == "H_GPOMDP_PGPE" else flat_graph
+    graph = build(env, args.runs, args)
+    config = config_from_args("ship_small", args, gpomdp_estimator=args.gpomdp_estimator,
+                              accumulator_mode=args.accumulator_mode)
+    Experiment(config, env, graph, trajectories=draw_trajectories, run_dir=args.resume,
+               progress=not args.no_progress).run()
+
+
+if __name__ == "__main__":
+    main()
