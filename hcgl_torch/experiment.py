@@ -164,6 +164,7 @@ class Experiment:
             dt = time.perf_counter() - t0
             self.epoch_seconds.append(dt)
             self._save_checkpoint(epoch + 1)
+            self._write_results()  # after every epoch, so an interrupted run is readable
             if bar is not None:
                 rate = (self.runner.total_steps - steps0) / max(dt, 1e-9)
                 bar.set_postfix(J=f"{stats.J.mean():.2f}", L=f"{stats.L.mean():.0f}", steps_s=f"{rate:,.0f}")
@@ -171,6 +172,7 @@ class Experiment:
         if bar is not None:
             bar.close()
         summary = self._write_results()
+        (self.dir / "DONE").write_text(f"{cfg.epochs} epochs\n")
         if self.trajectories is not None:
             self.trajectories(self.runner, self.dir)
         self.runner.close()

@@ -61,3 +61,20 @@ def config_from_args(experiment: str, args: argparse.Namespace, **options) -> Ex
                             options={"evaluation": args.evaluation, "threads": args.threads, **options})
 
 
+
+
+def record_first_episodes(runner, select) -> list[torch.Tensor]:
+    """Run one evaluation episode per run (not logged) and return, per batch element, the
+    ``select(td)`` values of its first episode: a list of ``[T_i, ...]`` tensors."""
+    values: list[torch.Tensor] = []
+    dones: list[torch.Tensor] = []
+
+    def record(td) -> None:
+        values.append(select(td).reshape(td.numel(), -1).clone())
+        dones.append(td["done"].reshape(-1).clone())
+
+    runner.evaluate(1, callback=record, log=False)
+    v = torch.stack(values, 1)  # [N, T, d]
+    d = torch.stack(dones, 1)  # [N, T]
+    ends = torch.where(d.any(1), d.float().argmax(1), torch.full((d.shape[0],), d.shape[1] - 1))
+    return [v[i, : int(ends[i]) + 1] for i in range(v.shape[0])]

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 
 import torch
-from common import base_parser, config_from_args, wrap_angle
+from common import base_parser, config_from_args, record_first_episodes, wrap_angle
 
 from envs import SegwayLinearMotion
 from envs.render import render_segway_trajectories
@@ -89,9 +89,8 @@ def flat_graph(env: SegwayLinearMotion, runs: int, setting: str) -> ControlGraph
 
 def draw_trajectories(runner, folder) -> None:
     """One evaluation episode per run; alpha and x over time for up to 10 runs."""
-    states: list[torch.Tensor] = []
-    runner.evaluate(1, callback=lambda td: states.append(td["observation"].reshape(-1, 4).clone()), log=False)
-    render_segway_trajectories(torch.stack(states, dim=1)[:10], folder / "trajectories.png", dt=0.01)
+    states = record_first_episodes(runner, lambda td: td["observation"])
+    render_segway_trajectories(states[:10], folder / "trajectories.png", dt=0.01)
 
 
 def main(argv: list[str] | None = None) -> None:

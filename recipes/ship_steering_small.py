@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 
 import torch
-from common import base_parser, config_from_args, heading_and_distance
+from common import base_parser, config_from_args, heading_and_distance, record_first_episodes
 
 from envs import ShipSteering
 from envs.render import render_ship_trajectories
@@ -89,11 +89,8 @@ def flat_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
 
 def draw_trajectories(runner, folder) -> None:
     """Record one evaluation episode per run and draw up to 10 ship paths."""
-    paths: list[torch.Tensor] = []
-    runner.evaluate(1, callback=lambda td: paths.append(td["observation"][..., :2].reshape(-1, 2).clone()),
-                    log=False)
-    traj = torch.stack(paths, dim=1)[:10]  # [elements, T, 2]
-    render_ship_trajectories(traj, runner.env, folder / "trajectories.png")
+    paths = record_first_episodes(runner, lambda td: td["observation"][..., :2])
+    render_ship_trajectories(paths[:10], folder / "trajectories.png", env=runner.env)
 
 
 def main(argv: list[str] | None = None) -> None:
