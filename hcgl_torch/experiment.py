@@ -261,7 +261,7 @@ def summarize(metrics: list[tuple[int, int, float, float]]) -> dict:
     return out
 
 
-def plot_curves(summaries: dict[str, dict], folder: Path, suffix: str = "") -> list[Path]:
+def plot_curves(summaries: dict[str, dict], folder: Path, prefix: str = "") -> list[Path]:
     """J and L per epoch, mean with 95% CI band, one line per summary."""
     import matplotlib
 
@@ -282,7 +282,7 @@ def plot_curves(summaries: dict[str, dict], folder: Path, suffix: str = "") -> l
         ax.grid(alpha=0.3)
         ax.legend()
         fig.tight_layout()
-        path = Path(folder) / f"{metric}{suffix}.png"
+        path = Path(folder) / f"{prefix}{metric}.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
         paths.append(path)

@@ -225,10 +225,11 @@ class ControlGraph(TensorDictSequential):
         return {"blocks": {}, "prev_alarms": {}, "last_action": None}
 
     def run_pass(self, frame: Frame, state: dict, first: Tensor, last: Tensor, live: Tensor,
-                 any_first: bool = True, all_live: bool = False) -> None:
+                 any_first: bool = True, all_live: bool = False, reset_only: bool = False) -> None:
         """The fast path of :meth:`step`: ``frame`` holds the env interfaces, ``state`` is a
-        dict from :meth:`new_state`. ``any_first=False`` promises ``first`` is all False and
-        ``all_live=True`` that ``live`` is all True (both let blocks skip masking)."""
+        dict from :meth:`new_state`. ``any_first=False`` promises ``first`` is all False,
+        ``all_live=True`` that ``live`` is all True, ``reset_only=True`` that ``first == live``
+        (all three let blocks skip work)."""
         batch = frame.batch_size
         if any_first:
             first = first & live
@@ -250,7 +251,7 @@ class ControlGraph(TensorDictSequential):
         if last_action is not None:
             frame[LAST_ACTION_KEY] = where(first, torch.zeros_like(last_action), last_action) if any_first \
                 else last_action
-        p = Pass(frame, state["blocks"], prev, self.learning, any_first, all_live)
+        p = Pass(frame, state["blocks"], prev, self.learning, any_first, all_live, reset_only)
         for block in self.blocks:
             block.run(p, first, last, live, any_first, all_live)
         for k in self.alarm_keys:

@@ -183,7 +183,8 @@ class Runner:
         td.set("_reset", done.reshape(*td.batch_size, 1))
         td = self.env.reset(td)
         frame = Frame.from_tensordict(td)
-        self.graph.run_pass(frame, self.state, first=done, last=torch.zeros_like(done), live=live & done)
+        self.graph.run_pass(frame, self.state, first=done, last=torch.zeros_like(done), live=live & done,
+                            reset_only=True)
         td.set(self.graph.action_key, frame[self.graph.action_key])
         return td
 

@@ -53,6 +53,16 @@ class Agent(nn.Module, ABC):
         self.envs: int | None = None
         self.rng = RunRNG(seeds_for_runs(0, self.runs))
 
+    def __setattr__(self, name: str, value) -> None:
+        # Agents rebind plain tensor attributes every cycle; nn.Module.__setattr__ costs
+        # microseconds per call. A name already in __dict__ is a plain attribute (parameters,
+        # buffers and submodules live elsewhere), so it can be rebound directly.
+        d = self.__dict__
+        if name in d and not isinstance(value, (nn.Module, nn.Parameter)):
+            d[name] = value
+        else:
+            super().__setattr__(name, value)
+
     # ------------------------------------------------------------------ set-up
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
         """Called once by the learning block when the batch shape is known.

@@ -41,7 +41,8 @@ class Pass:
 
     ``states``: block name -> state dict; ``prev_alarms``: alarm key -> bool ``[*batch]``
     of the previous cycle; ``any_first`` / ``all_live``: Python-level facts about the masks
-    that let blocks skip work (no host sync needed).
+    that let blocks skip work (no host sync needed); ``reset_only``: every live element is
+    at episode start (the runner's reset pass), so no transition can be stored.
     """
 
     frame: Frame
@@ -50,6 +51,7 @@ class Pass:
     learning: bool
     any_first: bool = True
     all_live: bool = False
+    reset_only: bool = False
 
 
 @dataclass
@@ -70,6 +72,7 @@ class Cycle:
     prev_alarms: dict = field(default_factory=dict)
     any_first: bool = True
     live: Tensor | None = None
+    reset_only: bool = False
 
     def alarm(self, keys: list[tuple[str, ...]]) -> Tensor:
         """OR of the previous cycle's values of ``keys``."""
@@ -157,7 +160,7 @@ class Block(TensorDictModuleBase):
             active = live & (first | last | any_alarm(p.prev_alarms, self.alarm_keys))
         else:
             active = live
-        cycle = Cycle(first & live, last, active, p.learning, p.prev_alarms, any_first, live)
+        cycle = Cycle(first & live, last, active, p.learning, p.prev_alarms, any_first, live, p.reset_only)
         frame = p.frame
         if not (self.has_state or self.gated or self.masks_itself):
             self._compute_checked(frame, None, cycle)

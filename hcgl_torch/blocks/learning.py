@@ -152,55 +152,65 @@ class LearningBlock(Block):
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
         batch = frame.batch_size
         self._nb = len(batch)
+        agent = self.agent
         obs = flat_cat([frame.read(k) for k in self.inputs], batch)
         if not self._bound:
             self._bind(obs)
         if "steps" not in state:
             self._init_state(state, obs, batch)
-        try:
-            r = frame.read(self.reward_key).reshape(batch)
-        except KeyError as err:
-            raise GraphError(f"block '{self.name}' could not read its reward key '{key_str(self.reward_key)}'") from err
+        view = self._runs_view
         active, first, last = cycle.active, cycle.first, cycle.last
         need_start = state["need_start"]
-        start = active & (first | (need_start & ~last))
-        cont = active & ~first & ~need_start
-        steps = state["steps"] + cont.to(torch.int64)
-        # env steps since this block's action was emitted (k of a semi-Markov transition)
         held = state["held_for"] + cycle.live.to(torch.int64)
-        local_abs = None
-        if self.termination is not None:
-            local_abs = self.termination(obs).reshape(batch).to(torch.bool)
-            local_last = cont & (local_abs | (steps >= self.horizon))
+        if cycle.reset_only:
+            # every live element starts an episode: nothing to store, fit or log
+            start = active
+            local_last = torch.zeros_like(start)
+            emit = start
+            steps = state["steps"]
         else:
-            local_last = cont & (steps >= self.horizon)
-        sub_last = last | local_last
-        ends = cont & sub_last
-        if cycle.learning:
-            absorbing = frame.get(("terminated",))
-            absorbing = (absorbing.reshape(batch) if absorbing is not None else torch.zeros_like(cont))
-            if local_abs is not None:
-                absorbing = absorbing | local_abs
-            view = self._runs_view
-            transition = TensorDict(
-                observation=view(state["prev_obs"]), action=view(state["action"]), reward=view(r),
-                next_observation=view(obs), absorbing=view(absorbing), last=view(sub_last),
-                duration=view(held),
-                batch_size=(self.runs, obs.numel() // (obs.shape[-1] * self.runs)),
-            )
-            self.agent.store(transition, view(cont))
-            self._maybe_fit(view(cont), view(ends))
-        self._log_returns(state, r, cont, ends, start)
-        self.agent.start_episode(self._runs_view(obs), self._runs_view(start))
-        new_action = self.agent.act(self._runs_view(obs)).reshape(*batch, -1)
-        emit = start | (cont & ~last)
+            try:
+                r = frame.read(self.reward_key).reshape(batch)
+            except KeyError as err:
+                raise GraphError(
+                    f"block '{self.name}' could not read its reward key '{key_str(self.reward_key)}'") from err
+            start = active & (first | (need_start & ~last)) if cycle.any_first else active & need_start & ~last
+            cont = active & ~first & ~need_start if cycle.any_first else active & ~need_start
+            steps = state["steps"] + cont.to(torch.int64)
+            local_abs = None
+            if self.termination is not None:
+                local_abs = self.termination(obs).reshape(batch).to(torch.bool)
+                local_last = cont & (local_abs | (steps >= self.horizon))
+            else:
+                local_last = cont & (steps >= self.horizon)
+            sub_last = last | local_last
+            ends = cont & sub_last
+            if cycle.learning:
+                absorbing = frame.get(("terminated",))
+                absorbing = (absorbing.reshape(batch) if absorbing is not None else torch.zeros_like(cont))
+                if local_abs is not None:
+                    absorbing = absorbing | local_abs
+                transition = TensorDict(
+                    observation=view(state["prev_obs"]), action=view(state["action"]), reward=view(r),
+                    next_observation=view(obs), absorbing=view(absorbing), last=view(sub_last),
+                    duration=view(held), batch_size=(agent.runs, obs.numel() // (obs.shape[-1] * agent.runs)),
+                )
+                agent.store(transition, view(cont))
+                self._maybe_fit(view(cont), view(ends))
+            self._log_returns(state, r, cont, ends)
+            emit = start | (cont & ~last)
+        restart = start if cycle.reset_only else start | ends
+        state["ret"] = torch.where(restart, 0.0, state["ret"])
+        state["disc"] = torch.where(restart, 1.0, state["disc"])
+        agent.start_episode(view(obs), view(start))
+        new_action = agent.act(view(obs)).reshape(*batch, -1)
         action = where(emit, new_action.to(state["action"].dtype), state["action"])
         if self.check_nan and bool(torch.isnan(action).any()):
             raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
         state["action"] = action
         state["held_for"] = torch.where(emit, 0, held)
         state["prev_obs"] = where(emit, obs, state["prev_obs"])
-        state["steps"] = torch.where(start, 0, torch.where(cont, steps, state["steps"]))
+        state["steps"] = torch.where(start, 0, steps)
         state["need_start"] = (need_start | local_last) & ~start
         frame.write(self.out_key, action)
         frame.write(self.alarm_key, local_last)
@@ -231,15 +241,13 @@ class LearningBlock(Block):
                 self.agent.clear()
             self.since_fit.masked_fill_(ready, 0)
 
-    def _log_returns(self, state: dict, r: Tensor, cont: Tensor, ends: Tensor, start: Tensor) -> None:
+    def _log_returns(self, state: dict, r: Tensor, cont: Tensor, ends: Tensor) -> None:
         disc = state["disc"]
         ret = state["ret"] + torch.where(cont, disc * r.to(torch.float64), 0.0)
-        disc = torch.where(cont, disc * self.agent.gamma, disc)
+        state["disc"] = torch.where(cont, disc * self.agent.gamma, disc)
+        state["ret"] = ret
         self.returns_sum += self._runs_view(torch.where(ends, ret, 0.0)).sum(-1)
         self.returns_count += self._runs_view(ends).sum(-1)
-        restart = start | ends
-        state["ret"] = torch.where(restart, 0.0, ret)
-        state["disc"] = torch.where(restart, 1.0, disc)
 
     def describe(self) -> str:
         return f"{type(self.agent).__name__} H={self.horizon}" + (" (frozen)" if self.frozen else "")

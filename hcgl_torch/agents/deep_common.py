@@ -1,0 +1,398 @@
+"""What the deep-RL adapters (:mod:`~hcgl_torch.agents.sb3`, :mod:`~hcgl_torch.agents.torchrl_agents`)
+share: action bounds and scaling, gymnasium spaces of the induced environment, per-run
+seeds and global-generator streams, per-element bookkeeping of emitted actions, and the
+:class:`DeepAgent` base (one model per run, state carried by ``get_extra_state``).
+
+Randomness. SB3 and TorchRL draw from the *global* torch / numpy generators (policy
+sampling, replay sampling, network initialisation). :class:`GlobalStreams` gives every run
+its own saved generator states and swaps them in around each call into run r's model, so
+
+* run r draws the same numbers whether it is batched with other runs or alone (same seed
+  => same numbers), and
+* the adapters never disturb the global generators other code relies on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import random
+from collections.abc import Iterator, Sequence
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium import spaces
+from tensordict import TensorDict
+from torch import Tensor
+
+from hcgl_torch.agents.base import Agent
+from hcgl_torch.rng import RunRNG, hash32
+
+# ---------------------------------------------------------------------------- bounds & spaces
+
+
+def action_bounds(
+    action_low: float | Sequence[float] | Tensor | None,
+    action_high: float | Sequence[float] | Tensor | None,
+    action_dim: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Float32 bound vectors ``(low, high)`` of the continuous action.
+
+    Scalars broadcast to ``action_dim`` (default 1); missing bounds default to ``[-1, 1]``.
+    """
+    def as_vec(x, default: float) -> np.ndarray:
+        if x is None:
+            return np.full((action_dim or 1,), default, dtype=np.float32)
+        if isinstance(x, Tensor):
+            x = x.detach().cpu().numpy()
+        return np.asarray(x, dtype=np.float32).reshape(-1)
+
+    low, high = as_vec(action_low, -1.0), as_vec(action_high, 1.0)
+    dim = action_dim or max(low.size, high.size)
+    low, high = np.broadcast_to(low, (dim,)).copy(), np.broadcast_to(high, (dim,)).copy()
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise ValueError("action bounds must be finite (tanh-squashed policies map onto [low, high])")
+    if np.any(low >= high):
+        raise ValueError(f"action_low {low} must be below action_high {high}")
+    return low, high
+
+
+def scale_action(action: Tensor, low: Tensor, high: Tensor) -> Tensor:
+    """``[low, high] -> [-1, 1]``."""
+    return 2.0 * (action - low) / (high - low) - 1.0
+
+
+def unscale_action(action: Tensor, low: Tensor, high: Tensor) -> Tensor:
+    """``[-1, 1] -> [low, high]`` (where a tanh-squashed policy's output lands)."""
+    return low + 0.5 * (action + 1.0) * (high - low)
+
+
+def observation_space(obs_dim: int) -> spaces.Box:
+    """The induced observation space: unbounded float32 vectors of ``obs_dim``."""
+    return spaces.Box(-np.inf, np.inf, shape=(int(obs_dim),), dtype=np.float32)
+
+
+def action_space(low: np.ndarray | None, high: np.ndarray | None, n_actions: int | None) -> spaces.Space:
+    """``Discrete(n_actions)`` if given, else the ``Box(low, high)`` of the block's action."""
+    if n_actions is not None:
+        return spaces.Discrete(int(n_actions))
+    return spaces.Box(low, high, dtype=np.float32)
+
+
+class PlaceholderEnv(gymnasium.Env):
+    """A gymnasium env that only *declares* a block's induced spaces.
+
+    SB3 models need an env to read the spaces from; the graph's own loop does the
+    stepping, so ``reset``/``step`` must never be called.
+    """
+
+    metadata: dict = {"render_modes": []}
+
+    def __init__(self, obs_space: spaces.Space, act_space: spaces.Space) -> None:
+        super().__init__()
+        self.observation_space = obs_space
+        self.action_space = act_space
+
+    def reset(self, *, seed=None, options=None):  # noqa: ANN001
+        raise RuntimeError("PlaceholderEnv only declares the spaces of a learning block; the control graph "
+                           "drives the model (no learn(), no env.reset())")
+
+    def step(self, action):  # noqa: ANN001
+        raise RuntimeError("PlaceholderEnv only declares the spaces of a learning block; the control graph "
+                           "drives the model (no learn(), no env.step())")
+
+
+# ---------------------------------------------------------------------------- seeds & streams
+
+
+def run_seeds(rng: RunRNG, seed: int = 0) -> list[int]:
+    """One 31-bit model seed per run, a hash of the run's seed, the block's salt and ``seed``.
+
+    The learning block re-seeds its :class:`RunRNG` from the runner seed (run r: ``seed + r``,
+    salted by the block name), so the models of run r depend only on that run's seed.
+    """
+    extra = hash32(torch.tensor(int(seed) & 0xFFFFFFFF, dtype=torch.int64) + 0x2545F491)
+    key = hash32((rng.seeds * 0x61C88647) ^ hash32(torch.tensor(rng.salt, dtype=torch.int64)) ^ extra)
+    return [int(k) & 0x7FFFFFFF for k in key.tolist()]
+
+
+class GlobalStreams:
+    """Per-run states of the global generators (torch CPU, numpy, python ``random``, and
+    the CUDA device of the models if any), swapped in by :meth:`use`."""
+
+    def __init__(self, seeds: Sequence[int], device: torch.device | str = "cpu") -> None:
+        self.device = torch.device(device)
+        self.torch: list[Tensor] = [torch.Generator().manual_seed(int(s)).get_state() for s in seeds]
+        self.numpy: list[tuple] = [np.random.RandomState(int(s) % 2**32).get_state() for s in seeds]
+        self.python: list[tuple] = [random.Random(int(s)).getstate() for s in seeds]
+        self.cuda: list[Tensor | None] = [None] * len(seeds)
+        if self.device.type == "cuda":
+            for r, s in enumerate(seeds):
+                with torch.random.fork_rng(devices=[self.device]):
+                    torch.cuda.manual_seed(int(s))
+                    self.cuda[r] = torch.cuda.get_rng_state(self.device)
+
+    @contextlib.contextmanager
+    def use(self, r: int) -> Iterator[None]:
+        """Run ``r``'s generators are the global ones inside the block; the previous global
+        states come back afterwards."""
+        saved = (torch.get_rng_state(), np.random.get_state(), random.getstate())
+        saved_cuda = torch.cuda.get_rng_state(self.device) if self.cuda[r] is not None else None
+        torch.set_rng_state(self.torch[r])
+        np.random.set_state(self.numpy[r])
+        random.setstate(self.python[r])
+        if saved_cuda is not None:
+            torch.cuda.set_rng_state(self.cuda[r], self.device)
+        try:
+            yield
+        finally:
+            self.torch[r] = torch.get_rng_state()
+            self.numpy[r] = np.random.get_state()
+            self.python[r] = random.getstate()
+            torch.set_rng_state(saved[0])
+            np.random.set_state(saved[1])
+            random.setstate(saved[2])
+            if saved_cuda is not None:
+                self.cuda[r] = torch.cuda.get_rng_state(self.device)
+                torch.cuda.set_rng_state(saved_cuda, self.device)
+
+    @contextlib.contextmanager
+    def construct(self, r: int) -> Iterator[None]:
+        """Like :meth:`use`, and also protects every CUDA generator (model constructors may call
+        ``torch.manual_seed``, which seeds all devices)."""
+        devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+        with torch.random.fork_rng(devices=devices), self.use(r):
+            yield
+
+    def state_dict(self) -> dict:
+        return {
+            "torch": [t.clone() for t in self.torch],
+            "numpy": [_np_state_to_dict(s) for s in self.numpy],
+            "python": list(self.python),
+            "cuda": [None if c is None else c.clone() for c in self.cuda],
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.torch = [t.clone() for t in state["torch"]]
+        self.numpy = [_np_state_from_dict(s) for s in state["numpy"]]
+        self.python = [tuple(s) if not isinstance(s, tuple) else s for s in state["python"]]
+        if self.device.type == "cuda":
+            self.cuda = [None if c is None else c.clone() for c in state["cuda"]]
+
+
+def _np_state_to_dict(s: tuple) -> dict:
+    return {"name": s[0], "key": torch.from_numpy(np.asarray(s[1], dtype=np.int64)), "pos": int(s[2]),
+            "has_gauss": int(s[3]), "cached": float(s[4])}
+
+
+def _np_state_from_dict(d: dict) -> tuple:
+    return (d["name"], d["key"].numpy().astype(np.uint32), d["pos"], d["has_gauss"], d["cached"])
+
+
+# ---------------------------------------------------------------------------- transitions
+
+
+def run_rows(transition: TensorDict, mask: Tensor, r: int) -> dict[str, Tensor]:
+    """The transitions of run ``r`` selected by ``mask[r]``, flattened to ``N`` rows (CPU):
+    ``observation [N, obs_dim]``, ``action [N, A]``, ``reward [N]``, ``next_observation``,
+    ``absorbing [N]``, ``last [N]`` (bool) and ``duration [N]`` (int64, 1 when missing)."""
+    m = mask[r]
+    e = m.shape[0]
+    out: dict[str, Tensor] = {}
+    for key in ("observation", "next_observation"):
+        out[key] = transition[key][r][m].reshape(int(m.sum()), -1).float().cpu()
+    out["action"] = transition["action"][r][m].reshape(int(m.sum()), -1).cpu()
+    out["reward"] = transition["reward"][r].reshape(e, -1)[m][:, 0].float().cpu()
+    for key in ("absorbing", "last"):
+        out[key] = transition[key][r].reshape(e)[m].to(torch.bool).cpu()
+    duration = transition.get("duration", None)
+    if duration is None:
+        out["duration"] = torch.ones(int(m.sum()), dtype=torch.int64)
+    else:
+        out["duration"] = duration[r].reshape(e)[m].to(torch.int64).cpu()
+    return out
+
+
+class EmittedActions:
+    """Per element, the action the block actually emitted last (for on-policy learners that
+    need the *sampled* action and its log-probability, not the clipped/held copy).
+
+    The learning block calls ``store(mask) -> start_episode(mask) -> act`` and emits the new
+    action where the element started a sub-episode or stored a transition (and the env episode
+    did not end; then a reset pass follows and overwrites it). So the action used by the next
+    stored transition of an element is the one computed by the last ``act`` call at which it
+    stored or started.
+    """
+
+    def __init__(self, runs: int, envs: int) -> None:
+        self.runs, self.envs = runs, envs
+        self.values: dict[str, Tensor] = {}
+        self._update = torch.zeros(runs, envs, dtype=torch.bool)
+
+    def mark(self, mask: Tensor) -> None:
+        self._update |= mask.to(torch.bool).cpu().reshape(self.runs, self.envs)
+
+    def record(self, **values: Tensor) -> None:
+        """Keep ``values`` (each ``[R, E, ...]``) where the marked elements emit."""
+        upd = self._update
+        for k, v in values.items():
+            v = v.detach().cpu()
+            old = self.values.get(k)
+            if old is None or old.shape != v.shape:
+                old = torch.zeros_like(v)
+            m = upd.reshape(self.runs, self.envs, *([1] * (v.dim() - 2)))
+            self.values[k] = torch.where(m, v, old)
+        self._update = torch.zeros_like(self._update)
+
+    def get(self, key: str, r: int, mask: Tensor) -> Tensor:
+        return self.values[key][r][mask.cpu()]
+
+
+# ---------------------------------------------------------------------------- base class
+
+
+class DeepAgent(Agent):
+    """One deep-RL model per run behind the :class:`~hcgl_torch.agents.base.Agent` protocol.
+
+    Subclasses implement :meth:`_build` (create run r's model), :meth:`_run_state` /
+    :meth:`_load_run_state` (its parameters, optimizer states, counters) and
+    :meth:`_run_parameters` (for :meth:`parameter_norm`). The models are *not* registered as
+    sub-modules (their parameters have no leading run dim); their state travels in the
+    agent's ``get_extra_state``, so ``graph.state_dict()`` carries it and
+    ``graph.load_state_dict`` restores it — also into an agent not yet set up (applied at
+    :meth:`setup`).
+
+    Parameters
+    ----------
+    runs, gamma:
+        see :class:`~hcgl_torch.agents.base.Agent`.
+    seed:
+        mixed into each run's model seed (see :func:`run_seeds`).
+    name:
+        used for logging (TensorBoard tag prefix); use the block's name.
+    action_low, action_high, action_dim:
+        bounds of a continuous action (default ``[-1, 1]`` of ``action_dim``).
+    n_actions:
+        number of discrete actions (discrete algorithms; the action is then the index).
+    device:
+        device of the networks (``"cpu"`` by default).
+    save_replay_buffer:
+        also put the replay buffers into the state (large; off by default).
+    """
+
+    def __init__(self, runs: int = 1, gamma: float = 0.99, seed: int = 0, name: str | None = None,
+                 action_low=None, action_high=None, action_dim: int | None = None,  # noqa: ANN001
+                 n_actions: int | None = None, device: str | torch.device = "cpu",
+                 save_replay_buffer: bool = False, action_dtype: torch.dtype = torch.float32) -> None:
+        super().__init__(runs=runs, gamma=gamma)
+        self.seed_offset = int(seed)
+        self.name = name
+        self.n_actions = None if n_actions is None else int(n_actions)
+        self.discrete = self.n_actions is not None
+        if self.discrete:
+            if action_low is not None or action_high is not None:
+                raise ValueError("give either n_actions (discrete) or action_low/action_high (continuous)")
+            self.low = self.high = None
+            self.action_dim = 1
+        else:
+            self.low, self.high = action_bounds(action_low, action_high, action_dim)
+            self.action_dim = int(self.low.size)
+        self.device = torch.device(device)
+        self.save_replay_buffer = bool(save_replay_buffer)
+        self.action_dtype = action_dtype
+        self.models: list = []
+        self._pending_state: dict | None = None
+        self._since_fit: list[int] = []
+
+    # ------------------------------------------------------------------ set-up
+    @property
+    def built(self) -> bool:
+        return len(self.models) == self.runs
+
+    def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
+        if action_dim != self.action_dim:
+            raise ValueError(f"{type(self).__name__}: block action_dim {action_dim} != agent action_dim "
+                             f"{self.action_dim}")
+        first = not self.built or obs_dim != self.obs_dim or envs != self.envs
+        super().setup(obs_dim, action_dim, envs, rng)
+        if not first:
+            return
+        self.seeds = run_seeds(rng, self.seed_offset)
+        self.streams = GlobalStreams(self.seeds, self.device)
+        self.models = []
+        for r in range(self.runs):
+            with self.streams.construct(r):
+                self.models.append(self._build(r))
+        self._since_fit = [0] * self.runs
+        if self._pending_state is not None:
+            state, self._pending_state = self._pending_state, None
+            self.set_extra_state(state)
+
+    def _build(self, r: int):  # noqa: ANN202
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ state
+    def get_extra_state(self) -> dict:
+        if not self.built:
+            return {"built": False} if self._pending_state is None else self._pending_state
+        return {
+            "built": True,
+            "obs_dim": self.obs_dim,
+            "envs": self.envs,
+            "streams": self.streams.state_dict(),
+            "since_fit": list(self._since_fit),
+            "runs": [self._run_state(r) for r in range(self.runs)],
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        if not state.get("built", False):
+            return
+        if not self.built:
+            self._pending_state = state  # applied by setup() once the shapes are known
+            return
+        if state["obs_dim"] != self.obs_dim or len(state["runs"]) != self.runs:
+            raise ValueError(f"{type(self).__name__}: state for obs_dim={state['obs_dim']}, "
+                             f"{len(state['runs'])} runs; agent has obs_dim={self.obs_dim}, {self.runs} runs")
+        self.streams.load_state_dict(state["streams"])
+        self._since_fit = list(state["since_fit"])
+        for r in range(self.runs):
+            self._load_run_state(r, state["runs"][r])
+
+    def _run_state(self, r: int) -> dict:
+        raise NotImplementedError
+
+    def _load_run_state(self, r: int, state: dict) -> None:
+        raise NotImplementedError
+
+    def _run_parameters(self, r: int) -> list[Tensor]:
+        raise NotImplementedError
+
+    def parameter_norm(self) -> Tensor:
+        """Per-run norm ``[R]`` of the learned network parameters."""
+        if not self.built:
+            return torch.zeros(self.runs)
+        out = []
+        for r in range(self.runs):
+            sq = sum(float(p.detach().double().pow(2).sum()) for p in self._run_parameters(r))
+            out.append(math.sqrt(sq))
+        return torch.tensor(out)
+
+    # ------------------------------------------------------------------ helpers
+    def _runs_to_fit(self, run_mask: Tensor) -> list[int]:
+        return [r for r, m in enumerate(run_mask.reshape(-1).tolist()) if m]
+
+    def _diagnostics(self, per_run: dict[int, dict[str, float]]) -> dict[str, Tensor]:
+        """``{key: [R]}`` from ``{run: {key: value}}``; NaN where a run reported nothing."""
+        keys = sorted({k for d in per_run.values() for k in d})
+        out = {}
+        for k in keys:
+            v = torch.full((self.runs,), float("nan"))
+            for r, d in per_run.items():
+                if k in d:
+                    v[r] = float(d[k])
+            out[k] = v
+        return out
+
+    def _emit(self, actions: Tensor, like: Tensor) -> Tensor:
+        return actions.to(device=like.device, dtype=self.action_dtype)

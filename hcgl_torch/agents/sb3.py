@@ -1,0 +1,571 @@
+"""Stable-Baselines3 models as agents of a learning block, driven by the graph's own loop.
+
+No ``learn()``, no threads, no SB3 env stepping: one SB3 model per run is built on a
+:class:`~hcgl_torch.agents.deep_common.PlaceholderEnv` that only declares the block's induced
+spaces; the block's calls map onto SB3 as follows.
+
+=============== ==================================================================================
+protocol        SB3
+=============== ==================================================================================
+``act``         SAC/TD3: ``_sample_action`` (warm-up uniform before ``learning_starts``, then
+                ``predict``; TD3 adds its action noise); DQN: per-element epsilon-greedy with
+                SB3's ``exploration_rate``; PPO: ``policy(obs)`` (clipped to the bounds).
+                ``deterministic=True``: ``predict(obs, deterministic=True)``.
+``store``       off-policy: rows appended to the run's :class:`SemiMarkovReplayBuffer`;
+                ``num_timesteps``, ``_current_progress_remaining`` and ``_on_step`` (DQN target
+                updates, exploration schedule) advance per stored transition.
+                PPO: the transitions (and the sampled, unclipped actions) are kept until the fit.
+``fit``         off-policy: ``train(gradient_steps, batch_size)`` once ``num_timesteps >
+                learning_starts``; PPO: GAE (below) into a ``RolloutBuffer``, then ``train()``.
+=============== ==================================================================================
+
+Semi-Markov discount. A transition whose action was held ``k = duration`` env steps is
+discounted by ``gamma**k``. SAC, TD3 and DQN of SB3 2.9 take the per-sample
+``ReplayBufferSamples.discounts`` in their TD targets (``r + (1 - done) * discounts * Q'``,
+the n-step support); :class:`SemiMarkovReplayBuffer` stores ``gamma**k`` per transition and
+returns it there. PPO's advantages are computed here (semi-Markov GAE:
+``delta = r + gamma**k (1 - absorbing) V(s') - V(s)``, ``A = delta + gamma**k lambda (1 - last)
+A_next``), equal to SB3's ``compute_returns_and_advantage`` when every ``k = 1``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3 import DQN, PPO, SAC, TD3
+from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
+from stable_baselines3.common.logger import KVWriter, Logger, TensorBoardOutputFormat
+from stable_baselines3.common.noise import NormalActionNoise, VectorizedActionNoise
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.vec_env import VecNormalize
+from tensordict import TensorDict
+from torch import Tensor
+
+from hcgl_torch.agents.deep_common import (
+    DeepAgent,
+    EmittedActions,
+    PlaceholderEnv,
+    action_space,
+    observation_space,
+    run_rows,
+)
+
+ALGORITHMS = {"SAC": SAC, "TD3": TD3, "DQN": DQN, "PPO": PPO}
+OFF_POLICY = ("SAC", "TD3", "DQN")
+
+
+# ---------------------------------------------------------------------------- replay buffer
+
+
+class SemiMarkovReplayBuffer(ReplayBuffer):
+    """An SB3 ``ReplayBuffer`` with a per-transition discount.
+
+    ``discounts[i] = gamma**duration_i`` is stored with each transition and returned as
+    ``ReplayBufferSamples.discounts``, which SB3 2.9's SAC/TD3/DQN use in place of ``gamma``
+    in the TD target. ``dones`` hold *absorbing* (truncated or option-ended transitions
+    bootstrap), so timeout handling is off by default.
+
+    :param gamma: discount of transitions added without an explicit one (``add``).
+    """
+
+    def __init__(self, *args: Any, gamma: float = 0.99, **kwargs: Any) -> None:
+        kwargs.setdefault("handle_timeout_termination", False)
+        super().__init__(*args, **kwargs)
+        if self.optimize_memory_usage:
+            raise ValueError("SemiMarkovReplayBuffer does not support optimize_memory_usage=True")
+        self.gamma = float(gamma)
+        self.discounts = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+
+    def add(self, obs, next_obs, action, reward, done, infos, discount=None) -> None:  # noqa: ANN001
+        pos = self.pos
+        super().add(obs, next_obs, action, reward, done, infos)
+        self.discounts[pos] = self.gamma if discount is None else np.asarray(discount, dtype=np.float32)
+
+    def extend(self, obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
+               done: np.ndarray, discount: np.ndarray) -> None:
+        """Append N transitions at once (``n_envs == 1``; arrays with a leading dim N)."""
+        if self.n_envs != 1:
+            raise ValueError("extend() needs a buffer with n_envs=1")
+        n = len(reward)
+        if n == 0:
+            return
+        if n > self.buffer_size:  # only the newest fit
+            obs, next_obs, action = obs[-self.buffer_size:], next_obs[-self.buffer_size:], action[-self.buffer_size:]
+            reward, done, discount = reward[-self.buffer_size:], done[-self.buffer_size:], discount[-self.buffer_size:]
+            self.pos = (self.pos + n - self.buffer_size) % self.buffer_size
+            n = self.buffer_size
+        idx = (self.pos + np.arange(n)) % self.buffer_size
+        self.observations[idx, 0] = obs.reshape(n, *self.obs_shape)
+        self.next_observations[idx, 0] = next_obs.reshape(n, *self.obs_shape)
+        self.actions[idx, 0] = action.reshape(n, self.action_dim)
+        self.rewards[idx, 0] = reward
+        self.dones[idx, 0] = done
+        self.timeouts[idx, 0] = 0.0
+        self.discounts[idx, 0] = discount
+        if self.pos + n >= self.buffer_size:
+            self.full = True
+        self.pos = int((self.pos + n) % self.buffer_size)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        next_obs = self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env)
+        data = (
+            self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
+            self.actions[batch_inds, env_indices, :],
+            next_obs,
+            (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
+            self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
+            self.discounts[batch_inds, env_indices].reshape(-1, 1),
+        )
+        return ReplayBufferSamples(*tuple(map(self.to_torch, data)))
+
+    # state (optional part of the agent's state)
+    _ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts", "discounts")
+
+    def state_dict(self) -> dict:
+        n = self.buffer_size if self.full else self.pos
+        return {"pos": self.pos, "full": self.full, "size": n,
+                **{k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in self._ARRAYS}}
+
+    def load_state_dict(self, state: dict) -> None:
+        n = state["size"]
+        for k in self._ARRAYS:
+            getattr(self, k)[:n] = state[k].numpy()
+        self.pos, self.full = state["pos"], state["full"]
+
+
+def semi_markov_gae(
+    values: Tensor, next_values: Tensor, reward: Tensor, discount: Tensor, absorbing: Tensor, last: Tensor,
+    mask: Tensor, gae_lambda: float,
+) -> Tensor:
+    """Advantages ``[C, E]`` of transitions stored over C cycles by E elements (``mask``).
+
+    Per element, over its stored transitions in time order:
+    ``delta = r + discount (1 - absorbing) V(s') - V(s)``,
+    ``A = delta + discount * lambda * (1 - last) * A_next`` (``A_next = 0`` after its last
+    transition of the batch), with ``discount = gamma**duration``.
+    """
+    adv = torch.zeros_like(reward)
+    carry = torch.zeros_like(reward[0])
+    not_abs, not_last = (~absorbing).to(reward.dtype), (~last).to(reward.dtype)
+    delta = reward + discount * not_abs * next_values - values
+    for c in range(reward.shape[0] - 1, -1, -1):
+        a = delta[c] + discount[c] * gae_lambda * not_last[c] * carry
+        carry = torch.where(mask[c], a, carry)
+        adv[c] = a
+    return adv
+
+
+# ---------------------------------------------------------------------------- logging
+
+
+class _TagPrefix(KVWriter):
+    """Writes an SB3 logger's values to a shared TensorBoard writer, tags prefixed."""
+
+    def __init__(self, out: TensorBoardOutputFormat, prefix: str) -> None:
+        self.out, self.prefix = out, prefix
+
+    def write(self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...]], step: int = 0) -> None:
+        self.out.write({self.prefix + k: v for k, v in key_values.items()},
+                       {self.prefix + k: v for k, v in key_excluded.items()}, step)
+
+    def close(self) -> None:
+        pass
+
+
+# ---------------------------------------------------------------------------- the agent
+
+
+class SB3Agent(DeepAgent):
+    """An SB3 SAC / TD3 / DQN / PPO model per run, as an agent of a learning block.
+
+    Parameters
+    ----------
+    algo:
+        ``"SAC"``, ``"TD3"``, ``"DQN"`` or ``"PPO"``.
+    runs, gamma:
+        R runs; the agent's discount (SB3's ``gamma``).
+    action_low, action_high, action_dim:
+        bounds of the continuous action (SAC/TD3/PPO); tanh-squashed policies map onto them.
+    n_actions:
+        DQN (or discrete PPO): number of actions; the block's action is the index
+        (``[R, E, 1]`` of ``action_dtype``, float32 by default).
+    learning_starts, batch_size:
+        SB3's (``None``: the algorithm's default). Before ``learning_starts`` stored
+        transitions SAC/TD3/DQN act uniformly at random and do not train.
+    gradient_steps:
+        off-policy gradient steps per fit; ``-1``: one per transition stored since the last
+        fit (SB3's meaning of -1; with ``steps_per_fit=1`` that is SB3's default).
+    seed:
+        mixed into each run's model seed (the block's run seeds come first).
+    tensorboard_log:
+        folder for SB3's logger (tags ``<name>/train/...``; ``<name>/run_007/train/...`` with
+        several runs), written every ``log_interval`` stored transitions.
+    name:
+        tag prefix (default ``sb3_<algo>``); use the block's name.
+    total_timesteps:
+        horizon of SB3's schedules: ``_current_progress_remaining = 1 - num_timesteps /
+        total_timesteps`` (clipped at 0) drives learning-rate / clip-range schedules and DQN's
+        exploration schedule.
+    policy:
+        SB3 policy (``"MlpPolicy"``).
+    device:
+        torch device of the models (``"cpu"``).
+    save_replay_buffer:
+        include the replay buffers in ``state_dict()``.
+    algo_kwargs:
+        passed to the SB3 constructor (``learning_rate``, ``buffer_size``, ``policy_kwargs``,
+        ``action_noise``, ``n_epochs``, ...). TD3 gets ``NormalActionNoise(0, 0.1)`` (in the
+        scaled [-1, 1] action space) unless ``action_noise`` is given.
+    """
+
+    def __init__(
+        self,
+        algo: str,
+        runs: int = 1,
+        gamma: float = 0.99,
+        action_low=None,  # noqa: ANN001
+        action_high=None,  # noqa: ANN001
+        n_actions: int | None = None,
+        learning_starts: int | None = None,
+        gradient_steps: int = -1,
+        batch_size: int | None = None,
+        seed: int = 0,
+        tensorboard_log: str | os.PathLike | None = None,
+        name: str | None = None,
+        action_dim: int | None = None,
+        total_timesteps: int = 100_000,
+        log_interval: int = 1000,
+        policy: str | type = "MlpPolicy",
+        device: str | torch.device = "cpu",
+        save_replay_buffer: bool = False,
+        action_dtype: torch.dtype = torch.float32,
+        **algo_kwargs: Any,
+    ) -> None:
+        algo = algo.upper()
+        if algo not in ALGORITHMS:
+            raise ValueError(f"SB3Agent: algo must be one of {list(ALGORITHMS)}, got {algo!r}")
+        if algo == "DQN" and n_actions is None:
+            raise ValueError("SB3Agent('DQN') needs n_actions (the block's action is the action index)")
+        if algo in ("SAC", "TD3") and n_actions is not None:
+            raise ValueError(f"SB3Agent('{algo}') is for continuous actions; n_actions is for DQN/PPO")
+        super().__init__(runs=runs, gamma=gamma, seed=seed, name=name or f"sb3_{algo.lower()}",
+                         action_low=action_low, action_high=action_high, action_dim=action_dim,
+                         n_actions=n_actions, device=device, save_replay_buffer=save_replay_buffer,
+                         action_dtype=action_dtype)
+        self.algo = algo
+        self.off_policy = algo in OFF_POLICY
+        self.learning_starts = learning_starts
+        self.gradient_steps = int(gradient_steps)
+        self.batch_size = batch_size
+        self.tensorboard_log = None if tensorboard_log is None else str(tensorboard_log)
+        self.total_timesteps = int(total_timesteps)
+        self.log_interval = int(log_interval)
+        self.policy = policy
+        self.algo_kwargs = dict(algo_kwargs)
+        self._tb: TensorBoardOutputFormat | None = None
+        self._rollouts: list[list[dict[str, Tensor]]] = []
+        self._last_dump: list[int] = []
+
+    # ------------------------------------------------------------------ set-up
+    def setup(self, obs_dim: int, action_dim: int, envs: int, rng) -> None:  # noqa: ANN001
+        self.obs_space = observation_space(obs_dim)
+        self.act_space = action_space(self.low, self.high, self.n_actions)
+        if not self.built and self.tensorboard_log is not None and self._tb is None:
+            os.makedirs(self.tensorboard_log, exist_ok=True)
+            self._tb = TensorBoardOutputFormat(self.tensorboard_log)
+        self._last_dump = [0] * self.runs
+        self._rollouts = [[] for _ in range(self.runs)]
+        self.emitted = EmittedActions(self.runs, envs)
+        super().setup(obs_dim, action_dim, envs, rng)
+
+    def _build(self, r: int):  # noqa: ANN202
+        kwargs = dict(self.algo_kwargs)
+        if self.batch_size is not None:
+            kwargs["batch_size"] = self.batch_size
+        if self.off_policy:
+            if self.learning_starts is not None:
+                kwargs["learning_starts"] = self.learning_starts
+            kwargs["gradient_steps"] = self.gradient_steps
+            if kwargs.get("optimize_memory_usage"):
+                raise ValueError("SB3Agent: optimize_memory_usage is not supported")
+            kwargs["replay_buffer_class"] = SemiMarkovReplayBuffer
+            kwargs["replay_buffer_kwargs"] = {"gamma": self.gamma, **kwargs.get("replay_buffer_kwargs", {})}
+            if self.algo == "TD3" and "action_noise" not in kwargs:
+                kwargs["action_noise"] = NormalActionNoise(np.zeros(self.action_dim), 0.1 * np.ones(self.action_dim))
+        elif "n_steps" not in kwargs:
+            # rollouts are the block's (fit schedule); n_steps only sizes SB3's unused initial buffer
+            kwargs["n_steps"] = kwargs.setdefault("batch_size", 64)
+        env = PlaceholderEnv(self.obs_space, self.act_space)
+        model = ALGORITHMS[self.algo](self.policy, env, gamma=self.gamma, seed=self.seeds[r], device=self.device,
+                                      verbose=0, **kwargs)
+        noise = getattr(model, "action_noise", None)
+        if noise is not None and self.envs > 1 and not isinstance(noise, VectorizedActionNoise):
+            model.action_noise = VectorizedActionNoise(noise, self.envs)
+        # what _setup_learn would set (it also resets the env, which the graph owns)
+        model._total_timesteps = self.total_timesteps
+        model.num_timesteps = 0
+        model.start_time = time.time_ns()
+        model.ep_info_buffer = deque(maxlen=model._stats_window_size)
+        model.ep_success_buffer = deque(maxlen=model._stats_window_size)
+        if self.algo == "DQN":
+            model.exploration_rate = model.exploration_schedule(1.0)
+        outputs: list[KVWriter] = []
+        if self._tb is not None:
+            prefix = f"{self.name}/" if self.runs == 1 else f"{self.name}/run_{r:03d}/"
+            outputs.append(_TagPrefix(self._tb, prefix))
+        model.set_logger(Logger(self.tensorboard_log, outputs))
+        model.policy.set_training_mode(False)
+        return model
+
+    # ------------------------------------------------------------------ protocol
+    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
+        if not self.built:
+            return
+        self.emitted.mark(mask)
+        if self.off_policy and not self.deterministic:
+            for r in range(self.runs):
+                noise = getattr(self.models[r], "action_noise", None)
+                m = mask[r].cpu()
+                if noise is not None and bool(m.any()):
+                    if isinstance(noise, VectorizedActionNoise):
+                        noise.reset(indices=torch.nonzero(m).flatten().tolist())
+                    else:
+                        noise.reset()
+
+    def act(self, obs: Tensor) -> Tensor:
+        obs_np = obs.detach().to("cpu", torch.float32).numpy()
+        out, raw, logp = [], [], []
+        for r in range(self.runs):
+            with self.streams.use(r):
+                a, extra = self._act_run(r, obs_np[r])
+            out.append(torch.as_tensor(np.asarray(a, dtype=np.float32)).reshape(obs.shape[1], self.action_dim))
+            if extra is not None:
+                raw.append(extra[0])
+                logp.append(extra[1])
+        if raw:
+            self.emitted.record(action=torch.stack(raw), log_prob=torch.stack(logp))
+        else:
+            self.emitted.record()
+        return self._emit(torch.stack(out), obs)
+
+    def _act_run(self, r: int, obs: np.ndarray) -> tuple[np.ndarray, tuple[Tensor, Tensor] | None]:
+        model = self.models[r]
+        e = obs.shape[0]
+        if self.algo == "PPO":
+            obs_t = torch.as_tensor(obs, device=model.device)
+            with torch.no_grad():
+                if self.deterministic:
+                    return model.predict(obs, deterministic=True)[0], None
+                actions, _, log_prob = model.policy(obs_t)
+            raw = actions.cpu().reshape(e, -1).float()
+            act = raw.numpy()
+            if isinstance(self.act_space, spaces.Box):
+                act = (model.policy.unscale_action(act) if model.policy.squash_output
+                       else np.clip(act, self.act_space.low, self.act_space.high))
+            return act, (raw, log_prob.cpu().reshape(e).float())
+        if self.deterministic:
+            return model.predict(obs, deterministic=True)[0], None
+        if self.algo == "DQN":
+            if model.num_timesteps < model.learning_starts:
+                return np.array([model.action_space.sample() for _ in range(e)]), None
+            greedy, _ = model.policy.predict(obs, deterministic=True)
+            explore = np.random.rand(e) < model.exploration_rate
+            if explore.any():
+                rand = np.array([model.action_space.sample() for _ in range(e)])
+                greedy = np.where(explore, rand, greedy)
+            return greedy, None
+        model._last_obs = obs
+        action, _ = model._sample_action(model.learning_starts, model.action_noise, n_envs=e)
+        return action, None
+
+    def store(self, transition: TensorDict, mask: Tensor) -> None:
+        self.emitted.mark(mask)
+        for r in range(self.runs):
+            if not bool(mask[r].any()):
+                continue
+            rows = run_rows(transition, mask, r)
+            n = rows["reward"].shape[0]
+            model = self.models[r]
+            discount = self.gamma ** rows["duration"].double()
+            if self.off_policy:
+                if self.discrete:
+                    buf_action = rows["action"].round().long().numpy()
+                else:
+                    buf_action = np.clip(model.policy.scale_action(rows["action"].float().numpy()), -1.0, 1.0)
+                model.replay_buffer.extend(rows["observation"].numpy(), rows["next_observation"].numpy(),
+                                           buf_action, rows["reward"].numpy(),
+                                           rows["absorbing"].numpy().astype(np.float32),
+                                           discount.float().numpy())
+            else:
+                m = mask[r].cpu()
+                rows["raw_action"] = self.emitted.get("action", r, m)
+                rows["log_prob"] = self.emitted.get("log_prob", r, m)
+                rows["discount"] = discount.float()
+                rows["mask"] = m.clone()
+                self._rollouts[r].append(rows)
+            model.num_timesteps += n
+            model._update_current_progress_remaining(min(model.num_timesteps, self.total_timesteps),
+                                                     self.total_timesteps)
+            if self.algo == "DQN":
+                for _ in range(n):
+                    model._on_step()
+            self._since_fit[r] += n
+
+    def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        per_run: dict[int, dict[str, float]] = {}
+        for r in self._runs_to_fit(run_mask):
+            with self.streams.use(r):
+                d = self._fit_ppo(r) if self.algo == "PPO" else self._fit_off_policy(r)
+            if d:
+                per_run[r] = d
+            self._since_fit[r] = 0
+            self._rollouts[r] = []
+            self._maybe_dump(r)
+        return self._diagnostics(per_run)
+
+    def clear(self) -> None:
+        if self.built:
+            self._since_fit = [0] * self.runs
+            self._rollouts = [[] for _ in range(self.runs)]
+
+    # ------------------------------------------------------------------ fits
+    def _train_diagnostics(self, model) -> dict[str, float]:  # noqa: ANN001
+        return {k.split("/", 1)[1]: float(v) for k, v in model.logger.name_to_value.items()
+                if k.startswith("train/") and np.isscalar(v)}
+
+    def _fit_off_policy(self, r: int) -> dict[str, float]:
+        model = self.models[r]
+        if not (model.num_timesteps > 0 and model.num_timesteps > model.learning_starts):
+            return {}
+        steps = model.gradient_steps if model.gradient_steps >= 0 else self._since_fit[r]
+        if steps <= 0 or model.replay_buffer.size() == 0:
+            return {}
+        model.train(gradient_steps=steps, batch_size=model.batch_size)
+        model.policy.set_training_mode(False)
+        return self._train_diagnostics(model)
+
+    def _fit_ppo(self, r: int) -> dict[str, float]:
+        model, rollouts = self.models[r], self._rollouts[r]
+        if not rollouts:
+            return {}
+        e = self.envs
+        c = len(rollouts)
+        mask = torch.stack([x["mask"] for x in rollouts])  # [C, E]
+
+        def dense(key: str, fill: float | bool = 0.0) -> Tensor:
+            first = rollouts[0][key]
+            out = torch.full((c, e, *first.shape[1:]), fill, dtype=first.dtype)
+            for i, x in enumerate(rollouts):
+                out[i][x["mask"]] = x[key]
+            return out
+
+        obs, next_obs = dense("observation"), dense("next_observation")
+        with torch.no_grad():
+            v = model.policy.predict_values(obs.reshape(c * e, -1).to(model.device)).reshape(c, e).cpu()
+            v_next = model.policy.predict_values(next_obs.reshape(c * e, -1).to(model.device)).reshape(c, e).cpu()
+        adv = semi_markov_gae(v, v_next, dense("reward"), dense("discount", 1.0), dense("absorbing", True),
+                              dense("last", True), mask, model.gae_lambda)
+        valid = mask.reshape(-1)
+        n = int(valid.sum())
+        buf = RolloutBuffer(n, model.observation_space, model.action_space, device=model.device,
+                            gae_lambda=model.gae_lambda, gamma=model.gamma, n_envs=1)
+        flat = lambda x: x.reshape(c * e, *x.shape[2:])[valid]  # noqa: E731
+        buf.observations[:, 0] = flat(obs).numpy()
+        buf.actions[:, 0] = flat(dense("raw_action")).reshape(n, -1).numpy()
+        buf.values[:, 0] = flat(v).numpy()
+        buf.log_probs[:, 0] = flat(dense("log_prob")).numpy()
+        buf.advantages[:, 0] = flat(adv).numpy()
+        buf.returns[:, 0] = flat(adv + v).numpy()
+        buf.pos, buf.full = n, True
+        model.rollout_buffer = buf
+        model.train()
+        model.policy.set_training_mode(False)
+        return self._train_diagnostics(model)
+
+    def _maybe_dump(self, r: int) -> None:
+        model = self.models[r]
+        if self._tb is None:
+            model.logger.dump(step=model.num_timesteps)  # no outputs: just clears the values
+            return
+        if model.num_timesteps - self._last_dump[r] >= self.log_interval:
+            model.logger.record("time/total_timesteps", model.num_timesteps)
+            if self.algo == "DQN":
+                model.logger.record("rollout/exploration_rate", model.exploration_rate)
+            model.logger.dump(step=model.num_timesteps)
+            self._last_dump[r] = model.num_timesteps
+
+    def close(self) -> None:
+        """Close the TensorBoard writer (if any)."""
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+
+    # ------------------------------------------------------------------ state
+    def _torch_objects(self, model) -> tuple[dict[str, Any], dict[str, Tensor]]:  # noqa: ANN001
+        """SB3's own list of what to save: modules/optimizers with a state_dict, and tensors."""
+        names, variables = model._get_torch_save_params()
+        objs = {}
+        for name in names:
+            obj = model
+            for part in name.split("."):
+                obj = getattr(obj, part)
+            objs[name] = obj
+        tensors = {}
+        for name in variables:
+            obj = model
+            for part in name.split("."):
+                obj = getattr(obj, part)
+            tensors[name] = obj
+        return objs, tensors
+
+    _COUNTERS = ("num_timesteps", "_n_updates", "_n_calls", "exploration_rate", "_current_progress_remaining",
+                 "_episode_num")
+
+    def _run_state(self, r: int) -> dict:
+        model = self.models[r]
+        objs, tensors = self._torch_objects(model)
+        state: dict[str, Any] = {
+            "state_dicts": {k: _clone(o.state_dict()) for k, o in objs.items()},
+            "tensors": {k: t.detach().clone() for k, t in tensors.items()},
+            "counters": {k: getattr(model, k) for k in self._COUNTERS if hasattr(model, k)},
+            "action_space_rng": model.action_space.np_random.bit_generator.state,
+            "last_dump": self._last_dump[r],
+        }
+        if self.off_policy and self.save_replay_buffer:
+            state["replay_buffer"] = model.replay_buffer.state_dict()
+        return state
+
+    def _load_run_state(self, r: int, state: dict) -> None:
+        model = self.models[r]
+        objs, tensors = self._torch_objects(model)
+        for k, o in objs.items():
+            o.load_state_dict(_clone(state["state_dicts"][k]))
+        with torch.no_grad():
+            for k, t in tensors.items():
+                t.copy_(state["tensors"][k])
+        for k, v in state["counters"].items():
+            setattr(model, k, v)
+        model.action_space.np_random.bit_generator.state = state["action_space_rng"]
+        self._last_dump[r] = state.get("last_dump", 0)
+        if "replay_buffer" in state and self.off_policy:
+            model.replay_buffer.load_state_dict(state["replay_buffer"])
+
+    def _run_parameters(self, r: int) -> list[Tensor]:
+        return list(self.models[r].policy.parameters())
+
+
+def _clone(x):  # noqa: ANN001, ANN202
+    if isinstance(x, Tensor):
+        return x.detach().clone()
+    if isinstance(x, dict):
+        return {k: _clone(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_clone(v) for v in x]
+    return x
