@@ -192,6 +192,7 @@ def test_flags_truncation_and_absorbing() -> None:
     assert torch.equal(o1["observation"], o2["observation"]) and o2["reward"].item() == 0.0
     assert o2["terminated"].item() and env.steps.item() == 1
     assert (ShipSteering.gamma, ShipSteering.horizon, SegwayLinearMotion.horizon) == (0.99, 5000, 1500)
+    assert ShipSteering(batch_size=(2,), contiguous_obs=True).reset()["observation"].is_contiguous()
 
 
 def test_partial_reset() -> None:
@@ -382,6 +383,12 @@ def test_make_gym_env_partial_resets() -> None:
     td.set("_reset", torch.tensor([[True], [False], [False]]))
     after = env.reset(td)["observation"]
     assert torch.equal(after[1:], before[1:]) and not torch.equal(after[0], before[0])
+    big = make_gym_env(envs.SHIP_ID, num_envs=2, seed=3, small=False)  # copy i: seed 3 + i
+    first = big.reset()["observation"]
+    for i in range(2):
+        one = ShipSteering(small=False, dtype=F64, seed=3 + i)
+        one.reset()  # set_seed's reset
+        torch.testing.assert_close(first[i], one.reset()["observation"].float())
     ship = make_gym_env(envs.SHIP_ID, num_envs=2, seed=0, small=True)
     ro = ship.rollout(200, break_when_any_done=False)
     done = ro["next", "done"][..., 0]

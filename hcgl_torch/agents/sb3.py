@@ -451,12 +451,14 @@ class SB3Agent(DeepAgent):
         model.policy.set_training_mode(False)
         return self._train_diagnostics(model)
 
-    def _fit_ppo(self, r: int) -> dict[str, float]:
+    def ppo_batch(self, r: int) -> dict[str, Tensor] | None:
+        """Run r's on-policy batch since its last fit, flattened to the N stored transitions:
+        ``observation``, ``action`` (as sampled), ``value``, ``log_prob``, ``advantage``
+        (semi-Markov GAE), ``returns``; ``None`` if nothing was stored."""
         model, rollouts = self.models[r], self._rollouts[r]
         if not rollouts:
-            return {}
-        e = self.envs
-        c = len(rollouts)
+            return None
+        e, c = self.envs, len(rollouts)
         mask = torch.stack([x["mask"] for x in rollouts])  # [C, E]
 
         def dense(key: str, fill: float | bool = 0.0) -> Tensor:
@@ -473,16 +475,26 @@ class SB3Agent(DeepAgent):
         adv = semi_markov_gae(v, v_next, dense("reward"), dense("discount", 1.0), dense("absorbing", True),
                               dense("last", True), mask, model.gae_lambda)
         valid = mask.reshape(-1)
-        n = int(valid.sum())
+
+        def flat(x: Tensor) -> Tensor:
+            return x.reshape(c * e, *x.shape[2:])[valid]
+
+        return {"observation": flat(obs), "action": flat(dense("raw_action")), "value": flat(v),
+                "log_prob": flat(dense("log_prob")), "advantage": flat(adv), "returns": flat(adv + v)}
+
+    def _fit_ppo(self, r: int) -> dict[str, float]:
+        model, batch = self.models[r], self.ppo_batch(r)
+        if batch is None:
+            return {}
+        n = batch["value"].shape[0]
         buf = RolloutBuffer(n, model.observation_space, model.action_space, device=model.device,
                             gae_lambda=model.gae_lambda, gamma=model.gamma, n_envs=1)
-        flat = lambda x: x.reshape(c * e, *x.shape[2:])[valid]  # noqa: E731
-        buf.observations[:, 0] = flat(obs).numpy()
-        buf.actions[:, 0] = flat(dense("raw_action")).reshape(n, -1).numpy()
-        buf.values[:, 0] = flat(v).numpy()
-        buf.log_probs[:, 0] = flat(dense("log_prob")).numpy()
-        buf.advantages[:, 0] = flat(adv).numpy()
-        buf.returns[:, 0] = flat(adv + v).numpy()
+        buf.observations[:, 0] = batch["observation"].numpy()
+        buf.actions[:, 0] = batch["action"].reshape(n, -1).numpy()
+        buf.values[:, 0] = batch["value"].numpy()
+        buf.log_probs[:, 0] = batch["log_prob"].numpy()
+        buf.advantages[:, 0] = batch["advantage"].numpy()
+        buf.returns[:, 0] = batch["returns"].numpy()
         buf.pos, buf.full = n, True
         model.rollout_buffer = buf
         model.train()

@@ -1,0 +1,441 @@
+"""TorchRL-loss agents (SAC, PPO, DQN) on the :class:`~hcgl_torch.agents.base.Agent` protocol.
+
+(The module is not called ``torchrl.py`` so that it can never shadow the ``torchrl`` package.)
+
+One set of networks, loss module, optimizers and replay buffer per run; every call into run
+r's modules runs inside run r's global-generator streams
+(:class:`~hcgl_torch.agents.deep_common.GlobalStreams`), so same seed => same numbers.
+
+=========== ========================================================================================
+algo        pieces
+=========== ========================================================================================
+``"SAC"``   ``ProbabilisticActor`` (``TanhNormal`` on ``[low, high]``), two ``ValueOperator``
+            Q-nets, ``SACLoss`` (TD0 value estimator), ``SoftUpdate``, a ``ReplayBuffer`` over
+            ``LazyTensorStorage``; uniform random actions before ``learning_starts``.
+``"DQN"``   ``QValueActor`` + ``EGreedyModule`` (annealed per stored transition), ``DQNLoss`` (TD0),
+            ``SoftUpdate``, replay buffer as above.
+``"PPO"``   ``ProbabilisticActor`` (``TanhNormal``, or ``Categorical`` with ``n_actions``), a
+            ``ValueOperator`` critic, ``ClipPPOLoss`` with its ``GAE`` estimator; the
+            transitions since the last fit, per element in time order, form the ``[E, T]``
+            batch of GAE.
+=========== ========================================================================================
+
+Semi-Markov discount. Every stored transition carries ``steps_to_next_obs = duration`` (the
+env steps its action was held). TorchRL's value estimators (``TD0Estimator`` used by SACLoss
+and DQNLoss, ``GAE`` used by ClipPPOLoss) replace ``gamma`` by ``gamma ** steps_to_next_obs``
+when that key is present: the TD target is ``r + gamma**k (1 - terminated) V'(s')`` and GAE's
+trace decays by ``gamma**k * lambda``. ``("next", "terminated")`` holds *absorbing* and
+``("next", "done")`` holds *last* (a sub-episode end that still bootstraps).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import Tensor, nn
+from torchrl.data import Bounded, Categorical, LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, EGreedyModule, ProbabilisticActor, QValueActor, TanhNormal, ValueOperator
+from torchrl.objectives import ClipPPOLoss, DQNLoss, SACLoss, SoftUpdate, ValueEstimators
+
+from hcgl_torch.agents.deep_common import DeepAgent, EmittedActions, run_rows
+
+ALGORITHMS = ("SAC", "PPO", "DQN")
+
+
+def replay_tensordict(rows: dict[str, Tensor], discrete: bool = False) -> TensorDict:
+    """Rows of :func:`~hcgl_torch.agents.deep_common.run_rows` as a TorchRL transition batch
+    ``[N]``: ``observation``, ``action``, ``("next", observation | reward | done | terminated)``,
+    ``steps_to_next_obs`` (= duration)."""
+    n = rows["reward"].shape[0]
+    action = rows["action"].round().long().reshape(n) if discrete else rows["action"].float()
+    return TensorDict({
+        "observation": rows["observation"],
+        "action": action,
+        "steps_to_next_obs": rows["duration"].reshape(n, 1),
+        "next": {
+            "observation": rows["next_observation"],
+            "reward": rows["reward"].reshape(n, 1),
+            "done": rows["last"].reshape(n, 1),
+            "terminated": rows["absorbing"].reshape(n, 1),
+        },
+    }, batch_size=[n])
+
+
+def element_sequences(batches: list[TensorDict], masks: list[Tensor], envs: int) -> tuple[TensorDict, Tensor]:
+    """Per-element time sequences ``[E, T]`` from per-cycle row batches.
+
+    ``batches[c]`` holds the rows stored at cycle c by the elements ``masks[c]`` (``[E]``).
+    Element e's rows are packed left in time order; padding (``valid`` False) is terminal.
+    The last valid row of every element gets ``done`` (GAE's trace stops at the end of the
+    batch; it still bootstraps unless terminated).
+    """
+    rows = torch.cat(batches)
+    eid = torch.cat([torch.nonzero(m).flatten() for m in masks])
+    counts = torch.zeros(envs, dtype=torch.int64)
+    pos = []
+    for m in masks:
+        pos.append(counts[m].clone())
+        counts = counts + m.to(torch.int64)
+    pos_t = torch.cat(pos)
+    t_max = int(counts.max())
+    out = rows[:1].expand(envs, t_max).clone().zero_()  # a [E, T] tensordict of zeros, same keys
+    out[eid, pos_t] = rows
+    valid = torch.zeros(envs, t_max, dtype=torch.bool)
+    valid[eid, pos_t] = True
+    out.set(("next", "done"), out.get(("next", "done")) | ~valid.unsqueeze(-1))
+    out.set(("next", "terminated"), out.get(("next", "terminated")) | ~valid.unsqueeze(-1))
+    last_pos = (counts - 1).clamp(min=0)
+    has = counts > 0
+    done = out.get(("next", "done"))
+    done[torch.arange(envs)[has], last_pos[has]] = True
+    steps = out.get("steps_to_next_obs")
+    out.set("steps_to_next_obs", torch.where(valid.unsqueeze(-1), steps, torch.ones_like(steps)))
+    return out, valid
+
+
+class _RunModules(nn.Module):
+    """Everything of one run (a plain container; not registered in the agent)."""
+
+
+class TorchRLAgent(DeepAgent):
+    """TorchRL-loss SAC / PPO / DQN, one set of networks per run.
+
+    Parameters
+    ----------
+    algo:
+        ``"SAC"``, ``"PPO"`` or ``"DQN"``.
+    runs, gamma:
+        R runs; the discount of the value estimators.
+    action_low, action_high, action_dim:
+        continuous action bounds (SAC, PPO): the ``TanhNormal`` policies map onto them.
+    n_actions:
+        discrete actions (DQN; PPO with a categorical policy): the block's action is the
+        index (``[R, E, 1]`` of ``action_dtype``).
+    hidden:
+        hidden layer sizes of every MLP (default 256-256 for SAC, 64-64 otherwise).
+    lr:
+        Adam learning rate (SAC: actor, critic and alpha).
+    batch_size:
+        replay batch (SAC/DQN) or PPO minibatch size.
+    buffer_size:
+        replay capacity (``LazyTensorStorage``).
+    learning_starts:
+        SAC/DQN act uniformly at random and do not train until a run stored more than this.
+    gradient_steps:
+        SAC/DQN updates per fit; ``-1``: one per transition stored since the last fit.
+    tau:
+        ``SoftUpdate`` rate of the target networks.
+    alpha_init:
+        SAC's initial entropy coefficient (learned, target entropy ``-action_dim``).
+    n_epochs, clip_epsilon, gae_lambda, entropy_coeff, critic_coeff, max_grad_norm:
+        PPO (``ClipPPOLoss`` with advantage normalisation, ``GAE``).
+    eps_init, eps_end, eps_steps:
+        DQN's ``EGreedyModule`` (linear annealing over ``eps_steps`` stored transitions).
+    seed, name, device, save_replay_buffer, action_dtype:
+        see :class:`~hcgl_torch.agents.deep_common.DeepAgent`.
+    loss_kwargs:
+        extra keyword arguments of the TorchRL loss constructor.
+    """
+
+    def __init__(
+        self,
+        algo: str,
+        runs: int = 1,
+        gamma: float = 0.99,
+        action_low=None,  # noqa: ANN001
+        action_high=None,  # noqa: ANN001
+        n_actions: int | None = None,
+        action_dim: int | None = None,
+        hidden: tuple[int, ...] | None = None,
+        lr: float = 3e-4,
+        batch_size: int = 256,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        gradient_steps: int = -1,
+        tau: float = 0.005,
+        alpha_init: float = 1.0,
+        n_epochs: int = 10,
+        clip_epsilon: float = 0.2,
+        gae_lambda: float = 0.95,
+        entropy_coeff: float = 0.0,
+        critic_coeff: float = 0.5,
+        max_grad_norm: float = 0.5,
+        eps_init: float = 1.0,
+        eps_end: float = 0.05,
+        eps_steps: int = 10_000,
+        seed: int = 0,
+        name: str | None = None,
+        device: str | torch.device = "cpu",
+        save_replay_buffer: bool = False,
+        action_dtype: torch.dtype = torch.float32,
+        loss_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        algo = algo.upper()
+        if algo not in ALGORITHMS:
+            raise ValueError(f"TorchRLAgent: algo must be one of {list(ALGORITHMS)}, got {algo!r}")
+        if algo == "DQN" and n_actions is None:
+            raise ValueError("TorchRLAgent('DQN') needs n_actions (the block's action is the action index)")
+        if algo == "SAC" and n_actions is not None:
+            raise ValueError("TorchRLAgent('SAC') is for continuous actions; n_actions is for DQN/PPO")
+        super().__init__(runs=runs, gamma=gamma, seed=seed, name=name or f"torchrl_{algo.lower()}",
+                         action_low=action_low, action_high=action_high, action_dim=action_dim,
+                         n_actions=n_actions, device=device, save_replay_buffer=save_replay_buffer,
+                         action_dtype=action_dtype)
+        self.algo = algo
+        self.hidden = tuple(hidden) if hidden is not None else ((256, 256) if algo == "SAC" else (64, 64))
+        self.lr, self.batch_size, self.buffer_size = float(lr), int(batch_size), int(buffer_size)
+        self.learning_starts, self.gradient_steps, self.tau = int(learning_starts), int(gradient_steps), float(tau)
+        self.alpha_init = float(alpha_init)
+        self.n_epochs, self.clip_epsilon, self.gae_lambda = int(n_epochs), float(clip_epsilon), float(gae_lambda)
+        self.entropy_coeff, self.critic_coeff, self.max_grad_norm = float(entropy_coeff), float(critic_coeff), \
+            float(max_grad_norm)
+        self.eps_init, self.eps_end, self.eps_steps = float(eps_init), float(eps_end), int(eps_steps)
+        self.loss_kwargs = dict(loss_kwargs or {})
+        self.num_timesteps: list[int] = []
+        self.n_updates: list[int] = []
+        self._rollouts: list[list[tuple[TensorDict, Tensor]]] = []
+
+    # ------------------------------------------------------------------ set-up
+    def setup(self, obs_dim: int, action_dim: int, envs: int, rng) -> None:  # noqa: ANN001
+        if not self.built:
+            self.num_timesteps = [0] * self.runs
+            self.n_updates = [0] * self.runs
+        self._rollouts = [[] for _ in range(self.runs)]
+        self.emitted = EmittedActions(self.runs, envs)
+        super().setup(obs_dim, action_dim, envs, rng)
+
+    def _mlp(self, n_in: int, n_out: int) -> nn.Module:
+        return MLP(in_features=n_in, out_features=n_out, num_cells=list(self.hidden), activation_class=nn.ReLU,
+                   device=self.device)
+
+    def _continuous_actor(self) -> ProbabilisticActor:
+        low = torch.as_tensor(self.low, device=self.device)
+        high = torch.as_tensor(self.high, device=self.device)
+        net = nn.Sequential(self._mlp(self.obs_dim, 2 * self.action_dim), NormalParamExtractor())
+        return ProbabilisticActor(
+            TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+            in_keys=["loc", "scale"], spec=Bounded(low, high, (self.action_dim,), device=self.device),
+            distribution_class=TanhNormal, distribution_kwargs={"low": low, "high": high},
+            return_log_prob=True, default_interaction_type=ExplorationType.RANDOM,
+        )
+
+    def _build(self, r: int) -> _RunModules:
+        m = _RunModules()
+        od, a = self.obs_dim, self.action_dim
+        if self.algo == "SAC":
+            m.actor = self._continuous_actor()
+            m.action_spec = m.actor.spec["action"]
+            m.qvalue = ValueOperator(self._mlp(od + a, 1), in_keys=["observation", "action"])
+            m.loss = SACLoss(m.actor, m.qvalue, num_qvalue_nets=2, loss_function="l2", alpha_init=self.alpha_init,
+                             action_spec=m.action_spec, delay_qvalue=True, **self.loss_kwargs)
+            m.loss.make_value_estimator(ValueEstimators.TD0, gamma=self.gamma)
+            m.optimizers = {
+                "actor": torch.optim.Adam(list(m.loss.actor_network_params.flatten_keys().values()), lr=self.lr),
+                "critic": torch.optim.Adam(list(m.loss.qvalue_network_params.flatten_keys().values()), lr=self.lr),
+                "alpha": torch.optim.Adam([m.loss.log_alpha], lr=self.lr),
+            }
+        elif self.algo == "DQN":
+            spec = m.action_spec = Categorical(self.n_actions, device=self.device)
+            m.actor = QValueActor(self._mlp(od, self.n_actions), in_keys=["observation"], spec=spec)
+            m.egreedy = EGreedyModule(spec=spec, eps_init=self.eps_init, eps_end=self.eps_end,
+                                      annealing_num_steps=self.eps_steps)
+            m.policy = TensorDictSequential(m.actor, m.egreedy)
+            m.loss = DQNLoss(m.actor, action_space="categorical", delay_value=True, loss_function="l2",
+                             **self.loss_kwargs)
+            m.loss.make_value_estimator(ValueEstimators.TD0, gamma=self.gamma)
+            m.optimizers = {"q": torch.optim.Adam(m.loss.parameters(), lr=self.lr)}
+        else:  # PPO
+            if self.discrete:
+                m.actor = ProbabilisticActor(
+                    TensorDictModule(self._mlp(od, self.n_actions), in_keys=["observation"], out_keys=["logits"]),
+                    in_keys=["logits"], spec=Categorical(self.n_actions, device=self.device),
+                    distribution_class=torch.distributions.Categorical, return_log_prob=True,
+                    default_interaction_type=ExplorationType.RANDOM,
+                )
+            else:
+                m.actor = self._continuous_actor()
+            m.critic = ValueOperator(self._mlp(od, 1), in_keys=["observation"])
+            kwargs = {"clip_epsilon": self.clip_epsilon, "entropy_bonus": self.entropy_coeff > 0,
+                      "entropy_coeff": self.entropy_coeff, "critic_coeff": self.critic_coeff,
+                      "loss_critic_type": "l2", "normalize_advantage": True, **self.loss_kwargs}
+            m.loss = ClipPPOLoss(m.actor, m.critic, **kwargs)
+            m.loss.make_value_estimator(ValueEstimators.GAE, gamma=self.gamma, lmbda=self.gae_lambda)
+            m.optimizers = {"ppo": torch.optim.Adam(m.loss.parameters(), lr=self.lr)}
+        if self.algo in ("SAC", "DQN"):
+            m.updater = SoftUpdate(m.loss, tau=self.tau)
+            m.buffer = ReplayBuffer(storage=LazyTensorStorage(self.buffer_size, device=self.device),
+                                    sampler=RandomSampler(), batch_size=self.batch_size)
+        return m
+
+    # ------------------------------------------------------------------ protocol
+    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
+        if self.built:
+            self.emitted.mark(mask)
+
+    def act(self, obs: Tensor) -> Tensor:
+        e = obs.shape[1]
+        outs, logps = [], []
+        for r in range(self.runs):
+            m = self.models[r]
+            td = TensorDict({"observation": obs[r].detach().to(self.device, torch.float32)}, batch_size=[e])
+            with self.streams.use(r), torch.no_grad():
+                explore = not self.deterministic
+                mode = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
+                if explore and self.algo != "PPO" and self.num_timesteps[r] < self.learning_starts:
+                    action = m.action_spec.rand((e,))  # warm-up: uniform over the action space
+                else:
+                    with set_exploration_type(mode):
+                        out = (m.policy if self.algo == "DQN" else m.actor)(td)
+                    action = out["action"]
+                    if self.algo == "PPO":
+                        logps.append(out["action_log_prob"].reshape(e).float().cpu())
+            outs.append(action.reshape(e, -1).float().cpu())
+        actions = torch.stack(outs)
+        if self.algo == "PPO" and logps:
+            self.emitted.record(action=actions, log_prob=torch.stack(logps))
+        else:
+            self.emitted.record()
+        return self._emit(actions, obs)
+
+    def store(self, transition: TensorDict, mask: Tensor) -> None:
+        self.emitted.mark(mask)
+        for r in range(self.runs):
+            mr = mask[r].cpu()
+            if not bool(mr.any()):
+                continue
+            rows = run_rows(transition, mask, r)
+            n = rows["reward"].shape[0]
+            td = replay_tensordict(rows, discrete=self.discrete)
+            m = self.models[r]
+            if self.algo == "PPO":
+                raw = self.emitted.get("action", r, mr)
+                td.set("action", raw.round().long().reshape(n) if self.discrete else raw.float())
+                td.set("action_log_prob", self.emitted.get("log_prob", r, mr))
+                self._rollouts[r].append((td, mr.clone()))
+            else:
+                with self.streams.use(r):
+                    m.buffer.extend(td.to(self.device))
+                if self.algo == "DQN":
+                    m.egreedy.step(n)
+            self.num_timesteps[r] += n
+            self._since_fit[r] += n
+
+    def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        per_run: dict[int, dict[str, float]] = {}
+        for r in self._runs_to_fit(run_mask):
+            with self.streams.use(r):
+                d = self._fit_ppo(r) if self.algo == "PPO" else self._fit_off_policy(r)
+            if d:
+                per_run[r] = d
+            self._since_fit[r] = 0
+            self._rollouts[r] = []
+        return self._diagnostics(per_run)
+
+    def clear(self) -> None:
+        if self.built:
+            self._since_fit = [0] * self.runs
+            self._rollouts = [[] for _ in range(self.runs)]
+
+    # ------------------------------------------------------------------ fits
+    def _fit_off_policy(self, r: int) -> dict[str, float]:
+        m = self.models[r]
+        if not (self.num_timesteps[r] > 0 and self.num_timesteps[r] > self.learning_starts) or len(m.buffer) == 0:
+            return {}
+        steps = self.gradient_steps if self.gradient_steps >= 0 else self._since_fit[r]
+        sums: dict[str, float] = {}
+        for _ in range(steps):
+            batch = m.buffer.sample()
+            out = m.loss(batch)
+            losses = {k: v for k, v in out.items() if k.startswith("loss")}
+            total = sum(losses.values())
+            for opt in m.optimizers.values():
+                opt.zero_grad(set_to_none=True)
+            total.backward()
+            for opt in m.optimizers.values():
+                opt.step()
+            m.updater.step()
+            for k, v in out.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach().mean())
+        self.n_updates[r] += steps
+        return {k: v / max(steps, 1) for k, v in sums.items()}
+
+    def advantages(self, r: int, batch: TensorDict) -> TensorDict:
+        """Run r's GAE (``advantage``, ``value_target``) on an ``[E, T]`` sequence batch."""
+        with torch.no_grad():
+            return self.models[r].loss.value_estimator(batch)
+
+    def _fit_ppo(self, r: int) -> dict[str, float]:
+        m, rollouts = self.models[r], self._rollouts[r]
+        if not rollouts:
+            return {}
+        seq, valid = element_sequences([td for td, _ in rollouts], [mk for _, mk in rollouts], self.envs)
+        seq = self.advantages(r, seq.to(self.device))
+        flat = seq[valid.to(self.device)]
+        n = flat.shape[0]
+        mb = max(1, min(self.batch_size, n))
+        opt = m.optimizers["ppo"]
+        sums: dict[str, float] = {}
+        count = 0
+        for _ in range(self.n_epochs):
+            perm = torch.randperm(n, device=self.device)
+            for start in range(0, n, mb):
+                batch = flat[perm[start:start + mb]]
+                out = m.loss(batch)
+                total = sum(v for k, v in out.items() if k.startswith("loss"))
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                nn.utils.clip_grad_norm_(m.loss.parameters(), self.max_grad_norm)
+                opt.step()
+                count += 1
+                for k, v in out.items():
+                    if isinstance(v, Tensor) and v.numel() == 1:
+                        sums[k] = sums.get(k, 0.0) + float(v.detach())
+        self.n_updates[r] += count
+        return {k: v / max(count, 1) for k, v in sums.items()}
+
+    # ------------------------------------------------------------------ state
+    def _run_state(self, r: int) -> dict:
+        m = self.models[r]
+        state: dict[str, Any] = {
+            "loss": {k: v.detach().clone() for k, v in m.loss.state_dict().items()},
+            "optimizers": {k: _clone(o.state_dict()) for k, o in m.optimizers.items()},
+            "num_timesteps": self.num_timesteps[r],
+            "n_updates": self.n_updates[r],
+        }
+        if self.algo == "DQN":
+            state["egreedy"] = {k: v.clone() for k, v in m.egreedy.state_dict().items()}
+        if self.algo != "PPO" and self.save_replay_buffer:
+            state["replay_buffer"] = _clone(m.buffer.state_dict())
+        return state
+
+    def _load_run_state(self, r: int, state: dict) -> None:
+        m = self.models[r]
+        m.loss.load_state_dict({k: v.clone() for k, v in state["loss"].items()})
+        for k, o in m.optimizers.items():
+            o.load_state_dict(_clone(state["optimizers"][k]))
+        self.num_timesteps[r] = state["num_timesteps"]
+        self.n_updates[r] = state["n_updates"]
+        if "egreedy" in state:
+            m.egreedy.load_state_dict(state["egreedy"])
+        if "replay_buffer" in state and self.algo != "PPO":
+            m.buffer.load_state_dict(_clone(state["replay_buffer"]))
+
+    def _run_parameters(self, r: int) -> list[Tensor]:
+        return list(self.models[r].loss.parameters())
+
+
+def _clone(x):  # noqa: ANN001, ANN202
+    if isinstance(x, Tensor):
+        return x.detach().clone()
+    if isinstance(x, dict):
+        return {k: _clone(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_clone(v) for v in x]
+    if hasattr(x, "clone") and hasattr(x, "batch_size"):  # TensorDict
+        return x.clone()
+    return x
