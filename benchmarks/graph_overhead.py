@@ -54,26 +54,30 @@ def main() -> None:
     print(f"torch {torch.__version__}, threads {args.threads}")
     print(f"{'batch':>6} {'graph pass us':>14} {'runner cycle us':>16} {'env steps/s':>12}")
     for b in args.batches:
-        env = CounterEnv((1, b), horizon=10**9)
-        graph = six_block_graph(env)
-        runner = Runner(env, graph)
-        td = env.reset()
-        ones = torch.ones(td.batch_size, dtype=torch.bool)
-        runner.state = graph.new_state()
-        frame = Frame.from_tensordict(td)
-        graph.run_pass(frame, runner.state, first=ones, last=~ones, live=ones)
-        td.set("action", frame["action",])
-        zeros = ~ones
-        t_pass = time_it(lambda: graph.run_pass(frame, runner.state, zeros, zeros, ones, any_first=False,
-                                                all_live=True), args.repeats, args.inner)
-        state = {"td": td}
-
-        def cycle():
-            state["td"], _ = runner._cycle(state["td"], ones, True)
-
-        t_cycle = time_it(cycle, args.repeats, args.inner)
+        t_pass, t_cycle = measure(b, args.repeats, args.inner)
         print(f"{b:>6} {t_pass * 1e6:>14.1f} {t_cycle * 1e6:>16.1f} {b / t_cycle:>12.0f}")
 
+
+def measure(b: int, repeats: int, inner: int) -> tuple[float, float]:
+    """Seconds per graph pass and per runner cycle at batch ``[1, b]``."""
+    env = CounterEnv((1, b), horizon=10**9)
+    graph = six_block_graph(env)
+    runner = Runner(env, graph)
+    td = env.reset()
+    ones = torch.ones(td.batch_size, dtype=torch.bool)
+    runner.state = graph.new_state()
+    frame = Frame.from_tensordict(td)
+    graph.run_pass(frame, runner.state, first=ones, last=~ones, live=ones)
+    td.set("action", frame[("action",)])
+    zeros = ~ones
+    t_pass = time_it(lambda: graph.run_pass(frame, runner.state, zeros, zeros, ones, any_first=False,
+                                            all_live=True), repeats, inner)
+    state = {"td": td}
+
+    def cycle():
+        state["td"], _ = runner._cycle(state["td"], ones, True)
+
+    return t_pass, time_it(cycle, repeats, inner)
 
 if __name__ == "__main__":
     main()

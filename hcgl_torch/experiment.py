@@ -122,7 +122,8 @@ class Experiment:
     def __init__(self, config: ExperimentConfig, env, graph: ControlGraph,
                  before_epoch: Callable[[int, ControlGraph], None] | None = None,
                  trajectories: Callable[[Runner, Path], None] | None = None,
-                 learn_callback: Callable | None = None, run_dir: str | Path | None = None, progress: bool = True) -> None:
+                 learn_callback: Callable | None = None, run_dir: str | Path | None = None,
+                 progress: bool = True) -> None:
         self.config, self.env, self.graph = config, env, graph
         self.before_epoch, self.trajectories, self.progress = before_epoch, trajectories, progress
         self.learn_callback = learn_callback

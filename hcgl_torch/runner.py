@@ -162,8 +162,14 @@ class Runner:
             disc = torch.where(done, 1.0, disc)
             length = torch.where(done, 0, length)
             live_runs = counts < n_episodes
-            if bool(done.any()) and bool(live_runs.any()):
-                td = self._reset_done(td, done, live)
+            if all_live and bool(live_runs.all()):
+                reset = done
+            else:
+                # runs that finished their quota are not reset (their env idles, as if alone)
+                still = live_runs.reshape(R, *([1] * (len(batch) - 1))).expand(batch) if batch else live_runs[0]
+                reset = done & still
+            if bool(reset.any()):
+                td = self._reset_done(td, reset)
         self.total_steps += int(steps.sum())
         n = counts.clamp(min=1).to(torch.float64)
         return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=counts, steps=steps)
@@ -178,12 +184,12 @@ class Runner:
         nxt.set(self.graph.action_key, frame[self.graph.action_key])
         return nxt, frame
 
-    def _reset_done(self, td: TensorDictBase, done: Tensor, live: Tensor) -> TensorDictBase:
-        """Partial env reset of the done elements, then the graph's reset pass on them."""
-        td.set("_reset", done.reshape(*td.batch_size, 1))
+    def _reset_done(self, td: TensorDictBase, reset: Tensor) -> TensorDictBase:
+        """Partial env reset of the ``reset`` elements, then the graph's reset pass on them."""
+        td.set("_reset", reset.reshape(*td.batch_size, 1))
         td = self.env.reset(td)
         frame = Frame.from_tensordict(td)
-        self.graph.run_pass(frame, self.state, first=done, last=torch.zeros_like(done), live=live & done,
+        self.graph.run_pass(frame, self.state, first=reset, last=torch.zeros_like(reset), live=reset,
                             reset_only=True)
         td.set(self.graph.action_key, frame[self.graph.action_key])
         return td

@@ -89,7 +89,7 @@ class RecordingAgent(Agent):
         self.starts.append(mask.clone())
         self.started = self.started + mask.to(self.started.dtype)
 
-    def act(self, obs: torch.Tensor) -> torch.Tensor:
+    def act(self, obs: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         started = self.started if self.started is not None else torch.zeros(obs.shape[:2])
         return self.scale * obs[..., : self.action_dim] + started.unsqueeze(-1)
 

@@ -35,36 +35,82 @@ EPISODE_STEPS = 200  # Pendulum-v1's time limit
 BLOCK = "pendulum"
 
 
-def make_agent(kind: str, seed: int, steps: int, tensorboard_log: str | None = None):  # noqa: ANN201
-    """SAC with the RL-zoo Pendulum settings (lr 1e-3, batch 256, 256-256 MLPs, tau 0.005)."""
+def make_agent(
+    kind: str, seed: int, steps: int, tensorboard_log: str | None = None, hidden: tuple[int, ...] = (64, 64)
+):  # noqa: ANN201
+    """SAC with the RL-zoo Pendulum settings (lr 1e-3, batch 256, tau 0.005, one gradient step
+    per env step) but ``hidden`` MLPs (64-64 by default: the zoo's 256-256 learns as well and
+    costs ~2.5x the time on two CPU cores)."""
     if kind == "sb3-sac":
-        return SB3Agent("SAC", gamma=0.99, action_low=-2.0, action_high=2.0, learning_starts=100,
-                        gradient_steps=-1, batch_size=256, seed=seed, name=BLOCK, total_timesteps=steps,
-                        tensorboard_log=tensorboard_log, learning_rate=1e-3, buffer_size=max(steps, 1000))
+        return SB3Agent(
+            "SAC",
+            gamma=0.99,
+            action_low=-2.0,
+            action_high=2.0,
+            learning_starts=100,
+            gradient_steps=-1,
+            batch_size=256,
+            seed=seed,
+            name=BLOCK,
+            total_timesteps=steps,
+            tensorboard_log=tensorboard_log,
+            learning_rate=1e-3,
+            buffer_size=max(steps, 1000),
+            policy_kwargs={"net_arch": list(hidden)},
+        )
     if kind == "torchrl-sac":
-        return TorchRLAgent("SAC", gamma=0.99, action_low=-2.0, action_high=2.0, learning_starts=100,
-                            gradient_steps=-1, batch_size=256, hidden=(256, 256), lr=1e-3, tau=0.005,
-                            buffer_size=max(steps, 1000), seed=seed, name=BLOCK)
+        return TorchRLAgent(
+            "SAC",
+            gamma=0.99,
+            action_low=-2.0,
+            action_high=2.0,
+            learning_starts=100,
+            gradient_steps=-1,
+            batch_size=256,
+            hidden=tuple(hidden),
+            lr=1e-3,
+            tau=0.005,
+            buffer_size=max(steps, 1000),
+            seed=seed,
+            name=BLOCK,
+        )
     raise ValueError(f"unknown agent {kind!r}; choose from {AGENTS}")
 
 
-def build(kind: str, steps: int, seed: int = 0, num_envs: int = 1, tensorboard_log: str | None = None):  # noqa: ANN201
+def build(
+    kind: str,
+    steps: int,
+    seed: int = 0,
+    num_envs: int = 1,
+    tensorboard_log: str | None = None,
+    hidden: tuple[int, ...] = (64, 64),
+):  # noqa: ANN201
     """(env, graph, agent) of the flat Pendulum graph."""
     env = make_gym_env("Pendulum-v1", num_envs=num_envs, seed=seed)
-    agent = make_agent(kind, seed, steps, tensorboard_log)
-    block = LearningBlock(BLOCK, agent, in_keys=["observation"], out_key="action", reward_key="reward",
-                          steps_per_fit=num_envs)
+    agent = make_agent(kind, seed, steps, tensorboard_log, hidden)
+    block = LearningBlock(
+        BLOCK, agent, in_keys=["observation"], out_key="action", reward_key="reward", steps_per_fit=num_envs
+    )
     return env, ControlGraph([block], env=env), agent
 
 
-def run(kind: str = "sb3-sac", steps: int = 20_000, seed: int = 0, num_envs: int = 1, eval_episodes: int = 10,
-        eval_every: int = 5_000, log_dir: str | None = None, verbose: bool = True) -> dict:
+def run(
+    kind: str = "sb3-sac",
+    steps: int = 20_000,
+    seed: int = 0,
+    num_envs: int = 1,
+    eval_episodes: int = 10,
+    eval_every: int = 5_000,
+    log_dir: str | None = None,
+    verbose: bool = True,
+    hidden: tuple[int, ...] = (64, 64),
+) -> dict:
     """Learn for ``steps`` env steps (whole episodes), evaluate the mean policy.
 
     Returns ``{"eval_return", "train_return", "steps", "seconds"}``.
     """
     torch.manual_seed(seed)
-    env, graph, agent = build(kind, steps, seed, num_envs, log_dir)
+    env, graph, agent = build(kind, steps, seed, num_envs, log_dir, hidden)
     runner = Runner(env, graph, gamma=1.0, seed=seed, log_dir=log_dir)
     episodes = max(1, math.ceil(steps / EPISODE_STEPS))
     chunk = max(1, eval_every // EPISODE_STEPS)
@@ -76,8 +122,11 @@ def run(kind: str = "sb3-sac", steps: int = 20_000, seed: int = 0, num_envs: int
         done_eps += n
         train_j = stats.J.mean().item()
         if verbose:
-            print(f"[{kind}] {runner.total_steps:6d} env steps  train return {train_j:8.1f}  "
-                  f"({time.perf_counter() - start:6.1f} s)", flush=True)
+            print(
+                f"[{kind}] {runner.total_steps:6d} env steps  train return {train_j:8.1f}  "
+                f"({time.perf_counter() - start:6.1f} s)",
+                flush=True,
+            )
     agent.deterministic = True
     stats = runner.evaluate(eval_episodes)
     agent.deterministic = False
@@ -85,27 +134,43 @@ def run(kind: str = "sb3-sac", steps: int = 20_000, seed: int = 0, num_envs: int
     runner.close()
     if hasattr(agent, "close"):
         agent.close()
-    result = {"eval_return": stats.J.mean().item(), "train_return": train_j, "steps": runner.total_steps,
-              "seconds": seconds}
+    result = {
+        "eval_return": stats.J.mean().item(),
+        "train_return": train_j,
+        "steps": runner.total_steps,
+        "seconds": seconds,
+    }
     if verbose:
-        print(f"[{kind}] mean evaluation return over {eval_episodes} episodes: {result['eval_return']:.1f} "
-              f"(wall time {seconds:.0f} s)")
+        print(
+            f"[{kind}] mean evaluation return over {eval_episodes} episodes: {result['eval_return']:.1f} "
+            f"(wall time {seconds:.0f} s)"
+        )
     return result
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--agent", choices=AGENTS, default="sb3-sac")
     p.add_argument("--steps", type=int, default=20_000, help="learning env steps (rounded up to episodes)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--envs", type=int, default=1, help="parallel Pendulum copies")
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--log-dir", default=None, help="TensorBoard folder (none by default)")
+    p.add_argument("--hidden", type=int, nargs="+", default=[64, 64], help="hidden layer sizes of the MLPs")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    return run(args.agent, args.steps, args.seed, args.envs, args.eval_episodes, log_dir=args.log_dir)
+    return run(
+        args.agent,
+        args.steps,
+        args.seed,
+        args.envs,
+        args.eval_episodes,
+        log_dir=args.log_dir,
+        hidden=tuple(args.hidden),
+    )
 
 
 if __name__ == "__main__":

@@ -35,8 +35,8 @@ def test_selector_runs_only_the_selected_chain():
     # store is called on every pass (index = t; index 0 is the reset pass), masked where selected
     assert s_cycles == [1, 2, 6, 7, 8]
     assert d_cycles == [4, 5]
-    # passes: reset, cycles t=1..8 (no reset pass once every run has finished)
-    assert [m.sum().item() for m in d_agent.starts] == [0, 0, 0, 1, 0, 0, 0, 0, 0]
+    # d started exactly one sub-episode (at t=3, where its first action 3 + 1 = 4 appears)
+    assert sum(int(m.sum()) for m in d_agent.starts) == 1
 
 
 def test_integrator_hand_values():

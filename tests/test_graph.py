@@ -8,7 +8,6 @@ import torch
 from hcgl_torch import (
     ControlGraph,
     FunctionBlock,
-    GraphError,
     LearningBlock,
     RewardAccumulator,
     Runner,
@@ -95,8 +94,11 @@ def test_hold_per_element_with_different_alarm_times():
     assert e1 == [1, 1, 1, 5, 5, 5, 8, 8, 8]
 
 
-@pytest.mark.parametrize("mode,expected", [("episode", [1 + 0.5 + 0.25 + 0.125, (2 * 0.5**4) * (1 + 0.5 + 0.25 + 0.125)]),
-                                           ("option", [1 + 0.5 + 0.25 + 0.125, 2 * (1 + 0.5 + 0.25 + 0.125)])])
+OPTION = 1 + 0.5 + 0.25 + 0.125  # discounts of a 4-step option, gamma 0.5
+
+
+@pytest.mark.parametrize("mode,expected", [("episode", [OPTION, 2 * 0.5**4 * OPTION]),
+                                           ("option", [OPTION, 2 * OPTION])])
 def test_accumulator_modes_against_hand_sums(mode, expected):
     env = CounterEnv((1, 1), horizon=8)
     graph, hi, _ = two_level(env, low_horizon=3, acc_gamma=0.5, mode=mode)
@@ -182,7 +184,7 @@ def test_runner_fast_path_equals_tensordict_path():
         graph, _, _ = two_level(env, low_horizon=2, runs=2)
         out = []
         if use_runner:
-            Runner(env, graph).learn(2, callback=lambda td: out.append(td["action"].clone()))
+            Runner(env, graph).learn(10, callback=lambda td: out.append(td["action"].clone()))
             return out[:6]
         graph.set_learning(True)
         td = env.reset()

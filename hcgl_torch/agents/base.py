@@ -11,7 +11,9 @@ Call order within one control cycle, per learning block (see ``docs/semantics.md
     store(transition, mask)          # masked elements produced a transition this cycle
     fit(run_mask)                    # runs whose fit trigger fired (uses what was stored)
     start_episode(obs, mask)         # masked elements begin a new sub-episode
-    act(obs)                         # actions for all elements (the block holds/uses them)
+    act(obs, mask)                   # actions; the block uses those of the masked elements
+
+The block skips ``start_episode`` / ``act`` on a cycle where their mask is all False.
 
 Randomness comes only from ``self.rng`` (a :class:`~hcgl_torch.rng.RunRNG`), so that R
 batched runs equal R separate runs with the same seeds. Draws pass the per-run ``active``
@@ -78,8 +80,12 @@ class Agent(nn.Module, ABC):
         """Elements in ``mask`` ``[R, E]`` start a new sub-episode with observation ``obs``."""
 
     @abstractmethod
-    def act(self, obs: Tensor) -> Tensor:
-        """Actions ``[R, E, action_dim]`` for observations ``[R, E, obs_dim]``."""
+    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Actions ``[R, E, action_dim]`` for observations ``[R, E, obs_dim]``.
+
+        ``mask`` ``[R, E]`` (optional): the elements whose action will be used; the others
+        may get anything. Random draws pass its per-run ``any`` as ``active`` (so a run that
+        uses no action draws nothing, as it would alone)."""
 
     @abstractmethod
     def store(self, transition: TensorDict, mask: Tensor) -> None:

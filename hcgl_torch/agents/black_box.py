@@ -91,6 +91,8 @@ class BlackBoxAgent(Agent):
     # ------------------------------------------------------------------ protocol
     def start_episode(self, obs: Tensor, mask: Tensor) -> None:
         mask = as_mask(mask, self.runs, self.envs)
+        if not bool(mask.any()):
+            return  # nobody starts: no run would draw (its counter would not advance)
         if self.deterministic:
             new = self.distribution.mu.detach().unsqueeze(1).expand_as(self.theta)
         else:
@@ -98,7 +100,7 @@ class BlackBoxAgent(Agent):
         self.theta = torch.where(mask.unsqueeze(-1), new.to(self.theta.dtype), self.theta)
         self._restart(mask)
 
-    def act(self, obs: Tensor) -> Tensor:
+    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
         return self.policy.act_with(self.theta, obs)
 
     def store(self, transition: TensorDict, mask: Tensor) -> None:

@@ -41,6 +41,7 @@ def action_bounds(
 
     Scalars broadcast to ``action_dim`` (default 1); missing bounds default to ``[-1, 1]``.
     """
+
     def as_vec(x, default: float) -> np.ndarray:
         if x is None:
             return np.full((action_dim or 1,), default, dtype=np.float32)
@@ -95,12 +96,16 @@ class PlaceholderEnv(gymnasium.Env):
         self.action_space = act_space
 
     def reset(self, *, seed=None, options=None):  # noqa: ANN001
-        raise RuntimeError("PlaceholderEnv only declares the spaces of a learning block; the control graph "
-                           "drives the model (no learn(), no env.reset())")
+        raise RuntimeError(
+            "PlaceholderEnv only declares the spaces of a learning block; the control graph "
+            "drives the model (no learn(), no env.reset())"
+        )
 
     def step(self, action):  # noqa: ANN001
-        raise RuntimeError("PlaceholderEnv only declares the spaces of a learning block; the control graph "
-                           "drives the model (no learn(), no env.step())")
+        raise RuntimeError(
+            "PlaceholderEnv only declares the spaces of a learning block; the control graph "
+            "drives the model (no learn(), no env.step())"
+        )
 
 
 # ---------------------------------------------------------------------------- seeds & streams
@@ -134,25 +139,33 @@ class GlobalStreams:
                     self.cuda[r] = torch.cuda.get_rng_state(self.device)
 
     @contextlib.contextmanager
-    def use(self, r: int) -> Iterator[None]:
+    def use(self, r: int, numpy: bool = True, python: bool = False) -> Iterator[None]:
         """Run ``r``'s generators are the global ones inside the block; the previous global
-        states come back afterwards."""
-        saved = (torch.get_rng_state(), np.random.get_state(), random.getstate())
+        states come back afterwards. ``numpy=False`` / ``python=False`` leave those generators
+        alone (swapping numpy's MT19937 state costs ~0.3 ms; pass False where the code inside
+        draws no numpy numbers)."""
+        saved_torch = torch.get_rng_state()
+        saved_np = np.random.get_state() if numpy else None
+        saved_py = random.getstate() if python else None
         saved_cuda = torch.cuda.get_rng_state(self.device) if self.cuda[r] is not None else None
         torch.set_rng_state(self.torch[r])
-        np.random.set_state(self.numpy[r])
-        random.setstate(self.python[r])
+        if numpy:
+            np.random.set_state(self.numpy[r])
+        if python:
+            random.setstate(self.python[r])
         if saved_cuda is not None:
             torch.cuda.set_rng_state(self.cuda[r], self.device)
         try:
             yield
         finally:
             self.torch[r] = torch.get_rng_state()
-            self.numpy[r] = np.random.get_state()
-            self.python[r] = random.getstate()
-            torch.set_rng_state(saved[0])
-            np.random.set_state(saved[1])
-            random.setstate(saved[2])
+            torch.set_rng_state(saved_torch)
+            if numpy:
+                self.numpy[r] = np.random.get_state()
+                np.random.set_state(saved_np)
+            if python:
+                self.python[r] = random.getstate()
+                random.setstate(saved_py)
             if saved_cuda is not None:
                 self.cuda[r] = torch.cuda.get_rng_state(self.device)
                 torch.cuda.set_rng_state(saved_cuda, self.device)
@@ -162,7 +175,7 @@ class GlobalStreams:
         """Like :meth:`use`, and also protects every CUDA generator (model constructors may call
         ``torch.manual_seed``, which seeds all devices)."""
         devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
-        with torch.random.fork_rng(devices=devices), self.use(r):
+        with torch.random.fork_rng(devices=devices), self.use(r, numpy=True, python=True):
             yield
 
     def state_dict(self) -> dict:
@@ -182,8 +195,13 @@ class GlobalStreams:
 
 
 def _np_state_to_dict(s: tuple) -> dict:
-    return {"name": s[0], "key": torch.from_numpy(np.asarray(s[1], dtype=np.int64)), "pos": int(s[2]),
-            "has_gauss": int(s[3]), "cached": float(s[4])}
+    return {
+        "name": s[0],
+        "key": torch.from_numpy(np.asarray(s[1], dtype=np.int64)),
+        "pos": int(s[2]),
+        "has_gauss": int(s[3]),
+        "cached": float(s[4]),
+    }
 
 
 def _np_state_from_dict(d: dict) -> tuple:
@@ -218,24 +236,25 @@ class EmittedActions:
     """Per element, the action the block actually emitted last (for on-policy learners that
     need the *sampled* action and its log-probability, not the clipped/held copy).
 
-    The learning block calls ``store(mask) -> start_episode(mask) -> act`` and emits the new
-    action where the element started a sub-episode or stored a transition (and the env episode
-    did not end; then a reset pass follows and overwrites it). So the action used by the next
-    stored transition of an element is the one computed by the last ``act`` call at which it
-    stored or started.
+    The block passes ``act(obs, mask)`` the elements whose new action it emits; the next
+    transition an element stores uses that action. Without a mask (an older caller), the
+    emitting elements are taken to be those that stored or started this cycle (the block's
+    rule ``emit = start | (cont & ~last)``; where the env episode ended, the reset pass that
+    follows overwrites the action).
     """
 
     def __init__(self, runs: int, envs: int) -> None:
         self.runs, self.envs = runs, envs
         self.values: dict[str, Tensor] = {}
-        self._update = torch.zeros(runs, envs, dtype=torch.bool)
+        self._marked = torch.zeros(runs, envs, dtype=torch.bool)
 
     def mark(self, mask: Tensor) -> None:
-        self._update |= mask.to(torch.bool).cpu().reshape(self.runs, self.envs)
+        """Elements that stored or started this cycle (used when ``act`` gets no mask)."""
+        self._marked |= mask.to(torch.bool).cpu().reshape(self.runs, self.envs)
 
-    def record(self, **values: Tensor) -> None:
-        """Keep ``values`` (each ``[R, E, ...]``) where the marked elements emit."""
-        upd = self._update
+    def record(self, mask: Tensor | None = None, **values: Tensor) -> None:
+        """Keep ``values`` (each ``[R, E, ...]``) where ``mask`` (default: the marks) emits."""
+        upd = self._marked if mask is None else mask.to(torch.bool).cpu().reshape(self.runs, self.envs)
         for k, v in values.items():
             v = v.detach().cpu()
             old = self.values.get(k)
@@ -243,7 +262,7 @@ class EmittedActions:
                 old = torch.zeros_like(v)
             m = upd.reshape(self.runs, self.envs, *([1] * (v.dim() - 2)))
             self.values[k] = torch.where(m, v, old)
-        self._update = torch.zeros_like(self._update)
+        self._marked = torch.zeros_like(self._marked)
 
     def get(self, key: str, r: int, mask: Tensor) -> Tensor:
         return self.values[key][r][mask.cpu()]
@@ -281,10 +300,20 @@ class DeepAgent(Agent):
         also put the replay buffers into the state (large; off by default).
     """
 
-    def __init__(self, runs: int = 1, gamma: float = 0.99, seed: int = 0, name: str | None = None,
-                 action_low=None, action_high=None, action_dim: int | None = None,  # noqa: ANN001
-                 n_actions: int | None = None, device: str | torch.device = "cpu",
-                 save_replay_buffer: bool = False, action_dtype: torch.dtype = torch.float32) -> None:
+    def __init__(
+        self,
+        runs: int = 1,
+        gamma: float = 0.99,
+        seed: int = 0,
+        name: str | None = None,
+        action_low=None,
+        action_high=None,
+        action_dim: int | None = None,  # noqa: ANN001
+        n_actions: int | None = None,
+        device: str | torch.device = "cpu",
+        save_replay_buffer: bool = False,
+        action_dtype: torch.dtype = torch.float32,
+    ) -> None:
         super().__init__(runs=runs, gamma=gamma)
         self.seed_offset = int(seed)
         self.name = name
@@ -312,12 +341,18 @@ class DeepAgent(Agent):
 
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
         if action_dim != self.action_dim:
-            raise ValueError(f"{type(self).__name__}: block action_dim {action_dim} != agent action_dim "
-                             f"{self.action_dim}")
-        first = not self.built or obs_dim != self.obs_dim or envs != self.envs
-        super().setup(obs_dim, action_dim, envs, rng)
-        if not first:
+            raise ValueError(
+                f"{type(self).__name__}: block action_dim {action_dim} != agent action_dim {self.action_dim}"
+            )
+        if self.built:
+            if (obs_dim, envs) != (self.obs_dim, self.envs):
+                raise ValueError(
+                    f"{type(self).__name__}: already set up for obs_dim={self.obs_dim}, "
+                    f"envs={self.envs}; got obs_dim={obs_dim}, envs={envs}"
+                )
+            super().setup(obs_dim, action_dim, envs, rng)
             return
+        super().setup(obs_dim, action_dim, envs, rng)
         self.seeds = run_seeds(rng, self.seed_offset)
         self.streams = GlobalStreams(self.seeds, self.device)
         self.models = []
@@ -352,8 +387,10 @@ class DeepAgent(Agent):
             self._pending_state = state  # applied by setup() once the shapes are known
             return
         if state["obs_dim"] != self.obs_dim or len(state["runs"]) != self.runs:
-            raise ValueError(f"{type(self).__name__}: state for obs_dim={state['obs_dim']}, "
-                             f"{len(state['runs'])} runs; agent has obs_dim={self.obs_dim}, {self.runs} runs")
+            raise ValueError(
+                f"{type(self).__name__}: state for obs_dim={state['obs_dim']}, "
+                f"{len(state['runs'])} runs; agent has obs_dim={self.obs_dim}, {self.runs} runs"
+            )
         self.streams.load_state_dict(state["streams"])
         self._since_fit = list(state["since_fit"])
         for r in range(self.runs):
@@ -393,6 +430,13 @@ class DeepAgent(Agent):
                     v[r] = float(d[k])
             out[k] = v
         return out
+
+    def _act_mask(self, obs: Tensor, mask: Tensor | None) -> Tensor:
+        """Bool ``[R, E]`` (CPU) of the elements whose action is used (all without a mask).
+        Runs with none draw nothing, as they would alone."""
+        if mask is None:
+            return torch.ones(obs.shape[:2], dtype=torch.bool)
+        return mask.to(torch.bool).cpu().reshape(obs.shape[:2])
 
     def _emit(self, actions: Tensor, like: Tensor) -> Tensor:
         return actions.to(device=like.device, dtype=self.action_dtype)

@@ -99,8 +99,9 @@ class GPOMDP(Agent):
         self._seg_t = torch.zeros(R, 0, dtype=torch.int64, device=dev)
 
     # ------------------------------------------------------------------ protocol
-    def act(self, obs: Tensor) -> Tensor:
-        return self.policy.sample(obs, self.rng, self.deterministic)
+    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
+        active = None if mask is None else RunRNG.active_from(mask, self.runs)
+        return self.policy.sample(obs, self.rng, self.deterministic, active)
 
     def start_episode(self, obs: Tensor, mask: Tensor) -> None:
         mask = as_mask(mask, self.runs, self.envs)

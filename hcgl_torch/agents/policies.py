@@ -224,12 +224,13 @@ class DiagonalGaussianPolicy(LinearPolicy):
     def act(self, obs: Tensor) -> Tensor:
         return self.mean(obs)
 
-    def sample(self, obs: Tensor, rng: RunRNG, deterministic: bool = False) -> Tensor:
-        """``a = mean + std * z`` with ``z`` from ``rng`` (every run draws); mean if deterministic."""
+    def sample(self, obs: Tensor, rng: RunRNG, deterministic: bool = False, active: Tensor | None = None) -> Tensor:
+        """``a = mean + std * z`` with ``z`` from ``rng`` (runs in ``active`` draw, default all);
+        the mean if deterministic."""
         mu = self.mean(obs)
         if deterministic:
             return mu
-        z = rng.normal(tuple(mu.shape), dtype=mu.dtype).to(mu.device)
+        z = rng.normal(tuple(mu.shape), active, dtype=mu.dtype).to(mu.device)
         return mu + self.std.unsqueeze(1) * z
 
     def log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
@@ -271,13 +272,15 @@ class EpsilonGreedy:
     def __init__(self, epsilon: float | Tensor = 0.1) -> None:
         self.epsilon = epsilon
 
-    def sample(self, q: Tensor, rng: RunRNG, epsilon: float | Tensor | None = None) -> Tensor:
-        """Actions ``[R, E]`` (int64) for values ``q [R, E, A]``; every run draws."""
+    def sample(self, q: Tensor, rng: RunRNG, epsilon: float | Tensor | None = None,
+               active: Tensor | None = None) -> Tensor:
+        """Actions ``[R, E]`` (int64) for values ``q [R, E, A]``; runs in ``active`` draw
+        (default all)."""
         eps = self.epsilon if epsilon is None else epsilon
         runs, envs, n_actions = q.shape
-        explore = rng.uniform((runs, envs), dtype=torch.float64).to(q.device)
-        random_action = rng.integers(n_actions, (runs, envs)).to(q.device)
-        tie = rng.uniform((runs, envs, n_actions), dtype=torch.float64).to(q.device)
+        explore = rng.uniform((runs, envs), active, dtype=torch.float64).to(q.device)
+        random_action = rng.integers(n_actions, (runs, envs), active).to(q.device)
+        tie = rng.uniform((runs, envs, n_actions), active, dtype=torch.float64).to(q.device)
         is_max = q == q.max(-1, keepdim=True).values
         greedy = torch.where(is_max, tie, torch.full_like(tie, -1.0)).argmax(-1)
         eps_t = torch.as_tensor(eps, dtype=torch.float64, device=q.device)

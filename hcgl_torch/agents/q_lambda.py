@@ -130,11 +130,12 @@ class QLambda(Agent):
         """``Q[r, s[r, e], :]`` ``[R, E, A]``."""
         return torch.gather(self.q.detach(), 1, s.unsqueeze(-1).expand(*s.shape, self.n_actions))
 
-    def act(self, obs: Tensor) -> Tensor:
+    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
         s = _index(obs).to(self.q.device)
         q = self._values(s)
         eps = 0.0 if self.deterministic else None
-        a = self.policy.sample(q, self.rng, eps).to(self.q.device)
+        active = None if mask is None else RunRNG.active_from(mask, self.runs)
+        a = self.policy.sample(q, self.rng, eps, active).to(self.q.device)
         if bool(self._decay_pending.any()):  # Watkins: the next action decides the decay
             greedy = torch.gather(q, -1, a.unsqueeze(-1))[..., 0] == q.max(-1).values
             factor = torch.where(greedy, self._decay, torch.zeros_like(self._decay))

@@ -30,6 +30,7 @@ A_next``), equal to SB3's ``compute_returns_and_advantage`` when every ``k = 1``
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 from collections import deque
@@ -87,8 +88,15 @@ class SemiMarkovReplayBuffer(ReplayBuffer):
         super().add(obs, next_obs, action, reward, done, infos)
         self.discounts[pos] = self.gamma if discount is None else np.asarray(discount, dtype=np.float32)
 
-    def extend(self, obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
-               done: np.ndarray, discount: np.ndarray) -> None:
+    def extend(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        discount: np.ndarray,
+    ) -> None:
         """Append N transitions at once (``n_envs == 1``; arrays with a leading dim N)."""
         if self.n_envs != 1:
             raise ValueError("extend() needs a buffer with n_envs=1")
@@ -96,8 +104,16 @@ class SemiMarkovReplayBuffer(ReplayBuffer):
         if n == 0:
             return
         if n > self.buffer_size:  # only the newest fit
-            obs, next_obs, action = obs[-self.buffer_size:], next_obs[-self.buffer_size:], action[-self.buffer_size:]
-            reward, done, discount = reward[-self.buffer_size:], done[-self.buffer_size:], discount[-self.buffer_size:]
+            obs, next_obs, action = (
+                obs[-self.buffer_size :],
+                next_obs[-self.buffer_size :],
+                action[-self.buffer_size :],
+            )
+            reward, done, discount = (
+                reward[-self.buffer_size :],
+                done[-self.buffer_size :],
+                discount[-self.buffer_size :],
+            )
             self.pos = (self.pos + n - self.buffer_size) % self.buffer_size
             n = self.buffer_size
         idx = (self.pos + np.arange(n)) % self.buffer_size
@@ -119,7 +135,9 @@ class SemiMarkovReplayBuffer(ReplayBuffer):
             self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
             self.actions[batch_inds, env_indices, :],
             next_obs,
-            (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
+            (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(
+                -1, 1
+            ),
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
             self.discounts[batch_inds, env_indices].reshape(-1, 1),
         )
@@ -130,8 +148,12 @@ class SemiMarkovReplayBuffer(ReplayBuffer):
 
     def state_dict(self) -> dict:
         n = self.buffer_size if self.full else self.pos
-        return {"pos": self.pos, "full": self.full, "size": n,
-                **{k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in self._ARRAYS}}
+        return {
+            "pos": self.pos,
+            "full": self.full,
+            "size": n,
+            **{k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in self._ARRAYS},
+        }
 
     def load_state_dict(self, state: dict) -> None:
         n = state["size"]
@@ -141,8 +163,14 @@ class SemiMarkovReplayBuffer(ReplayBuffer):
 
 
 def semi_markov_gae(
-    values: Tensor, next_values: Tensor, reward: Tensor, discount: Tensor, absorbing: Tensor, last: Tensor,
-    mask: Tensor, gae_lambda: float,
+    values: Tensor,
+    next_values: Tensor,
+    reward: Tensor,
+    discount: Tensor,
+    absorbing: Tensor,
+    last: Tensor,
+    mask: Tensor,
+    gae_lambda: float,
 ) -> Tensor:
     """Advantages ``[C, E]`` of transitions stored over C cycles by E elements (``mask``).
 
@@ -171,9 +199,14 @@ class _TagPrefix(KVWriter):
     def __init__(self, out: TensorBoardOutputFormat, prefix: str) -> None:
         self.out, self.prefix = out, prefix
 
-    def write(self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...]], step: int = 0) -> None:
-        self.out.write({self.prefix + k: v for k, v in key_values.items()},
-                       {self.prefix + k: v for k, v in key_excluded.items()}, step)
+    def write(
+        self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...]], step: int = 0
+    ) -> None:
+        self.out.write(
+            {self.prefix + k: v for k, v in key_values.items()},
+            {self.prefix + k: v for k, v in key_excluded.items()},
+            step,
+        )
 
     def close(self) -> None:
         pass
@@ -255,10 +288,19 @@ class SB3Agent(DeepAgent):
             raise ValueError("SB3Agent('DQN') needs n_actions (the block's action is the action index)")
         if algo in ("SAC", "TD3") and n_actions is not None:
             raise ValueError(f"SB3Agent('{algo}') is for continuous actions; n_actions is for DQN/PPO")
-        super().__init__(runs=runs, gamma=gamma, seed=seed, name=name or f"sb3_{algo.lower()}",
-                         action_low=action_low, action_high=action_high, action_dim=action_dim,
-                         n_actions=n_actions, device=device, save_replay_buffer=save_replay_buffer,
-                         action_dtype=action_dtype)
+        super().__init__(
+            runs=runs,
+            gamma=gamma,
+            seed=seed,
+            name=name or f"sb3_{algo.lower()}",
+            action_low=action_low,
+            action_high=action_high,
+            action_dim=action_dim,
+            n_actions=n_actions,
+            device=device,
+            save_replay_buffer=save_replay_buffer,
+            action_dtype=action_dtype,
+        )
         self.algo = algo
         self.off_policy = algo in OFF_POLICY
         self.learning_starts = learning_starts
@@ -267,7 +309,7 @@ class SB3Agent(DeepAgent):
         self.tensorboard_log = None if tensorboard_log is None else str(tensorboard_log)
         self.total_timesteps = int(total_timesteps)
         self.log_interval = int(log_interval)
-        self.policy = policy
+        self.sb3_policy = policy
         self.algo_kwargs = dict(algo_kwargs)
         self._tb: TensorBoardOutputFormat | None = None
         self._rollouts: list[list[dict[str, Tensor]]] = []
@@ -275,18 +317,20 @@ class SB3Agent(DeepAgent):
 
     # ------------------------------------------------------------------ set-up
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng) -> None:  # noqa: ANN001
-        self.obs_space = observation_space(obs_dim)
-        self.act_space = action_space(self.low, self.high, self.n_actions)
-        if not self.built and self.tensorboard_log is not None and self._tb is None:
-            os.makedirs(self.tensorboard_log, exist_ok=True)
-            self._tb = TensorBoardOutputFormat(self.tensorboard_log)
-        self._last_dump = [0] * self.runs
-        self._rollouts = [[] for _ in range(self.runs)]
-        self.emitted = EmittedActions(self.runs, envs)
+        if not self.built:
+            self.obs_space = observation_space(obs_dim)
+            self.act_space = action_space(self.low, self.high, self.n_actions)
+            if self.tensorboard_log is not None and self._tb is None:
+                os.makedirs(self.tensorboard_log, exist_ok=True)
+                self._tb = TensorBoardOutputFormat(self.tensorboard_log)
+            self._last_dump = [0] * self.runs
+            self._rollouts = [[] for _ in range(self.runs)]
+            self.emitted = EmittedActions(self.runs, envs)
         super().setup(obs_dim, action_dim, envs, rng)
 
     def _build(self, r: int):  # noqa: ANN202
-        kwargs = dict(self.algo_kwargs)
+        # a copy per run: SB3 mutates policy_kwargs, and each run needs its own action noise
+        kwargs = {k: _copy(v) for k, v in self.algo_kwargs.items()}
         if self.batch_size is not None:
             kwargs["batch_size"] = self.batch_size
         if self.off_policy:
@@ -298,13 +342,17 @@ class SB3Agent(DeepAgent):
             kwargs["replay_buffer_class"] = SemiMarkovReplayBuffer
             kwargs["replay_buffer_kwargs"] = {"gamma": self.gamma, **kwargs.get("replay_buffer_kwargs", {})}
             if self.algo == "TD3" and "action_noise" not in kwargs:
-                kwargs["action_noise"] = NormalActionNoise(np.zeros(self.action_dim), 0.1 * np.ones(self.action_dim))
+                kwargs["action_noise"] = NormalActionNoise(
+                    np.zeros(self.action_dim), 0.1 * np.ones(self.action_dim)
+                )
         elif "n_steps" not in kwargs:
             # rollouts are the block's (fit schedule); n_steps only sizes SB3's unused initial buffer
             kwargs["n_steps"] = kwargs.setdefault("batch_size", 64)
-        env = PlaceholderEnv(self.obs_space, self.act_space)
-        model = ALGORITHMS[self.algo](self.policy, env, gamma=self.gamma, seed=self.seeds[r], device=self.device,
-                                      verbose=0, **kwargs)
+        # spaces of its own per run: SB3 seeds and samples the model's action space
+        env = PlaceholderEnv(copy.deepcopy(self.obs_space), copy.deepcopy(self.act_space))
+        model = ALGORITHMS[self.algo](
+            self.sb3_policy, env, gamma=self.gamma, seed=self.seeds[r], device=self.device, verbose=0, **kwargs
+        )
         noise = getattr(model, "action_noise", None)
         if noise is not None and self.envs > 1 and not isinstance(noise, VectorizedActionNoise):
             model.action_noise = VectorizedActionNoise(noise, self.envs)
@@ -339,51 +387,72 @@ class SB3Agent(DeepAgent):
                     else:
                         noise.reset()
 
-    def act(self, obs: Tensor) -> Tensor:
+    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
+        use = self._act_mask(obs, mask)
+        r_, e = obs.shape[:2]
         obs_np = obs.detach().to("cpu", torch.float32).numpy()
-        out, raw, logp = [], [], []
+        out = torch.zeros(r_, e, self.action_dim)
+        raw = torch.zeros(r_, e, self.action_dim)
+        logp = torch.zeros(r_, e)
         for r in range(self.runs):
-            with self.streams.use(r):
-                a, extra = self._act_run(r, obs_np[r])
-            out.append(torch.as_tensor(np.asarray(a, dtype=np.float32)).reshape(obs.shape[1], self.action_dim))
+            m = use[r]
+            if not bool(m.any()):
+                continue
+            with self.streams.use(r, numpy=self._act_draws_numpy(r)):
+                a, extra = self._act_run(r, obs_np[r][m.numpy()], m)
+            out[r][m] = torch.as_tensor(np.asarray(a, dtype=np.float32)).reshape(-1, self.action_dim)
             if extra is not None:
-                raw.append(extra[0])
-                logp.append(extra[1])
-        if raw:
-            self.emitted.record(action=torch.stack(raw), log_prob=torch.stack(logp))
-        else:
-            self.emitted.record()
-        return self._emit(torch.stack(out), obs)
+                raw[r][m] = extra[0].reshape(-1, self.action_dim)
+                logp[r][m] = extra[1]
+            else:
+                raw[r][m] = out[r][m]
+        if self.algo == "PPO":  # what the next stored transitions of these elements used
+            self.emitted.record(mask, action=raw, log_prob=logp)
+        return self._emit(out, obs)
 
-    def _act_run(self, r: int, obs: np.ndarray) -> tuple[np.ndarray, tuple[Tensor, Tensor] | None]:
+    def _act_draws_numpy(self, r: int) -> bool:
+        """Whether acting draws from numpy's global generator (DQN's epsilon, action noise)."""
+        if self.deterministic or self.algo == "PPO":
+            return False
+        return self.algo == "DQN" or getattr(self.models[r], "action_noise", None) is not None
+
+    def _act_run(self, r: int, obs: np.ndarray, m: Tensor) -> tuple[np.ndarray, tuple[Tensor, Tensor] | None]:
+        """Actions of run r for the rows ``obs`` (the elements ``m`` of its E)."""
         model = self.models[r]
-        e = obs.shape[0]
-        if self.algo == "PPO":
-            obs_t = torch.as_tensor(obs, device=model.device)
-            with torch.no_grad():
-                if self.deterministic:
-                    return model.predict(obs, deterministic=True)[0], None
-                actions, _, log_prob = model.policy(obs_t)
-            raw = actions.cpu().reshape(e, -1).float()
-            act = raw.numpy()
-            if isinstance(self.act_space, spaces.Box):
-                act = (model.policy.unscale_action(act) if model.policy.squash_output
-                       else np.clip(act, self.act_space.low, self.act_space.high))
-            return act, (raw, log_prob.cpu().reshape(e).float())
+        n = obs.shape[0]
         if self.deterministic:
             return model.predict(obs, deterministic=True)[0], None
-        if self.algo == "DQN":
-            if model.num_timesteps < model.learning_starts:
-                return np.array([model.action_space.sample() for _ in range(e)]), None
+        if self.algo == "PPO":
+            with torch.no_grad():
+                actions, _, log_prob = model.policy(torch.as_tensor(obs, device=model.device))
+            raw = actions.cpu().reshape(n, -1).float()
+            act = raw.numpy()
+            if isinstance(self.act_space, spaces.Box):
+                act = (
+                    model.policy.unscale_action(act)
+                    if model.policy.squash_output
+                    else np.clip(act, self.act_space.low, self.act_space.high)
+                )
+            return act, (raw, log_prob.cpu().reshape(n).float())
+        if model.num_timesteps < model.learning_starts:  # SB3's warm-up: uniform actions
+            return np.array([model.action_space.sample() for _ in range(n)]), None
+        if self.algo == "DQN":  # epsilon-greedy per element with SB3's exploration_rate
             greedy, _ = model.policy.predict(obs, deterministic=True)
-            explore = np.random.rand(e) < model.exploration_rate
+            explore = np.random.rand(n) < model.exploration_rate
             if explore.any():
-                rand = np.array([model.action_space.sample() for _ in range(e)])
+                rand = np.array([model.action_space.sample() for _ in range(n)])
                 greedy = np.where(explore, rand, greedy)
             return greedy, None
-        model._last_obs = obs
-        action, _ = model._sample_action(model.learning_starts, model.action_noise, n_envs=e)
-        return action, None
+        # SAC / TD3: OffPolicyAlgorithm._sample_action (policy sample, then the action noise in
+        # the scaled [-1, 1] space), restricted to the emitting elements' noise processes
+        unscaled, _ = model.predict(obs, deterministic=False)
+        scaled = model.policy.scale_action(unscaled)
+        if model.action_noise is not None:
+            noise = np.asarray(model.action_noise())
+            if noise.ndim == 2:
+                noise = noise[m.numpy()]
+            scaled = np.clip(scaled + noise, -1, 1)
+        return model.policy.unscale_action(scaled), None
 
     def store(self, transition: TensorDict, mask: Tensor) -> None:
         self.emitted.mark(mask)
@@ -399,10 +468,14 @@ class SB3Agent(DeepAgent):
                     buf_action = rows["action"].round().long().numpy()
                 else:
                     buf_action = np.clip(model.policy.scale_action(rows["action"].float().numpy()), -1.0, 1.0)
-                model.replay_buffer.extend(rows["observation"].numpy(), rows["next_observation"].numpy(),
-                                           buf_action, rows["reward"].numpy(),
-                                           rows["absorbing"].numpy().astype(np.float32),
-                                           discount.float().numpy())
+                model.replay_buffer.extend(
+                    rows["observation"].numpy(),
+                    rows["next_observation"].numpy(),
+                    buf_action,
+                    rows["reward"].numpy(),
+                    rows["absorbing"].numpy().astype(np.float32),
+                    discount.float().numpy(),
+                )
             else:
                 m = mask[r].cpu()
                 rows["raw_action"] = self.emitted.get("action", r, m)
@@ -411,8 +484,9 @@ class SB3Agent(DeepAgent):
                 rows["mask"] = m.clone()
                 self._rollouts[r].append(rows)
             model.num_timesteps += n
-            model._update_current_progress_remaining(min(model.num_timesteps, self.total_timesteps),
-                                                     self.total_timesteps)
+            model._update_current_progress_remaining(
+                min(model.num_timesteps, self.total_timesteps), self.total_timesteps
+            )
             if self.algo == "DQN":
                 for _ in range(n):
                     model._on_step()
@@ -437,8 +511,11 @@ class SB3Agent(DeepAgent):
 
     # ------------------------------------------------------------------ fits
     def _train_diagnostics(self, model) -> dict[str, float]:  # noqa: ANN001
-        return {k.split("/", 1)[1]: float(v) for k, v in model.logger.name_to_value.items()
-                if k.startswith("train/") and np.isscalar(v)}
+        return {
+            k.split("/", 1)[1]: float(v)
+            for k, v in model.logger.name_to_value.items()
+            if k.startswith("train/") and np.isscalar(v)
+        }
 
     def _fit_off_policy(self, r: int) -> dict[str, float]:
         model = self.models[r]
@@ -471,24 +548,47 @@ class SB3Agent(DeepAgent):
         obs, next_obs = dense("observation"), dense("next_observation")
         with torch.no_grad():
             v = model.policy.predict_values(obs.reshape(c * e, -1).to(model.device)).reshape(c, e).cpu()
-            v_next = model.policy.predict_values(next_obs.reshape(c * e, -1).to(model.device)).reshape(c, e).cpu()
-        adv = semi_markov_gae(v, v_next, dense("reward"), dense("discount", 1.0), dense("absorbing", True),
-                              dense("last", True), mask, model.gae_lambda)
+            v_next = (
+                model.policy.predict_values(next_obs.reshape(c * e, -1).to(model.device)).reshape(c, e).cpu()
+            )
+        adv = semi_markov_gae(
+            v,
+            v_next,
+            dense("reward"),
+            dense("discount", 1.0),
+            dense("absorbing", True),
+            dense("last", True),
+            mask,
+            model.gae_lambda,
+        )
         valid = mask.reshape(-1)
 
         def flat(x: Tensor) -> Tensor:
             return x.reshape(c * e, *x.shape[2:])[valid]
 
-        return {"observation": flat(obs), "action": flat(dense("raw_action")), "value": flat(v),
-                "log_prob": flat(dense("log_prob")), "advantage": flat(adv), "returns": flat(adv + v)}
+        return {
+            "observation": flat(obs),
+            "action": flat(dense("raw_action")),
+            "value": flat(v),
+            "log_prob": flat(dense("log_prob")),
+            "advantage": flat(adv),
+            "returns": flat(adv + v),
+        }
 
     def _fit_ppo(self, r: int) -> dict[str, float]:
         model, batch = self.models[r], self.ppo_batch(r)
         if batch is None:
             return {}
         n = batch["value"].shape[0]
-        buf = RolloutBuffer(n, model.observation_space, model.action_space, device=model.device,
-                            gae_lambda=model.gae_lambda, gamma=model.gamma, n_envs=1)
+        buf = RolloutBuffer(
+            n,
+            model.observation_space,
+            model.action_space,
+            device=model.device,
+            gae_lambda=model.gae_lambda,
+            gamma=model.gamma,
+            n_envs=1,
+        )
         buf.observations[:, 0] = batch["observation"].numpy()
         buf.actions[:, 0] = batch["action"].reshape(n, -1).numpy()
         buf.values[:, 0] = batch["value"].numpy()
@@ -537,8 +637,14 @@ class SB3Agent(DeepAgent):
             tensors[name] = obj
         return objs, tensors
 
-    _COUNTERS = ("num_timesteps", "_n_updates", "_n_calls", "exploration_rate", "_current_progress_remaining",
-                 "_episode_num")
+    _COUNTERS = (
+        "num_timesteps",
+        "_n_updates",
+        "_n_calls",
+        "exploration_rate",
+        "_current_progress_remaining",
+        "_episode_num",
+    )
 
     def _run_state(self, r: int) -> dict:
         model = self.models[r]
@@ -571,6 +677,13 @@ class SB3Agent(DeepAgent):
 
     def _run_parameters(self, r: int) -> list[Tensor]:
         return list(self.models[r].policy.parameters())
+
+
+def _copy(x):  # noqa: ANN001, ANN202
+    try:
+        return copy.deepcopy(x)
+    except Exception:  # noqa: BLE001  (an uncopyable object is shared)
+        return x
 
 
 def _clone(x):  # noqa: ANN001, ANN202

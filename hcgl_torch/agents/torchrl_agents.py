@@ -53,17 +53,20 @@ def replay_tensordict(rows: dict[str, Tensor], discrete: bool = False) -> Tensor
     ``steps_to_next_obs`` (= duration)."""
     n = rows["reward"].shape[0]
     action = rows["action"].round().long().reshape(n) if discrete else rows["action"].float()
-    return TensorDict({
-        "observation": rows["observation"],
-        "action": action,
-        "steps_to_next_obs": rows["duration"].reshape(n, 1),
-        "next": {
-            "observation": rows["next_observation"],
-            "reward": rows["reward"].reshape(n, 1),
-            "done": rows["last"].reshape(n, 1),
-            "terminated": rows["absorbing"].reshape(n, 1),
+    return TensorDict(
+        {
+            "observation": rows["observation"],
+            "action": action,
+            "steps_to_next_obs": rows["duration"].reshape(n, 1),
+            "next": {
+                "observation": rows["next_observation"],
+                "reward": rows["reward"].reshape(n, 1),
+                "done": rows["last"].reshape(n, 1),
+                "terminated": rows["absorbing"].reshape(n, 1),
+            },
         },
-    }, batch_size=[n])
+        batch_size=[n],
+    )
 
 
 def element_sequences(batches: list[TensorDict], masks: list[Tensor], envs: int) -> tuple[TensorDict, Tensor]:
@@ -182,18 +185,38 @@ class TorchRLAgent(DeepAgent):
             raise ValueError("TorchRLAgent('DQN') needs n_actions (the block's action is the action index)")
         if algo == "SAC" and n_actions is not None:
             raise ValueError("TorchRLAgent('SAC') is for continuous actions; n_actions is for DQN/PPO")
-        super().__init__(runs=runs, gamma=gamma, seed=seed, name=name or f"torchrl_{algo.lower()}",
-                         action_low=action_low, action_high=action_high, action_dim=action_dim,
-                         n_actions=n_actions, device=device, save_replay_buffer=save_replay_buffer,
-                         action_dtype=action_dtype)
+        super().__init__(
+            runs=runs,
+            gamma=gamma,
+            seed=seed,
+            name=name or f"torchrl_{algo.lower()}",
+            action_low=action_low,
+            action_high=action_high,
+            action_dim=action_dim,
+            n_actions=n_actions,
+            device=device,
+            save_replay_buffer=save_replay_buffer,
+            action_dtype=action_dtype,
+        )
         self.algo = algo
         self.hidden = tuple(hidden) if hidden is not None else ((256, 256) if algo == "SAC" else (64, 64))
         self.lr, self.batch_size, self.buffer_size = float(lr), int(batch_size), int(buffer_size)
-        self.learning_starts, self.gradient_steps, self.tau = int(learning_starts), int(gradient_steps), float(tau)
+        self.learning_starts, self.gradient_steps, self.tau = (
+            int(learning_starts),
+            int(gradient_steps),
+            float(tau),
+        )
         self.alpha_init = float(alpha_init)
-        self.n_epochs, self.clip_epsilon, self.gae_lambda = int(n_epochs), float(clip_epsilon), float(gae_lambda)
-        self.entropy_coeff, self.critic_coeff, self.max_grad_norm = float(entropy_coeff), float(critic_coeff), \
-            float(max_grad_norm)
+        self.n_epochs, self.clip_epsilon, self.gae_lambda = (
+            int(n_epochs),
+            float(clip_epsilon),
+            float(gae_lambda),
+        )
+        self.entropy_coeff, self.critic_coeff, self.max_grad_norm = (
+            float(entropy_coeff),
+            float(critic_coeff),
+            float(max_grad_norm),
+        )
         self.eps_init, self.eps_end, self.eps_steps = float(eps_init), float(eps_end), int(eps_steps)
         self.loss_kwargs = dict(loss_kwargs or {})
         self.num_timesteps: list[int] = []
@@ -205,13 +228,18 @@ class TorchRLAgent(DeepAgent):
         if not self.built:
             self.num_timesteps = [0] * self.runs
             self.n_updates = [0] * self.runs
-        self._rollouts = [[] for _ in range(self.runs)]
-        self.emitted = EmittedActions(self.runs, envs)
+            self._rollouts = [[] for _ in range(self.runs)]
+            self.emitted = EmittedActions(self.runs, envs)
         super().setup(obs_dim, action_dim, envs, rng)
 
     def _mlp(self, n_in: int, n_out: int) -> nn.Module:
-        return MLP(in_features=n_in, out_features=n_out, num_cells=list(self.hidden), activation_class=nn.ReLU,
-                   device=self.device)
+        return MLP(
+            in_features=n_in,
+            out_features=n_out,
+            num_cells=list(self.hidden),
+            activation_class=nn.ReLU,
+            device=self.device,
+        )
 
     def _continuous_actor(self) -> ProbabilisticActor:
         low = torch.as_tensor(self.low, device=self.device)
@@ -219,9 +247,12 @@ class TorchRLAgent(DeepAgent):
         net = nn.Sequential(self._mlp(self.obs_dim, 2 * self.action_dim), NormalParamExtractor())
         return ProbabilisticActor(
             TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
-            in_keys=["loc", "scale"], spec=Bounded(low, high, (self.action_dim,), device=self.device),
-            distribution_class=TanhNormal, distribution_kwargs={"low": low, "high": high},
-            return_log_prob=True, default_interaction_type=ExplorationType.RANDOM,
+            in_keys=["loc", "scale"],
+            spec=Bounded(low, high, (self.action_dim,), device=self.device),
+            distribution_class=TanhNormal,
+            distribution_kwargs={"low": low, "high": high},
+            return_log_prob=True,
+            default_interaction_type=ExplorationType.RANDOM,
         )
 
     def _build(self, r: int) -> _RunModules:
@@ -231,45 +262,72 @@ class TorchRLAgent(DeepAgent):
             m.actor = self._continuous_actor()
             m.action_spec = m.actor.spec["action"]
             m.qvalue = ValueOperator(self._mlp(od + a, 1), in_keys=["observation", "action"])
-            m.loss = SACLoss(m.actor, m.qvalue, num_qvalue_nets=2, loss_function="l2", alpha_init=self.alpha_init,
-                             action_spec=m.action_spec, delay_qvalue=True, **self.loss_kwargs)
+            m.loss = SACLoss(
+                m.actor,
+                m.qvalue,
+                num_qvalue_nets=2,
+                loss_function="l2",
+                alpha_init=self.alpha_init,
+                action_spec=m.action_spec,
+                delay_qvalue=True,
+                **self.loss_kwargs,
+            )
             m.loss.make_value_estimator(ValueEstimators.TD0, gamma=self.gamma)
             m.optimizers = {
-                "actor": torch.optim.Adam(list(m.loss.actor_network_params.flatten_keys().values()), lr=self.lr),
-                "critic": torch.optim.Adam(list(m.loss.qvalue_network_params.flatten_keys().values()), lr=self.lr),
+                "actor": torch.optim.Adam(
+                    list(m.loss.actor_network_params.flatten_keys().values()), lr=self.lr
+                ),
+                "critic": torch.optim.Adam(
+                    list(m.loss.qvalue_network_params.flatten_keys().values()), lr=self.lr
+                ),
                 "alpha": torch.optim.Adam([m.loss.log_alpha], lr=self.lr),
             }
         elif self.algo == "DQN":
             spec = m.action_spec = Categorical(self.n_actions, device=self.device)
             m.actor = QValueActor(self._mlp(od, self.n_actions), in_keys=["observation"], spec=spec)
-            m.egreedy = EGreedyModule(spec=spec, eps_init=self.eps_init, eps_end=self.eps_end,
-                                      annealing_num_steps=self.eps_steps)
+            m.egreedy = EGreedyModule(
+                spec=spec, eps_init=self.eps_init, eps_end=self.eps_end, annealing_num_steps=self.eps_steps
+            )
             m.policy = TensorDictSequential(m.actor, m.egreedy)
-            m.loss = DQNLoss(m.actor, action_space="categorical", delay_value=True, loss_function="l2",
-                             **self.loss_kwargs)
+            m.loss = DQNLoss(
+                m.actor, action_space="categorical", delay_value=True, loss_function="l2", **self.loss_kwargs
+            )
             m.loss.make_value_estimator(ValueEstimators.TD0, gamma=self.gamma)
             m.optimizers = {"q": torch.optim.Adam(m.loss.parameters(), lr=self.lr)}
         else:  # PPO
             if self.discrete:
                 m.actor = ProbabilisticActor(
-                    TensorDictModule(self._mlp(od, self.n_actions), in_keys=["observation"], out_keys=["logits"]),
-                    in_keys=["logits"], spec=Categorical(self.n_actions, device=self.device),
-                    distribution_class=torch.distributions.Categorical, return_log_prob=True,
+                    TensorDictModule(
+                        self._mlp(od, self.n_actions), in_keys=["observation"], out_keys=["logits"]
+                    ),
+                    in_keys=["logits"],
+                    spec=Categorical(self.n_actions, device=self.device),
+                    distribution_class=torch.distributions.Categorical,
+                    return_log_prob=True,
                     default_interaction_type=ExplorationType.RANDOM,
                 )
             else:
                 m.actor = self._continuous_actor()
             m.critic = ValueOperator(self._mlp(od, 1), in_keys=["observation"])
-            kwargs = {"clip_epsilon": self.clip_epsilon, "entropy_bonus": self.entropy_coeff > 0,
-                      "entropy_coeff": self.entropy_coeff, "critic_coeff": self.critic_coeff,
-                      "loss_critic_type": "l2", "normalize_advantage": True, **self.loss_kwargs}
+            kwargs = {
+                "clip_epsilon": self.clip_epsilon,
+                "entropy_bonus": self.entropy_coeff > 0,
+                "entropy_coeff": self.entropy_coeff,
+                "critic_coeff": self.critic_coeff,
+                "loss_critic_type": "l2",
+                "normalize_advantage": True,
+                **self.loss_kwargs,
+            }
             m.loss = ClipPPOLoss(m.actor, m.critic, **kwargs)
             m.loss.make_value_estimator(ValueEstimators.GAE, gamma=self.gamma, lmbda=self.gae_lambda)
             m.optimizers = {"ppo": torch.optim.Adam(m.loss.parameters(), lr=self.lr)}
         if self.algo in ("SAC", "DQN"):
             m.updater = SoftUpdate(m.loss, tau=self.tau)
-            m.buffer = ReplayBuffer(storage=LazyTensorStorage(self.buffer_size, device=self.device),
-                                    sampler=RandomSampler(), batch_size=self.batch_size)
+            m.buffer = ReplayBuffer(
+                storage=LazyTensorStorage(self.buffer_size, device=self.device),
+                sampler=RandomSampler(),
+                batch_size=self.batch_size,
+            )
         return m
 
     # ------------------------------------------------------------------ protocol
@@ -277,30 +335,36 @@ class TorchRLAgent(DeepAgent):
         if self.built:
             self.emitted.mark(mask)
 
-    def act(self, obs: Tensor) -> Tensor:
-        e = obs.shape[1]
-        outs, logps = [], []
+    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
+        use = self._act_mask(obs, mask)
+        r_, e = obs.shape[:2]
+        out = torch.zeros(r_, e, self.action_dim)
+        logp = torch.zeros(r_, e)
+        explore = not self.deterministic
+        mode = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
         for r in range(self.runs):
+            mr = use[r]
+            n = int(mr.sum())
+            if n == 0:
+                continue
             m = self.models[r]
-            td = TensorDict({"observation": obs[r].detach().to(self.device, torch.float32)}, batch_size=[e])
-            with self.streams.use(r), torch.no_grad():
-                explore = not self.deterministic
-                mode = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
+            td = TensorDict(
+                {"observation": obs[r][mr.to(obs.device)].detach().to(self.device, torch.float32)},
+                batch_size=[n],
+            )
+            with self.streams.use(r, numpy=False), torch.no_grad():
                 if explore and self.algo != "PPO" and self.num_timesteps[r] < self.learning_starts:
-                    action = m.action_spec.rand((e,))  # warm-up: uniform over the action space
+                    action = m.action_spec.rand((n,))  # warm-up: uniform over the action space
                 else:
                     with set_exploration_type(mode):
-                        out = (m.policy if self.algo == "DQN" else m.actor)(td)
-                    action = out["action"]
-                    if self.algo == "PPO":
-                        logps.append(out["action_log_prob"].reshape(e).float().cpu())
-            outs.append(action.reshape(e, -1).float().cpu())
-        actions = torch.stack(outs)
-        if self.algo == "PPO" and logps:
-            self.emitted.record(action=actions, log_prob=torch.stack(logps))
-        else:
-            self.emitted.record()
-        return self._emit(actions, obs)
+                        res = (m.policy if self.algo == "DQN" else m.actor)(td)
+                    action = res["action"]
+                    if self.algo == "PPO" and explore:
+                        logp[r][mr] = res["action_log_prob"].reshape(n).float().cpu()
+            out[r][mr] = action.reshape(n, -1).float().cpu()
+        if self.algo == "PPO":  # what the next stored transitions of these elements used
+            self.emitted.record(mask, action=out, log_prob=logp)
+        return self._emit(out, obs)
 
     def store(self, transition: TensorDict, mask: Tensor) -> None:
         self.emitted.mark(mask)
@@ -318,8 +382,7 @@ class TorchRLAgent(DeepAgent):
                 td.set("action_log_prob", self.emitted.get("log_prob", r, mr))
                 self._rollouts[r].append((td, mr.clone()))
             else:
-                with self.streams.use(r):
-                    m.buffer.extend(td.to(self.device))
+                m.buffer.extend(td.to(self.device))
                 if self.algo == "DQN":
                     m.egreedy.step(n)
             self.num_timesteps[r] += n
@@ -328,7 +391,7 @@ class TorchRLAgent(DeepAgent):
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
         per_run: dict[int, dict[str, float]] = {}
         for r in self._runs_to_fit(run_mask):
-            with self.streams.use(r):
+            with self.streams.use(r, numpy=False):
                 d = self._fit_ppo(r) if self.algo == "PPO" else self._fit_off_policy(r)
             if d:
                 per_run[r] = d
@@ -344,7 +407,10 @@ class TorchRLAgent(DeepAgent):
     # ------------------------------------------------------------------ fits
     def _fit_off_policy(self, r: int) -> dict[str, float]:
         m = self.models[r]
-        if not (self.num_timesteps[r] > 0 and self.num_timesteps[r] > self.learning_starts) or len(m.buffer) == 0:
+        if (
+            not (self.num_timesteps[r] > 0 and self.num_timesteps[r] > self.learning_starts)
+            or len(m.buffer) == 0
+        ):
             return {}
         steps = self.gradient_steps if self.gradient_steps >= 0 else self._since_fit[r]
         sums: dict[str, float] = {}
@@ -384,7 +450,7 @@ class TorchRLAgent(DeepAgent):
         for _ in range(self.n_epochs):
             perm = torch.randperm(n, device=self.device)
             for start in range(0, n, mb):
-                batch = flat[perm[start:start + mb]]
+                batch = flat[perm[start : start + mb]]
                 out = m.loss(batch)
                 total = sum(v for k, v in out.items() if k.startswith("loss"))
                 opt.zero_grad(set_to_none=True)

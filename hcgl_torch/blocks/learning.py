@@ -202,11 +202,14 @@ class LearningBlock(Block):
         restart = start if cycle.reset_only else start | ends
         state["ret"] = torch.where(restart, 0.0, state["ret"])
         state["disc"] = torch.where(restart, 1.0, state["disc"])
-        agent.start_episode(view(obs), view(start))
-        new_action = agent.act(view(obs)).reshape(*batch, -1)
-        action = where(emit, new_action.to(state["action"].dtype), state["action"])
-        if self.check_nan and bool(torch.isnan(action).any()):
-            raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
+        # one host sync: skip the agent entirely on cycles where no element needs an action
+        action = state["action"]
+        if bool(emit.any()):
+            agent.start_episode(view(obs), view(start))
+            new_action = agent.act(view(obs), view(emit)).reshape(*batch, -1)
+            action = where(emit, new_action.to(action.dtype), action)
+            if self.check_nan and bool(torch.isnan(action).any()):
+                raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
         state["action"] = action
         state["held_for"] = torch.where(emit, 0, held)
         state["prev_obs"] = where(emit, obs, state["prev_obs"])
@@ -216,7 +219,8 @@ class LearningBlock(Block):
         frame.write(self.alarm_key, local_last)
 
     def _init_state(self, state: dict, obs: Tensor, batch: torch.Size) -> None:
-        probe = self.agent.act(self._runs_view(obs)).reshape(*batch, -1)
+        probe = self.agent.act(self._runs_view(obs), torch.zeros(self._runs_view(obs).shape[:2], dtype=torch.bool,
+                                                                 device=obs.device)).reshape(*batch, -1)
         dev = obs.device
         state["prev_obs"] = torch.zeros_like(obs)
         state["action"] = torch.zeros_like(probe)

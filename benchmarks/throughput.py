@@ -1,0 +1,114 @@
+"""Env-steps per second: raw env, engine overhead, and full learning graphs.
+
+    python benchmarks/throughput.py [--threads 1] [--batches 1 16 256 4096] [--repeats 3]
+
+(a) raw batched ShipSteering (small) ``env.step`` with random actions;
+(b) the same env through a graph of trivial function blocks with an alarm-gated hold;
+(c) the hierarchical ship-small H_GPOMDP_PGPE graph with learning (``Runner.learn``);
+(d) Segway H_RWR_RWR with learning.
+B = R x E with R = B runs of one env each. Median of ``--repeats``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT))
+
+import segway as segway_recipe  # noqa: E402
+import ship_steering_small as ship_recipe  # noqa: E402
+
+from envs import SegwayLinearMotion, ShipSteering  # noqa: E402
+from hcgl_torch import ControlGraph, FunctionBlock, Runner, SampleHold  # noqa: E402
+
+
+def median_rate(fn, repeats: int) -> float:
+    """Median env-steps/s of ``fn() -> steps``."""
+    fn()  # warm-up
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        steps = fn()
+        rates.append(steps / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def raw_env(b: int, cycles: int):
+    env = ShipSteering(small=True, batch_size=[b, 1])
+    td = env.reset()
+    gen = torch.Generator().manual_seed(0)
+
+    def run() -> int:
+        nonlocal td
+        for _ in range(cycles):
+            td.set("action", (torch.rand(b, 1, 1, generator=gen) - 0.5) * 0.5)
+            td = env.step_and_maybe_reset(td)[1]
+        return b * cycles
+
+    return run
+
+
+def engine_only(b: int, cycles: int):
+    env = ShipSteering(small=True, batch_size=[b, 1])
+    graph = ControlGraph([
+        FunctionBlock(lambda o: torch.remainder(torch.floor(o[..., 0]), 10) == 0, ["observation"],
+                      [("tick", "alarm")], name="tick"),
+        SampleHold("hold", ["observation"], ["held"], alarm_keys=[("tick", "alarm")]),
+        FunctionBlock(lambda o, h: 0.01 * (o[..., 2:3] - h[..., 2:3]), ["observation", "held"], ["action"],
+                      name="act"),
+    ], env=env, check_finite=False)
+    runner = Runner(env, graph)
+
+    def run() -> int:
+        return int(runner.evaluate(1, log=False).steps.sum())
+
+    return run
+
+
+def learning_graph(kind: str, b: int):
+    if kind == "ship":
+        env = ShipSteering(small=True, batch_size=[b, 1])
+        args = SimpleNamespace(gpomdp_estimator="2018", accumulator_mode="episode", setting="H_GPOMDP_PGPE")
+        graph = ship_recipe.hierarchical_graph(env, b, args)
+    else:
+        env = SegwayLinearMotion(batch_size=[b, 1])
+        graph = segway_recipe.hierarchical_graph(env, b, "H_RWR_RWR")
+    runner = Runner(env, graph)
+
+    def run() -> int:
+        return int(runner.learn(1).steps.sum())
+
+    return run
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 4096])
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--cycles", type=int, default=200, help="cycles per repeat for (a)")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {args.threads} thread(s), median of {args.repeats}")
+    header = f"{'B':>6} {'(a) env':>12} {'(b) engine':>12} {'(c) ship H':>12} {'(d) segway H':>12} " \
+             f"{'(b)/(a)':>8} {'(c)/(a)':>8}"
+    print(header)
+    for b in args.batches:
+        a = median_rate(raw_env(b, args.cycles), args.repeats)
+        e = median_rate(engine_only(b, args.cycles), args.repeats)
+        c = median_rate(learning_graph("ship", b), args.repeats)
+        d = median_rate(learning_graph("segway", b), args.repeats)
+        print(f"{b:>6} {a:>12,.0f} {e:>12,.0f} {c:>12,.0f} {d:>12,.0f} {e / a:>8.3f} {c / a:>8.3f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,52 @@
+"""R runs batched in one process equal R one-run processes with seeds s, s+1, ..."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "recipes"))
+
+import segway as segway_recipe  # noqa: E402
+import ship_steering_big as big_recipe  # noqa: E402
+import ship_steering_small as small_recipe  # noqa: E402
+
+from envs import SegwayLinearMotion, ShipSteering  # noqa: E402
+from hcgl_torch import Runner  # noqa: E402
+
+ARGS = SimpleNamespace(gpomdp_estimator="2018", accumulator_mode="episode", heading="original")
+
+
+def build(kind: str, runs: int, seed: int):
+    if kind == "ship_small_H":
+        env = ShipSteering(small=True, batch_size=[runs, 1], seed=seed)
+        return env, small_recipe.hierarchical_graph(env, runs, ARGS)
+    if kind == "ship_big_ghavamzadeh":
+        env = ShipSteering(small=False, batch_size=[runs, 1], seed=seed)
+        return env, big_recipe.ghavamzadeh_graph(env, runs, ARGS)
+    env = SegwayLinearMotion(batch_size=[runs, 1], seed=seed)
+    return env, segway_recipe.hierarchical_graph(env, runs, "H_REPS_RWR")
+
+
+def curve(kind: str, runs: int, seed: int, episodes: int) -> torch.Tensor:
+    env, graph = build(kind, runs, seed)
+    runner = Runner(env, graph, seed=seed)
+    if kind.startswith("segway"):
+        graph.block("high").frozen = False
+    out = []
+    for _ in range(2):
+        runner.learn(episodes)
+        out.append(runner.evaluate(2).J)
+    return torch.stack(out, 1)  # [R, 2]
+
+
+@pytest.mark.parametrize("kind,episodes", [("ship_small_H", 12), ("segway_H", 4), ("ship_big_ghavamzadeh", 2)])
+def test_batched_runs_equal_separate_runs(kind, episodes):
+    batched = curve(kind, 3, seed=5, episodes=episodes)
+    separate = torch.cat([curve(kind, 1, seed=5 + r, episodes=episodes) for r in range(3)])
+    torch.testing.assert_close(batched, separate, rtol=1e-6, atol=1e-6)
+    assert not torch.equal(batched[0], batched[1])  # the runs really differ
