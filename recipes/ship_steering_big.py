@@ -13,23 +13,14 @@ from __future__ import annotations
 
 import math
 
+import ship_steering_small as small_field
 import torch
-from common import base_parser, config_from_args, heading_and_distance, wrap_angle
+from common import base_parser, config_from_args, wrap_angle
 from ship_steering_small import draw_trajectories
 
 from envs import ShipSteering
 from hcgl_torch import ControlGraph, FunctionBlock, LearningBlock, RewardAccumulator, SampleHold, Selector
-from hcgl_torch.agents import (
-    GPOMDP,
-    PGPE,
-    AdaptiveStep,
-    DeterministicControlPolicy,
-    DiagonalGaussianPolicy,
-    GaussianDiagonalDistribution,
-    PolynomialBasis,
-    QLambda,
-    Tiles,
-)
+from hcgl_torch.agents import GPOMDP, AdaptiveStep, DiagonalGaussianPolicy, QLambda, Tiles
 from hcgl_torch.experiment import Experiment
 
 SETTINGS = ["H_GPOMDP_PGPE", "ghavamzadeh"]
@@ -37,27 +28,10 @@ LOW_ALARMS = [("straight", "alarm"), ("diagonal", "alarm")]
 
 
 def hierarchical_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
-    """§4.3: as the small-field graph, with F = 1000 and the low level terminating within 2 m."""
-    high = LearningBlock(
-        "high",
-        GPOMDP(DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[500.0, 500.0], std_init=[255.0, 255.0]),
-               AdaptiveStep(50.0), runs=runs, gamma=1.0, estimator=args.gpomdp_estimator),
-        in_keys=["observation"], out_key="setpoint", reward_key="option_reward",
-        alarm_keys=[("low", "alarm")], horizon=100, episodes_per_fit=80)
-    low = LearningBlock(
-        "low",
-        PGPE(DeterministicControlPolicy(PolynomialBasis([0], [1])),
-             GaussianDiagonalDistribution(mu=[0.0], sigma=[1e-3]), AdaptiveStep(5e-4), runs=runs, gamma=0.99),
-        in_keys=[("err", "dtheta"), ("err", "distance")], out_key="action", reward_key="low_reward",
-        termination=lambda obs: obs[..., 1] <= 2.0, horizon=100, episodes_per_fit=10)
-    return ControlGraph([
-        RewardAccumulator("option_reward", in_key="reward", reset_keys=[("low", "alarm")], gamma=0.99,
-                          mode=args.accumulator_mode),
-        high,
-        FunctionBlock(heading_and_distance, ["setpoint", "observation"], ["err"], name="f1"),
-        FunctionBlock(torch.cos, [("err", "dtheta")], ["low_reward"], name="f2"),
-        low,
-    ], env=env)
+    """§4.3: the small-field graph on the 1000 m field: high mean [500, 500] (F/2), std 255,
+    eps 50, fit every 80 episodes; the low level terminates within 2 m."""
+    return small_field.hierarchical_graph(env, runs, args, high_eps=50.0, high_std=255.0,
+                                          high_episodes_per_fit=80, reach=2.0)
 
 
 # ------------------------------------------------------------------------ ghavamzadeh

@@ -35,21 +35,25 @@ from hcgl_torch.experiment import Experiment
 SETTINGS = ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
 
 
-def hierarchical_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
-    """Fig. 1: accumulator -> high (GPOMDP setpoint) -> f1 (bearing, distance) -> low (PGPE gain)."""
+def hierarchical_graph(env: ShipSteering, runs: int, args, high_eps: float = 10.0, high_std: float = 40.0,
+                       high_episodes_per_fit: int = 20, reach: float = 0.2) -> ControlGraph:
+    """Fig. 1: accumulator -> high (GPOMDP setpoint) -> f1 (bearing, distance) -> low (PGPE gain).
+
+    The defaults are the small field's (§4.1); the big field (§4.3) passes its own.
+    """
     f = env.field_size
     high = LearningBlock(
         "high",
-        GPOMDP(DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[f / 2, f / 2], std_init=[40.0, 40.0]),
-               AdaptiveStep(10.0), runs=runs, gamma=1.0, estimator=args.gpomdp_estimator),
+        GPOMDP(DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[f / 2, f / 2], std_init=[high_std, high_std]),
+               AdaptiveStep(high_eps), runs=runs, gamma=1.0, estimator=args.gpomdp_estimator),
         in_keys=["observation"], out_key="setpoint", reward_key="option_reward",
-        alarm_keys=[("low", "alarm")], horizon=100, episodes_per_fit=20)
+        alarm_keys=[("low", "alarm")], horizon=100, episodes_per_fit=high_episodes_per_fit)
     low = LearningBlock(
         "low",
         PGPE(DeterministicControlPolicy(PolynomialBasis([0], [1])),
              GaussianDiagonalDistribution(mu=[0.0], sigma=[1e-3]), AdaptiveStep(5e-4), runs=runs, gamma=0.99),
         in_keys=[("err", "dtheta"), ("err", "distance")], out_key="action", reward_key="low_reward",
-        termination=lambda obs: obs[..., 1] <= 0.2, horizon=100, episodes_per_fit=10)
+        termination=lambda obs: obs[..., 1] <= reach, horizon=100, episodes_per_fit=10)
     return ControlGraph([
         RewardAccumulator("option_reward", in_key="reward", reset_keys=[("low", "alarm")], gamma=0.99,
                           mode=args.accumulator_mode),
