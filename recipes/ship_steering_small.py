@@ -35,25 +35,48 @@ from hcgl_torch.experiment import Experiment
 SETTINGS = ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
 
 
+def deep_agent(spec: str, runs: int, low, high, seed: int):
+    """A deep agent from a CLI name: sb3-sac, sb3-td3, sb3-ppo, torchrl-sac, torchrl-ppo."""
+    library, algo = spec.split("-")
+    if library == "sb3":
+        from hcgl_torch.agents import SB3Agent
+
+        return SB3Agent(algo.upper(), runs=runs, gamma=0.99, action_low=low, action_high=high, seed=seed)
+    from hcgl_torch.agents import TorchRLAgent
+
+    return TorchRLAgent(algo.upper(), runs=runs, gamma=0.99, action_low=low, action_high=high, seed=seed)
+
+
 def hierarchical_graph(env: ShipSteering, runs: int, args, high_eps: float = 10.0, high_std: float = 40.0,
                        high_episodes_per_fit: int = 20, reach: float = 0.2) -> ControlGraph:
     """Fig. 1: accumulator -> high (GPOMDP setpoint) -> f1 (bearing, distance) -> low (PGPE gain).
 
     The defaults are the small field's (§4.1); the big field (§4.3) passes its own.
+    ``args.high_agent`` / ``args.low_agent`` (if present) swap in a deep agent for a level.
     """
     f = env.field_size
-    high = LearningBlock(
-        "high",
-        GPOMDP(DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[f / 2, f / 2], std_init=[high_std, high_std]),
-               AdaptiveStep(high_eps), runs=runs, gamma=1.0, estimator=args.gpomdp_estimator),
-        in_keys=["observation"], out_key="setpoint", reward_key="option_reward",
-        alarm_keys=[("low", "alarm")], horizon=100, episodes_per_fit=high_episodes_per_fit)
-    low = LearningBlock(
-        "low",
-        PGPE(DeterministicControlPolicy(PolynomialBasis([0], [1])),
-             GaussianDiagonalDistribution(mu=[0.0], sigma=[1e-3]), AdaptiveStep(5e-4), runs=runs, gamma=0.99),
-        in_keys=[("err", "dtheta"), ("err", "distance")], out_key="action", reward_key="low_reward",
-        termination=lambda obs: obs[..., 1] <= reach, horizon=100, episodes_per_fit=10)
+    high_spec, low_spec = getattr(args, "high_agent", "gpomdp"), getattr(args, "low_agent", "pgpe")
+    if high_spec == "gpomdp":
+        high_agent = GPOMDP(DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[f / 2, f / 2],
+                                                   std_init=[high_std, high_std]),
+                            AdaptiveStep(high_eps), runs=runs, gamma=1.0, estimator=args.gpomdp_estimator)
+        high_fit = {"episodes_per_fit": high_episodes_per_fit}
+    else:  # one option per transition, semi-Markov (discounted by gamma ** option length)
+        high_agent = deep_agent(high_spec, runs, [0.0, 0.0], [f, f], getattr(args, "seed", 0))
+        high_fit = {"steps_per_fit": 1}
+    if low_spec == "pgpe":
+        low_agent = PGPE(DeterministicControlPolicy(PolynomialBasis([0], [1])),
+                         GaussianDiagonalDistribution(mu=[0.0], sigma=[1e-3]), AdaptiveStep(5e-4), runs=runs,
+                         gamma=0.99)
+        low_fit = {"episodes_per_fit": 10}
+    else:
+        low_agent = deep_agent(low_spec, runs, [-env.omega_max], [env.omega_max], getattr(args, "seed", 0))
+        low_fit = {"steps_per_fit": 512 if low_spec.endswith("ppo") else 1}
+    high = LearningBlock("high", high_agent, in_keys=["observation"], out_key="setpoint", reward_key="option_reward",
+                         alarm_keys=[("low", "alarm")], horizon=100, **high_fit)
+    low = LearningBlock("low", low_agent, in_keys=[("err", "dtheta"), ("err", "distance")], out_key="action",
+                        reward_key="low_reward", termination=lambda obs: obs[..., 1] <= reach, horizon=100,
+                        **low_fit)
     return ControlGraph([
         RewardAccumulator("option_reward", in_key="reward", reset_keys=[("low", "alarm")], gamma=0.99,
                           mode=args.accumulator_mode),
@@ -104,6 +127,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="GPOMDP gradient: the original's executed estimator or the correct one")
     parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",
                         help="high-level reward discount counted from the episode (original) or option start")
+    parser.add_argument("--low-agent", choices=["pgpe", "sb3-sac", "sb3-td3", "sb3-ppo", "torchrl-sac",
+                                                "torchrl-ppo"], default="pgpe",
+                        help="H setting: the low level's agent (the paper: pgpe)")
+    parser.add_argument("--high-agent", choices=["gpomdp", "sb3-td3", "sb3-sac", "torchrl-sac"], default="gpomdp",
+                        help="H setting: the high level's agent (the paper: gpomdp)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -111,7 +139,10 @@ def main(argv: list[str] | None = None) -> None:
     build = hierarchical_graph if args.setting == "H_GPOMDP_PGPE" else flat_graph
     graph = build(env, args.runs, args)
     config = config_from_args("ship_small", args, gpomdp_estimator=args.gpomdp_estimator,
-                              accumulator_mode=args.accumulator_mode)
+                              accumulator_mode=args.accumulator_mode, low_agent=args.low_agent,
+                              high_agent=args.high_agent)
+    if args.low_agent != "pgpe" or args.high_agent != "gpomdp":
+        config.setting += f"_{args.high_agent}_{args.low_agent}"
     Experiment(config, env, graph, trajectories=draw_trajectories, run_dir=args.resume,
                progress=not args.no_progress).run()
 

@@ -24,7 +24,30 @@ from hcgl_torch.agents.reps import REPS, reps_dual, reps_dual_grad, solve_eta
 from hcgl_torch.agents.rwr import RWR
 from hcgl_torch.agents.steps import AdaptiveStep, LearningRate, StepRule
 
+# Deep agents import SB3/TorchRL (about a second): loaded on first use.
+_LAZY = {
+    "SB3Agent": "hcgl_torch.agents.sb3",
+    "SemiMarkovReplayBuffer": "hcgl_torch.agents.sb3_buffers",
+    "semi_markov_gae": "hcgl_torch.agents.sb3_buffers",
+    "TorchRLAgent": "hcgl_torch.agents.torchrl_agents",
+    "DeepAgent": "hcgl_torch.agents.deep_common",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'hcgl_torch.agents' has no attribute {name!r}")
+
+
 __all__ = [
+    "SB3Agent",
+    "TorchRLAgent",
+    "DeepAgent",
+    "SemiMarkovReplayBuffer",
+    "semi_markov_gae",
     "TRANSITION_KEYS",
     "Agent",
     "BlackBoxAgent",

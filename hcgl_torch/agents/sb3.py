@@ -40,11 +40,9 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3 import DQN, PPO, SAC, TD3
-from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
+from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.logger import KVWriter, Logger, TensorBoardOutputFormat
 from stable_baselines3.common.noise import NormalActionNoise, VectorizedActionNoise
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
-from stable_baselines3.common.vec_env import VecNormalize
 from tensordict import TensorDict
 from torch import Tensor
 
@@ -56,163 +54,10 @@ from hcgl_torch.agents.deep_common import (
     observation_space,
     run_rows,
 )
+from hcgl_torch.agents.sb3_buffers import SemiMarkovReplayBuffer, _TagPrefix, semi_markov_gae
 
 ALGORITHMS = {"SAC": SAC, "TD3": TD3, "DQN": DQN, "PPO": PPO}
 OFF_POLICY = ("SAC", "TD3", "DQN")
-
-
-# ---------------------------------------------------------------------------- replay buffer
-
-
-class SemiMarkovReplayBuffer(ReplayBuffer):
-    """An SB3 ``ReplayBuffer`` with a per-transition discount.
-
-    ``discounts[i] = gamma**duration_i`` is stored with each transition and returned as
-    ``ReplayBufferSamples.discounts``, which SB3 2.9's SAC/TD3/DQN use in place of ``gamma``
-    in the TD target. ``dones`` hold *absorbing* (truncated or option-ended transitions
-    bootstrap), so timeout handling is off by default.
-
-    :param gamma: discount of transitions added without an explicit one (``add``).
-    """
-
-    def __init__(self, *args: Any, gamma: float = 0.99, **kwargs: Any) -> None:
-        kwargs.setdefault("handle_timeout_termination", False)
-        super().__init__(*args, **kwargs)
-        if self.optimize_memory_usage:
-            raise ValueError("SemiMarkovReplayBuffer does not support optimize_memory_usage=True")
-        self.gamma = float(gamma)
-        self.discounts = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
-
-    def add(self, obs, next_obs, action, reward, done, infos, discount=None) -> None:  # noqa: ANN001
-        pos = self.pos
-        super().add(obs, next_obs, action, reward, done, infos)
-        self.discounts[pos] = self.gamma if discount is None else np.asarray(discount, dtype=np.float32)
-
-    def extend(
-        self,
-        obs: np.ndarray,
-        next_obs: np.ndarray,
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        discount: np.ndarray,
-    ) -> None:
-        """Append N transitions at once (``n_envs == 1``; arrays with a leading dim N)."""
-        if self.n_envs != 1:
-            raise ValueError("extend() needs a buffer with n_envs=1")
-        n = len(reward)
-        if n == 0:
-            return
-        if n > self.buffer_size:  # only the newest fit
-            obs, next_obs, action = (
-                obs[-self.buffer_size :],
-                next_obs[-self.buffer_size :],
-                action[-self.buffer_size :],
-            )
-            reward, done, discount = (
-                reward[-self.buffer_size :],
-                done[-self.buffer_size :],
-                discount[-self.buffer_size :],
-            )
-            self.pos = (self.pos + n - self.buffer_size) % self.buffer_size
-            n = self.buffer_size
-        idx = (self.pos + np.arange(n)) % self.buffer_size
-        self.observations[idx, 0] = obs.reshape(n, *self.obs_shape)
-        self.next_observations[idx, 0] = next_obs.reshape(n, *self.obs_shape)
-        self.actions[idx, 0] = action.reshape(n, self.action_dim)
-        self.rewards[idx, 0] = reward
-        self.dones[idx, 0] = done
-        self.timeouts[idx, 0] = 0.0
-        self.discounts[idx, 0] = discount
-        if self.pos + n >= self.buffer_size:
-            self.full = True
-        self.pos = int((self.pos + n) % self.buffer_size)
-
-    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
-        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
-        next_obs = self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env)
-        data = (
-            self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
-            self.actions[batch_inds, env_indices, :],
-            next_obs,
-            (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(
-                -1, 1
-            ),
-            self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
-            self.discounts[batch_inds, env_indices].reshape(-1, 1),
-        )
-        return ReplayBufferSamples(*tuple(map(self.to_torch, data)))
-
-    # state (optional part of the agent's state)
-    _ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts", "discounts")
-
-    def state_dict(self) -> dict:
-        n = self.buffer_size if self.full else self.pos
-        return {
-            "pos": self.pos,
-            "full": self.full,
-            "size": n,
-            **{k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in self._ARRAYS},
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        n = state["size"]
-        for k in self._ARRAYS:
-            getattr(self, k)[:n] = state[k].numpy()
-        self.pos, self.full = state["pos"], state["full"]
-
-
-def semi_markov_gae(
-    values: Tensor,
-    next_values: Tensor,
-    reward: Tensor,
-    discount: Tensor,
-    absorbing: Tensor,
-    last: Tensor,
-    mask: Tensor,
-    gae_lambda: float,
-) -> Tensor:
-    """Advantages ``[C, E]`` of transitions stored over C cycles by E elements (``mask``).
-
-    Per element, over its stored transitions in time order:
-    ``delta = r + discount (1 - absorbing) V(s') - V(s)``,
-    ``A = delta + discount * lambda * (1 - last) * A_next`` (``A_next = 0`` after its last
-    transition of the batch), with ``discount = gamma**duration``.
-    """
-    adv = torch.zeros_like(reward)
-    carry = torch.zeros_like(reward[0])
-    not_abs, not_last = (~absorbing).to(reward.dtype), (~last).to(reward.dtype)
-    delta = reward + discount * not_abs * next_values - values
-    for c in range(reward.shape[0] - 1, -1, -1):
-        a = delta[c] + discount[c] * gae_lambda * not_last[c] * carry
-        carry = torch.where(mask[c], a, carry)
-        adv[c] = a
-    return adv
-
-
-# ---------------------------------------------------------------------------- logging
-
-
-class _TagPrefix(KVWriter):
-    """Writes an SB3 logger's values to a shared TensorBoard writer, tags prefixed."""
-
-    def __init__(self, out: TensorBoardOutputFormat, prefix: str) -> None:
-        self.out, self.prefix = out, prefix
-
-    def write(
-        self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...]], step: int = 0
-    ) -> None:
-        self.out.write(
-            {self.prefix + k: v for k, v in key_values.items()},
-            {self.prefix + k: v for k, v in key_excluded.items()},
-            step,
-        )
-
-    def close(self) -> None:
-        pass
-
-
-# ---------------------------------------------------------------------------- the agent
 
 
 class SB3Agent(DeepAgent):
