@@ -375,4 +375,10 @@ def write_back(td: TensorDictBase, frame: Frame, state: dict, out_keys: list[tup
     out = {"blocks": blocks, "prev_alarms": {key_str(k): v for k, v in state["prev_alarms"].items()}}
     if state.get("last_action") is not None:
         out["last_action"] = state["last_action"]
-    td.set(STATE, TensorDict(out, batch_size=batch, device=td.device))
+    old = td.get(STATE, None)
+    new = TensorDict(out, batch_size=batch, device=td.device)
+    if old is not None:  # keep the runner's flags and anything else stored beside the state
+        for key in ("first", "last", "live"):
+            if key in old.keys():
+                new.set(key, old.get(key))
+    td.set(STATE, new)

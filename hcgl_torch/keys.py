@@ -19,10 +19,6 @@ STATE = "hcgl"
 FIRST = (STATE, "first")
 LAST = (STATE, "last")
 LIVE = (STATE, "live")
-#: Where the graph keeps the alarm values of the previous cycle.
-PREV_ALARMS = (STATE, "prev_alarms")
-#: Where blocks keep their per-element state: ``(STATE, "blocks", <block name>)``.
-BLOCK_STATE = (STATE, "blocks")
 #: Interface keys the environment provides to blocks.
 OBSERVATION = "observation"
 REWARD = "reward"
@@ -88,13 +84,6 @@ def where_value(mask: Tensor, new: Value, old: Value) -> Value:
     return {k: where_value(mask, v, old[k]) for k, v in new.items()}
 
 
-def clone_value(value):
-    """Deep copy of a tensor or a nested dict of tensors."""
-    if isinstance(value, Tensor):
-        return value.clone()
-    return {k: clone_value(v) for k, v in value.items()}
-
-
 class Frame(dict):
     """The data of one graph pass: a flat ``dict`` from key tuples to tensors.
 
@@ -152,8 +141,3 @@ def _nest(flat: dict) -> dict:
         node[k[-1]] = v
     return out
 
-
-def nested_to_tensordict(d: dict, batch_size: torch.Size, device=None) -> TensorDictBase:
-    from tensordict import TensorDict
-
-    return TensorDict(d, batch_size=batch_size, device=device)

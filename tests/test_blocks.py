@@ -83,3 +83,18 @@ def test_tensorboard_event_files(tmp_path):
     assert {"J/mean", "L/mean", "J/run_001", "low/return", "low/param_norm", "learn/J"} <= tags
     assert [e.step for e in acc.Scalars("J/mean")] == [0, 1]
     assert acc.Scalars("L/mean")[0].value == 5.0
+
+
+def test_block_alone_is_a_tensordict_module():
+    from tensordict import TensorDict
+
+    block = Integrator("int", "u", "x", dt=2.0)
+    ones = torch.ones(3, dtype=torch.bool)
+    td = TensorDict(u=torch.ones(3, 1), hcgl=TensorDict(first=ones, last=~ones, live=ones, batch_size=[3]),
+                    batch_size=[3])
+    block(td)
+    assert td["x"][:, 0].tolist() == [2.0, 2.0, 2.0]
+    td["hcgl", "first"] = ~ones
+    block(td)  # the state travels in td["hcgl", "blocks", "int"]
+    assert td["x"][:, 0].tolist() == [4.0, 4.0, 4.0]
+    assert torch.equal(td["hcgl", "blocks", "int", "x"], td["x"])

@@ -17,11 +17,9 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
 from hcgl_torch.keys import (
-    BLOCK_STATE,
     FIRST,
     LAST,
     LIVE,
-    PREV_ALARMS,
     Frame,
     NestedKey,
     as_keys,
@@ -237,4 +235,4 @@ def _readable(frame: Frame, key: tuple[str, ...]) -> bool:
         return False
 
 
-__all__ = ["Block", "Cycle", "GraphError", "Pass", "BLOCK_STATE", "PREV_ALARMS"]
+__all__ = ["Block", "Cycle", "GraphError", "Pass"]
