@@ -271,6 +271,18 @@ class EmittedActions:
 # ---------------------------------------------------------------------------- base class
 
 
+def check_algorithm(owner: str, algo: str, algorithms, n_actions: int | None, continuous: tuple[str, ...]) -> str:
+    """Validate an algorithm name against its action kind; returns it upper-cased."""
+    algo = algo.upper()
+    if algo not in algorithms:
+        raise ValueError(f"{owner}: algo must be one of {list(algorithms)}, got {algo!r}")
+    if algo == "DQN" and n_actions is None:
+        raise ValueError(f"{owner}('DQN') needs n_actions (the block's action is the action index)")
+    if algo in continuous and n_actions is not None:
+        raise ValueError(f"{owner}('{algo}') is for continuous actions; n_actions is for DQN/PPO")
+    return algo
+
+
 class DeepAgent(Agent):
     """One deep-RL model per run behind the :class:`~hcgl_torch.agents.base.Agent` protocol.
 

@@ -51,6 +51,7 @@ from hcgl_torch.agents.deep_common import (
     EmittedActions,
     PlaceholderEnv,
     action_space,
+    check_algorithm,
     observation_space,
     run_rows,
 )
@@ -126,13 +127,7 @@ class SB3Agent(DeepAgent):
         action_dtype: torch.dtype = torch.float32,
         **algo_kwargs: Any,
     ) -> None:
-        algo = algo.upper()
-        if algo not in ALGORITHMS:
-            raise ValueError(f"SB3Agent: algo must be one of {list(ALGORITHMS)}, got {algo!r}")
-        if algo == "DQN" and n_actions is None:
-            raise ValueError("SB3Agent('DQN') needs n_actions (the block's action is the action index)")
-        if algo in ("SAC", "TD3") and n_actions is not None:
-            raise ValueError(f"SB3Agent('{algo}') is for continuous actions; n_actions is for DQN/PPO")
+        algo = check_algorithm("SB3Agent", algo, ALGORITHMS, n_actions, continuous=("SAC", "TD3"))
         super().__init__(
             runs=runs,
             gamma=gamma,

@@ -42,7 +42,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, EGreedyModule, ProbabilisticActor, QValueActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss, DQNLoss, SACLoss, SoftUpdate, ValueEstimators
 
-from hcgl_torch.agents.deep_common import DeepAgent, EmittedActions, run_rows
+from hcgl_torch.agents.deep_common import DeepAgent, EmittedActions, check_algorithm, run_rows
 
 ALGORITHMS = ("SAC", "PPO", "DQN")
 
@@ -178,13 +178,7 @@ class TorchRLAgent(DeepAgent):
         action_dtype: torch.dtype = torch.float32,
         loss_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        algo = algo.upper()
-        if algo not in ALGORITHMS:
-            raise ValueError(f"TorchRLAgent: algo must be one of {list(ALGORITHMS)}, got {algo!r}")
-        if algo == "DQN" and n_actions is None:
-            raise ValueError("TorchRLAgent('DQN') needs n_actions (the block's action is the action index)")
-        if algo == "SAC" and n_actions is not None:
-            raise ValueError("TorchRLAgent('SAC') is for continuous actions; n_actions is for DQN/PPO")
+        algo = check_algorithm("TorchRLAgent", algo, ALGORITHMS, n_actions, continuous=("SAC",))
         super().__init__(
             runs=runs,
             gamma=gamma,
