@@ -215,7 +215,7 @@ def test_graph_as_torchrl_policy_rollout():
 
 def test_rewards_and_returns_reported_per_run():
     env = CounterEnv((2, 1), horizon=4, gamma=0.5)
-    graph, _, _ = two_level(env, low_horizon=100)
+    graph, _, _ = two_level(env, low_horizon=100, runs=2)
     stats = Runner(env, graph).evaluate(3)
     # episode k: action k every step (k-th start), J_k = k (1 + .5 + .25 + .125)
     assert stats.J.tolist() == pytest.approx([3.75, 3.75])

@@ -113,3 +113,11 @@ def test_block_returning_wrong_batch_shape():
 def test_learning_block_needs_one_fit_trigger():
     with pytest.raises(GraphError, match=r"block 'l': give exactly one of"):
         LearningBlock("l", RecordingAgent(), ["observation"], "action", "reward")
+
+
+def test_agent_runs_must_match_the_batch_run_dim():
+    env = CounterEnv((4, 1))
+    g = ControlGraph([LearningBlock("l", RecordingAgent(runs=2), ["observation"], "action", "reward",
+                                    episodes_per_fit=1)], env=env)
+    with pytest.raises(GraphError, match=r"block 'l': its agent holds R=2 runs, but the batch \(4, 1\) has 4"):
+        Runner(env, g).evaluate(1)

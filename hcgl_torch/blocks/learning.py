@@ -122,10 +122,12 @@ class LearningBlock(Block):
 
     def _bind(self, obs: Tensor) -> None:
         obs_dim = obs.shape[-1]
+        batch = tuple(obs.shape[:-1])
+        runs_of_batch = batch[0] if len(batch) >= 2 else 1  # the envs' rule: a 0-/1-D batch is one run
+        if runs_of_batch != self.runs:
+            raise GraphError(f"block '{self.name}': its agent holds R={self.runs} runs, but the batch {batch} has "
+                             f"{runs_of_batch} (the leading dim of a batch with 2+ dims is the run dim)")
         envs = obs.numel() // (obs_dim * self.runs)
-        if obs.numel() != envs * obs_dim * self.runs:
-            raise GraphError(f"block '{self.name}': batch {tuple(obs.shape[:-1])} has no leading run dim "
-                             f"of size R={self.runs}")
         action_dim = self.agent.action_dim or getattr(getattr(self.agent, "policy", None), "action_dim", None) or 1
         self.agent.setup(obs_dim, int(action_dim), envs, self._rng)
         self._bound = True
