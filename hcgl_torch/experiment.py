@@ -148,6 +148,7 @@ class Experiment:
             self._write_config()
             self.graph.render(self.dir / "graph")
         bar = None
+        summary = None
         if self.progress:
             from tqdm import tqdm
 
@@ -165,14 +166,15 @@ class Experiment:
             dt = time.perf_counter() - t0
             self.epoch_seconds.append(dt)
             self._save_checkpoint(epoch + 1)
-            self._write_results()  # after every epoch, so an interrupted run is readable
+            summary = self._write_results()  # after every epoch, so an interrupted run is readable
             if bar is not None:
                 rate = (self.runner.total_steps - steps0) / max(dt, 1e-9)
                 bar.set_postfix(J=f"{stats.J.mean():.2f}", L=f"{stats.L.mean():.0f}", steps_s=f"{rate:,.0f}")
                 bar.update(1)
         if bar is not None:
             bar.close()
-        summary = self._write_results()
+        if summary is None:  # resumed after the last epoch: nothing ran, write once
+            summary = self._write_results()
         (self.dir / "DONE").write_text(f"{cfg.epochs} epochs\n")
         if self.trajectories is not None:
             self.trajectories(self.runner, self.dir)

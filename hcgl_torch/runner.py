@@ -143,7 +143,7 @@ class Runner:
         live_runs = counts < n_episodes
         while bool(live_runs.any()):
             all_live = bool(live_runs.all())
-            live = ones if all_live else live_runs.reshape(R, *([1] * (len(batch) - 1))).expand(batch)
+            live = ones if all_live else per_element(live_runs, batch)
             td, frame = self._cycle(td, live, all_live)
             if callback is not None:
                 callback(frame_to_tensordict(frame))
@@ -166,8 +166,7 @@ class Runner:
                 reset = done
             else:
                 # runs that finished their quota are not reset (their env idles, as if alone)
-                still = live_runs.reshape(R, *([1] * (len(batch) - 1))).expand(batch) if batch else live_runs[0]
-                reset = done & still
+                reset = done & per_element(live_runs, batch)
             if bool(reset.any()):
                 td = self._reset_done(td, reset)
         self.total_steps += int(steps.sum())
@@ -201,6 +200,13 @@ class Runner:
             no = torch.zeros(self.env.batch_size, dtype=torch.bool)
             self._no_cache = no
         return no
+
+
+def per_element(run_mask: Tensor, batch: torch.Size) -> Tensor:
+    """A per-run mask ``[R]`` broadcast to the batch (``[R, E, ...]``; R = 1 for 0-/1-D batches)."""
+    if len(batch) < 2:
+        return run_mask[0].expand(batch)
+    return run_mask.reshape(-1, *([1] * (len(batch) - 1))).expand(batch)
 
 
 def frame_to_tensordict(frame: Frame) -> TensorDict:
