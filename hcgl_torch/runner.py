@@ -38,8 +38,11 @@ class Runner:
     """Drives ``graph`` on ``env`` with batch ``[R, E]`` (or ``[E]``/``[]``: R = 1).
 
     Each :meth:`learn` / :meth:`evaluate` call resets every environment, drops partial fit
-    batches, and runs until every run has finished ``n_episodes`` episodes (a run that has
-    finished idles: its graph is frozen, its episodes are not counted).
+    batches, and runs until every run has finished ``n_episodes`` episodes. The quota is split
+    over a run's E elements up front (element e runs ``n // E + (e < n % E)`` episodes), so
+    that short episodes are not over-counted as they would be if the first ``n`` finishers
+    were taken. An element that has finished its quota idles: it is not reset, its graph
+    is frozen, nothing more of it is counted.
 
     Parameters
     ----------
@@ -133,17 +136,18 @@ class Runner:
         graph.run_pass(frame, self.state, first=ones, last=~ones, live=ones)
         td.set(graph.action_key, frame[graph.action_key])
         per_run = (R, -1)
-        counts = torch.zeros(R, dtype=torch.int64, device=dev)
+        quota = element_quotas(n_episodes, R, batch.numel() // R, dev)
+        counts = torch.zeros_like(quota)
         sum_j = torch.zeros(R, dtype=torch.float64, device=dev)
         sum_l = torch.zeros(R, dtype=torch.float64, device=dev)
         steps = torch.zeros(R, dtype=torch.int64, device=dev)
         ret = torch.zeros(batch, dtype=torch.float64, device=dev)
         disc = torch.ones(batch, dtype=torch.float64, device=dev)
         length = torch.zeros(batch, dtype=torch.int64, device=dev)
-        live_runs = counts < n_episodes
-        while bool(live_runs.any()):
-            all_live = bool(live_runs.all())
-            live = ones if all_live else per_element(live_runs, batch)
+        live_el = counts < quota
+        all_live = bool(live_el.all())
+        live = ones if all_live else live_el.reshape(batch)
+        while all_live or bool(live_el.any()):
             td, frame = self._cycle(td, live, all_live)
             if callback is not None:
                 callback(frame_to_tensordict(frame))
@@ -152,26 +156,24 @@ class Runner:
             disc = disc * self.gamma
             length = length + 1
             ended = (done & live).reshape(per_run)
-            rank = torch.cumsum(ended, dim=1)
-            accept = ended & (counts[:, None] + rank <= n_episodes)
-            sum_j += torch.where(accept, ret.reshape(per_run), 0.0).sum(1)
-            sum_l += torch.where(accept, length.reshape(per_run), 0).sum(1)
-            counts += accept.sum(1)
+            sum_j += torch.where(ended, ret.reshape(per_run), 0.0).sum(1)
+            sum_l += torch.where(ended, length.reshape(per_run), 0).sum(1)
+            counts += ended
             steps += live.reshape(per_run).sum(1)
             ret = torch.where(done, 0.0, ret)
             disc = torch.where(done, 1.0, disc)
             length = torch.where(done, 0, length)
-            live_runs = counts < n_episodes
-            if all_live and bool(live_runs.all()):
-                reset = done
-            else:
-                # runs that finished their quota are not reset (their env idles, as if alone)
-                reset = done & per_element(live_runs, batch)
+            live_el = counts < quota
+            all_live = bool(live_el.all())
+            live = ones if all_live else live_el.reshape(batch)
+            # elements that finished their quota are not reset (their env idles, as if alone)
+            reset = done if all_live else done & live
             if bool(reset.any()):
                 td = self._reset_done(td, reset)
         self.total_steps += int(steps.sum())
-        n = counts.clamp(min=1).to(torch.float64)
-        return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=counts, steps=steps)
+        episodes = counts.sum(1)
+        n = episodes.clamp(min=1).to(torch.float64)
+        return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=episodes, steps=steps)
 
     def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool) -> tuple[TensorDictBase, Frame]:
         """Step the env with the current action, then run the graph pass on what it returned."""
@@ -202,11 +204,10 @@ class Runner:
         return no
 
 
-def per_element(run_mask: Tensor, batch: torch.Size) -> Tensor:
-    """A per-run mask ``[R]`` broadcast to the batch (``[R, E, ...]``; R = 1 for 0-/1-D batches)."""
-    if len(batch) < 2:
-        return run_mask[0].expand(batch)
-    return run_mask.reshape(-1, *([1] * (len(batch) - 1))).expand(batch)
+def element_quotas(n_episodes: int, runs: int, envs: int, device: torch.device | str | None = None) -> Tensor:
+    """Episodes per element ``[R, E]``: ``n // E`` each, the first ``n % E`` elements one more."""
+    extra = (torch.arange(envs, device=device) < n_episodes % envs).to(torch.int64)
+    return (n_episodes // envs + extra).expand(runs, envs).clone()
 
 
 def frame_to_tensordict(frame: Frame) -> TensorDict:

@@ -59,7 +59,7 @@ def test_dynamical_state_resets_per_element():
     env = CounterEnv((1, 2), horizon=4, terminate_at=torch.tensor([[2, 0]]))
     graph = ControlGraph([Integrator("int", "observation", "x"), zero_action()], env=env)
     seen = []
-    Runner(env, graph).evaluate(2, callback=lambda td: seen.append(td["x"][0, :, 0].tolist()))
+    Runner(env, graph).evaluate(4, callback=lambda td: seen.append(td["x"][0, :, 0].tolist()))  # 2 per element
     # element 0 restarts at t=2 (x = 0 at its reset), element 1 runs 1, 3, 6, 10
     assert [row[0] for row in seen[:4]] == [1, 3, 1, 3]
     assert [row[1] for row in seen[:4]] == [1, 3, 6, 10]
@@ -98,3 +98,18 @@ def test_block_alone_is_a_tensordict_module():
     block(td)  # the state travels in td["hcgl", "blocks", "int"]
     assert td["x"][:, 0].tolist() == [4.0, 4.0, 4.0]
     assert torch.equal(td["hcgl", "blocks", "int", "x"], td["x"])
+
+
+def test_episode_quota_is_split_over_a_runs_elements():
+    # element 0's episodes last 1 step, the others 5: taking the first 3 finishers per run
+    # would count element 0 three times (L = 1); the per-element split counts one each
+    env = CounterEnv((2, 3), horizon=5, terminate_at=torch.tensor([[1, 0, 0], [0, 0, 0]]))
+    graph = ControlGraph([zero_action()], env=env)
+    stats = Runner(env, graph).evaluate(3)
+    assert stats.episodes.tolist() == [3, 3]
+    assert stats.L.tolist() == pytest.approx([(1 + 5 + 5) / 3, 5.0])
+    assert stats.steps.tolist() == [11, 15]
+    # 4 episodes over 3 elements: element 0 runs two, the others one
+    stats = Runner(env, graph).evaluate(4)
+    assert stats.episodes.tolist() == [4, 4]
+    assert stats.L.tolist() == pytest.approx([(1 + 1 + 5 + 5) / 4, 5.0])

@@ -84,7 +84,7 @@ def test_hold_per_element_with_different_alarm_times():
                       termination=lambda o: torch.remainder(o[..., 0], o[..., 1]) == 0, episodes_per_fit=100),
     ], env=env)
     sp = []
-    Runner(env, graph).learn(1, callback=lambda td: sp.append(td["setpoint"][0, :, 0].tolist()))
+    Runner(env, graph).learn(2, callback=lambda td: sp.append(td["setpoint"][0, :, 0].tolist()))  # one per element
     # setpoint = t + 1 at each high decision. Period 2: alarms at t=2,4,6,8 (a sub-episode
     # restarts the cycle after its alarm) -> decisions at t=3,5,7; period 3: alarms at
     # t=3,6 -> decisions at t=4,7. At t=9 the episode ends: no new action (hold).
