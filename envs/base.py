@@ -19,7 +19,8 @@ the ``"_reset"`` mask.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 from types import SimpleNamespace
 
 import torch
@@ -43,6 +44,34 @@ def scalar_consts(
     return SimpleNamespace(**{k: torch.tensor(v, dtype=dtype, device=device) for k, v in values.items()})
 
 
+def maybe_compile(fn: Callable, enabled: bool) -> Callable:
+    """``fn`` itself, or ``torch.compile(fn)`` (static shapes, one graph) with an eager fallback.
+
+    Compilation happens on the first call (seconds). If it fails there, e.g. on a machine
+    without a C++ compiler, a warning is issued and every later call runs ``fn`` eagerly.
+    The compiled kernels fuse the step's elementwise ops; they agree with eager to float
+    rounding (not bit for bit), so compare runs only within one mode.
+    """
+    if not enabled:
+        return fn
+    compiled = torch.compile(fn, dynamic=False, fullgraph=True)
+    impl = [compiled]
+
+    def call(*args: object) -> object:
+        try:
+            return impl[0](*args)
+        except Exception as err:
+            if impl[0] is fn:
+                raise
+            warnings.warn(f"torch.compile of {fn.__name__} failed ({type(err).__name__}: {err}); running eagerly",
+                          RuntimeWarning, stacklevel=2)
+            impl[0] = fn
+            return fn(*args)
+
+    call.__name__ = f"compiled_{fn.__name__}"
+    return call
+
+
 def run_count(batch_size: Sequence[int]) -> int:
     """Number of runs R of a batch shape: ``batch_size[0]`` for >= 2 dims, else 1."""
     return int(batch_size[0]) if len(batch_size) >= 2 else 1
@@ -63,6 +92,9 @@ class BatchedEnv(EnvBase):
         base seed; run r draws from the stream of seed ``seed + r``.
     salt:
         RunRNG salt distinguishing this environment's stream from agents' streams.
+    compile_step:
+        run the step's arithmetic through ``torch.compile`` (see :func:`maybe_compile`;
+        several times faster at large batches, seconds to compile on the first step).
     contiguous_obs:
         the state is stored component-major (``[obs_dim, *batch, 1]``, every component
         contiguous, which keeps the vectorised step cheap) and ``"observation"`` is the
@@ -87,6 +119,7 @@ class BatchedEnv(EnvBase):
         seed: int = 0,
         salt: int = 0,
         contiguous_obs: bool = False,
+        compile_step: bool = False,
     ) -> None:
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be float32 or float64, got {dtype}")
@@ -94,6 +127,7 @@ class BatchedEnv(EnvBase):
         self.dtype = dtype
         self.runs = run_count(self.batch_size)
         self.contiguous_obs = bool(contiguous_obs)
+        self.compile_step = bool(compile_step)
         self._salt = int(salt)
         dev = self._tensor_device
         self._elem_shape = (*self.batch_size, 1)

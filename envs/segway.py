@@ -23,7 +23,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.data import Bounded, Composite, Unbounded
 
-from envs.base import BatchedEnv, scalar_consts
+from envs.base import BatchedEnv, maybe_compile, scalar_consts
 from envs.ship_steering import wrap_angle
 
 MR, MP, IP, IR = 0.6, 2.55, 2.6e-2, 9.08e-4
@@ -130,6 +130,30 @@ def segway_integrate(
     return x, alpha, wp, bd
 
 
+def segway_transition(
+    state: Tensor, alive0: Tensor, u: Tensor, c: SimpleNamespace, substeps: int = SUBSTEPS
+) -> tuple[Tensor, Tensor, Tensor]:
+    """One ``dt`` of every element (pure; the env's step, compiled or not).
+
+    Parameters: ``state [4, *S]``, ``alive0`` (bool, S: alive before the step; the others
+    keep their state and get reward 0), ``u`` clipped torques (S), ``c`` from
+    :func:`segway_consts`. Returns ``(state', alive', reward)``; see the module docstring.
+    """
+    x0, al0, wp0, bd0 = state.unbind(0)
+    x, al, wp, bd = segway_integrate(x0, al0, wp0, bd0, u, DT, substeps, c)
+    x = torch.where(alive0, x, x0)
+    al = torch.where(alive0, wrap_angle(al, c.pi, c.inv_two_pi), al0)
+    wp = torch.where(alive0, wp, wp0)
+    bd = torch.where(alive0, bd, bd0)
+    fall = (al.abs() > c.half_pi) | (x.abs() > c.x_max)
+    q = Q_DIAG  # reward on the post-step state: -s'^T diag(q) s'
+    neg_cost = torch.addcmul(c.zero, x, x, value=-q[0])
+    for comp, qi in ((al, q[1]), (wp, q[2]), (bd, q[3])):
+        neg_cost = torch.addcmul(neg_cost, comp, comp, value=-qi)
+    reward = torch.where(alive0, torch.where(fall, c.fall_reward, neg_cost), c.zero)
+    return torch.stack([x, al, wp, bd]), alive0 & ~fall, reward
+
+
 class SegwayLinearMotion(BatchedEnv):
     """The linear-motion Segway task, batched.
 
@@ -137,7 +161,7 @@ class SegwayLinearMotion(BatchedEnv):
     ----------
     batch_size:
         any batch shape; the leading dim is the run dim for >= 2 dims (see :mod:`envs.base`).
-    device, dtype, seed, contiguous_obs:
+    device, dtype, seed, contiguous_obs, compile_step:
         see :class:`~envs.base.BatchedEnv` (the dynamics run in ``dtype``).
     substeps:
         RK4 substeps per ``dt`` (default :data:`SUBSTEPS`).
@@ -161,9 +185,12 @@ class SegwayLinearMotion(BatchedEnv):
         seed: int = 0,
         substeps: int = SUBSTEPS,
         contiguous_obs: bool = False,
+        compile_step: bool = False,
     ) -> None:
-        super().__init__(batch_size, device, dtype, seed, salt=0x5E6A, contiguous_obs=contiguous_obs)
+        super().__init__(batch_size, device, dtype, seed, salt=0x5E6A, contiguous_obs=contiguous_obs,
+                         compile_step=compile_step)
         self.substeps = int(substeps)
+        self._transition = maybe_compile(segway_transition, self.compile_step)
         dev, b = self._tensor_device, self.batch_size
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*b, 4), dtype=dtype, device=dev), shape=b, device=dev
@@ -180,19 +207,6 @@ class SegwayLinearMotion(BatchedEnv):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One ``dt`` of every element; see the module docstring for the reward."""
         u = tensordict.get("action").to(self.dtype).clamp(-MAX_U, MAX_U)
-        c, alive0 = self._c, self._alive
-        x0, al0, wp0, bd0 = self._comp
-        x, al, wp, bd = segway_integrate(x0, al0, wp0, bd0, u, DT, self.substeps, c)
-        buf = torch.empty_like(self._buf)
-        o = buf.unbind(0)
-        x = torch.where(alive0, x, x0, out=o[0])
-        al = torch.where(alive0, wrap_angle(al, c.pi, c.inv_two_pi), al0, out=o[1])
-        wp = torch.where(alive0, wp, wp0, out=o[2])
-        bd = torch.where(alive0, bd, bd0, out=o[3])
-        fall = (al.abs() > c.half_pi) | (x.abs() > c.x_max)
-        q = Q_DIAG  # reward on the post-step state: -s'^T diag(q) s'
-        neg_cost = torch.addcmul(c.zero, x, x, value=-q[0])
-        for comp, qi in ((al, q[1]), (wp, q[2]), (bd, q[3])):
-            neg_cost = torch.addcmul(neg_cost, comp, comp, value=-qi)
-        reward = torch.where(alive0, torch.where(fall, c.fall_reward, neg_cost), c.zero)
-        return self._commit(buf, alive0 & ~fall, alive0, reward)
+        alive0 = self._alive
+        buf, alive, reward = self._transition(self._buf, alive0, u, self._c, self.substeps)
+        return self._commit(buf, alive, alive0, reward)

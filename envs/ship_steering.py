@@ -23,7 +23,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.data import Bounded, Composite
 
-from envs.base import BatchedEnv, scalar_consts
+from envs.base import BatchedEnv, maybe_compile, scalar_consts
 
 V = 3.0
 T = 5.0
@@ -148,6 +148,15 @@ def ship_substeps(
     return out, left, active
 
 
+def ship_transition(state: Tensor, alive0: Tensor, r: Tensor, c: SimpleNamespace) -> tuple[Tensor, Tensor, Tensor]:
+    """One env step of every element (pure; the env's step, compiled or not): the new state
+    ``[4, *S]``, the alive flags and the reward (-1 while alive, -100 on leaving the field,
+    0 on the gate and once terminated)."""
+    new, left, alive = ship_substeps(*state.unbind(0), r, alive0, c)
+    reward = torch.where(left, c.out_reward, torch.where(alive, c.step_reward, c.zero))
+    return new, alive, reward
+
+
 def _heading_north(dtype: torch.dtype) -> float:
     """The ``dtype`` value nearest to pi/2 from below. float32's nearest value to pi/2 lies
     above it, so ``cos`` would be negative and a ship starting at ``x = 0`` heading north
@@ -170,7 +179,7 @@ class ShipSteering(BatchedEnv):
         ``[0,F]x[0,F]x[-pi,pi]x[-pi/12,pi/12]`` (drawn from the per-run RunRNG).
     batch_size:
         any batch shape; the leading dim is the run dim for >= 2 dims (see :mod:`envs.base`).
-    device, dtype, seed, contiguous_obs:
+    device, dtype, seed, contiguous_obs, compile_step:
         see :class:`~envs.base.BatchedEnv`.
 
     Keys: ``"observation"`` ``[*batch, 4]``, ``"action"`` ``[*batch, 1]``, ``"reward"``,
@@ -190,8 +199,11 @@ class ShipSteering(BatchedEnv):
         dtype: torch.dtype = torch.float32,
         seed: int = 0,
         contiguous_obs: bool = False,
+        compile_step: bool = False,
     ) -> None:
-        super().__init__(batch_size, device, dtype, seed, salt=0x5A1B, contiguous_obs=contiguous_obs)
+        super().__init__(batch_size, device, dtype, seed, salt=0x5A1B, contiguous_obs=contiguous_obs,
+                         compile_step=compile_step)
+        self._transition = maybe_compile(ship_transition, self.compile_step)
         self.small = bool(small)
         if self.small:
             self.field_size = 150.0
@@ -238,8 +250,6 @@ class ShipSteering(BatchedEnv):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One env step of every element (3 substeps); see the module docstring."""
         r = tensordict.get("action").to(self.dtype).clamp(-OMEGA_MAX, OMEGA_MAX)
-        c, alive0 = self._c, self._alive
-        buf, left, alive = ship_substeps(*self._comp, r, alive0, c, out=torch.empty_like(self._buf))
-        # -1 while alive, -100 on leaving, 0 on the gate (SUCCESS_REWARD) and once terminated
-        reward = torch.where(left, c.out_reward, torch.where(alive, c.step_reward, c.zero))
+        alive0 = self._alive
+        buf, alive, reward = self._transition(self._buf, alive0, r, self._c)
         return self._commit(buf, alive, alive0, reward)

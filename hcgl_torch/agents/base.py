@@ -37,6 +37,9 @@ TRANSITION_KEYS = ("observation", "action", "reward", "next_observation", "absor
 class Agent(nn.Module, ABC):
     """Base class of batched agents.
 
+    ``transition_keys`` names the transition entries :meth:`store` reads (default: all of
+    :data:`TRANSITION_KEYS`); the learning block builds and tracks only those.
+
     Parameters
     ----------
     runs:
@@ -44,6 +47,8 @@ class Agent(nn.Module, ABC):
     gamma:
         the agent's own discount in its induced environment.
     """
+
+    transition_keys: tuple[str, ...] = TRANSITION_KEYS
 
     def __init__(self, runs: int = 1, gamma: float = 1.0) -> None:
         super().__init__()

@@ -47,6 +47,8 @@ class BlackBoxAgent(Agent):
     :param dtype: dtype of the parameters.
     """
 
+    transition_keys = ("reward", "last")  # a black-box learner needs only each episode's return
+
     def __init__(
         self,
         policy: ParametricPolicy,
@@ -110,8 +112,9 @@ class BlackBoxAgent(Agent):
         self._disc = torch.where(mask, self._disc * self.gamma, self._disc)
         self._steps = self._steps + mask.to(torch.int64)
         end = mask & as_mask(transition["last"], self.runs, self.envs)
-        self._append(end)
-        self._restart(end)
+        if bool(end.any()):
+            self._append(end)
+            self._restart(end)
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
         run_mask = run_mask.reshape(self.runs).to(torch.bool)

@@ -90,6 +90,9 @@ class LearningBlock(Block):
         self.steps_per_fit = steps_per_fit
         self.frozen = frozen
         self.check_nan = check_nan
+        # per-step observations/actions are tracked only for agents that read them
+        self._tracks_steps = any(k in agent.transition_keys
+                                 for k in ("observation", "action", "next_observation", "duration"))
         # per-run counters are buffers, so they travel with the graph's state_dict
         self.register_buffer("n_fits", torch.zeros(agent.runs, dtype=torch.int64))
         self.register_buffer("since_fit", torch.zeros(agent.runs, dtype=torch.int64))
@@ -163,7 +166,7 @@ class LearningBlock(Block):
         view = self._runs_view
         active, first, last = cycle.active, cycle.first, cycle.last
         need_start = state["need_start"]
-        held = state["held_for"] + cycle.live.to(torch.int64)
+        held = state["held_for"] + cycle.live.to(torch.int64) if self._tracks_steps else None
         if cycle.reset_only:
             # every live element starts an episode: nothing to store, fit or log
             start = active
@@ -187,19 +190,12 @@ class LearningBlock(Block):
                 local_last = cont & (steps >= self.horizon)
             sub_last = last | local_last
             ends = cont & sub_last
+            any_end = bool(ends.any())
             if cycle.learning:
-                absorbing = frame.get(("terminated",))
-                absorbing = (absorbing.reshape(batch) if absorbing is not None else torch.zeros_like(cont))
-                if local_abs is not None:
-                    absorbing = absorbing | local_abs
-                transition = TensorDict(
-                    observation=view(state["prev_obs"]), action=view(state["action"]), reward=view(r),
-                    next_observation=view(obs), absorbing=view(absorbing), last=view(sub_last),
-                    duration=view(held), batch_size=(agent.runs, obs.numel() // (obs.shape[-1] * agent.runs)),
-                )
-                agent.store(transition, view(cont))
-                self._maybe_fit(view(cont), view(ends))
-            self._log_returns(state, r, cont, ends)
+                self._store(frame, state, obs, r, local_abs, sub_last, held, cont)
+                if any_end or self.steps_per_fit is not None:
+                    self._maybe_fit(view(cont), view(ends))
+            self._log_returns(state, r, cont, ends, any_end)
             emit = start | (cont & ~last)
         restart = start if cycle.reset_only else start | ends
         state["ret"] = torch.where(restart, 0.0, state["ret"])
@@ -213,12 +209,29 @@ class LearningBlock(Block):
             if self.check_nan and bool(torch.isnan(action).any()):
                 raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
         state["action"] = action
-        state["held_for"] = torch.where(emit, 0, held)
-        state["prev_obs"] = where(emit, obs, state["prev_obs"])
+        if self._tracks_steps:
+            state["held_for"] = torch.where(emit, 0, held)
+            state["prev_obs"] = where(emit, obs, state["prev_obs"])
         state["steps"] = torch.where(start, 0, steps)
         state["need_start"] = (need_start | local_last) & ~start
         frame.write(self.out_key, action)
         frame.write(self.alarm_key, local_last)
+
+    def _store(self, frame: Frame, state: dict, obs: Tensor, r: Tensor, local_abs: Tensor | None,
+               sub_last: Tensor, held: Tensor | None, cont: Tensor) -> None:
+        """Hand the agent this cycle's transitions (only the entries it reads)."""
+        agent, view = self.agent, self._runs_view
+        want = agent.transition_keys
+        entries = {"reward": view(r), "last": view(sub_last)}
+        if "absorbing" in want:
+            absorbing = frame.get(("terminated",))
+            absorbing = absorbing.reshape(cont.shape) if absorbing is not None else torch.zeros_like(cont)
+            entries["absorbing"] = view(absorbing if local_abs is None else absorbing | local_abs)
+        if self._tracks_steps:
+            entries.update(observation=view(state["prev_obs"]), action=view(state["action"]),
+                           next_observation=view(obs), duration=view(held))
+        transition = TensorDict(entries, batch_size=(agent.runs, obs.numel() // (obs.shape[-1] * agent.runs)))
+        agent.store(transition, view(cont))
 
     def _init_state(self, state: dict, obs: Tensor, batch: torch.Size) -> None:
         probe = self.agent.act(self._runs_view(obs), torch.zeros(self._runs_view(obs).shape[:2], dtype=torch.bool,
@@ -247,11 +260,13 @@ class LearningBlock(Block):
                 self.agent.clear()
             self.since_fit.masked_fill_(ready, 0)
 
-    def _log_returns(self, state: dict, r: Tensor, cont: Tensor, ends: Tensor) -> None:
+    def _log_returns(self, state: dict, r: Tensor, cont: Tensor, ends: Tensor, any_end: bool) -> None:
         disc = state["disc"]
         ret = state["ret"] + torch.where(cont, disc * r.to(torch.float64), 0.0)
         state["disc"] = torch.where(cont, disc * self.agent.gamma, disc)
         state["ret"] = ret
+        if not any_end:
+            return
         self.returns_sum += self._runs_view(torch.where(ends, ret, 0.0)).sum(-1)
         self.returns_count += self._runs_view(ends).sum(-1)
 
