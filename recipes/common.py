@@ -49,6 +49,8 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     p.add_argument("--evaluation", choices=["stochastic", "deterministic"], default="stochastic",
                    help="evaluation policy: the paper's (stochastic) or the mean")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
+                   help="torch.compile the env step (falls back to eager where compiling fails)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -58,7 +60,8 @@ def config_from_args(experiment: str, args: argparse.Namespace, **options) -> Ex
     return ExperimentConfig(experiment=experiment, setting=args.setting, runs=args.runs, envs=args.envs,
                             epochs=args.epochs, episodes=args.episodes, eval_episodes=args.eval_episodes,
                             seed=args.seed, out=args.out,
-                            options={"evaluation": args.evaluation, "threads": args.threads, **options})
+                            options={"evaluation": args.evaluation, "threads": args.threads,
+                                     "compile": args.compile, **options})
 
 
 
@@ -73,7 +76,7 @@ def record_first_episodes(runner, select) -> list[torch.Tensor]:
         values.append(select(td).reshape(td.numel(), -1).clone())
         dones.append(td["done"].reshape(-1).clone())
 
-    runner.evaluate(1, callback=record, log=False)
+    runner.evaluate(runner.env.batch_size.numel() // runner.runs, callback=record, log=False)  # one per element
     v = torch.stack(values, 1)  # [N, T, d]
     d = torch.stack(dones, 1)  # [N, T]
     ends = torch.where(d.any(1), d.float().argmax(1), torch.full((d.shape[0],), d.shape[1] - 1))

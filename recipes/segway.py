@@ -100,7 +100,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    env = SegwayLinearMotion(batch_size=[args.runs, args.envs], seed=args.seed)
+    env = SegwayLinearMotion(batch_size=[args.runs, args.envs], seed=args.seed,
+                          compile_step=args.compile)
     hierarchical = args.setting.startswith("H_")
     graph = (hierarchical_graph if hierarchical else flat_graph)(env, args.runs, args.setting)
 

@@ -157,7 +157,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    env = ShipSteering(small=False, batch_size=[args.runs, args.envs], seed=args.seed)
+    env = ShipSteering(small=False, batch_size=[args.runs, args.envs], seed=args.seed,
+                          compile_step=args.compile)
     schedule = None
     if args.setting == "ghavamzadeh":
         graph = ghavamzadeh_graph(env, args.runs, args)

@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=args.seed)
+    env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=args.seed,
+                          compile_step=args.compile)
     build = hierarchical_graph if args.setting == "H_GPOMDP_PGPE" else flat_graph
     graph = build(env, args.runs, args)
     config = config_from_args("ship_small", args, gpomdp_estimator=args.gpomdp_estimator,

@@ -14,7 +14,7 @@ RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 if str(RECIPES) not in sys.path:
     sys.path.insert(0, str(RECIPES))
 
-TINY = ["--runs", "2", "--epochs", "1", "--episodes", "2", "--eval-episodes", "1", "--no-progress", "--threads", "1"]
+TINY = ["--runs", "2", "--epochs", "1", "--episodes", "2", "--eval-episodes", "1", "--no-progress", "--threads", "1", "--no-compile"]
 CASES = [("ship_steering_small", s) for s in ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]] + \
         [("ship_steering_big", s) for s in ["H_GPOMDP_PGPE", "ghavamzadeh"]] + \
         [("segway", s) for s in ["H_RWR_RWR", "H_REPS_RWR", "REPS", "RWR"]]
@@ -55,7 +55,7 @@ def test_new_folder_per_run(tmp_path):
 
 def test_resume_gives_identical_results(tmp_path):
     base = ["--setting", "H_GPOMDP_PGPE", "--runs", "2", "--episodes", "3", "--eval-episodes", "2",
-            "--no-progress", "--threads", "1"]
+            "--no-progress", "--threads", "1", "--no-compile"]
     full, part = tmp_path / "full", tmp_path / "part"
     run_recipe("ship_steering_small", [*base, "--epochs", "2", "--out", str(full)])
     run_recipe("ship_steering_small", [*base, "--epochs", "1", "--out", str(part)])  # "interrupted" after 1
