@@ -335,6 +335,8 @@ def _run_black_box_script(agent, R: int, E: int, seed: int):  # noqa: ANN001, AN
     """Drive ``agent`` with scripted rewards; returns per fit: (run_mask, batches, before, after)."""
     agent.setup(1, 1, E, RunRNG(seeds_for_runs(seed, R)))
     agent.start_episode(torch.zeros(R, E, 1), torch.ones(R, E, dtype=torch.bool))
+    # the distribution each element's theta was drawn from
+    origin = agent.distribution.get_flat().double().numpy()[:, None].repeat(E, 1)
     ret = np.zeros((R, E))
     disc = np.ones((R, E))
     steps = np.zeros((R, E), dtype=int)
@@ -345,8 +347,8 @@ def _run_black_box_script(agent, R: int, E: int, seed: int):  # noqa: ANN001, AN
         for r in range(R):
             if run_mask[r]:
                 for e in range(E):
-                    if steps[r, e] > 0:  # partial segment, restarted
-                        batch[r].append((agent.theta[r, e].double().numpy(), ret[r, e]))
+                    if agent.fit_partial and steps[r, e] > 0:  # partial segment, restarted
+                        batch[r].append((agent.theta[r, e].double().numpy(), ret[r, e], origin[r, e].copy()))
                         ret[r, e], disc[r, e], steps[r, e] = 0.0, 1.0, 0
         before = agent.distribution.get_flat().double()
         agent.fit(torch.tensor(run_mask))
@@ -366,11 +368,14 @@ def _run_black_box_script(agent, R: int, E: int, seed: int):  # noqa: ANN001, AN
             disc[r, e] *= agent.gamma
             steps[r, e] += 1
             if step["last"][r, e]:
-                batch[r].append((agent.theta[r, e].double().numpy(), ret[r, e]))
+                batch[r].append((agent.theta[r, e].double().numpy(), ret[r, e], origin[r, e].copy()))
                 ret[r, e], disc[r, e], steps[r, e] = 0.0, 1.0, 0
         if k in (20, 41):
             fit([True, False, True] if k == 20 else [False, True, False])
         agent.start_episode(obs, step["last"])
+        flat = agent.distribution.get_flat().double().numpy()
+        for r, e in step["last"].nonzero().tolist():
+            origin[r, e] = flat[r]
     fit([True, True, True])
     return fits
 
@@ -382,24 +387,27 @@ def _numpy_mle(theta: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return mu, np.sqrt(d.dot((theta - mu) ** 2) / z)
 
 
+@pytest.mark.parametrize("fit_partial", [False, True], ids=["whole-episodes", "cut-partials"])
 @pytest.mark.parametrize("name", ["pgpe", "reps", "rwr"])
-def test_black_box_updates_match_numpy(name: str) -> None:
+def test_black_box_updates_match_numpy(name: str, fit_partial: bool) -> None:
     R, E, dim = 3, 2, 2
     dist = GaussianDiagonalDistribution(torch.tensor([0.2, -0.1]), torch.tensor([0.5, 1.5]))
     if name == "pgpe":
-        agent = PGPE(_linear_policy(), dist, AdaptiveStep(0.1), runs=R, gamma=0.9)
+        agent = PGPE(_linear_policy(), dist, AdaptiveStep(0.1), runs=R, gamma=0.9, fit_partial=fit_partial)
     elif name == "reps":
-        agent = REPS(_linear_policy(), dist, eps=0.3, runs=R, gamma=0.9)
+        agent = REPS(_linear_policy(), dist, eps=0.3, runs=R, gamma=0.9, fit_partial=fit_partial)
     else:
-        agent = RWR(_linear_policy(), dist, beta=0.8, runs=R, gamma=0.9)
+        agent = RWR(_linear_policy(), dist, beta=0.8, runs=R, gamma=0.9, fit_partial=fit_partial)
     for run_mask, batches, before, after in _run_black_box_script(agent, R, E, seed=6):
         for r in range(R):
             if not run_mask[r] or not batches[r]:
                 assert torch.equal(before[r], after[r])
                 continue
-            theta = np.stack([t for t, _ in batches[r]])
-            j = np.array([v for _, v in batches[r]])
-            mu, sigma = before[r, :dim].numpy(), before[r, dim:].numpy()
+            theta = np.stack([t for t, _, _ in batches[r]])
+            j = np.array([v for _, v, _ in batches[r]])
+            # PGPE scores each sample under the distribution it was drawn from
+            drawn_from = np.stack([o for _, _, o in batches[r]])
+            mu, sigma = drawn_from[:, :dim], drawn_from[:, dim:]
             if name == "pgpe":
                 g = np.concatenate([(theta - mu) / sigma**2, (theta - mu) ** 2 / sigma**3 - 1 / sigma], 1)
                 b = np.mean(j[:, None] * g**2, 0) / np.mean(g**2, 0)

@@ -408,3 +408,38 @@ def test_render(tmp_path: object) -> None:
     for p in (p1, p2):
         with open(p, "rb") as fh:
             assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("make", [lambda c: ShipSteering(small=True, batch_size=[2, 3], seed=1, compile_step=c),
+                                  lambda c: SegwayLinearMotion(batch_size=[2, 3], seed=1, compile_step=c)],
+                         ids=["ship", "segway"])
+def test_compiled_step_matches_eager(make):
+    envs_ = [make(False), make(True)]
+    g = torch.Generator().manual_seed(0)
+    actions = torch.rand(30, 2, 3, 1, generator=g) * 0.6 - 0.3
+    outs = []
+    for env in envs_:
+        td = env.reset()
+        rows = []
+        for a in actions:
+            td["action"] = a
+            nxt = env.step(td)["next"]
+            rows.append(torch.cat([nxt["observation"], nxt["reward"], nxt["done"].float()], -1))
+        outs.append(torch.stack(rows))
+    # fused kernels round differently, nothing more
+    torch.testing.assert_close(outs[1], outs[0], rtol=1e-4, atol=1e-4)
+
+
+def test_compile_falls_back_to_eager_with_a_warning(monkeypatch):
+    def no_compiler(fn, **kwargs):  # what a machine without a C++ compiler does on the first call
+        def fail(*args):
+            raise RuntimeError("InvalidCxxCompiler: no working C++ compiler found")
+        return fail
+
+    monkeypatch.setattr(torch, "compile", no_compiler)
+    f = envs.base.maybe_compile(lambda x: x * 3, True)
+    with pytest.warns(RuntimeWarning, match="running eagerly"):
+        assert f(torch.ones(2)).tolist() == [3.0, 3.0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # later calls stay eager, silently
+        assert f(torch.full((2,), 2.0)).tolist() == [6.0, 6.0]

@@ -43,11 +43,17 @@ class BlackBoxAgent(Agent):
     :param fit_partial: at a fit, an in-flight sub-episode with at least one stored step is
         included as a segment ``(theta, J so far)`` and continues as a fresh segment (``J``
         and its discount restart), as the original's ``compute_J`` treats the dataset's trailing
-        partial episode. ``False``: partial segments are left to finish and go to the next batch.
+        partial episode (it matters only for fits triggered by step counts). ``False``
+        (default): in-flight sub-episodes finish and go to the next batch. With E > 1
+        parallel elements and episode-count fits, cutting them would add the truncated
+        returns of every other element to each batch as if they were whole episodes.
     :param dtype: dtype of the parameters.
     """
 
     transition_keys = ("reward", "last")  # a black-box learner needs only each episode's return
+    #: keep, per sample, the distribution parameters it was drawn from (``_buf_origin``), for
+    #: updates that need the sampling density (with E > 1 a sample may finish after a fit)
+    records_origin = False
 
     def __init__(
         self,
@@ -55,7 +61,7 @@ class BlackBoxAgent(Agent):
         distribution: GaussianDiagonalDistribution,
         runs: int = 1,
         gamma: float = 1.0,
-        fit_partial: bool = True,
+        fit_partial: bool = False,
         dtype: torch.dtype = torch.float32,
     ) -> None:
         super().__init__(runs, gamma)
@@ -88,6 +94,10 @@ class BlackBoxAgent(Agent):
         self._capacity = max(8, 2 * E)
         self._buf_theta = torch.zeros(R, self._capacity, d, dtype=self.dtype, device=dev)
         self._buf_j = torch.zeros(R, self._capacity, dtype=torch.float64, device=dev)
+        if self.records_origin:
+            flat = self.distribution.get_flat().detach()
+            self._origin = flat.unsqueeze(1).expand(R, E, flat.shape[-1]).clone()
+            self._buf_origin = torch.zeros(R, self._capacity, flat.shape[-1], dtype=flat.dtype, device=dev)
         self._count = torch.zeros(R, dtype=torch.int64, device=dev)
 
     # ------------------------------------------------------------------ protocol
@@ -100,6 +110,9 @@ class BlackBoxAgent(Agent):
         else:
             new = self.distribution.sample(self.rng, self.envs, RunRNG.active_from(mask, self.runs))
         self.theta = torch.where(mask.unsqueeze(-1), new.to(self.theta.dtype), self.theta)
+        if self.records_origin:
+            flat = self.distribution.get_flat().detach().unsqueeze(1)
+            self._origin = torch.where(mask.unsqueeze(-1), flat.to(self._origin.dtype), self._origin)
         self._restart(mask)
 
     def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -171,12 +184,17 @@ class BlackBoxAgent(Agent):
                 [self._buf_theta, self._buf_theta.new_zeros(self.runs, pad, self._buf_theta.shape[-1])], 1
             )
             self._buf_j = torch.cat([self._buf_j, self._buf_j.new_zeros(self.runs, pad)], 1)
+            if self.records_origin:
+                self._buf_origin = torch.cat(
+                    [self._buf_origin, self._buf_origin.new_zeros(self.runs, pad, self._buf_origin.shape[-1])], 1)
             self._capacity = new_cap
         pos = self._count.unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
         r_idx, e_idx = end.nonzero(as_tuple=True)
         p = pos[r_idx, e_idx]
         self._buf_theta[r_idx, p] = self.theta[r_idx, e_idx].to(self._buf_theta.dtype)
         self._buf_j[r_idx, p] = self._ret[r_idx, e_idx]
+        if self.records_origin:
+            self._buf_origin[r_idx, p] = self._origin[r_idx, e_idx]
         self._count = self._count + k
 
 

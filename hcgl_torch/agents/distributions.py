@@ -11,12 +11,15 @@ _LOG_2PI = 1.8378770664093453
 
 
 def _expand(p: Tensor, theta: Tensor) -> Tensor:
-    """``p [R, d]`` viewed to broadcast against ``theta [R, ..., d]``."""
+    """``p [R, d]`` viewed to broadcast against ``theta [R, ..., d]`` (per-sample ``p`` as is)."""
+    if p.dim() == theta.dim():
+        return p
     return p.reshape(p.shape[0], *([1] * (theta.dim() - 2)), p.shape[-1])
 
 
 def gaussian_grad_log_prob(theta: Tensor, mu: Tensor, sigma: Tensor) -> Tensor:
-    """``[d/dmu, d/dsigma] log N(theta; mu, diag sigma^2)`` for ``theta [R, ..., d]``, ``mu, sigma [R, d]``.
+    """``[d/dmu, d/dsigma] log N(theta; mu, diag sigma^2)`` for ``theta [R, ..., d]``, ``mu, sigma [R, d]``
+    (or per sample, shaped like ``theta``).
 
     ``d/dmu = (theta - mu) / sigma^2``; ``d/dsigma = (theta - mu)^2 / sigma^3 - 1 / sigma``.
     """

@@ -14,7 +14,9 @@ from hcgl_torch.agents.steps import StepRule, as_step
 class PGPE(BlackBoxAgent):
     """PGPE with the componentwise baseline of the original.
 
-    With ``g_i = grad log p(theta_i)`` (w.r.t. ``[mu, sigma]``, at the current parameters):
+    With ``g_i = grad log p(theta_i)`` (w.r.t. ``[mu, sigma]``, at the parameters theta_i was
+    drawn from: the current ones with one element; with E > 1 a sub-episode that began
+    before the last fit keeps the score of its own sampling distribution):
     ``b = mean(J_i g_i^2) / mean(g_i^2)`` (non-finite -> 0), ``grad = mean(g_i (J_i - b))``,
     ``[mu, sigma] += step(grad)``. Computed in float64.
 
@@ -27,6 +29,8 @@ class PGPE(BlackBoxAgent):
     :param dtype: dtype of the parameters.
     """
 
+    records_origin = True
+
     def __init__(
         self,
         policy: ParametricPolicy,
@@ -34,7 +38,7 @@ class PGPE(BlackBoxAgent):
         step: StepRule | float,
         runs: int = 1,
         gamma: float = 1.0,
-        fit_partial: bool = True,
+        fit_partial: bool = False,
         dtype: torch.dtype = torch.float32,
     ) -> None:
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
@@ -45,7 +49,8 @@ class PGPE(BlackBoxAgent):
     ) -> dict[str, Tensor]:
         omega = self.distribution.get_flat().to(torch.float64)
         d = self.distribution.dim
-        g = gaussian_grad_log_prob(theta.to(torch.float64), omega[:, :d], omega[:, d:])  # [R, C, 2d]
+        origin = torch.where(valid.unsqueeze(-1), self._buf_origin.to(torch.float64), omega.unsqueeze(1))  # [R, C, 2d]
+        g = gaussian_grad_log_prob(theta.to(torch.float64), origin[..., :d], origin[..., d:])  # [R, C, 2d]
         g2 = g**2
         jj = j.unsqueeze(-1)
         baseline = masked_mean(jj * g2, valid) / masked_mean(g2, valid)

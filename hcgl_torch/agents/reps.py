@@ -106,7 +106,7 @@ class REPS(BlackBoxAgent):
         eps: float,
         runs: int = 1,
         gamma: float = 1.0,
-        fit_partial: bool = True,
+        fit_partial: bool = False,
         dtype: torch.dtype = torch.float32,
     ) -> None:
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
