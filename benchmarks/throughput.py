@@ -42,8 +42,11 @@ def median_rate(fn, repeats: int) -> float:
     return statistics.median(rates)
 
 
+COMPILE = False  # --compile: every env runs its step through torch.compile
+
+
 def raw_env(b: int, cycles: int):
-    env = ShipSteering(small=True, batch_size=[b, 1])
+    env = ShipSteering(small=True, batch_size=[b, 1], compile_step=COMPILE)
     td = env.reset()
     gen = torch.Generator().manual_seed(0)
 
@@ -58,7 +61,7 @@ def raw_env(b: int, cycles: int):
 
 
 def engine_only(b: int, cycles: int):
-    env = ShipSteering(small=True, batch_size=[b, 1])
+    env = ShipSteering(small=True, batch_size=[b, 1], compile_step=COMPILE)
     graph = ControlGraph([
         FunctionBlock(lambda o: torch.remainder(torch.floor(o[..., 0]), 10) == 0, ["observation"],
                       [("tick", "alarm")], name="tick"),
@@ -76,11 +79,11 @@ def engine_only(b: int, cycles: int):
 
 def learning_graph(kind: str, b: int):
     if kind == "ship":
-        env = ShipSteering(small=True, batch_size=[b, 1])
+        env = ShipSteering(small=True, batch_size=[b, 1], compile_step=COMPILE)
         args = SimpleNamespace(gpomdp_estimator="2018", accumulator_mode="episode", setting="H_GPOMDP_PGPE")
         graph = ship_recipe.hierarchical_graph(env, b, args)
     else:
-        env = SegwayLinearMotion(batch_size=[b, 1])
+        env = SegwayLinearMotion(batch_size=[b, 1], compile_step=COMPILE)
         graph = segway_recipe.hierarchical_graph(env, b, "H_RWR_RWR")
     runner = Runner(env, graph)
 
@@ -96,9 +99,13 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 4096])
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--cycles", type=int, default=200, help="cycles per repeat for (a)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the env steps (warm-up compiles)")
     args = p.parse_args()
+    global COMPILE
+    COMPILE = args.compile
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {args.threads} thread(s), median of {args.repeats}")
+    print(f"torch {torch.__version__}, {args.threads} thread(s), median of {args.repeats}, "
+          f"env step {'compiled' if args.compile else 'eager'}")
     header = f"{'B':>6} {'(a) env':>12} {'(b) engine':>12} {'(c) ship H':>12} {'(d) segway H':>12} " \
              f"{'(b)/(a)':>8} {'(c)/(a)':>8}"
     print(header)

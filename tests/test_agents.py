@@ -251,16 +251,41 @@ def _brute_gpomdp(segments: list[tuple[np.ndarray, np.ndarray]], estimator: str)
     return grad / len(segments)
 
 
+def _brute_gpomdp_uncut(window: list[tuple], ended: list[tuple], estimator: str) -> np.ndarray:
+    """In-flight segments not cut at fits. window: (t, G_t, rho_t) of every step stored since the
+    last fit; ended: (G per step [T, d], rho per step [T]) of the segments that ended since."""
+    d = window[0][1].shape[0]
+    t_max = max(max(t for t, _, _ in window) + 1, max(len(r) for _, r in ended))
+    num, den = np.zeros((t_max, d)), np.zeros((t_max, d))
+    for t, gs, rho in window:
+        num[t] += rho * gs**2
+        den[t] += gs**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        b = num / den
+    b[~np.isfinite(b)] = 0.0
+    grad = np.zeros(d)
+    if estimator == "correct":
+        for t, gs, rho in window:
+            grad += gs * (rho - b[t])
+    else:
+        for gs, rho in ended:
+            grad += gs[-1] * (rho[:, None] - b[: len(rho)]).sum(0)
+    return grad / len(ended)
+
+
+@pytest.mark.parametrize("fit_partial", [False, True], ids=["uncut", "cut"])
 @pytest.mark.parametrize("estimator", ["correct", "2018"])
-def test_gpomdp_matches_brute_force(estimator: str) -> None:
+def test_gpomdp_matches_brute_force(estimator: str, fit_partial: bool) -> None:
     R, E, gamma = 2, 2, 0.9
     policy = DiagonalGaussianPolicy(Features(PolynomialBasis(), Identity(2)), std_init=0.8)
-    agent = GPOMDP(policy, LearningRate(1.0), runs=R, gamma=gamma, estimator=estimator, dtype=F64)
+    agent = GPOMDP(policy, LearningRate(1.0), runs=R, gamma=gamma, estimator=estimator, fit_partial=fit_partial,
+                   dtype=F64)
     agent.setup(2, 1, E, RunRNG(seeds_for_runs(0, R)))
     policy.set_flat(torch.tensor([[0.3, -0.5, 0.2, 0.8], [-0.1, 0.4, 0.7, 1.1]], dtype=F64))
     agent.start_episode(torch.zeros(R, E, 2, dtype=F64), torch.ones(R, E, dtype=torch.bool))
     current = [[([], []) for _ in range(E)] for _ in range(R)]  # per element: (g list, r list)
     batch: list[list] = [[] for _ in range(R)]
+    window: list[list] = [[] for _ in range(R)]  # (t, G_t, rho_t) stored since the run's last fit
 
     def close(r: int, e: int) -> None:
         gs, rs = current[r][e]
@@ -271,15 +296,20 @@ def test_gpomdp_matches_brute_force(estimator: str) -> None:
     def fit(run_mask: list[bool]) -> None:
         before = policy.get_flat()
         for r in range(R):
-            if run_mask[r]:
+            if run_mask[r] and fit_partial:
                 for e in range(E):
                     close(r, e)
         agent.fit(torch.tensor(run_mask))
         delta = policy.get_flat() - before
         for r in range(R):
             if run_mask[r]:
-                np.testing.assert_allclose(delta[r].numpy(), _brute_gpomdp(batch[r], estimator), rtol=1e-9)
-                batch[r] = []
+                if fit_partial:
+                    expected = _brute_gpomdp(batch[r], estimator)
+                else:
+                    ended = [(np.cumsum(g, 0), rho) for g, rho in batch[r]]
+                    expected = _brute_gpomdp_uncut(window[r], ended, estimator)
+                np.testing.assert_allclose(delta[r].numpy(), expected, rtol=1e-9)
+                batch[r], window[r] = [], []
             else:
                 assert torch.equal(delta[r], torch.zeros_like(delta[r]))
 
@@ -292,10 +322,12 @@ def test_gpomdp_matches_brute_force(estimator: str) -> None:
         for r, e in step["mask"].nonzero().tolist():
             current[r][e][0].append(g[r, e].numpy())
             current[r][e][1].append(step["reward"][r, e].item())
+            t = len(current[r][e][1]) - 1
+            window[r].append((t, np.sum(current[r][e][0], 0), gamma**t * current[r][e][1][-1]))
             if step["last"][r, e]:
                 close(r, e)
         if k in (13, 27):
-            fit([True, False] if k == 13 else [False, True])  # cuts in-flight segments of one run
+            fit([True, False] if k == 13 else [False, True])  # in-flight segments of one run
         agent.start_episode(step["obs"], step["last"])
     fit([True, True])
 

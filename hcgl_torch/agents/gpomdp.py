@@ -17,11 +17,15 @@ per segment ``G_{i,T_i}``, ``sum_t rho_it`` and ``T_i`` are kept and ``sum_{t<T_
 cumulative sum of ``b`` once the batch is complete. ``b_t`` still uses the correct partial
 scores (``A_t``, ``B_t``), as in the original.
 
-``N`` counts the segments of the batch: finished sub-episodes, plus in-flight ones cut by the
-fit (these continue as fresh segments: score, step index and discount restart). The original
-kept such a cut head only in the baseline sums, not in the gradient or ``N``; with the online
-sums it is counted as a segment. The paper's settings (fit on episode counts, one element)
-never cut a segment, so both agree there.
+``N`` counts the segments of the batch. Sub-episodes still in flight at a fit (with E > 1
+elements, or fits on step counts) are by default not cut (``fit_partial=False``): they keep
+their score and step index and count as a segment of the batch in which they end ("correct":
+the terms of their steps before the fit are already in this batch's sums, the rest go to the
+next; "2018": the whole segment goes to the batch where it ends). ``fit_partial=True`` cuts
+them instead: the head counts as a segment of this batch, the rest continues as a fresh
+segment (score, step index and discount restart). The original kept such a cut head only in
+the baseline sums, not in the gradient or ``N``. The paper's settings (fit on episode counts,
+one element) never have a segment in flight at a fit, so all of these agree there.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ class GPOMDP(Agent):
     :param runs: R, number of independent runs.
     :param gamma: the agent's discount.
     :param estimator: ``"correct"`` (default) or ``"2018"`` (the original's executed estimator).
+    :param fit_partial: cut in-flight segments at a fit (see the module docstring).
     :param dtype: dtype of the parameters and accumulators.
     """
 
@@ -57,6 +62,7 @@ class GPOMDP(Agent):
         runs: int = 1,
         gamma: float = 1.0,
         estimator: str = "correct",
+        fit_partial: bool = False,
         dtype: torch.dtype = torch.float32,
     ) -> None:
         super().__init__(runs, gamma)
@@ -66,6 +72,7 @@ class GPOMDP(Agent):
         self.policy = policy
         self.step = as_step(step)
         self.estimator = estimator
+        self.fit_partial = bool(fit_partial)
         self.dtype = dtype
         self._ready = False
 
@@ -134,7 +141,8 @@ class GPOMDP(Agent):
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
         run_mask = run_mask.reshape(self.runs).to(torch.bool).to(self._t.device)
-        self._close((self._t > 0) & run_mask.unsqueeze(1))  # cut segments restart
+        if self.fit_partial:
+            self._close((self._t > 0) & run_mask.unsqueeze(1))  # cut segments restart
         n = self._segments.to(self.dtype)
         do = run_mask & (self._segments > 0)
         grad = self.gradient()
