@@ -133,7 +133,8 @@ class Experiment:
         else:
             self.dir = Path(run_dir)
             self.resumed = (self.dir / "checkpoint.pt").exists()
-        self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True)
+        self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True,
+                             rounds=bool(config.options.get("rounds", False)))
         self.metrics: list[tuple[int, int, float, float]] = []
         self.epoch_seconds: list[float] = []
 

@@ -58,11 +58,20 @@ class Runner:
         TensorBoard folder (``None``: no logging).
     log_per_run:
         also log J/L of each run (``J/run_007``) besides the mean.
+    rounds:
+        learn in synchronous rounds: each element of a run plays one episode per round, and
+        an element that finished waits (idles) until every element of its run has, so that
+        the episodes of a round all start under the same parameters. With E equal to a
+        level's fit batch, each of its batches is E episodes drawn like E consecutive ones of
+        a single environment (and nothing is in flight at its fit). Without rounds an element
+        starts its next episode at once; fit batches then fill with whichever episodes end
+        first (short ones, e.g. falls). Evaluation never waits. No effect for E = 1.
     """
 
     def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
-                 log_dir: str | Path | None = None, log_per_run: bool = False) -> None:
+                 log_dir: str | Path | None = None, log_per_run: bool = False, rounds: bool = False) -> None:
         self.env, self.graph = env, graph
+        self.rounds = bool(rounds)
         bs = env.batch_size
         self.runs = bs[0] if len(bs) >= 2 else 1
         self.gamma = float(gamma if gamma is not None else getattr(env, "gamma", 1.0))
@@ -144,7 +153,8 @@ class Runner:
         ret = torch.zeros(batch, dtype=torch.float64, device=dev)
         disc = torch.ones(batch, dtype=torch.float64, device=dev)
         length = torch.zeros(batch, dtype=torch.int64, device=dev)
-        live_el = counts < quota
+        rounds = self.rounds and learning
+        live_el = counts < quota  # [R, E]: elements in an episode
         all_live = bool(live_el.all())
         live = ones if all_live else live_el.reshape(batch)
         while all_live or bool(live_el.any()):
@@ -160,14 +170,24 @@ class Runner:
             sum_l += torch.where(ended, length.reshape(per_run), 0).sum(1)
             counts += ended
             steps += live.reshape(per_run).sum(1)
-            ret = torch.where(done, 0.0, ret)
-            disc = torch.where(done, 1.0, disc)
-            length = torch.where(done, 0, length)
-            live_el = counts < quota
+            if rounds:
+                # the next round of a run starts when none of its elements is in an episode
+                playing = live_el & ~ended
+                start = ~playing & ~playing.any(1, keepdim=True) & (counts < quota)
+                live_el = playing | start
+                reset = start.reshape(batch)
+            else:
+                live_el = counts < quota
+                reset = None
             all_live = bool(live_el.all())
             live = ones if all_live else live_el.reshape(batch)
-            # elements that finished their quota are not reset (their env idles, as if alone)
-            reset = done if all_live else done & live
+            if reset is None:
+                # elements that finished their quota are not reset (their env idles, as if alone)
+                reset = done if all_live else done & live
+            fresh = done | reset
+            ret = torch.where(fresh, 0.0, ret)
+            disc = torch.where(fresh, 1.0, disc)
+            length = torch.where(fresh, 0, length)
             if bool(reset.any()):
                 td = self._reset_done(td, reset)
         self.total_steps += int(steps.sum())

@@ -40,6 +40,8 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     p.add_argument("--setting", choices=settings, default=default_setting, help="which agent/graph to run")
     p.add_argument("--runs", type=int, default=100, help="independent runs R, batched in one process")
     p.add_argument("--envs", type=int, default=1, help="parallel environments E per run")
+    p.add_argument("--rounds", action=argparse.BooleanOptionalAction, default=True,
+                   help="with E > 1: learn in synchronous rounds of one episode per element (see Runner)")
     p.add_argument("--epochs", type=int, default=epochs)
     p.add_argument("--episodes", type=int, default=episodes, help="learning episodes per epoch and run")
     p.add_argument("--eval-episodes", type=int, default=eval_episodes, help="evaluation episodes per run")
@@ -61,7 +63,7 @@ def config_from_args(experiment: str, args: argparse.Namespace, **options) -> Ex
                             epochs=args.epochs, episodes=args.episodes, eval_episodes=args.eval_episodes,
                             seed=args.seed, out=args.out,
                             options={"evaluation": args.evaluation, "threads": args.threads,
-                                     "compile": args.compile, **options})
+                                     "compile": args.compile, "rounds": args.rounds, **options})
 
 
 

@@ -113,3 +113,20 @@ def test_episode_quota_is_split_over_a_runs_elements():
     stats = Runner(env, graph).evaluate(4)
     assert stats.episodes.tolist() == [4, 4]
     assert stats.L.tolist() == pytest.approx([(1 + 1 + 5 + 5) / 4, 5.0])
+
+
+@pytest.mark.parametrize("rounds", [True, False])
+def test_learning_in_synchronous_rounds(rounds):
+    # element 0 terminates after 1 step, elements 1 and 2 are truncated after 3
+    env = CounterEnv((1, 3), horizon=3, terminate_at=torch.tensor([[1, 0, 0]]))
+    graph = ControlGraph([zero_action()], env=env)
+    runner = Runner(env, graph, rounds=rounds)
+    seen = []
+    stats = runner.learn(6, callback=lambda td: seen.append(td["observation"][0, 0, 0].item()))
+    # with rounds, element 0 waits for the others before its second episode (its env keeps
+    # counting while it waits); without, it restarts at once and then idles
+    assert seen == ([1, 2, 3, 1, 2, 3] if rounds else [1, 1, 2, 3, 4, 5])
+    assert stats.episodes.tolist() == [6] and stats.steps.tolist() == [14]
+    seen.clear()
+    runner.evaluate(6, callback=lambda td: seen.append(td["observation"][0, 0, 0].item()))
+    assert seen == [1, 1, 2, 3, 4, 5]  # evaluation never waits
