@@ -24,7 +24,7 @@ test-all: $(STAMP)
 	$(PY) -m pytest
 
 demo: $(STAMP)
-	$(PY) recipes/ship_steering_small.py --setting H_GPOMDP_PGPE --runs 4 --epochs 3 --episodes 40 --eval-episodes 10
+	$(PY) recipes/ship_steering_small.py --setting H_GPOMDP_PGPE --runs 4 --envs 10 --epochs 3 --episodes 40 --eval-episodes 10
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -34,13 +34,15 @@ def heading_and_distance(setpoint: torch.Tensor, observation: torch.Tensor) -> d
 
 
 def base_parser(description: str, settings: list[str], epochs: int, episodes: int, eval_episodes: int,
-                default_setting: str) -> argparse.ArgumentParser:
-    """The CLI every recipe shares; defaults reproduce the paper."""
+                default_setting: str, envs: int = 1, rounds: bool = True) -> argparse.ArgumentParser:
+    """The CLI every recipe shares; defaults reproduce the paper (``envs``/``rounds``: the
+    recipe's default E and learning rounds, see ``docs/results.md`` for why)."""
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--setting", choices=settings, default=default_setting, help="which agent/graph to run")
     p.add_argument("--runs", type=int, default=100, help="independent runs R, batched in one process")
-    p.add_argument("--envs", type=int, default=1, help="parallel environments E per run")
-    p.add_argument("--rounds", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--envs", type=int, default=envs,
+                   help="parallel environments E per run (1: the original's sequential protocol)")
+    p.add_argument("--rounds", action=argparse.BooleanOptionalAction, default=rounds,
                    help="with E > 1: learn in synchronous rounds of one episode per element (see Runner)")
     p.add_argument("--epochs", type=int, default=epochs)
     p.add_argument("--episodes", type=int, default=episodes, help="learning episodes per epoch and run")

@@ -94,7 +94,8 @@ def draw_trajectories(runner, folder) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=100, eval_episodes=100, default_setting="H_RWR_RWR")
+    parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=100, eval_episodes=100, default_setting="H_RWR_RWR",
+                         envs=25)
     parser.add_argument("--high-frozen-epochs", type=int, default=2,
                         help="learning epochs during which the high level is masked (does not fit)")
     args = parser.parse_args(argv)

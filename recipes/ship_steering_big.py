@@ -149,7 +149,7 @@ class EpsilonSchedule:
 
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__, SETTINGS, epochs=50, episodes=800, eval_episodes=50,
-                         default_setting="H_GPOMDP_PGPE")
+                         default_setting="H_GPOMDP_PGPE", envs=50, rounds=False)
     parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018")
     parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode")
     parser.add_argument("--heading", choices=["original", "fixed"], default="original",

@@ -14,8 +14,8 @@ RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 if str(RECIPES) not in sys.path:
     sys.path.insert(0, str(RECIPES))
 
-TINY = ["--runs", "2", "--epochs", "1", "--episodes", "2", "--eval-episodes", "1", "--no-progress", "--threads", "1",
-        "--no-compile"]
+TINY = ["--runs", "2", "--envs", "2", "--epochs", "1", "--episodes", "2", "--eval-episodes", "1", "--no-progress",
+        "--threads", "1", "--no-compile"]
 CASES = [("ship_steering_small", s) for s in ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]] + \
         [("ship_steering_big", s) for s in ["H_GPOMDP_PGPE", "ghavamzadeh"]] + \
         [("segway", s) for s in ["H_RWR_RWR", "H_REPS_RWR", "REPS", "RWR"]]
