@@ -144,6 +144,7 @@ class Experiment:
         cfg = self.config
         start = 0
         if self.resumed:
+            self._check_same_config()
             start = self._load_checkpoint()
         else:
             self._write_config()
@@ -226,6 +227,18 @@ class Experiment:
         tmp = self.dir / "checkpoint.pt.tmp"
         torch.save(ckpt, tmp)
         tmp.replace(self.dir / "checkpoint.pt")
+
+    def _check_same_config(self) -> None:
+        """A resumed run must continue the same experiment (only ``epochs`` and ``out`` may change)."""
+        path = self.dir / "config.json"
+        if not path.exists():
+            return
+        saved = json.loads(path.read_text())
+        current = json.loads(json.dumps(asdict(self.config), default=str))
+        differ = [k for k, v in current.items() if k not in ("epochs", "out") and k in saved and saved[k] != v]
+        if differ:
+            detail = ", ".join(f"{k}: saved {saved[k]!r}, now {current[k]!r}" for k in differ)
+            raise ValueError(f"--resume {self.dir}: the configuration differs from the saved one ({detail})")
 
     def _load_checkpoint(self) -> int:
         ckpt = torch.load(self.dir / "checkpoint.pt", weights_only=False)

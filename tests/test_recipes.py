@@ -55,7 +55,7 @@ def test_new_folder_per_run(tmp_path):
 
 
 def test_resume_gives_identical_results(tmp_path):
-    base = ["--setting", "H_GPOMDP_PGPE", "--runs", "2", "--episodes", "3", "--eval-episodes", "2",
+    base = ["--setting", "H_GPOMDP_PGPE", "--runs", "2", "--envs", "3", "--episodes", "3", "--eval-episodes", "2",
             "--no-progress", "--threads", "1", "--no-compile"]
     full, part = tmp_path / "full", tmp_path / "part"
     run_recipe("ship_steering_small", [*base, "--epochs", "2", "--out", str(full)])
@@ -66,6 +66,9 @@ def test_resume_gives_identical_results(tmp_path):
     b = (folder / "metrics.csv").read_text()
     assert a == b
     assert len(a.strip().splitlines()) == 1 + 3 * 2
+    with pytest.raises(ValueError, match="envs: saved 3, now 2"):  # a resume must continue the same run
+        run_recipe("ship_steering_small", [*base, "--envs", "2", "--epochs", "3", "--out", str(part),
+                                           "--resume", str(folder)])
 
 
 def test_compare_overlays_runs(tmp_path):
