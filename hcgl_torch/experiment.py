@@ -210,6 +210,10 @@ class Experiment:
         summary = summarize(self.metrics)
         summary["wall_clock_s"] = sum(self.epoch_seconds)
         summary["env_steps"] = self.runner.total_steps
+        summary["cycles"] = self.runner.total_cycles
+        # share of element-cycles spent in an episode (the rest idle, waiting for the slowest)
+        element_cycles = self.runner.total_cycles * self.env.batch_size.numel()
+        summary["live_fraction"] = self.runner.total_steps / max(1, element_cycles)
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
         plot_curves({self.config.setting: summary}, self.dir)
         return summary
@@ -220,7 +224,8 @@ class Experiment:
             "next_epoch": next_epoch,
             "graph": self.graph.state_dict(),
             "env_rng": env_rng_state(self.env),
-            "runner": {"epoch": self.runner.epoch, "total_steps": self.runner.total_steps},
+            "runner": {"epoch": self.runner.epoch, "total_steps": self.runner.total_steps,
+                       "total_cycles": self.runner.total_cycles},
             "metrics": self.metrics,
             "epoch_seconds": self.epoch_seconds,
         }
@@ -246,6 +251,7 @@ class Experiment:
         set_env_rng_state(self.env, ckpt["env_rng"])
         self.runner.epoch = ckpt["runner"]["epoch"]
         self.runner.total_steps = ckpt["runner"]["total_steps"]
+        self.runner.total_cycles = ckpt["runner"].get("total_cycles", 0)
         self.metrics = [tuple(m) for m in ckpt["metrics"]]
         self.epoch_seconds = list(ckpt["epoch_seconds"])
         return int(ckpt["next_epoch"])

@@ -38,11 +38,14 @@ class Runner:
     """Drives ``graph`` on ``env`` with batch ``[R, E]`` (or ``[E]``/``[]``: R = 1).
 
     Each :meth:`learn` / :meth:`evaluate` call resets every environment, drops partial fit
-    batches, and runs until every run has finished ``n_episodes`` episodes. The quota is split
-    over a run's E elements up front (element e runs ``n // E + (e < n % E)`` episodes), so
-    that short episodes are not over-counted as they would be if the first ``n`` finishers
-    were taken. An element that has finished its quota idles: it is not reset, its graph
-    is frozen, nothing more of it is counted.
+    batches, and runs until every run has finished ``n_episodes`` episodes. A run's elements
+    start its episodes in turn: first elements ``0 .. min(n, E) - 1``, then each element
+    that finishes an episode takes the run's next one while any is left (lowest index first
+    when several finish together). Every started episode is counted when it ends, so which
+    episodes are counted does not depend on their lengths (taking the first n to *finish*
+    would over-count short ones, e.g. failures), and a long episode does not hold back the
+    rest of its element's share. An element with nothing left idles: it is not reset, its
+    graph is frozen, nothing more of it is counted.
 
     Parameters
     ----------
@@ -85,7 +88,8 @@ class Runner:
             from torch.utils.tensorboard import SummaryWriter
 
             self.writer = SummaryWriter(str(log_dir))
-        self.total_steps = 0
+        self.total_steps = 0  # env steps of live elements
+        self.total_cycles = 0  # control cycles (each steps the whole batch)
 
     # ------------------------------------------------------------------ public
     def learn(self, n_episodes: int, callback: Callback | None = None) -> EpisodeStats:
@@ -145,8 +149,11 @@ class Runner:
         graph.run_pass(frame, self.state, first=ones, last=~ones, live=ones)
         td.set(graph.action_key, frame[graph.action_key])
         per_run = (R, -1)
-        quota = element_quotas(n_episodes, R, batch.numel() // R, dev)
-        counts = torch.zeros_like(quota)
+        E = batch.numel() // R
+        element = torch.arange(E, device=dev)
+        playing = (element < n_episodes).expand(R, E).clone()  # [R, E]: elements in an episode
+        started = playing.sum(1)  # [R] episodes started so far (each is counted when it ends)
+        counts = torch.zeros(R, dtype=torch.int64, device=dev)
         sum_j = torch.zeros(R, dtype=torch.float64, device=dev)
         sum_l = torch.zeros(R, dtype=torch.float64, device=dev)
         steps = torch.zeros(R, dtype=torch.int64, device=dev)
@@ -154,11 +161,11 @@ class Runner:
         disc = torch.ones(batch, dtype=torch.float64, device=dev)
         length = torch.zeros(batch, dtype=torch.int64, device=dev)
         rounds = self.rounds and learning
-        live_el = counts < quota  # [R, E]: elements in an episode
-        all_live = bool(live_el.all())
-        live = ones if all_live else live_el.reshape(batch)
-        while all_live or bool(live_el.any()):
+        all_live = bool(playing.all())
+        live = ones if all_live else playing.reshape(batch)
+        while all_live or bool(playing.any()):
             td, frame = self._cycle(td, live, all_live)
+            self.total_cycles += 1
             if callback is not None:
                 callback(frame_to_tensordict(frame))
             done = frame[DONE].reshape(batch)
@@ -168,22 +175,20 @@ class Runner:
             ended = (done & live).reshape(per_run)
             sum_j += torch.where(ended, ret.reshape(per_run), 0.0).sum(1)
             sum_l += torch.where(ended, length.reshape(per_run), 0).sum(1)
-            counts += ended
+            counts += ended.sum(1)
             steps += live.reshape(per_run).sum(1)
+            playing = playing & ~ended
+            left = (n_episodes - started).unsqueeze(1)
             if rounds:
-                # the next round of a run starts when none of its elements is in an episode
-                playing = live_el & ~ended
-                start = ~playing & ~playing.any(1, keepdim=True) & (counts < quota)
-                live_el = playing | start
-                reset = start.reshape(batch)
+                # a run's next round starts when none of its elements is in an episode
+                start = ~playing.any(1, keepdim=True) & (element < left)
             else:
-                live_el = counts < quota
-                reset = None
-            all_live = bool(live_el.all())
-            live = ones if all_live else live_el.reshape(batch)
-            if reset is None:
-                # elements that finished their quota are not reset (their env idles, as if alone)
-                reset = done if all_live else done & live
+                start = ended & (torch.cumsum(ended, 1) <= left)
+            started += start.sum(1)
+            playing = playing | start
+            all_live = bool(playing.all())
+            live = ones if all_live else playing.reshape(batch)
+            reset = start.reshape(batch)
             fresh = done | reset
             ret = torch.where(fresh, 0.0, ret)
             disc = torch.where(fresh, 1.0, disc)
@@ -191,9 +196,8 @@ class Runner:
             if bool(reset.any()):
                 td = self._reset_done(td, reset)
         self.total_steps += int(steps.sum())
-        episodes = counts.sum(1)
-        n = episodes.clamp(min=1).to(torch.float64)
-        return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=episodes, steps=steps)
+        n = counts.clamp(min=1).to(torch.float64)
+        return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=counts, steps=steps)
 
     def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool) -> tuple[TensorDictBase, Frame]:
         """Step the env with the current action, then run the graph pass on what it returned."""
@@ -222,12 +226,6 @@ class Runner:
             no = torch.zeros(self.env.batch_size, dtype=torch.bool)
             self._no_cache = no
         return no
-
-
-def element_quotas(n_episodes: int, runs: int, envs: int, device: torch.device | str | None = None) -> Tensor:
-    """Episodes per element ``[R, E]``: ``n // E`` each, the first ``n % E`` elements one more."""
-    extra = (torch.arange(envs, device=device) < n_episodes % envs).to(torch.int64)
-    return (n_episodes // envs + extra).expand(runs, envs).clone()
 
 
 def frame_to_tensordict(frame: Frame) -> TensorDict:

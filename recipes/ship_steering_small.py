@@ -122,7 +122,7 @@ def draw_trajectories(runner, folder) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=200, eval_episodes=50,
-                         default_setting="H_GPOMDP_PGPE", envs=25)
+                         default_setting="H_GPOMDP_PGPE", envs=25, rounds=False)
     parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
                         help="GPOMDP gradient: the original's executed estimator or the correct one")
     parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",

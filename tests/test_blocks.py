@@ -100,16 +100,16 @@ def test_block_alone_is_a_tensordict_module():
     assert torch.equal(td["hcgl", "blocks", "int", "x"], td["x"])
 
 
-def test_episode_quota_is_split_over_a_runs_elements():
+def test_episodes_are_counted_in_start_order():
     # element 0's episodes last 1 step, the others 5: taking the first 3 finishers per run
-    # would count element 0 three times (L = 1); the per-element split counts one each
+    # would count element 0 three times (L = 1); counting the 3 started first counts one each
     env = CounterEnv((2, 3), horizon=5, terminate_at=torch.tensor([[1, 0, 0], [0, 0, 0]]))
     graph = ControlGraph([zero_action()], env=env)
     stats = Runner(env, graph).evaluate(3)
     assert stats.episodes.tolist() == [3, 3]
     assert stats.L.tolist() == pytest.approx([(1 + 5 + 5) / 3, 5.0])
     assert stats.steps.tolist() == [11, 15]
-    # 4 episodes over 3 elements: element 0 runs two, the others one
+    # 4 episodes over 3 elements: the first to finish (element 0) takes the 4th
     stats = Runner(env, graph).evaluate(4)
     assert stats.episodes.tolist() == [4, 4]
     assert stats.L.tolist() == pytest.approx([(1 + 1 + 5 + 5) / 4, 5.0])
@@ -124,9 +124,10 @@ def test_learning_in_synchronous_rounds(rounds):
     seen = []
     stats = runner.learn(6, callback=lambda td: seen.append(td["observation"][0, 0, 0].item()))
     # with rounds, element 0 waits for the others before its second episode (its env keeps
-    # counting while it waits); without, it restarts at once and then idles
-    assert seen == ([1, 2, 3, 1, 2, 3] if rounds else [1, 1, 2, 3, 4, 5])
-    assert stats.episodes.tolist() == [6] and stats.steps.tolist() == [14]
+    # counting while it waits): two rounds of 3. Without, it takes the run's next episode at
+    # once: episodes 4, 5 and (lowest index first when all three end at t = 3) 6
+    assert seen == ([1, 2, 3, 1, 2, 3] if rounds else [1, 1, 1, 1])
+    assert stats.episodes.tolist() == [6] and stats.steps.tolist() == ([14] if rounds else [10])
     seen.clear()
     runner.evaluate(6, callback=lambda td: seen.append(td["observation"][0, 0, 0].item()))
-    assert seen == [1, 1, 2, 3, 4, 5]  # evaluation never waits
+    assert seen == [1, 1, 1, 1]  # evaluation never waits
