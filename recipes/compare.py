@@ -3,7 +3,8 @@
     python recipes/compare.py runs/ship_small_H_* runs/ship_small_REPS_* -o fig2.png
 
 Writes ``fig_J.png`` and ``fig_L.png`` (mean and 95% t-interval over runs per epoch) and
-prints the final J and L of each folder.
+prints the final J and L of each folder (``--markdown``: as a table with the budget and
+wall clock, as in ``docs/results.md``).
 """
 
 from __future__ import annotations
@@ -26,19 +27,32 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("folders", nargs="+", help="run folders (with summary.json)")
     p.add_argument("-o", "--output", default="compare.png", help="output name: writes NAME_J.png, NAME_L.png")
+    p.add_argument("--markdown", action="store_true", help="print a markdown table of the final results")
     args = p.parse_args(argv)
-    summaries = {}
+    summaries, configs = {}, {}
     for f in map(Path, args.folders):
         label = label_of(f)
         while label in summaries:
             label += "'"
         summaries[label] = json.loads((f / "summary.json").read_text())
+        configs[label] = json.loads((f / "config.json").read_text())
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     paths = plot_curves(summaries, out.parent, prefix=out.stem + "_")
+    if args.markdown:
+        print("| run | R x E | rounds | epochs | final J (95% CI) | final L | wall clock | env steps | live |")
+        print("|---|---|---|---|---|---|---|---|---|")
     for label, s in summaries.items():
-        print(f"{label:40s} final J {s['J_mean'][-1]:9.2f} +- {s['J_ci'][-1]:.2f}   "
-              f"L {s['L_mean'][-1]:7.1f}   ({s['runs']} runs, {len(s['epochs']) - 1} epochs)")
+        if args.markdown:
+            c = configs[label]
+            rounds = "yes" if c["options"].get("rounds") else "no"
+            print(f"| {label} | {c['runs']} x {c['envs']} | {rounds} | {len(s['epochs']) - 1} | "
+                  f"{s['J_mean'][-1]:.2f} ± {s['J_ci'][-1]:.2f} | {s['L_mean'][-1]:.1f} | "
+                  f"{s['wall_clock_s'] / 60:.1f} min | {s['env_steps'] / 1e6:.0f} M | "
+                  f"{s.get('live_fraction', float('nan')):.2f} |")
+        else:
+            print(f"{label:40s} final J {s['J_mean'][-1]:9.2f} +- {s['J_ci'][-1]:.2f}   "
+                  f"L {s['L_mean'][-1]:7.1f}   ({s['runs']} runs, {len(s['epochs']) - 1} epochs)")
     print("wrote", *map(str, paths))
 
 

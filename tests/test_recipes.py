@@ -71,9 +71,11 @@ def test_resume_gives_identical_results(tmp_path):
                                            "--resume", str(folder)])
 
 
-def test_compare_overlays_runs(tmp_path):
+def test_compare_overlays_runs(tmp_path, capsys):
     for setting in ["REPS", "RWR"]:
         run_recipe("segway", ["--setting", setting, "--out", str(tmp_path / "runs"), *TINY])
     folders = [str(d) for d in (tmp_path / "runs").iterdir()]
-    run_recipe("compare", [*folders, "-o", str(tmp_path / "fig.png")])
+    run_recipe("compare", [*folders, "-o", str(tmp_path / "fig.png"), "--markdown"])
     assert (tmp_path / "fig_J.png").exists() and (tmp_path / "fig_L.png").exists()
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| segway")]
+    assert len(rows) == 2 and all("| 2 x 2 | yes | 1 |" in row for row in rows), rows
