@@ -30,7 +30,8 @@ class LearningBlock(Block):
 
     Stored transitions also carry ``duration``: the env steps since the stored action was
     emitted (1 for a block running every cycle; the option length for an alarm-gated one),
-    so semi-Markov learners can discount by ``gamma ** duration``.
+    so semi-Markov learners can discount by ``gamma ** duration``. Only the entries the agent
+    lists in ``transition_keys`` are built (a black-box learner reads ``reward`` and ``last``).
 
     Per element, when evaluated (see ``docs/semantics.md``):
 
