@@ -11,7 +11,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from hcgl_torch.graph import ControlGraph
-from hcgl_torch.keys import Frame
+from hcgl_torch.keys import LIVE, Frame
 
 DONE = ("done",)
 REWARD_KEY = ("reward",)
@@ -96,7 +96,9 @@ class Runner:
         """Run ``n_episodes`` episodes per run with learning on.
 
         ``callback(td)`` is called after every control cycle with the cycle tensordict
-        (observation, reward, done flags and every block output, before the partial reset).
+        (observation, reward, done flags and every block output, before the partial reset)
+        and ``td["hcgl", "live"]``: the elements that were in an episode this cycle (an idle
+        element's flags are stale, e.g. ``done`` stays True).
         """
         stats = self._run(n_episodes, learning=True, callback=callback)
         if self.writer is not None:
@@ -167,7 +169,9 @@ class Runner:
             td, frame = self._cycle(td, live, all_live)
             self.total_cycles += 1
             if callback is not None:
-                callback(frame_to_tensordict(frame))
+                cycle_td = frame_to_tensordict(frame)
+                cycle_td.set(LIVE, live)
+                callback(cycle_td)
             done = frame[DONE].reshape(batch)
             ret = ret + disc * frame[REWARD_KEY].reshape(batch)
             disc = disc * self.gamma

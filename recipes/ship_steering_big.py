@@ -139,7 +139,8 @@ class EpsilonSchedule:
 
     def on_cycle(self, td) -> None:
         if self.decaying:
-            self.in_epoch += td["done"].reshape(self.runs, -1).sum(-1)
+            ended = td["done"].reshape(self.runs, -1) & td["hcgl", "live"].reshape(self.runs, -1)
+            self.in_epoch += ended.sum(-1)
             self._apply()
 
     def _apply(self) -> None:

@@ -7,8 +7,10 @@ import importlib
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
+import torch
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 if str(RECIPES) not in sys.path:
@@ -79,3 +81,23 @@ def test_compare_overlays_runs(tmp_path, capsys):
     assert (tmp_path / "fig_J.png").exists() and (tmp_path / "fig_L.png").exists()
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| segway")]
     assert len(rows) == 2 and all("| 2 x 2 | yes | 1 |" in row for row in rows), rows
+
+
+def test_ghavamzadeh_epsilon_schedule_counts_only_live_episode_ends():
+    from tensordict import TensorDict
+
+    from hcgl_torch.agents import QLambda
+
+    big = importlib.import_module("ship_steering_big")
+    q = QLambda(4, 2, alpha=0.1, lambda_=0.9, runs=2, gamma=1.0, epsilon=0.1)
+    graph = SimpleNamespace(block=lambda name: SimpleNamespace(agent=q))
+    schedule = big.EpsilonSchedule(runs=2, episodes_per_epoch=100, hold_epochs=5)
+    schedule.before_epoch(5, graph)  # still held at 0.1
+    assert torch.allclose(q.epsilon, torch.full((2,), 0.1, dtype=torch.float64))
+    schedule.before_epoch(7, graph)  # one learning epoch of decay done: 100 episodes = 2 steps of /1.01
+    assert torch.allclose(q.epsilon, torch.full((2,), 0.1 / 1.01**2, dtype=torch.float64))
+    done = torch.ones(2, 3, 1, dtype=torch.bool)
+    live = torch.tensor([[True, True, False], [False, False, False]])  # idle elements' done is stale
+    for _ in range(25):  # run 0: 2 live ends per cycle -> 50 more episodes; run 1: none
+        schedule.on_cycle(TensorDict({"done": done, ("hcgl", "live"): live}, batch_size=[2, 3]))
+    assert torch.allclose(q.epsilon, torch.tensor([0.1 / 1.01**3, 0.1 / 1.01**2], dtype=torch.float64))
