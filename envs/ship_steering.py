@@ -85,7 +85,6 @@ def ship_substeps(
     active: Tensor,
     c: SimpleNamespace,
     substeps: int = SUBSTEPS,
-    out: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Integrates one env step of the ship for every element (pure, vectorised).
 
@@ -101,8 +100,6 @@ def ship_substeps(
         constants from :func:`ship_consts` (field size, gate, ... in the state's dtype).
     substeps:
         number of Euler substeps of ``DT``.
-    out:
-        optional ``[4, *S]`` tensor receiving the new state (default: a new one).
 
     Returns
     -------
@@ -112,8 +109,7 @@ def ship_substeps(
     """
     vdt, keep, rvy, field = V * DT, 1.0 - DT / T, c.rvy_f, c.field_f
     kwr = r * c.kw
-    if out is None:
-        out = torch.empty((4, *x.shape), dtype=x.dtype, device=x.device)
+    out = torch.empty((4, *x.shape), dtype=x.dtype, device=x.device)  # the last substep writes here
     left = side0 = None
     for k in range(substeps):
         cos, sin = torch.cos(theta), torch.sin(theta)

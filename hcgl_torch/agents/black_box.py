@@ -180,13 +180,10 @@ class BlackBoxAgent(Agent):
             while new_cap < need:
                 new_cap *= 2
             pad = new_cap - self._capacity
-            self._buf_theta = torch.cat(
-                [self._buf_theta, self._buf_theta.new_zeros(self.runs, pad, self._buf_theta.shape[-1])], 1
-            )
-            self._buf_j = torch.cat([self._buf_j, self._buf_j.new_zeros(self.runs, pad)], 1)
+            self._buf_theta = grow_slots(self._buf_theta, pad)
+            self._buf_j = grow_slots(self._buf_j, pad)
             if self.records_origin:
-                self._buf_origin = torch.cat(
-                    [self._buf_origin, self._buf_origin.new_zeros(self.runs, pad, self._buf_origin.shape[-1])], 1)
+                self._buf_origin = grow_slots(self._buf_origin, pad)
             self._capacity = new_cap
         pos = self._count.unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
         r_idx, e_idx = end.nonzero(as_tuple=True)
@@ -196,6 +193,11 @@ class BlackBoxAgent(Agent):
         if self.records_origin:
             self._buf_origin[r_idx, p] = self._origin[r_idx, e_idx]
         self._count = self._count + k
+
+
+def grow_slots(buf: Tensor, extra: int) -> Tensor:
+    """``buf [R, C, ...]`` with ``extra`` zero slots appended along dim 1."""
+    return torch.cat([buf, buf.new_zeros(buf.shape[0], extra, *buf.shape[2:])], 1)
 
 
 def masked_mean(x: Tensor, valid: Tensor) -> Tensor:

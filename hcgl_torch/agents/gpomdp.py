@@ -35,7 +35,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
-from hcgl_torch.agents.black_box import as_mask, transition_reward
+from hcgl_torch.agents.black_box import as_mask, grow_slots, transition_reward
 from hcgl_torch.agents.policies import DiagonalGaussianPolicy
 from hcgl_torch.agents.steps import StepRule, as_step
 from hcgl_torch.rng import RunRNG
@@ -178,11 +178,10 @@ class GPOMDP(Agent):
         if length <= have:
             return
         new = max(length, min(2 * have, have + 1024), 16)
-        pad = (self.runs, new - have, self._a.shape[-1])
-        self._a = torch.cat([self._a, self._a.new_zeros(pad)], 1)
-        self._b = torch.cat([self._b, self._b.new_zeros(pad)], 1)
+        self._a = grow_slots(self._a, new - have)
+        self._b = grow_slots(self._b, new - have)
         if self._c is not None:
-            self._c = torch.cat([self._c, self._c.new_zeros(pad)], 1)
+            self._c = grow_slots(self._c, new - have)
 
     def _close(self, end: Tensor) -> None:
         """End the segments of the elements in ``end [R, E]`` and restart their statistics."""
@@ -192,11 +191,9 @@ class GPOMDP(Agent):
             if need > self._cap:
                 new = max(need, 2 * self._cap, 8)
                 pad = new - self._cap
-                self._seg_g = torch.cat(
-                    [self._seg_g, self._seg_g.new_zeros(self.runs, pad, self._g.shape[-1])], 1
-                )
-                self._seg_s = torch.cat([self._seg_s, self._seg_s.new_zeros(self.runs, pad)], 1)
-                self._seg_t = torch.cat([self._seg_t, self._seg_t.new_zeros(self.runs, pad)], 1)
+                self._seg_g = grow_slots(self._seg_g, pad)
+                self._seg_s = grow_slots(self._seg_s, pad)
+                self._seg_t = grow_slots(self._seg_t, pad)
                 self._cap = new
             pos = self._segments.unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
             r_idx, e_idx = end.nonzero(as_tuple=True)
