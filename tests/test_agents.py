@@ -525,6 +525,64 @@ def test_q_lambda_matches_brute_force(rule: str) -> None:
         np.testing.assert_allclose(agent.traces[0, 0].numpy(), e, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("rule", ["reference", "watkins"])
+def test_q_lambda_batched_elements_match_dense_rule(rule: str) -> None:
+    """R = 2 runs of E = 3 elements, random masks: every element of a masked run holding a
+    transition adds ``alpha delta e`` (all deltas from the Q before the fit); others hold."""
+    R, E, S, A, alpha, lam, gamma = 2, 3, 4, 3, 0.3, 0.7, 0.9
+    agent = QLambda(S, A, alpha, lam, runs=R, gamma=gamma, epsilon=0.4, trace_rule=rule, dtype=F64)
+    agent.setup(1, 1, E, RunRNG(seeds_for_runs(3, R)))
+    g = torch.Generator().manual_seed(5)
+    q, e = np.zeros((R, S, A)), np.zeros((R, E, S, A))
+    pending = np.zeros((R, E), dtype=bool)
+    held = np.full((R, E), None, dtype=object)
+    s = torch.zeros(R, E, 1, dtype=F64)
+    agent.start_episode(s, torch.ones(R, E, dtype=torch.bool))
+    a = agent.act(s)
+    for k in range(120):
+        mask = torch.rand(R, E, generator=g) < 0.6
+        s_next = torch.randint(S, (R, E, 1), generator=g).to(F64)
+        r = torch.randn(R, E, 1, generator=g, dtype=F64)
+        absorbing = torch.rand(R, E, generator=g) < 0.15
+        last = absorbing | (torch.rand(R, E, generator=g) < 0.1)
+        run_mask = torch.rand(R, generator=g) < 0.8
+        agent.store(_transition(s, a, r, s_next, absorbing, last), mask)
+        agent.fit(run_mask)
+        for i, j in zip(*np.nonzero(mask.numpy())):  # the latest transition of each element
+            held[i, j] = (int(s[i, j, 0]), int(a[i, j, 0]), r[i, j, 0].item(), int(s_next[i, j, 0]),
+                          bool(absorbing[i, j]))
+        fitted = np.array([[held[i, j] is not None and bool(run_mask[i]) for j in range(E)] for i in range(R)])
+        q_old = q.copy()
+        for i, j in zip(*np.nonzero(fitted)):
+            si, ai, ri, sn, ab = held[i, j]
+            held[i, j] = None
+            a_star = int(np.argmax(q_old[i, sn]))
+            delta = ri + gamma * (0.0 if ab else q_old[i, sn, a_star]) - q_old[i, si, ai]
+            e[i, j, si, ai] = 1.0
+            q[i] += alpha * delta * e[i, j]
+            if not ab:
+                if rule == "reference":
+                    e[i, j] = e[i, j] * gamma * lam if ai == a_star else 0.0
+                else:
+                    pending[i, j] = True
+        # elements whose episode ended restart from state 0 with cleared traces
+        ended = (mask & last).numpy()
+        s_new = torch.where(torch.from_numpy(ended).unsqueeze(-1), 0.0, torch.where(mask.unsqueeze(-1), s_next, s))
+        agent.start_episode(s_new, torch.from_numpy(ended))
+        e[ended] = 0.0
+        pending[ended] = False
+        a_new = agent.act(s_new)
+        for i, j in zip(*np.nonzero(pending)):
+            sn, an = int(s_new[i, j, 0]), int(a_new[i, j, 0])
+            e[i, j] = e[i, j] * gamma * lam if q[i, sn, an] == q[i, sn].max() else 0.0
+        pending[:] = False
+        a = torch.where(mask.unsqueeze(-1), a_new, a)
+        s = s_new
+        np.testing.assert_allclose(agent.q.data.numpy(), q, rtol=1e-12, atol=1e-12, err_msg=f"cycle {k}")
+        np.testing.assert_allclose(agent.traces.numpy(), e, rtol=1e-12, atol=1e-12, err_msg=f"cycle {k}")
+    assert np.abs(q).sum() > 0 and fitted.any()
+
+
 def test_q_lambda_epsilon_settable_and_frozen_runs() -> None:
     agent = QLambda(4, 2, 0.5, 0.9, runs=2, epsilon=0.3)
     agent.setup(1, 1, 1, RunRNG(seeds_for_runs(0, 2)))

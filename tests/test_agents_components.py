@@ -297,3 +297,19 @@ def test_function_policy_with_black_box_agent() -> None:
     agent.start_episode(obs, torch.ones(2, 3, dtype=torch.bool))
     assert agent.theta.shape == (2, 3, 4)
     torch.testing.assert_close(agent.act(obs), segway_flat(agent.theta, obs))
+
+
+@pytest.mark.parametrize("n_tilings", [1, 3])
+def test_tiles_linear_equals_dense_product(n_tilings: int) -> None:
+    """``Tiles.linear`` gathers one weight per tiling; it must equal ``w phi(x)`` for shared
+    ``[R, A, F]`` and per-element ``[R, E, A, F]`` weights, points outside included."""
+    tiles = Tiles(n_tilings, [5, 5, 10], [0.0, 0.0, -math.pi], [150.0, 150.0, math.pi], uniform=False)
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(2, 7, 3, generator=g, dtype=F64) * torch.tensor([190.0, 190.0, 8.0], dtype=F64)
+    x = x - torch.tensor([20.0, 20.0, 4.0], dtype=F64)
+    for w in (torch.randn(2, 2, tiles.n_features, generator=g, dtype=F64),
+              torch.randn(2, 7, 2, tiles.n_features, generator=g, dtype=F64)):
+        dense = ((w if w.dim() == 4 else w.unsqueeze(1)) * tiles(x).unsqueeze(-2)).sum(-1)
+        torch.testing.assert_close(tiles.linear(w, x), dense, rtol=1e-12, atol=1e-12)
+    outside = torch.tensor([[[-50.0, -50.0, 0.0]]], dtype=F64)
+    assert tiles.linear(torch.ones(1, 1, tiles.n_features, dtype=F64), outside).item() == 0.0

@@ -21,6 +21,13 @@ class FeatureMap(nn.Module):
     def forward(self, x: Tensor) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def linear(self, w: Tensor, x: Tensor) -> Tensor:
+        """``w phi(x)``: weights ``w [R, A, F]`` or ``[R, E, A, F]`` times ``phi(x) [R, E, F]``
+        -> ``[R, E, A]``."""
+        if w.dim() == 3:
+            w = w.unsqueeze(1)
+        return (w * self(x).unsqueeze(-2)).sum(-1)
+
 
 class Identity(FeatureMap):
     """``phi(x) = x`` (a linear approximator without features).
@@ -127,6 +134,20 @@ class Tiles(FeatureMap):
         comp = torch.floor(c["n"] * (xs - c["x_min"]) / (c["x_max"] - c["x_min"]))
         comp = torch.minimum(comp.clamp_min(0), c["n"] - 1).to(torch.int64)
         return (comp * c["mult"]).sum(-1), inside
+
+    def linear(self, w: Tensor, x: Tensor) -> Tensor:
+        """``w phi(x)`` by gathering the one active weight per tiling (the dense product would
+        multiply ``n_features`` numbers where only ``n_tilings`` are non-zero)."""
+        idx, inside = self.indices(x)  # [R, E, T]
+        feature = idx + torch.arange(self.n_tilings, device=idx.device) * self.tiles_per_tiling
+        if w.dim() == 3:
+            w = w.unsqueeze(1)
+        lead = torch.broadcast_shapes(w.shape[:-2], feature.shape[:-1])
+        n_out = w.shape[-2]
+        picked = torch.gather(w.expand(*lead, *w.shape[-2:]), -1,
+                              feature.unsqueeze(-2).expand(*lead, n_out, self.n_tilings))
+        picked = picked.to(torch.promote_types(w.dtype, x.dtype))
+        return torch.where(inside.unsqueeze(-2), picked, 0.0).sum(-1)
 
     def forward(self, x: Tensor) -> Tensor:
         idx, inside = self.indices(x)

@@ -117,26 +117,32 @@ class GPOMDP(Agent):
     def store(self, transition: TensorDict, mask: Tensor) -> None:
         R, E = self.runs, self.envs
         mask = as_mask(mask, R, E)
-        if not bool(mask.any()):
+        # only the rows of elements that stored a transition are touched (with a selector or
+        # an alarm-gated level, few of them per cycle), never the whole [R, E, d] state
+        rows = mask.reshape(-1).nonzero().squeeze(-1)
+        if rows.numel() == 0:
             return  # nothing stored (e.g. a reset pass)
-        r = transition_reward(transition, R, E).to(self.dtype)
-        g = self.policy.grad_log_prob(transition["observation"], transition["action"])
-        m = mask.unsqueeze(-1)
-        self._g = torch.where(m, self._g + g, self._g)
-        rho = torch.where(mask, self._disc * r, torch.zeros_like(r))
-        self._grow(int(torch.where(mask, self._t, 0).max()) + 1)
-        t = torch.where(mask, self._t, torch.zeros_like(self._t)).reshape(-1)
-        run = torch.arange(R, device=t.device).repeat_interleave(E)
-        g_m = torch.where(m, self._g, torch.zeros_like(self._g))
-        g2 = g_m**2
-        self._a.index_put_((run, t), (rho.unsqueeze(-1) * g2).reshape(R * E, -1), accumulate=True)
-        self._b.index_put_((run, t), g2.reshape(R * E, -1), accumulate=True)
+        run = torch.div(rows, E, rounding_mode="floor")
+        obs = transition["observation"].reshape(R * E, 1, -1).index_select(0, rows)
+        action = transition["action"].reshape(R * E, 1, -1).index_select(0, rows)
+        g = self.policy.grad_log_prob(obs, action, runs=run)[:, 0]  # [n, d]
+        r = transition_reward(transition, R, E).reshape(-1).index_select(0, rows).to(self.dtype)
+        g_all = self._g.view(R * E, -1)
+        g = g_all.index_select(0, rows) + g  # G_t of each stored element
+        g_all.index_copy_(0, rows, g)
+        t = self._t.view(-1).index_select(0, rows)
+        disc = self._disc.view(-1).index_select(0, rows)
+        rho = disc * r
+        self._grow(int(t.max()) + 1)
+        g2 = g**2
+        self._a.index_put_((run, t), rho.unsqueeze(-1) * g2, accumulate=True)
+        self._b.index_put_((run, t), g2, accumulate=True)
         if self._c is not None:
-            self._c.index_put_((run, t), g_m.reshape(R * E, -1), accumulate=True)
-            self._p = self._p + (g_m * rho.unsqueeze(-1)).sum(1)
-        self._s = self._s + rho
-        self._t = self._t + mask.to(torch.int64)
-        self._disc = torch.where(mask, self._disc * self.gamma, self._disc)
+            self._c.index_put_((run, t), g, accumulate=True)
+            self._p.index_add_(0, run, g * rho.unsqueeze(-1))
+        self._s.view(-1).index_add_(0, rows, rho)
+        self._t.view(-1).index_add_(0, rows, torch.ones_like(t))
+        self._disc.view(-1).index_copy_(0, rows, disc * self.gamma)
         self._close(mask & as_mask(transition["last"], R, E))
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
@@ -185,6 +191,9 @@ class GPOMDP(Agent):
 
     def _close(self, end: Tensor) -> None:
         """End the segments of the elements in ``end [R, E]`` and restart their statistics."""
+        r_idx, e_idx = end.nonzero(as_tuple=True)
+        if r_idx.numel() == 0:
+            return
         if self._c is None:  # 2018: keep (G_T, sum rho, T) per segment
             k = end.sum(1)
             need = int((self._segments + k).max())
@@ -196,17 +205,15 @@ class GPOMDP(Agent):
                 self._seg_t = grow_slots(self._seg_t, pad)
                 self._cap = new
             pos = self._segments.unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
-            r_idx, e_idx = end.nonzero(as_tuple=True)
             p = pos[r_idx, e_idx]
             self._seg_g[r_idx, p] = self._g[r_idx, e_idx]
             self._seg_s[r_idx, p] = self._s[r_idx, e_idx]
             self._seg_t[r_idx, p] = self._t[r_idx, e_idx]
         self._segments = self._segments + end.sum(1)
-        m = end.unsqueeze(-1)
-        self._g = torch.where(m, torch.zeros_like(self._g), self._g)
-        self._t = torch.where(end, torch.zeros_like(self._t), self._t)
-        self._s = torch.where(end, torch.zeros_like(self._s), self._s)
-        self._disc = torch.where(end, torch.ones_like(self._disc), self._disc)
+        self._g[r_idx, e_idx] = 0.0
+        self._t[r_idx, e_idx] = 0
+        self._s[r_idx, e_idx] = 0.0
+        self._disc[r_idx, e_idx] = 1.0
 
     def _reset_runs(self, run_mask: Tensor) -> None:
         m = run_mask.reshape(-1, 1, 1)

@@ -109,7 +109,7 @@ class LinearPolicy(ParametricPolicy):
 
     def _linear(self, w: Tensor, obs: Tensor) -> Tensor:
         """``w [R, (E,) A, F]`` times ``phi(obs) [R, E, F]`` -> ``[R, E, A]``."""
-        return self._linear_phi(w, self.features(obs))
+        return self.features.linear(w, obs)
 
     @staticmethod
     def _linear_phi(w: Tensor, phi: Tensor) -> Tensor:
@@ -239,14 +239,19 @@ class DiagonalGaussianPolicy(LinearPolicy):
         delta = action - self.mean(obs)
         return (-0.5 * _LOG_2PI - torch.log(std.abs()) - delta**2 / (2 * std**2)).sum(-1)
 
-    def grad_log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
+    def grad_log_prob(self, obs: Tensor, action: Tensor, runs: Tensor | None = None) -> Tensor:
         """Closed-form ``d log pi / d [W, std]`` ``[R, E, A*F + A]``.
 
         ``dW_kf = (a_k - mu_k) / std_k^2 * phi_f``; ``dstd_k = (a_k - mu_k)^2 / std_k^3 - 1/std_k``.
+        With ``runs [n]`` (int64), ``obs [n, E', obs_dim]`` and ``action [n, E', A]`` are rows
+        of the batch and row i uses the parameters of run ``runs[i]``.
         """
-        std = self.std.unsqueeze(1)
+        w, std = self.weights, self.std
+        if runs is not None:
+            w, std = w.index_select(0, runs), std.index_select(0, runs)
+        std = std.unsqueeze(1)
         phi = self.features(obs)
-        delta = action - self._linear_phi(self.weights, phi)
+        delta = action - self._linear_phi(w, phi)
         g_w = (delta / std**2).unsqueeze(-1) * phi.unsqueeze(-2)
         g_std = delta**2 / std**3 - 1.0 / std
         return torch.cat([g_w.flatten(-2), g_std], dim=-1)

@@ -123,8 +123,15 @@ class QLambda(Agent):
     # ------------------------------------------------------------------ protocol
     def start_episode(self, obs: Tensor, mask: Tensor) -> None:
         mask = as_mask(mask, self.runs, self.envs)
-        self.traces.masked_fill_(mask.reshape(self.runs, self.envs, 1, 1), 0.0)
+        rows = mask.reshape(-1).nonzero().squeeze(-1)
+        if rows.numel():
+            self._trace_rows().index_fill_(0, rows, 0.0)
         self._decay_pending = self._decay_pending & ~mask
+
+    def _trace_rows(self) -> Tensor:
+        """The traces as ``[R * E, S * A]`` (a view): per-cycle updates touch only the rows
+        of the few elements whose option ended, never the whole ``[R, E, S, A]`` array."""
+        return self.traces.view(self.runs * self.envs, self.n_states * self.n_actions)
 
     def _values(self, s: Tensor) -> Tensor:
         """``Q[r, s[r, e], :]`` ``[R, E, A]``."""
@@ -136,11 +143,12 @@ class QLambda(Agent):
         eps = 0.0 if self.deterministic else None
         active = None if mask is None else RunRNG.active_from(mask, self.runs)
         a = self.policy.sample(q, self.rng, eps, active).to(self.q.device)
-        if bool(self._decay_pending.any()):  # Watkins: the next action decides the decay
+        rows = self._decay_pending.reshape(-1).nonzero().squeeze(-1)
+        if rows.numel():  # Watkins: the next action decides the decay
             greedy = torch.gather(q, -1, a.unsqueeze(-1))[..., 0] == q.max(-1).values
-            factor = torch.where(greedy, self._decay, torch.zeros_like(self._decay))
-            factor = torch.where(self._decay_pending, factor, torch.ones_like(factor))
-            self.traces.mul_(factor.reshape(self.runs, self.envs, 1, 1))
+            factor = torch.where(greedy, self._decay, torch.zeros_like(self._decay)).reshape(-1)[rows]
+            traces = self._trace_rows()
+            traces.index_copy_(0, rows, traces.index_select(0, rows) * factor.unsqueeze(-1))
             self._decay_pending = torch.zeros_like(self._decay_pending)
         return a.to(self.dtype).unsqueeze(-1)
 
@@ -157,29 +165,34 @@ class QLambda(Agent):
         self._has = self._has | mask
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
-        R, E, S, A = self.runs, self.envs, self.n_states, self.n_actions
+        R, E, A = self.runs, self.envs, self.n_actions
         m = self._has & run_mask.reshape(R, 1).to(torch.bool).to(self.q.device)
-        q = self.q.data
-        q_cur = torch.gather(self._values(self._s), -1, self._a.unsqueeze(-1))[..., 0]
-        q_next_all = self._values(self._s_next)
-        a_star = q_next_all.argmax(-1)
-        q_next = torch.gather(q_next_all, -1, a_star.unsqueeze(-1))[..., 0]
-        q_next = torch.where(self._absorbing, torch.zeros_like(q_next), q_next)
-        delta = self._r + self.gamma * q_next - q_cur
-        delta = torch.where(m, delta, torch.zeros_like(delta))
-        flat = self.traces.view(R, E, S * A)
-        idx = (self._s * A + self._a).unsqueeze(-1)
-        cur = torch.gather(flat, -1, idx)
-        flat.scatter_(-1, idx, torch.where(m.unsqueeze(-1), torch.ones_like(cur), cur))
-        q.add_(self.alpha * (delta.reshape(R, E, 1, 1) * self.traces).sum(1))
-        cont = m & ~self._absorbing
-        if self.trace_rule == "reference":
-            factor = torch.where(self._a == a_star, self._decay, torch.zeros_like(self._decay))
-            factor = torch.where(cont, factor, torch.ones_like(factor))
-            self.traces.mul_(factor.reshape(R, E, 1, 1))
-        else:
-            self._decay_pending = self._decay_pending | cont
         n = m.sum(1)
+        td = torch.zeros(R, dtype=self.dtype, device=self.q.device)
+        rows = m.reshape(-1).nonzero().squeeze(-1)  # elements holding a transition
+        if rows.numel():
+            run = torch.div(rows, E, rounding_mode="floor")
+            s, a = self._s.reshape(-1)[rows], self._a.reshape(-1)[rows]
+            s_next, absorbing = self._s_next.reshape(-1)[rows], self._absorbing.reshape(-1)[rows]
+            q = self.q.data.view(R, -1)  # [R, S * A]
+            sa = s * A + a
+            q_cur = q[run, sa]
+            q_next_all = self.q.data[run, s_next]  # [n, A]
+            a_star = q_next_all.argmax(-1)
+            q_next = torch.where(absorbing, 0.0, q_next_all.gather(-1, a_star.unsqueeze(-1))[..., 0])
+            delta = self._r.reshape(-1)[rows] + self.gamma * q_next - q_cur
+            traces = self._trace_rows()
+            e = traces.index_select(0, rows)
+            e[torch.arange(rows.numel(), device=rows.device), sa] = 1.0  # replacing trace
+            q.index_add_(0, run, self.alpha * delta.unsqueeze(-1) * e)  # deltas all from the old Q
+            cont = ~absorbing
+            if self.trace_rule == "reference":
+                factor = torch.where(a == a_star, self._decay, torch.zeros_like(self._decay))
+                e = e * torch.where(cont, factor, torch.ones_like(factor)).unsqueeze(-1)
+            else:
+                self._decay_pending.view(-1)[rows] = self._decay_pending.view(-1)[rows] | cont
+            traces.index_copy_(0, rows, e)
+            td.index_add_(0, run, delta.abs())
         self._has = self._has & ~m
-        td = delta.abs().sum(1) / n.clamp_min(1).to(self.dtype)
+        td = td / n.clamp_min(1).to(self.dtype)
         return {"td_error": td, "transitions": n.to(self.dtype)}
