@@ -28,19 +28,9 @@ from envs import ShipSteering  # noqa: E402
 from hcgl_torch import Runner  # noqa: E402
 
 
-def recipe_args(setting: str, runs: int, envs: int):
-    """The recipe's parsed defaults for ``setting`` (paper settings)."""
-    parser = big.base_parser(big.__doc__, big.SETTINGS, epochs=50, episodes=800, eval_episodes=50,
-                             default_setting=setting, envs=envs, rounds=False)
-    parser.add_argument("--gpomdp-estimator", default="2018")
-    parser.add_argument("--accumulator-mode", default="episode")
-    parser.add_argument("--heading", default="original")
-    return parser.parse_args(["--setting", setting, "--runs", str(runs), "--envs", str(envs)])
-
-
 def measure(setting: str, runs: int, envs: int, repeats: int) -> tuple[float, float, float]:
     env = ShipSteering(small=False, batch_size=[runs, envs], seed=0, compile_step=False)
-    args = recipe_args(setting, runs, envs)
+    args = big.make_parser().parse_args(["--setting", setting, "--runs", str(runs), "--envs", str(envs)])
     build = big.ghavamzadeh_graph if setting == "ghavamzadeh" else big.hierarchical_graph
     graph = build(env, runs, args)
     runner = Runner(env, graph)

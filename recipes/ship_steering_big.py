@@ -11,6 +11,7 @@ the state).
 
 from __future__ import annotations
 
+import argparse
 import math
 
 import ship_steering_small as small_field
@@ -148,14 +149,19 @@ class EpsilonSchedule:
         self.q.epsilon = 0.1 / 1.01 ** torch.div(episodes, 50, rounding_mode="floor").double()
 
 
-def main(argv: list[str] | None = None) -> None:
+def make_parser() -> argparse.ArgumentParser:
+    """The recipe's command line; its defaults are the paper's settings."""
     parser = base_parser(__doc__, SETTINGS, epochs=50, episodes=800, eval_episodes=50,
                          default_setting="H_GPOMDP_PGPE", envs=50, rounds=False)
     parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018")
     parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode")
     parser.add_argument("--heading", choices=["original", "fixed"], default="original",
                         help="ghavamzadeh low-level heading error: the original's stale convention or fixed")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = make_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
 
     env = ShipSteering(small=False, batch_size=[args.runs, args.envs], seed=args.seed,

@@ -24,9 +24,14 @@ class FeatureMap(nn.Module):
     def linear(self, w: Tensor, x: Tensor) -> Tensor:
         """``w phi(x)``: weights ``w [R, A, F]`` or ``[R, E, A, F]`` times ``phi(x) [R, E, F]``
         -> ``[R, E, A]``."""
-        if w.dim() == 3:
-            w = w.unsqueeze(1)
-        return (w * self(x).unsqueeze(-2)).sum(-1)
+        return linear_on_features(w, self(x))
+
+
+def linear_on_features(w: Tensor, phi: Tensor) -> Tensor:
+    """``w [R, (E,) A, F]`` times precomputed features ``phi [R, E, F]`` -> ``[R, E, A]``."""
+    if w.dim() == 3:
+        w = w.unsqueeze(1)
+    return (w * phi.unsqueeze(-2)).sum(-1)
 
 
 class Identity(FeatureMap):
@@ -119,6 +124,7 @@ class Tiles(FeatureMap):
             "x_max": torch.from_numpy(x_max),
             "n": torch.tensor(self.n_tiles, dtype=torch.float64),
             "mult": torch.from_numpy(mult),
+            "offset": torch.arange(self.n_tilings, dtype=torch.int64) * self.tiles_per_tiling,
         }
 
     def _on(self, device: torch.device) -> dict[str, Tensor]:
@@ -139,7 +145,7 @@ class Tiles(FeatureMap):
         """``w phi(x)`` by gathering the one active weight per tiling (the dense product would
         multiply ``n_features`` numbers where only ``n_tilings`` are non-zero)."""
         idx, inside = self.indices(x)  # [R, E, T]
-        feature = idx + torch.arange(self.n_tilings, device=idx.device) * self.tiles_per_tiling
+        feature = idx + self._on(x.device)["offset"]
         if w.dim() == 3:
             w = w.unsqueeze(1)
         lead = torch.broadcast_shapes(w.shape[:-2], feature.shape[:-1])

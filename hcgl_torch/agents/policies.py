@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from hcgl_torch.agents.features import FeatureMap, as_features
+from hcgl_torch.agents.features import FeatureMap, as_features, linear_on_features
 from hcgl_torch.rng import RunRNG
 
 _LOG_2PI = 1.8378770664093453
@@ -110,12 +110,6 @@ class LinearPolicy(ParametricPolicy):
     def _linear(self, w: Tensor, obs: Tensor) -> Tensor:
         """``w [R, (E,) A, F]`` times ``phi(obs) [R, E, F]`` -> ``[R, E, A]``."""
         return self.features.linear(w, obs)
-
-    @staticmethod
-    def _linear_phi(w: Tensor, phi: Tensor) -> Tensor:
-        if w.dim() == 3:
-            w = w.unsqueeze(1)
-        return (w * phi.unsqueeze(-2)).sum(-1)
 
     def _theta_weights(self, theta: Tensor) -> Tensor:
         if theta.shape[-1] != self.n_params:
@@ -251,7 +245,7 @@ class DiagonalGaussianPolicy(LinearPolicy):
             w, std = w.index_select(0, runs), std.index_select(0, runs)
         std = std.unsqueeze(1)
         phi = self.features(obs)
-        delta = action - self._linear_phi(w, phi)
+        delta = action - linear_on_features(w, phi)
         g_w = (delta / std**2).unsqueeze(-1) * phi.unsqueeze(-2)
         g_std = delta**2 / std**3 - 1.0 / std
         return torch.cat([g_w.flatten(-2), g_std], dim=-1)
