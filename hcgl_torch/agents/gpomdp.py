@@ -151,27 +151,38 @@ class GPOMDP(Agent):
             self._close((self._t > 0) & run_mask.unsqueeze(1))  # cut segments restart
         n = self._segments.to(self.dtype)
         do = run_mask & (self._segments > 0)
-        grad = self.gradient()
+        # runs fit at different cycles: only the fitting runs' [T, d] statistics are read
+        rows = run_mask.nonzero().squeeze(-1)
+        grad = torch.zeros_like(self._p)
+        grad.index_copy_(0, rows, self.gradient(rows))
         grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
         self.policy.set_flat(self.policy.get_flat() + self.step(grad), do)
         info = {"segments": torch.where(run_mask, n, torch.zeros_like(n)), "grad_norm": grad.norm(dim=-1)}
         self._reset_runs(run_mask)
         return info
 
-    def gradient(self) -> Tensor:
-        """The current batch's gradient estimate ``[R, d]`` (without closing segments)."""
-        n = self._segments.to(self.dtype).unsqueeze(-1)
-        if self._a.shape[1] == 0:
-            return torch.zeros_like(self._p)
-        base = self._a / self._b  # the only [R, T, d] temporary
+    def gradient(self, runs: Tensor | None = None) -> Tensor:
+        """The current batch's gradient estimate ``[R, d]`` (without closing segments).
+
+        :param runs: optional run indices ``[n]``; the estimate of those runs only, ``[n, d]``.
+        """
+        if runs is None:
+            runs = torch.arange(self.runs, device=self._p.device)
+        segments = self._segments.index_select(0, runs)
+        n = segments.to(self.dtype).unsqueeze(-1)
+        p = self._p.index_select(0, runs)
+        if self._a.shape[1] == 0 or runs.numel() == 0:
+            return torch.zeros_like(p)
+        base = self._a.index_select(0, runs) / self._b.index_select(0, runs)  # [n, T, d]
         base.masked_fill_(~torch.isfinite(base), 0.0)
         if self._c is not None:
-            return (self._p - base.mul_(self._c).sum(1)) / n
-        valid = torch.arange(self._cap, device=n.device).unsqueeze(0) < self._segments.unsqueeze(1)
+            return (p - base.mul_(self._c.index_select(0, runs)).sum(1)) / n
+        seg_g, seg_t = self._seg_g.index_select(0, runs), self._seg_t.index_select(0, runs)
+        valid = torch.arange(self._cap, device=n.device).unsqueeze(0) < segments.unsqueeze(1)
         cum = base.cumsum_(1)  # cum[t] = sum_{k<=t} b_k
-        idx = (self._seg_t - 1).clamp(0, cum.shape[1] - 1).unsqueeze(-1).expand_as(self._seg_g)
-        inner = self._seg_s.unsqueeze(-1) - torch.gather(cum, 1, idx)
-        terms = torch.where(valid.unsqueeze(-1), self._seg_g * inner, torch.zeros_like(self._seg_g))
+        idx = (seg_t - 1).clamp(0, cum.shape[1] - 1).unsqueeze(-1).expand_as(seg_g)
+        inner = self._seg_s.index_select(0, runs).unsqueeze(-1) - torch.gather(cum, 1, idx)
+        terms = torch.where(valid.unsqueeze(-1), seg_g * inner, torch.zeros_like(seg_g))
         return terms.sum(1) / n
 
     def parameter_norm(self) -> Tensor:
@@ -216,12 +227,10 @@ class GPOMDP(Agent):
         self._disc[r_idx, e_idx] = 1.0
 
     def _reset_runs(self, run_mask: Tensor) -> None:
-        m = run_mask.reshape(-1, 1, 1)
-        self._a.masked_fill_(m, 0.0)
-        self._b.masked_fill_(m, 0.0)
-        if self._c is not None:
-            self._c.masked_fill_(m, 0.0)
-        self._p.masked_fill_(m[:, 0], 0.0)
+        rows = run_mask.reshape(-1).nonzero().squeeze(-1)
+        for buf in (self._a, self._b, self._c, self._p):
+            if buf is not None:
+                buf.index_fill_(0, rows, 0.0)
         self._segments = torch.where(run_mask, torch.zeros_like(self._segments), self._segments)
         if not bool((self._t > 0).any()) and not bool((self._segments > 0).any()):
             self._a, self._b = self._a[:, :0], self._b[:, :0]  # free the per-step arrays
