@@ -22,6 +22,7 @@ import platform
 import subprocess
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -161,8 +162,10 @@ class Experiment:
             if epoch > 0:
                 if self.before_epoch is not None:
                     self.before_epoch(epoch, self.graph)
-                self.runner.learn(cfg.episodes, callback=self.learn_callback)
-            stats = self._evaluate(cfg.eval_episodes)
+                with self._episode_bar(f"epoch {epoch} learn"):
+                    self.runner.learn(cfg.episodes, callback=self.learn_callback)
+            with self._episode_bar(f"epoch {epoch} eval"):
+                stats = self._evaluate(cfg.eval_episodes)
             for r in range(stats.J.numel()):
                 self.metrics.append((epoch, r, float(stats.J[r]), float(stats.L[r])))
             dt = time.perf_counter() - t0
@@ -182,6 +185,27 @@ class Experiment:
             self.trajectories(self.runner, self.dir)
         self.runner.close()
         return summary
+
+    @contextmanager
+    def _episode_bar(self, desc: str):
+        """A second progress bar over the episodes (all runs) of one learn/evaluate call."""
+        if not self.progress:
+            yield
+            return
+        from tqdm import tqdm
+
+        bar = tqdm(desc=desc, unit="ep", position=1, leave=False, dynamic_ncols=True)
+
+        def update(ended: int, total: int) -> None:
+            bar.total = total
+            bar.update(ended - bar.n)
+
+        self.runner.progress = update
+        try:
+            yield
+        finally:
+            self.runner.progress = None
+            bar.close()
 
     def _evaluate(self, n_episodes: int):
         deterministic = self.config.options.get("evaluation") == "deterministic"

@@ -18,6 +18,7 @@ REWARD_KEY = ("reward",)
 
 
 Callback = Callable[[TensorDictBase], None]
+Progress = Callable[[int, int], None]
 
 
 @dataclass
@@ -69,7 +70,16 @@ class Runner:
         a single environment (and nothing is in flight at its fit). Without rounds an element
         starts its next episode at once; fit batches then fill with whichever episodes end
         first (short ones, e.g. falls). Evaluation never waits. No effect for E = 1.
+
+    Attributes
+    ----------
+    progress:
+        optional ``progress(episodes_ended, episodes_total)``, summed over runs, called every
+        ``progress_every`` cycles of a learn/evaluate call and at its end (one host sync each).
     """
+
+    progress: Progress | None = None
+    progress_every: int = 200
 
     def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
                  log_dir: str | Path | None = None, log_per_run: bool = False, rounds: bool = False) -> None:
@@ -199,6 +209,10 @@ class Runner:
             length = torch.where(fresh, 0, length)
             if bool(reset.any()):
                 td = self._reset_done(td, reset)
+            if self.progress is not None and self.total_cycles % self.progress_every == 0:
+                self.progress(int(counts.sum()), R * n_episodes)
+        if self.progress is not None:
+            self.progress(int(counts.sum()), R * n_episodes)
         self.total_steps += int(steps.sum())
         n = counts.clamp(min=1).to(torch.float64)
         return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=counts, steps=steps)

@@ -131,3 +131,16 @@ def test_learning_in_synchronous_rounds(rounds):
     seen.clear()
     runner.evaluate(6, callback=lambda td: seen.append(td["observation"][0, 0, 0].item()))
     assert seen == [1, 1, 1, 1]  # evaluation never waits
+
+
+def test_progress_reports_ended_episodes_over_all_runs():
+    env = CounterEnv((2, 3), horizon=5, terminate_at=torch.tensor([[1, 0, 0], [0, 0, 0]]))
+    runner = Runner(env, ControlGraph([zero_action()], env=env))
+    runner.progress_every = 1
+    seen = []
+    runner.progress = lambda ended, total: seen.append((ended, total))
+    runner.evaluate(4)
+    assert all(total == 8 for _, total in seen)
+    ended = [e for e, _ in seen]
+    assert ended == sorted(ended) and ended[-1] == 8
+    assert ended[0] == 1  # run 0's element 0 ends after one cycle, nothing else has
