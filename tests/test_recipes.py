@@ -83,6 +83,30 @@ def test_compare_overlays_runs(tmp_path, capsys):
     assert len(rows) == 2 and all("| 2 x 2 | yes | 1 |" in row for row in rows), rows
 
 
+def test_merged_seed_shards_equal_one_batched_process(tmp_path):
+    base = ["--setting", "H_GPOMDP_PGPE", "--envs", "2", "--epochs", "1", "--episodes", "3", "--eval-episodes", "2",
+            "--no-progress", "--threads", "1", "--no-compile"]
+    for name, seed, runs in [("one", 4, 3), ("a", 4, 2), ("b", 6, 1)]:
+        run_recipe("ship_steering_small", [*base, "--runs", str(runs), "--seed", str(seed), "--out",
+                                           str(tmp_path / name)])
+    one, a, b = (str(only_run_dir(tmp_path / k)) for k in ("one", "a", "b"))
+    run_recipe("merge_runs", [b, a, "--out", str(tmp_path / "merged")])  # any order
+    merged = only_run_dir(tmp_path / "merged")
+
+    def rows(folder):
+        return [(int(r["epoch"]), int(r["run"]), float(r["J"]), float(r["L"]))
+                for r in csv.DictReader(open(Path(folder) / "metrics.csv"))]
+
+    assert [r[:2] for r in rows(merged)] == [r[:2] for r in rows(one)] == [(e, r) for e in (0, 1) for r in range(3)]
+    torch.testing.assert_close(torch.tensor([r[2:] for r in rows(merged)]), torch.tensor([r[2:] for r in rows(one)]),
+                               rtol=1e-9, atol=1e-9)
+    config = json.loads((merged / "config.json").read_text())
+    assert (config["runs"], config["seed"], len(config["shards"])) == (3, 4, 2)
+    assert json.loads((merged / "summary.json").read_text())["runs"] == 3
+    with pytest.raises(ValueError, match="expected seed 6, found 4"):  # seeds 4, 5 twice
+        run_recipe("merge_runs", [a, one, "--out", str(tmp_path / "bad")])
+
+
 def test_ghavamzadeh_epsilon_schedule_counts_only_live_episode_ends():
     from tensordict import TensorDict
 

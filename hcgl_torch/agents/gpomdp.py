@@ -96,6 +96,8 @@ class GPOMDP(Agent):
         self._disc = torch.ones(R, E, dtype=dt, device=dev)
         self._s = torch.zeros(R, E, dtype=dt, device=dev)  # sum_t rho_t of the segment
         self._segments = torch.zeros(R, dtype=torch.int64, device=dev)
+        # per run: step indices < _used hold data in A, B, C (what a fit reads and resets)
+        self._used = torch.zeros(R, dtype=torch.int64, device=dev)
         self._a = torch.zeros(R, 0, d, dtype=dt, device=dev)
         self._b = torch.zeros(R, 0, d, dtype=dt, device=dev)
         self._c = torch.zeros(R, 0, d, dtype=dt, device=dev) if self.estimator == "correct" else None
@@ -141,6 +143,7 @@ class GPOMDP(Agent):
             self._c.index_put_((run, t), g, accumulate=True)
             self._p.index_add_(0, run, g * rho.unsqueeze(-1))
         self._s.view(-1).index_add_(0, rows, rho)
+        self._used.scatter_reduce_(0, run, t + 1, reduce="amax")
         self._t.view(-1).index_add_(0, rows, torch.ones_like(t))
         self._disc.view(-1).index_copy_(0, rows, disc * self.gamma)
         self._close(mask & as_mask(transition["last"], R, E))
@@ -173,10 +176,15 @@ class GPOMDP(Agent):
         p = self._p.index_select(0, runs)
         if self._a.shape[1] == 0 or runs.numel() == 0:
             return torch.zeros_like(p)
-        base = self._a.index_select(0, runs) / self._b.index_select(0, runs)  # [n, T, d]
+        # the arrays are as long as the longest segment seen; these runs' data may be shorter
+        used = int(self._used.index_select(0, runs).max())
+        if used == 0:
+            return torch.zeros_like(p)
+        a, b = self._a[:, :used], self._b[:, :used]
+        base = a.index_select(0, runs) / b.index_select(0, runs)  # [n, T, d]
         base.masked_fill_(~torch.isfinite(base), 0.0)
         if self._c is not None:
-            return (p - base.mul_(self._c.index_select(0, runs)).sum(1)) / n
+            return (p - base.mul_(self._c[:, :used].index_select(0, runs)).sum(1)) / n
         seg_g, seg_t = self._seg_g.index_select(0, runs), self._seg_t.index_select(0, runs)
         valid = torch.arange(self._cap, device=n.device).unsqueeze(0) < segments.unsqueeze(1)
         cum = base.cumsum_(1)  # cum[t] = sum_{k<=t} b_k
@@ -228,11 +236,15 @@ class GPOMDP(Agent):
 
     def _reset_runs(self, run_mask: Tensor) -> None:
         rows = run_mask.reshape(-1).nonzero().squeeze(-1)
-        for buf in (self._a, self._b, self._c, self._p):
+        used = int(self._used.index_select(0, rows).max()) if rows.numel() else 0
+        for buf in (self._a, self._b, self._c):
             if buf is not None:
-                buf.index_fill_(0, rows, 0.0)
+                buf[:, :used].index_fill_(0, rows, 0.0)
+        self._p.index_fill_(0, rows, 0.0)
+        self._used.index_fill_(0, rows, 0)
         self._segments = torch.where(run_mask, torch.zeros_like(self._segments), self._segments)
         if not bool((self._t > 0).any()) and not bool((self._segments > 0).any()):
             self._a, self._b = self._a[:, :0], self._b[:, :0]  # free the per-step arrays
+            self._used.zero_()
             if self._c is not None:
                 self._c = self._c[:, :0]

@@ -1,0 +1,97 @@
+"""Merge run folders that split one experiment's runs by seed into one run folder.
+
+    python recipes/ship_steering_big.py --setting ghavamzadeh --runs 10 --seed 0  --out runs/a &
+    python recipes/ship_steering_big.py --setting ghavamzadeh --runs 10 --seed 10 --out runs/b &
+    python recipes/merge_runs.py runs/a/ship_big_* runs/b/ship_big_* --out runs
+
+Run r of a recipe depends only on its seed (``seed + r``), never on the other runs of its
+batch (``tests/test_runs.py``), so shards with seeds ``s .. s+R1-1``, ``s+R1 .. s+R1+R2-1``,
+... give exactly the metrics of one process with ``--seed s --runs R1+R2+...``: that is how
+the two cores of a machine run one experiment. The shards must have the same configuration
+apart from ``seed``, ``runs`` and ``out``, and tile the seeds without gaps. The merged
+folder has ``config.json`` (with the shard folders), ``metrics.csv``, ``summary.json``
+(``wall_clock_s``: the longest shard, as they ran side by side; ``core_seconds``: their
+sum) and ``J.png``/``L.png``; ``recipes/compare.py`` reads it like any run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+from common import ROOT  # noqa: F401  (makes the repository importable)
+
+from hcgl_torch.experiment import new_run_dir, plot_curves, summarize
+
+# keys that may differ between shards (or describe one process only)
+PER_SHARD = {"seed", "runs", "out", "started", "git_commit", "batch_size"}
+
+
+def read_shard(folder: Path) -> tuple[dict, list[tuple[int, int, float, float]], dict]:
+    config = json.loads((folder / "config.json").read_text())
+    with open(folder / "metrics.csv", newline="") as f:
+        metrics = [(int(r["epoch"]), int(r["run"]), float(r["J"]), float(r["L"])) for r in csv.DictReader(f)]
+    summary = json.loads((folder / "summary.json").read_text())
+    return config, metrics, summary
+
+
+def merge(folders: list[Path], out: Path) -> Path:
+    """Write the merged run folder under ``out``; returns it."""
+    shards = sorted((read_shard(f) + (f,) for f in folders), key=lambda s: s[0]["seed"])
+    first = shards[0][0]
+    for config, _, _, folder in shards[1:]:
+        differ = sorted(k for k in set(first) | set(config)
+                        if k not in PER_SHARD and first.get(k) != config.get(k))
+        if differ:
+            raise ValueError(f"{folder}: configuration differs from {shards[0][3]} in {differ}")
+    seed = first["seed"]
+    for config, _, _, folder in shards:
+        if config["seed"] != seed:
+            raise ValueError(f"{folder}: seeds must follow on without gaps or overlaps; expected seed {seed}, "
+                             f"found {config['seed']}")
+        seed += config["runs"]
+    epochs = [{m[0] for m in metrics} for _, metrics, _, _ in shards]
+    common = set.intersection(*epochs)
+    if any(e != common for e in epochs):
+        raise ValueError(f"shards finished different epochs: {[max(e) for e in epochs]} (resume the shorter ones)")
+    merged = []
+    for config, metrics, _, _ in shards:
+        offset = config["seed"] - first["seed"]
+        merged += [(e, offset + r, j, length) for e, r, j, length in metrics]
+    merged.sort()
+    runs = seed - first["seed"]
+    config = {k: v for k, v in first.items() if k not in ("out", "started", "git_commit")}
+    config.update(runs=runs, seed=first["seed"], batch_size=[runs, *first["batch_size"][1:]],
+                  shards=[{"folder": str(f), "seed": c["seed"], "runs": c["runs"], "git_commit": c.get("git_commit")}
+                          for c, _, _, f in shards])
+    folder = new_run_dir(out, f"{first['experiment']}_{first['setting']}_merged")
+    (folder / "config.json").write_text(json.dumps(config, indent=2))
+    with open(folder / "metrics.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["epoch", "run", "J", "L"])
+        w.writerows(merged)
+    summary = summarize(merged)
+    sums = [s for _, _, s, _ in shards]
+    summary["wall_clock_s"] = max(s["wall_clock_s"] for s in sums)
+    summary["core_seconds"] = sum(s["wall_clock_s"] for s in sums)
+    summary["env_steps"] = sum(s["env_steps"] for s in sums)
+    summary["cycles"] = max(s["cycles"] for s in sums)
+    element_cycles = sum(s["cycles"] * c["runs"] * c["envs"] for (c, _, _, _), s in zip(shards, sums))
+    summary["live_fraction"] = summary["env_steps"] / max(1, element_cycles)
+    (folder / "summary.json").write_text(json.dumps(summary, indent=2))
+    plot_curves({first["setting"]: summary}, folder)
+    return folder
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("folders", nargs="+", type=Path, help="run folders of the shards")
+    p.add_argument("--out", type=Path, default=ROOT / "runs", help="folder receiving the merged run folder")
+    args = p.parse_args(argv)
+    print("wrote", merge(args.folders, args.out))
+
+
+if __name__ == "__main__":
+    main()
