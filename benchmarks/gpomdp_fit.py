@@ -1,0 +1,74 @@
+"""Cost of one run's GPOMDP fit while other runs hold long segments (ship big Ghavamzadeh).
+
+    python benchmarks/gpomdp_fit.py [--runs 20] [--envs 50] [--long 2000] [--short 100]
+
+The low levels of the Ghavamzadeh graph keep per-step statistics ``[R, T, d]`` (d = 750
+tile weights), with T the longest sub-episode any run has had since the arrays were last
+freed, which during learning with E > 1 is never. Runs fit at different cycles, one at a
+time. This fills run 0 with one ``--long`` segment still in flight and every other run with
+``--envs`` closed ``--short`` segments, then times ``fit`` of run 1 alone (median of
+``--repeats``; the statistics are restored before each repeat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+
+from hcgl_torch.agents import GPOMDP, AdaptiveStep, DiagonalGaussianPolicy, Tiles
+from hcgl_torch.rng import RunRNG
+
+
+def filled_agent(runs: int, envs: int, long: int, short: int) -> GPOMDP:
+    tiles = Tiles(3, [5, 5, 10], [0.0, 0.0, -torch.pi], [150.0, 150.0, torch.pi])
+    agent = GPOMDP(DiagonalGaussianPolicy(tiles, std_init=3e-2, action_dim=1), AdaptiveStep(1e-2), runs=runs,
+                   gamma=0.99)
+    agent.setup(3, 1, envs, RunRNG(torch.arange(runs)))
+    gen = torch.Generator().manual_seed(0)
+    for t in range(long):
+        mask = torch.zeros(runs, envs, dtype=torch.bool)
+        mask[0, 0] = True  # run 0: one long segment, still in flight at the fit
+        if t < short:
+            mask[1:] = True
+        obs = torch.rand(runs, envs, 3, generator=gen) * torch.tensor([150.0, 150.0, 6.0]) - torch.tensor(
+            [0.0, 0.0, 3.0])
+        last = torch.zeros(runs, envs, dtype=torch.bool)
+        if t == short - 1:
+            last[1:] = True
+        agent.store(TensorDict(observation=obs, action=torch.randn(runs, envs, 1, generator=gen) * 0.03,
+                               reward=-torch.rand(runs, envs, generator=gen), last=last,
+                               batch_size=[runs, envs]), mask)
+    return agent
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--envs", type=int, default=50)
+    p.add_argument("--long", type=int, default=2000)
+    p.add_argument("--short", type=int, default=100)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    agent = filled_agent(args.runs, args.envs, args.long, args.short)
+    fit_mask = torch.zeros(args.runs, dtype=torch.bool)
+    fit_mask[1] = True
+    times = []
+    for _ in range(args.repeats):
+        trial = copy.deepcopy(agent)
+        t0 = time.perf_counter()
+        trial.fit(fit_mask)
+        times.append(time.perf_counter() - t0)
+    print(f"torch {torch.__version__}, {args.threads} thread(s); R x E = {args.runs} x {args.envs}, d = "
+          f"{agent.policy.n_params}, arrays T = {agent._a.shape[1]}, fitting run's segments T = {args.short}")
+    print(f"one run's fit: {1e3 * statistics.median(times):.2f} ms (median of {args.repeats})")
+
+
+if __name__ == "__main__":
+    main()
