@@ -33,15 +33,39 @@ def heading_and_distance(setpoint: torch.Tensor, observation: torch.Tensor) -> d
     return {"dtheta": dtheta, "distance": torch.sqrt(dx * dx + dy * dy)}
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows defaults, except ``None`` (an option whose default is spelled out in its help)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
+class RecipeParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose ``--envs`` default may depend on ``--setting``."""
+
+    envs_by_setting: dict[str, int] | None = None
+
+    def parse_args(self, args=None, namespace=None):  # type: ignore[override]
+        ns = super().parse_args(args, namespace)
+        if ns.envs is None:
+            ns.envs = self.envs_by_setting[ns.setting]
+        return ns
+
+
 def base_parser(description: str, settings: list[str], epochs: int, episodes: int, eval_episodes: int,
-                default_setting: str, envs: int = 1, rounds: bool = True) -> argparse.ArgumentParser:
+                default_setting: str, envs: int | dict[str, int] = 1, rounds: bool = True) -> RecipeParser:
     """The CLI every recipe shares; defaults reproduce the paper (``envs``/``rounds``: the
-    recipe's default E and learning rounds, see ``docs/results.md`` for why)."""
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    recipe's default E, one for all settings or per setting, and learning rounds; see
+    ``docs/results.md`` for why)."""
+    p = RecipeParser(description=description, formatter_class=_HelpFormatter)
     p.add_argument("--setting", choices=settings, default=default_setting, help="which agent/graph to run")
     p.add_argument("--runs", type=int, default=100, help="independent runs R, batched in one process")
-    p.add_argument("--envs", type=int, default=envs,
-                   help="parallel environments E per run (1: the original's sequential protocol)")
+    envs_help = "parallel environments E per run (1: the original's sequential protocol)"
+    if isinstance(envs, dict):
+        p.envs_by_setting = dict(envs)
+        envs_help += "; default per setting: " + ", ".join(f"{k} {v}" for k, v in envs.items())
+        envs = None
+    p.add_argument("--envs", type=int, default=envs, help=envs_help)
     p.add_argument("--rounds", action=argparse.BooleanOptionalAction, default=rounds,
                    help="with E > 1: learn in synchronous rounds of one episode per element (see Runner)")
     p.add_argument("--epochs", type=int, default=epochs)

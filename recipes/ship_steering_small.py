@@ -9,6 +9,7 @@ REPS and RWR baselines on a 5x5x8 tiling.
 
 from __future__ import annotations
 
+import argparse
 import math
 
 import torch
@@ -120,9 +121,15 @@ def draw_trajectories(runner, folder) -> None:
     render_ship_trajectories(paths[:10], folder / "trajectories.png", env=runner.env)
 
 
-def main(argv: list[str] | None = None) -> None:
+# E per run that reproduces the paper (docs/results.md): at E = 25 the H low level's fits see
+# too many sub-episodes drawn under stale parameters (-60.9 against the published -59.8)
+DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "GPOMDP": 5, "PGPE": 5, "REPS": 5, "RWR": 5}
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The recipe's command line; its defaults are the paper's settings."""
     parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=200, eval_episodes=50,
-                         default_setting="H_GPOMDP_PGPE", envs=25, rounds=False)
+                         default_setting="H_GPOMDP_PGPE", envs=DEFAULT_ENVS, rounds=False)
     parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
                         help="GPOMDP gradient: the original's executed estimator or the correct one")
     parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",
@@ -132,7 +139,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="H setting: the low level's agent (the paper: pgpe)")
     parser.add_argument("--high-agent", choices=["gpomdp", "sb3-td3", "sb3-sac", "torchrl-sac"], default="gpomdp",
                         help="H setting: the high level's agent (the paper: gpomdp)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = make_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
 
     env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=args.seed,

@@ -50,6 +50,13 @@ def test_recipe_writes_all_outputs(tmp_path, module, setting):
     assert all(j <= 0 for j in summary["J_mean"])  # every reward of these tasks is <= 0
 
 
+def test_ship_small_default_envs_depend_on_the_setting():
+    parser = importlib.import_module("ship_steering_small").make_parser()
+    assert parser.parse_args([]).envs == 10  # H_GPOMDP_PGPE
+    assert parser.parse_args(["--setting", "REPS"]).envs == 5
+    assert parser.parse_args(["--setting", "REPS", "--envs", "3"]).envs == 3
+
+
 def test_new_folder_per_run(tmp_path):
     for _ in range(2):
         run_recipe("segway", ["--setting", "REPS", "--out", str(tmp_path), *TINY])
