@@ -153,12 +153,18 @@ class Block(TensorDictModuleBase):
         return bool(self.alarm_keys)
 
     def run(self, p: Pass, first: Tensor, last: Tensor, live: Tensor, any_first: bool, all_live: bool) -> None:
-        """One evaluation with alarm gating and holds (the hold wrapper)."""
+        """One evaluation with alarm gating and holds (the hold wrapper). Callers pass
+        ``first`` already restricted to ``live`` (one op per pass, not one per block)."""
         if self.gated:
-            active = live & (first | last | any_alarm(p.prev_alarms, self.alarm_keys))
+            # live & (first | last | alarm), without the terms the Python-level facts rule out
+            active = any_alarm(p.prev_alarms, self.alarm_keys) | last
+            if any_first:
+                active = active | first
+            if not all_live:
+                active = active & live
         else:
             active = live
-        cycle = Cycle(first & live, last, active, p.learning, p.prev_alarms, any_first, live, p.reset_only)
+        cycle = Cycle(first, last, active, p.learning, p.prev_alarms, any_first, live, p.reset_only)
         frame = p.frame
         if not (self.has_state or self.gated or self.masks_itself):
             self._compute_checked(frame, None, cycle)
@@ -222,7 +228,8 @@ class Block(TensorDictModuleBase):
         for k in self.alarm_keys + self.reset_keys:
             prev.setdefault(k, torch.zeros(td.batch_size, dtype=torch.bool, device=td.device))
         p = Pass(frame, states, prev, learning=False)
-        self.run(p, td.get(FIRST), td.get(LAST), td.get(LIVE), any_first=True, all_live=False)
+        live = td.get(LIVE)
+        self.run(p, td.get(FIRST) & live, td.get(LAST), live, any_first=True, all_live=False)
         write_back(td, frame, {"blocks": states, "prev_alarms": prev, "last_action": last_action}, self.outputs)
         return td
 

@@ -98,7 +98,9 @@ class PID(Block):
 
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
         e = frame.read(self.inputs[0])
-        prev = torch.where(expand_mask(cycle.first, e), e, state["prev_error"])
+        prev = state["prev_error"]
+        if cycle.any_first:  # else no element starts an episode: skip the select
+            prev = torch.where(expand_mask(cycle.first, e), e, prev)
         integral = state["integral"] + e * self.dt
         u = self.kp * e + self.ki * integral + self.kd * (e - prev) / self.dt
         state["integral"] = integral
@@ -150,9 +152,12 @@ class RewardAccumulator(Block):
 
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
         r = frame.read(self.inputs[0])
-        first = expand_mask(cycle.first, r)
-        acc = torch.where(first, torch.zeros_like(r), state["acc"] + state["df"] * r)
-        df = torch.where(first, torch.ones_like(r), state["df"] * self.gamma)
+        acc = state["acc"] + state["df"] * r
+        df = state["df"] * self.gamma
+        if cycle.any_first:  # else no element starts an episode: skip the selects
+            first = expand_mask(cycle.first, r)
+            acc = torch.where(first, torch.zeros_like(r), acc)
+            df = torch.where(first, torch.ones_like(r), df)
         frame.write(self.outputs[0], acc)
         if self._reset_keys:
             alarm = expand_mask(cycle.alarm(self._reset_keys), r)
