@@ -227,10 +227,7 @@ class Experiment:
         (self.dir / "config.json").write_text(json.dumps(data, indent=2, default=str))
 
     def _write_results(self) -> dict:
-        with open(self.dir / "metrics.csv", "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["epoch", "run", "J", "L"])
-            w.writerows(self.metrics)
+        write_metrics(self.dir, self.metrics)
         summary = summarize(self.metrics)
         summary["wall_clock_s"] = sum(self.epoch_seconds)
         summary["env_steps"] = self.runner.total_steps
@@ -290,6 +287,20 @@ def env_rng_state(env) -> dict | None:
 def set_env_rng_state(env, state: dict | None) -> None:
     if state is not None and getattr(env, "rng", None) is not None:
         env.rng.load_state_dict(state)
+
+
+def write_metrics(folder: Path, metrics: list[tuple[int, int, float, float]]) -> None:
+    """``folder/metrics.csv``: one row (epoch, run, J, L) per evaluation of a run."""
+    with open(Path(folder) / "metrics.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["epoch", "run", "J", "L"])
+        w.writerows(metrics)
+
+
+def read_metrics(folder: Path) -> list[tuple[int, int, float, float]]:
+    """The rows written by :func:`write_metrics`."""
+    with open(Path(folder) / "metrics.csv", newline="") as f:
+        return [(int(r["epoch"]), int(r["run"]), float(r["J"]), float(r["L"])) for r in csv.DictReader(f)]
 
 
 def summarize(metrics: list[tuple[int, int, float, float]]) -> dict:

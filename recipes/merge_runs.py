@@ -17,13 +17,12 @@ sum) and ``J.png``/``L.png``; ``recipes/compare.py`` reads it like any run folde
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from pathlib import Path
 
 from common import ROOT  # noqa: F401  (makes the repository importable)
 
-from hcgl_torch.experiment import new_run_dir, plot_curves, summarize
+from hcgl_torch.experiment import new_run_dir, plot_curves, read_metrics, summarize, write_metrics
 
 # keys that may differ between shards (or describe one process only)
 PER_SHARD = {"seed", "runs", "out", "started", "git_commit", "batch_size"}
@@ -31,8 +30,7 @@ PER_SHARD = {"seed", "runs", "out", "started", "git_commit", "batch_size"}
 
 def read_shard(folder: Path) -> tuple[dict, list[tuple[int, int, float, float]], dict]:
     config = json.loads((folder / "config.json").read_text())
-    with open(folder / "metrics.csv", newline="") as f:
-        metrics = [(int(r["epoch"]), int(r["run"]), float(r["J"]), float(r["L"])) for r in csv.DictReader(f)]
+    metrics = read_metrics(folder)
     summary = json.loads((folder / "summary.json").read_text())
     return config, metrics, summary
 
@@ -68,10 +66,7 @@ def merge(folders: list[Path], out: Path) -> Path:
                           for c, _, _, f in shards])
     folder = new_run_dir(out, f"{first['experiment']}_{first['setting']}_merged")
     (folder / "config.json").write_text(json.dumps(config, indent=2))
-    with open(folder / "metrics.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["epoch", "run", "J", "L"])
-        w.writerows(merged)
+    write_metrics(folder, merged)
     summary = summarize(merged)
     sums = [s for _, _, s, _ in shards]
     summary["wall_clock_s"] = max(s["wall_clock_s"] for s in sums)

@@ -12,6 +12,8 @@ from types import SimpleNamespace
 import pytest
 import torch
 
+from hcgl_torch.experiment import read_metrics
+
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 if str(RECIPES) not in sys.path:
     sys.path.insert(0, str(RECIPES))
@@ -99,13 +101,9 @@ def test_merged_seed_shards_equal_one_batched_process(tmp_path):
     one, a, b = (str(only_run_dir(tmp_path / k)) for k in ("one", "a", "b"))
     run_recipe("merge_runs", [b, a, "--out", str(tmp_path / "merged")])  # any order
     merged = only_run_dir(tmp_path / "merged")
-
-    def rows(folder):
-        return [(int(r["epoch"]), int(r["run"]), float(r["J"]), float(r["L"]))
-                for r in csv.DictReader(open(Path(folder) / "metrics.csv"))]
-
-    assert [r[:2] for r in rows(merged)] == [r[:2] for r in rows(one)] == [(e, r) for e in (0, 1) for r in range(3)]
-    torch.testing.assert_close(torch.tensor([r[2:] for r in rows(merged)]), torch.tensor([r[2:] for r in rows(one)]),
+    got, want = read_metrics(merged), read_metrics(one)
+    assert [r[:2] for r in got] == [r[:2] for r in want] == [(e, r) for e in (0, 1) for r in range(3)]
+    torch.testing.assert_close(torch.tensor([r[2:] for r in got]), torch.tensor([r[2:] for r in want]),
                                rtol=1e-9, atol=1e-9)
     config = json.loads((merged / "config.json").read_text())
     assert (config["runs"], config["seed"], len(config["shards"])) == (3, 4, 2)

@@ -161,7 +161,7 @@ class GPOMDP(Agent):
         grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
         self.policy.set_flat(self.policy.get_flat() + self.step(grad), do)
         info = {"segments": torch.where(run_mask, n, torch.zeros_like(n)), "grad_norm": grad.norm(dim=-1)}
-        self._reset_runs(run_mask)
+        self._reset_runs(run_mask, rows)
         return info
 
     def gradient(self, runs: Tensor | None = None) -> Tensor:
@@ -234,8 +234,8 @@ class GPOMDP(Agent):
         self._s[r_idx, e_idx] = 0.0
         self._disc[r_idx, e_idx] = 1.0
 
-    def _reset_runs(self, run_mask: Tensor) -> None:
-        rows = run_mask.reshape(-1).nonzero().squeeze(-1)
+    def _reset_runs(self, run_mask: Tensor, rows: Tensor) -> None:
+        """Clear the batch statistics of the runs in ``run_mask`` (``rows``: their indices)."""
         used = int(self._used.index_select(0, rows).max()) if rows.numel() else 0
         for buf in (self._a, self._b, self._c):
             if buf is not None:
