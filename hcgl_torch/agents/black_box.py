@@ -6,9 +6,10 @@ its discounted return ``J`` (the agent's ``gamma``, discount restarting at each 
 is then appended with ``theta`` to the run's buffer. :meth:`BlackBoxAgent.fit` updates the
 distribution of each masked run from that run's pairs ``(theta_i, J_i)``.
 
-Buffers are fixed-capacity ``[R, capacity, ...]`` with per-run counts (grown by doubling), so
-runs with different numbers of stored episodes share one batched update (empty slots get
-zero weight).
+Buffers are fixed-capacity ``[R, capacity, ...]`` with per-run counts (grown by doubling).
+A fit gathers only the fitting runs' rows, up to their largest count, so runs with different
+numbers of stored episodes share one batched update (empty slots get zero weight) and its
+cost does not grow with R or with another run's backlog.
 """
 
 from __future__ import annotations
@@ -135,17 +136,22 @@ class BlackBoxAgent(Agent):
             partial = (self._steps > 0) & run_mask.unsqueeze(1)
             self._append(partial)
             self._restart(partial)
-        n = self._count.clone()
-        valid = torch.arange(self._capacity, device=n.device).unsqueeze(0) < n.unsqueeze(1)
-        j = self._buf_j
-        j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).max(1).values
-        j_max = torch.where(n > 0, j_max, torch.zeros_like(j_max))
+        n = self._count
         do = run_mask & (n > 0)
-        info = self._update(self._buf_theta, j, j_max, valid, do)
+        rows = do.nonzero().squeeze(1)  # one host sync; a fit touches only these runs' used slots
+        info = {}
+        if rows.numel():
+            n_rows = n[rows]
+            used = int(n_rows.max())
+            valid = torch.arange(used, device=n.device).unsqueeze(0) < n_rows.unsqueeze(1)
+            j = self._buf_j[rows, :used]
+            j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).max(1).values
+            sub = self._update(rows, self._buf_theta[rows, :used], j, j_max, valid)
+            sub["J_mean"] = torch.where(valid, j, torch.zeros_like(j)).sum(1) / n_rows.to(torch.float64)
+            for key, value in sub.items():
+                info[key] = value.new_full((self.runs,), torch.nan).index_copy(0, rows, value)
         n_f = n.to(torch.float64)
         info["episodes"] = torch.where(run_mask, n_f, torch.zeros_like(n_f))
-        j_mean = torch.where(valid, j, torch.zeros_like(j)).sum(1) / n_f
-        info["J_mean"] = torch.where(do, j_mean, torch.full_like(j_mean, torch.nan))
         self._count = torch.where(run_mask, torch.zeros_like(self._count), self._count)
         return info
 
@@ -158,11 +164,10 @@ class BlackBoxAgent(Agent):
         return self.distribution.get_flat().norm(dim=-1)
 
     # ------------------------------------------------------------------ to override
-    def _update(
-        self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor
-    ) -> dict[str, Tensor]:
-        """Update the distribution of the runs in ``do`` from ``theta [R, C, d]``, ``j [R, C]``
-        (float64; ``j_max [R]`` its max over the ``valid [R, C]`` slots). Returns diagnostics."""
+    def _update(self, rows: Tensor, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor) -> dict[str, Tensor]:
+        """Update the distribution of the runs ``rows [k]`` from their samples ``theta [k, C, d]``
+        and returns ``j [k, C]`` (float64; ``j_max [k]`` the max over the ``valid [k, C]``
+        slots; every row has at least one). Returns diagnostics ``[k]``."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ helpers

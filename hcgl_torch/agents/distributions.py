@@ -98,16 +98,27 @@ class GaussianDiagonalDistribution(nn.Module):
         return gaussian_grad_log_prob(theta, self.mu, self.sigma)
 
     # ------------------------------------------------------------------ parameters
-    def get_flat(self) -> Tensor:
-        """``[mu, sigma]`` ``[R, 2d]``."""
+    def get_flat(self, rows: Tensor | None = None) -> Tensor:
+        """``[mu, sigma]`` ``[R, 2d]`` (of the runs ``rows`` only: ``[k, 2d]``)."""
+        if rows is not None:
+            return torch.cat([self.mu.detach()[rows], self.sigma.detach()[rows]], dim=-1)
         return torch.cat([self.mu.detach(), self.sigma.detach()], dim=-1).clone()
 
-    def set_flat(self, flat: Tensor, run_mask: Tensor | None = None) -> None:
-        """Set ``[mu, sigma]`` of the runs in ``run_mask`` from ``flat [R, 2d]``."""
-        self._assign(flat[:, : self.dim], flat[:, self.dim :], run_mask)
+    def set_flat(self, flat: Tensor, run_mask: Tensor | None = None, rows: Tensor | None = None) -> None:
+        """Set ``[mu, sigma]`` of the runs in ``run_mask`` from ``flat [R, 2d]``, or of the runs
+        ``rows [k]`` from ``flat [k, 2d]``."""
+        self._assign(flat[:, : self.dim], flat[:, self.dim :], run_mask, rows)
 
-    def _assign(self, mu: Tensor, sigma: Tensor, run_mask: Tensor | None) -> None:
+    def _assign(self, mu: Tensor, sigma: Tensor, run_mask: Tensor | None, rows: Tensor | None = None) -> None:
         mu, sigma = mu.to(self.mu.dtype), sigma.to(self.sigma.dtype)
+        if rows is not None:
+            if run_mask is not None:  # ``run_mask [k]`` then selects among the rows
+                m = run_mask.reshape(-1, 1).to(self.mu.device)
+                mu = torch.where(m, mu, self.mu.data[rows])
+                sigma = torch.where(m, sigma, self.sigma.data[rows])
+            self.mu.data[rows] = mu
+            self.sigma.data[rows] = sigma
+            return
         if run_mask is not None:
             m = run_mask.reshape(-1, 1).to(self.mu.device)
             mu = torch.where(m, mu, self.mu.data)
@@ -115,25 +126,29 @@ class GaussianDiagonalDistribution(nn.Module):
         self.mu.data.copy_(mu)
         self.sigma.data.copy_(sigma)
 
-    def mle(self, theta: Tensor, weights: Tensor, run_mask: Tensor | None = None) -> Tensor:
+    def mle(self, theta: Tensor, weights: Tensor, run_mask: Tensor | None = None,
+            rows: Tensor | None = None) -> Tensor:
         """Weighted MLE update (see :func:`weighted_mle`), computed in float64.
 
         Runs outside ``run_mask`` or with no positive weight keep their parameters; where the
         normaliser ``Z`` is not positive (a single effective sample; NaN in the original) the run
         keeps its ``sigma`` and only ``mu`` moves.
 
-        :param theta: samples ``[R, N, d]``.
+        :param theta: samples ``[R, N, d]`` (``[k, N, d]`` with ``rows``).
         :param weights: weights ``[R, N]`` (zero for empty slots).
         :param run_mask: runs to update ``[R]`` (default all).
-        :return: ``Z [R]``.
+        :param rows: update only these runs ``[k]``; ``theta`` and ``weights`` hold their rows.
+        :return: ``Z [R]`` (``[k]``).
         """
         w = weights.to(torch.float64)
         mu, sigma, z = weighted_mle(theta.to(torch.float64), w)
         ok = w.sum(-1) > 0
         if run_mask is not None:
             ok = ok & run_mask.to(ok.device)
+        old_mu, old_sigma = (self.mu.data, self.sigma.data) if rows is None else (self.mu.data[rows],
+                                                                                  self.sigma.data[rows])
         sigma_ok = (z > 0).unsqueeze(-1) & torch.isfinite(sigma)
-        sigma = torch.where(sigma_ok, sigma, self.sigma.data.to(torch.float64))
-        mu = torch.where(torch.isfinite(mu), mu, self.mu.data.to(torch.float64))
-        self._assign(mu, sigma, ok)
+        sigma = torch.where(sigma_ok, sigma, old_sigma.to(torch.float64))
+        mu = torch.where(torch.isfinite(mu), mu, old_mu.to(torch.float64))
+        self._assign(mu, sigma, ok, rows)
         return z

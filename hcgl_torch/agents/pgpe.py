@@ -44,18 +44,16 @@ class PGPE(BlackBoxAgent):
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
         self.step = as_step(step)
 
-    def _update(
-        self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor
-    ) -> dict[str, Tensor]:
-        omega = self.distribution.get_flat().to(torch.float64)
+    def _update(self, rows: Tensor, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor) -> dict[str, Tensor]:
+        omega = self.distribution.get_flat(rows).to(torch.float64)  # [k, 2d]
         d = self.distribution.dim
-        origin = torch.where(valid.unsqueeze(-1), self._buf_origin.to(torch.float64), omega.unsqueeze(1))  # [R, C, 2d]
-        g = gaussian_grad_log_prob(theta.to(torch.float64), origin[..., :d], origin[..., d:])  # [R, C, 2d]
+        origin = self._buf_origin[rows, : j.shape[1]].to(torch.float64)
+        origin = torch.where(valid.unsqueeze(-1), origin, omega.unsqueeze(1))  # [k, C, 2d]
+        g = gaussian_grad_log_prob(theta.to(torch.float64), origin[..., :d], origin[..., d:])  # [k, C, 2d]
         g2 = g**2
         jj = j.unsqueeze(-1)
         baseline = masked_mean(jj * g2, valid) / masked_mean(g2, valid)
         baseline = torch.where(torch.isfinite(baseline), baseline, torch.zeros_like(baseline))
         grad = masked_mean(g * (jj - baseline.unsqueeze(1)), valid)
-        grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
-        self.distribution.set_flat(omega + self.step(grad), do)
+        self.distribution.set_flat(omega + self.step(grad), rows=rows)
         return {"grad_norm": grad.norm(dim=-1)}

@@ -5,7 +5,7 @@ The dual ``g(eta) = eta eps + eta log mean exp((J_i - Jmax) / eta) + Jmax`` is c
 ``w = exp(r / eta)``) increasing from ``eps + log(k / N)`` (``k`` = number of maxima) at
 ``0+`` to ``eps`` at infinity. The original minimises it with scipy's L-BFGS-B from
 ``eta0 = 1`` over ``eta >= 1.19e-7`` (float32 eps); here the same minimiser is found batched
-over runs by bisection on ``log eta`` of the sign of ``g'`` (to float64 precision): the
+over runs by bracketing the sign change of ``g'`` on ``log eta`` (to float64 precision): the
 bound if ``g'(bound) >= 0``, else the root ``g'(eta*) = 0``, where
 ``KL(p || uniform) = eps`` for ``p_i ∝ w_i``.
 """
@@ -51,14 +51,21 @@ def reps_dual_grad(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
     return _grad_r(eta, r, valid, valid.sum(1).to(r.dtype), eps)
 
 
-def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, iters: int = 64) -> Tensor:
+def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, points: int = 255,
+              rounds: int = 8) -> Tensor:
     """The minimiser ``eta* [R]`` (float64) of the REPS dual, batched over runs.
+
+    The root of the increasing ``g'`` on ``log eta`` is bracketed, then the bracket is cut
+    ``rounds`` times at ``points`` equally spaced interior points, all evaluated at once
+    (255 points and 8 rounds shrink it by ``256^8 = 2^64``, float64 resolution, like 64
+    bisection steps but in 8 batched evaluations instead of 64 small ones).
 
     :param j: returns ``[R, N]``.
     :param valid: which slots hold a return ``[R, N]`` (runs with none get ``eta = 1``).
     :param eps: the KL bound.
     :param eta_min: lower bound of ``eta``.
-    :param iters: bisection steps on ``log eta`` (64 reach float64 resolution).
+    :param points: interior points per round.
+    :param rounds: bracket cuts.
     """
     j = j.to(torch.float64)
     has = valid.any(1)
@@ -77,13 +84,27 @@ def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, it
         if not bool(low_hi.any()):
             break
         hi = torch.where(low_hi, hi + math.log(8.0), hi)
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        neg = grad(mid) < 0
-        lo = torch.where(neg, mid, lo)
-        hi = torch.where(neg, hi, mid)
+    frac = torch.arange(1, points + 1, dtype=torch.float64, device=j.device) / (points + 1)
+    rows = torch.arange(j.shape[0], device=j.device)
+    r3, valid3, n2 = r.unsqueeze(1), valid.unsqueeze(1), n.unsqueeze(1)
+    for _ in range(rounds):
+        pts = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * frac  # [R, P]
+        g = _grad_r3(pts.exp(), r3, valid3, n2, eps)
+        # first point with g' >= 0 (P if none): the root lies between it and the point before
+        first = torch.where((g >= 0).any(1), (g >= 0).to(torch.int8).argmax(1), torch.full_like(lo, points,
+                                                                                                 dtype=torch.int64))
+        new_lo = torch.where(first > 0, pts[rows, (first - 1).clamp(min=0)], lo)
+        hi = torch.where(first < points, pts[rows, first.clamp(max=points - 1)], hi)
+        lo = new_lo
     eta = torch.where(at_bound, torch.full_like(lo, eta_min), (0.5 * (lo + hi)).exp())
     return torch.where(has, eta, torch.ones_like(eta))
+
+
+def _grad_r3(eta: Tensor, r: Tensor, valid: Tensor, n: Tensor, eps: float) -> Tensor:
+    """:func:`_grad_r` at several ``eta [R, P]`` at once (``r, valid [R, 1, N]``, ``n [R, 1]``)."""
+    w = torch.where(valid, torch.exp(r / eta.unsqueeze(-1)), torch.zeros_like(r))
+    sum_w = w.sum(-1)
+    return eps + torch.log(sum_w / n) - (w * r).sum(-1) / (eta * sum_w)
 
 
 class REPS(BlackBoxAgent):
@@ -112,10 +133,8 @@ class REPS(BlackBoxAgent):
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
         self.eps = float(eps)
 
-    def _update(
-        self, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor, do: Tensor
-    ) -> dict[str, Tensor]:
-        eta = solve_eta(j, valid & do.unsqueeze(1), self.eps)
+    def _update(self, rows: Tensor, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor) -> dict[str, Tensor]:
+        eta = solve_eta(j, valid, self.eps)
         w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
-        z = self.distribution.mle(theta, w, do)
-        return {"eta": torch.where(do, eta, torch.full_like(eta, torch.nan)), "mle_z": z}
+        z = self.distribution.mle(theta, w, rows=rows)
+        return {"eta": eta, "mle_z": z}

@@ -1,0 +1,75 @@
+"""Cost of one run's black-box fit (PGPE, REPS, RWR) in a batch of runs (flat ship small).
+
+    python benchmarks/black_box_fit.py [--runs 100] [--envs 5] [--dim 200] [--stored 20]
+
+Flat ship small fits every 20 episodes per run on E = 5 elements, so the runs fit at
+different cycles, a few at a time. This stores ``--stored`` episodes in every run (run 0
+holds ``--backlog`` more, which grows the shared buffer capacity), then times ``fit`` of
+run 1 alone (median of ``--repeats``; the agent is restored before each repeat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+
+from hcgl_torch.agents import PGPE, REPS, RWR, AdaptiveStep, DeterministicPolicy, GaussianDiagonalDistribution, Tiles
+from hcgl_torch.rng import RunRNG
+
+
+def filled_agent(kind: str, runs: int, envs: int, dim_tiles: list[int], stored: int, backlog: int):
+    policy = DeterministicPolicy(Tiles(1, dim_tiles, [0.0, 0.0, -torch.pi], [150.0, 150.0, torch.pi]))
+    dist = GaussianDiagonalDistribution(mu=torch.zeros(policy.n_params), sigma=0.4)
+    if kind == "PGPE":
+        agent = PGPE(policy, dist, AdaptiveStep(1.5), runs=runs, gamma=0.99)
+    elif kind == "REPS":
+        agent = REPS(policy, dist, eps=1.0, runs=runs, gamma=0.99)
+    else:
+        agent = RWR(policy, dist, beta=0.7, runs=runs, gamma=0.99)
+    agent.setup(3, 1, envs, RunRNG(torch.arange(runs)))
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.zeros(runs, envs, 3)
+    for k in range((stored + backlog + envs - 1) // envs):
+        mask = torch.ones(runs, envs, dtype=torch.bool)
+        if k * envs >= stored:
+            mask[1:] = False  # only run 0 keeps storing: a backlog that grows the capacity
+        agent.start_episode(obs, mask)
+        agent.store(TensorDict(reward=-torch.rand(runs, envs, generator=gen), last=mask,
+                               batch_size=[runs, envs]), mask)
+    return agent
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", type=int, default=100)
+    p.add_argument("--envs", type=int, default=5)
+    p.add_argument("--tiles", type=int, nargs=3, default=[5, 5, 8], help="tiles per dim (5 5 8: d = 200)")
+    p.add_argument("--stored", type=int, default=20)
+    p.add_argument("--backlog", type=int, default=40)
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    fit_mask = torch.zeros(args.runs, dtype=torch.bool)
+    fit_mask[1] = True
+    print(f"torch {torch.__version__}, {args.threads} thread(s); R x E = {args.runs} x {args.envs}, "
+          f"{args.stored} stored episodes per run (+{args.backlog} in run 0)")
+    for kind in ("PGPE", "REPS", "RWR"):
+        agent = filled_agent(kind, args.runs, args.envs, args.tiles, args.stored, args.backlog)
+        times = []
+        for _ in range(args.repeats):
+            trial = copy.deepcopy(agent)
+            t0 = time.perf_counter()
+            trial.fit(fit_mask)
+            times.append(time.perf_counter() - t0)
+        print(f"{kind:5s} d = {agent.distribution.dim}, capacity {agent._capacity}: one run's fit "
+              f"{1e3 * statistics.median(times):.2f} ms (median of {args.repeats})")
+
+
+if __name__ == "__main__":
+    main()
