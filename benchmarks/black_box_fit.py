@@ -1,6 +1,6 @@
 """Cost of one run's black-box fit (PGPE, REPS, RWR) in a batch of runs (flat ship small).
 
-    python benchmarks/black_box_fit.py [--runs 100] [--envs 5] [--dim 200] [--stored 20]
+    python benchmarks/black_box_fit.py [--runs 100] [--envs 5] [--stored 20] [--backlog 40]
 
 Flat ship small fits every 20 episodes per run on E = 5 elements, so the runs fit at
 different cycles, a few at a time. This stores ``--stored`` episodes in every run (run 0
@@ -13,24 +13,29 @@ from __future__ import annotations
 import argparse
 import copy
 import statistics
+import sys
 import time
+from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 from tensordict import TensorDict
 
-from hcgl_torch.agents import PGPE, REPS, RWR, AdaptiveStep, DeterministicPolicy, GaussianDiagonalDistribution, Tiles
-from hcgl_torch.rng import RunRNG
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT))
+
+import ship_steering_small as ship_recipe  # noqa: E402
+
+from envs import ShipSteering  # noqa: E402
+from hcgl_torch.rng import RunRNG  # noqa: E402
 
 
-def filled_agent(kind: str, runs: int, envs: int, dim_tiles: list[int], stored: int, backlog: int):
-    policy = DeterministicPolicy(Tiles(1, dim_tiles, [0.0, 0.0, -torch.pi], [150.0, 150.0, torch.pi]))
-    dist = GaussianDiagonalDistribution(mu=torch.zeros(policy.n_params), sigma=0.4)
-    if kind == "PGPE":
-        agent = PGPE(policy, dist, AdaptiveStep(1.5), runs=runs, gamma=0.99)
-    elif kind == "REPS":
-        agent = REPS(policy, dist, eps=1.0, runs=runs, gamma=0.99)
-    else:
-        agent = RWR(policy, dist, beta=0.7, runs=runs, gamma=0.99)
+def filled_agent(setting: str, runs: int, envs: int, stored: int, backlog: int):
+    """The flat recipe's agent (d = 200), with ``stored`` episodes per run and ``backlog`` more in run 0."""
+    env = ShipSteering(small=True, batch_size=[runs, envs], seed=0)
+    graph = ship_recipe.flat_graph(env, runs, SimpleNamespace(setting=setting))
+    agent = graph.block(setting.lower()).agent
     agent.setup(3, 1, envs, RunRNG(torch.arange(runs)))
     gen = torch.Generator().manual_seed(0)
     obs = torch.zeros(runs, envs, 3)
@@ -48,7 +53,6 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--envs", type=int, default=5)
-    p.add_argument("--tiles", type=int, nargs=3, default=[5, 5, 8], help="tiles per dim (5 5 8: d = 200)")
     p.add_argument("--stored", type=int, default=20)
     p.add_argument("--backlog", type=int, default=40)
     p.add_argument("--repeats", type=int, default=7)
@@ -60,7 +64,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, {args.threads} thread(s); R x E = {args.runs} x {args.envs}, "
           f"{args.stored} stored episodes per run (+{args.backlog} in run 0)")
     for kind in ("PGPE", "REPS", "RWR"):
-        agent = filled_agent(kind, args.runs, args.envs, args.tiles, args.stored, args.backlog)
+        agent = filled_agent(kind, args.runs, args.envs, args.stored, args.backlog)
         times = []
         for _ in range(args.repeats):
             trial = copy.deepcopy(agent)
