@@ -131,6 +131,8 @@ class BlackBoxAgent(Agent):
             self._restart(end)
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        """Update the runs in ``run_mask`` that stored an episode. Diagnostics are ``[R]``: NaN
+        for runs that did not update (only ``episodes`` when none did)."""
         run_mask = run_mask.reshape(self.runs).to(torch.bool)
         if self.fit_partial:
             partial = (self._steps > 0) & run_mask.unsqueeze(1)
