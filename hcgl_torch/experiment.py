@@ -235,6 +235,9 @@ class Experiment:
         # share of element-cycles spent in an episode (the rest idle, waiting for the slowest)
         element_cycles = self.runner.total_cycles * self.env.batch_size.numel()
         summary["live_fraction"] = self.runner.total_steps / max(1, element_cycles)
+        # the cycles of the slowest run counting only those in which it had a live element:
+        # what a runner letting every run go through its phases on its own would need
+        summary["slowest_run_cycles"] = int(self.runner.run_cycles.max())
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
         plot_curves({self.config.setting: summary}, self.dir)
         return summary
@@ -246,7 +249,7 @@ class Experiment:
             "graph": self.graph.state_dict(),
             "env_rng": env_rng_state(self.env),
             "runner": {"epoch": self.runner.epoch, "total_steps": self.runner.total_steps,
-                       "total_cycles": self.runner.total_cycles},
+                       "total_cycles": self.runner.total_cycles, "run_cycles": self.runner.run_cycles},
             "metrics": self.metrics,
             "epoch_seconds": self.epoch_seconds,
         }
@@ -273,6 +276,8 @@ class Experiment:
         self.runner.epoch = ckpt["runner"]["epoch"]
         self.runner.total_steps = ckpt["runner"]["total_steps"]
         self.runner.total_cycles = ckpt["runner"].get("total_cycles", 0)
+        if "run_cycles" in ckpt["runner"]:
+            self.runner.run_cycles = ckpt["runner"]["run_cycles"].clone()
         self.metrics = [tuple(m) for m in ckpt["metrics"]]
         self.epoch_seconds = list(ckpt["epoch_seconds"])
         return int(ckpt["next_epoch"])

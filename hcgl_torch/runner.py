@@ -26,13 +26,16 @@ class EpisodeStats:
     """Per-run results of a learn/evaluate call (all ``[R]``).
 
     ``J``: mean discounted return (env gamma) of the counted episodes; ``L``: mean length;
-    ``episodes``: episodes counted; ``steps``: env steps taken by live elements.
+    ``episodes``: episodes counted; ``steps``: env steps taken by live elements;
+    ``busy_cycles``: cycles in which the run had a live element (the call's length had the
+    run not waited for the others).
     """
 
     J: Tensor
     L: Tensor
     episodes: Tensor
     steps: Tensor
+    busy_cycles: Tensor | None = None
 
 
 class Runner:
@@ -100,6 +103,8 @@ class Runner:
             self.writer = SummaryWriter(str(log_dir))
         self.total_steps = 0  # env steps of live elements
         self.total_cycles = 0  # control cycles (each steps the whole batch)
+        # per run: cycles in which it had a live element, summed over calls (its own length)
+        self.run_cycles = torch.zeros(self.runs, dtype=torch.int64)
 
     # ------------------------------------------------------------------ public
     def learn(self, n_episodes: int, callback: Callback | None = None) -> EpisodeStats:
@@ -169,6 +174,8 @@ class Runner:
         sum_j = torch.zeros(R, dtype=torch.float64, device=dev)
         sum_l = torch.zeros(R, dtype=torch.float64, device=dev)
         steps = torch.zeros(R, dtype=torch.int64, device=dev)
+        busy = torch.zeros(R, dtype=torch.int64, device=dev)
+        all_live_cycles = 0
         ret = torch.zeros(batch, dtype=torch.float64, device=dev)
         disc = torch.ones(batch, dtype=torch.float64, device=dev)
         length = torch.zeros(batch, dtype=torch.int64, device=dev)
@@ -176,6 +183,10 @@ class Runner:
         all_live = bool(playing.all())
         live = ones if all_live else playing.reshape(batch)
         while all_live or bool(playing.any()):
+            if all_live:
+                all_live_cycles += 1
+            else:
+                busy += playing.any(1)
             td, frame = self._cycle(td, live, all_live)
             self.total_cycles += 1
             if callback is not None:
@@ -214,8 +225,10 @@ class Runner:
         if self.progress is not None:
             self.progress(int(counts.sum()), R * n_episodes)
         self.total_steps += int(steps.sum())
+        busy += all_live_cycles
+        self.run_cycles = self.run_cycles + busy.cpu()
         n = counts.clamp(min=1).to(torch.float64)
-        return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=counts, steps=steps)
+        return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=counts, steps=steps, busy_cycles=busy)
 
     def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool) -> tuple[TensorDictBase, Frame]:
         """Step the env with the current action, then run the graph pass on what it returned."""

@@ -75,6 +75,8 @@ def merge(folders: list[Path], out: Path) -> Path:
     summary["cycles"] = max(s["cycles"] for s in sums)
     element_cycles = sum(s["cycles"] * c["runs"] * c["envs"] for (c, _, _, _), s in zip(shards, sums))
     summary["live_fraction"] = summary["env_steps"] / max(1, element_cycles)
+    if all("slowest_run_cycles" in s for s in sums):
+        summary["slowest_run_cycles"] = max(s["slowest_run_cycles"] for s in sums)
     (folder / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_curves({first["setting"]: summary}, folder)
     return folder

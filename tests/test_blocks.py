@@ -113,6 +113,8 @@ def test_episodes_are_counted_in_start_order():
     stats = Runner(env, graph).evaluate(4)
     assert stats.episodes.tolist() == [4, 4]
     assert stats.L.tolist() == pytest.approx([(1 + 1 + 5 + 5) / 4, 5.0])
+    # run 0 is done after 5 cycles; run 1's 4th episode starts when its first three end (t = 5)
+    assert stats.busy_cycles.tolist() == [5, 10]
 
 
 @pytest.mark.parametrize("rounds", [True, False])
@@ -128,6 +130,7 @@ def test_learning_in_synchronous_rounds(rounds):
     # once: episodes 4, 5 and (lowest index first when all three end at t = 3) 6
     assert seen == ([1, 2, 3, 1, 2, 3] if rounds else [1, 1, 1, 1])
     assert stats.episodes.tolist() == [6] and stats.steps.tolist() == ([14] if rounds else [10])
+    assert stats.busy_cycles.tolist() == [len(seen)]
     seen.clear()
     runner.evaluate(6, callback=lambda td: seen.append(td["observation"][0, 0, 0].item()))
     assert seen == [1, 1, 1, 1]  # evaluation never waits

@@ -50,6 +50,7 @@ def test_recipe_writes_all_outputs(tmp_path, module, setting):
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["epochs"] == [0, 1] and summary["runs"] == 2
     assert all(j <= 0 for j in summary["J_mean"])  # every reward of these tasks is <= 0
+    assert 0 < summary["slowest_run_cycles"] <= summary["cycles"]
 
 
 def test_ship_small_default_envs_depend_on_the_setting():
