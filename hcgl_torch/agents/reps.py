@@ -32,10 +32,11 @@ def _centre(j: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _grad_r(eta: Tensor, r: Tensor, valid: Tensor, n: Tensor, eps: float) -> Tensor:
-    """``g'(eta)`` from centred returns ``r [R, N]`` (``n [R]`` valid slots per run)."""
-    w = torch.where(valid, torch.exp(r / eta.unsqueeze(1)), torch.zeros_like(r))
-    sum_w = w.sum(1)
-    return eps + torch.log(sum_w / n) - (w * r).sum(1) / (eta * sum_w)
+    """``g'(eta)`` from centred returns ``r [R, N]`` (``n [R]`` valid slots per run); with
+    ``eta [R, P]``, ``r, valid [R, 1, N]`` and ``n [R, 1]``: at P values per run at once."""
+    w = torch.where(valid, torch.exp(r / eta.unsqueeze(-1)), torch.zeros_like(r))
+    sum_w = w.sum(-1)
+    return eps + torch.log(sum_w / n) - (w * r).sum(-1) / (eta * sum_w)
 
 
 def reps_dual(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
@@ -89,22 +90,14 @@ def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, po
     r3, valid3, n2 = r.unsqueeze(1), valid.unsqueeze(1), n.unsqueeze(1)
     for _ in range(rounds):
         pts = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * frac  # [R, P]
-        g = _grad_r3(pts.exp(), r3, valid3, n2, eps)
+        nonneg = _grad_r(pts.exp(), r3, valid3, n2, eps) >= 0
         # first point with g' >= 0 (P if none): the root lies between it and the point before
-        first = torch.where((g >= 0).any(1), (g >= 0).to(torch.int8).argmax(1), torch.full_like(lo, points,
-                                                                                                 dtype=torch.int64))
+        first = torch.where(nonneg.any(1), nonneg.to(torch.int8).argmax(1), points)
         new_lo = torch.where(first > 0, pts[rows, (first - 1).clamp(min=0)], lo)
         hi = torch.where(first < points, pts[rows, first.clamp(max=points - 1)], hi)
         lo = new_lo
     eta = torch.where(at_bound, torch.full_like(lo, eta_min), (0.5 * (lo + hi)).exp())
     return torch.where(has, eta, torch.ones_like(eta))
-
-
-def _grad_r3(eta: Tensor, r: Tensor, valid: Tensor, n: Tensor, eps: float) -> Tensor:
-    """:func:`_grad_r` at several ``eta [R, P]`` at once (``r, valid [R, 1, N]``, ``n [R, 1]``)."""
-    w = torch.where(valid, torch.exp(r / eta.unsqueeze(-1)), torch.zeros_like(r))
-    sum_w = w.sum(-1)
-    return eps + torch.log(sum_w / n) - (w * r).sum(-1) / (eta * sum_w)
 
 
 class REPS(BlackBoxAgent):
