@@ -11,10 +11,7 @@ run 1 alone (median of ``--repeats``; the agent is restored before each repeat).
 from __future__ import annotations
 
 import argparse
-import copy
-import statistics
 import sys
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -26,6 +23,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(ROOT))
 
 import ship_steering_small as ship_recipe  # noqa: E402
+from fit_timing import median_fit_ms  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
 from hcgl_torch.rng import RunRNG  # noqa: E402
@@ -65,14 +63,9 @@ def main() -> None:
           f"{args.stored} stored episodes per run (+{args.backlog} in run 0)")
     for kind in ("PGPE", "REPS", "RWR"):
         agent = filled_agent(kind, args.runs, args.envs, args.stored, args.backlog)
-        times = []
-        for _ in range(args.repeats):
-            trial = copy.deepcopy(agent)
-            t0 = time.perf_counter()
-            trial.fit(fit_mask)
-            times.append(time.perf_counter() - t0)
+        ms = median_fit_ms(agent, fit_mask, args.repeats)
         print(f"{kind:5s} d = {agent.distribution.dim}, capacity {agent._capacity}: one run's fit "
-              f"{1e3 * statistics.median(times):.2f} ms (median of {args.repeats})")
+              f"{ms:.2f} ms (median of {args.repeats})")
 
 
 if __name__ == "__main__":

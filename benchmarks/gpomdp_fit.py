@@ -13,11 +13,9 @@ time. This fills run 0 with one ``--long`` segment still in flight and every oth
 from __future__ import annotations
 
 import argparse
-import copy
-import statistics
-import time
 
 import torch
+from fit_timing import median_fit_ms
 from tensordict import TensorDict
 
 from hcgl_torch.agents import GPOMDP, AdaptiveStep, DiagonalGaussianPolicy, Tiles
@@ -59,15 +57,10 @@ def main() -> None:
     agent = filled_agent(args.runs, args.envs, args.long, args.short)
     fit_mask = torch.zeros(args.runs, dtype=torch.bool)
     fit_mask[1] = True
-    times = []
-    for _ in range(args.repeats):
-        trial = copy.deepcopy(agent)
-        t0 = time.perf_counter()
-        trial.fit(fit_mask)
-        times.append(time.perf_counter() - t0)
+    ms = median_fit_ms(agent, fit_mask, args.repeats)
     print(f"torch {torch.__version__}, {args.threads} thread(s); R x E = {args.runs} x {args.envs}, d = "
           f"{agent.policy.n_params}, arrays T = {agent._a.shape[1]}, fitting run's segments T = {args.short}")
-    print(f"one run's fit: {1e3 * statistics.median(times):.2f} ms (median of {args.repeats})")
+    print(f"one run's fit: {ms:.2f} ms (median of {args.repeats})")
 
 
 if __name__ == "__main__":
