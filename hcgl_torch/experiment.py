@@ -107,8 +107,9 @@ class Experiment:
     env, graph:
         the batched env (batch ``[runs, envs]``) and the control graph.
     before_epoch:
-        optional ``fn(epoch, graph)`` called before each learning epoch (e.g. freezing a
-        level for the first epochs, an epsilon schedule).
+        optional ``fn(epoch, graph, runs)`` called before each learning epoch (e.g. freezing
+        a level for the first epochs, an epsilon schedule); ``runs`` is the bool ``[R]`` mask
+        of the runs starting it (all runs unless ``options["async_epochs"]`` is set).
     trajectories:
         optional ``fn(runner, folder)`` called once at the end to draw a few evaluation
         trajectories.
@@ -118,6 +119,10 @@ class Experiment:
         resume into this folder (its ``checkpoint.pt``) instead of making a new one.
     progress:
         show a progress bar.
+
+    With ``config.options["async_epochs"] = K > 0`` each run goes through K epochs on its
+    own (:meth:`~hcgl_torch.runner.Runner.run_epochs`) between checkpoints, which are then
+    written every K epochs (and each epoch's wall clock is the K epochs' share).
     """
 
     def __init__(self, config: ExperimentConfig, env, graph: ControlGraph,
@@ -134,6 +139,12 @@ class Experiment:
         else:
             self.dir = Path(run_dir)
             self.resumed = (self.dir / "checkpoint.pt").exists()
+        self.async_epochs = int(config.options.get("async_epochs", 0) or 0)
+        if self.async_epochs < 0:
+            raise ValueError(f"async_epochs must be >= 0, got {self.async_epochs}")
+        if self.async_epochs and config.options.get("evaluation") == "deterministic":
+            raise ValueError("async_epochs needs stochastic evaluation: the agents' deterministic flag is shared "
+                             "by all runs, and with async epochs runs evaluate while others learn")
         self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True,
                              rounds=bool(config.options.get("rounds", False)))
         self.metrics: list[tuple[int, int, float, float]] = []
@@ -156,26 +167,35 @@ class Experiment:
             from tqdm import tqdm
 
             bar = tqdm(total=cfg.epochs + 1, initial=start, desc=f"{cfg.experiment}/{cfg.setting}", unit="epoch")
-        for epoch in range(start, cfg.epochs + 1):
+        epoch = start
+        while epoch <= cfg.epochs:
             t0 = time.perf_counter()
             steps0 = self.runner.total_steps
-            if epoch > 0:
-                if self.before_epoch is not None:
-                    self.before_epoch(epoch, self.graph)
-                with self._episode_bar(f"epoch {epoch} learn"):
-                    self.runner.learn(cfg.episodes, callback=self.learn_callback)
-            with self._episode_bar(f"epoch {epoch} eval"):
-                stats = self._evaluate(cfg.eval_episodes)
-            for r in range(stats.J.numel()):
-                self.metrics.append((epoch, r, float(stats.J[r]), float(stats.L[r])))
+            epochs = list(range(epoch, min(epoch + max(1, self.async_epochs), cfg.epochs + 1)))
+            if self.async_epochs:
+                with self._episode_bar(f"epochs {epochs[0]}-{epochs[-1]}"):
+                    evals = self.runner.run_epochs(epochs, cfg.episodes, cfg.eval_episodes, self.before_epoch,
+                                                   self.learn_callback)
+            else:
+                if epoch > 0:
+                    if self.before_epoch is not None:
+                        self.before_epoch(epoch, self.graph, torch.ones(cfg.runs, dtype=torch.bool))
+                    with self._episode_bar(f"epoch {epoch} learn"):
+                        self.runner.learn(cfg.episodes, callback=self.learn_callback)
+                with self._episode_bar(f"epoch {epoch} eval"):
+                    evals = [self._evaluate(cfg.eval_episodes)]
             dt = time.perf_counter() - t0
-            self.epoch_seconds.append(dt)
-            self._save_checkpoint(epoch + 1)
-            summary = self._write_results()  # after every epoch, so an interrupted run is readable
+            for e, stats in zip(epochs, evals):
+                for r in range(stats.J.numel()):
+                    self.metrics.append((e, r, float(stats.J[r]), float(stats.L[r])))
+                self.epoch_seconds.append(dt / len(epochs))
+            epoch = epochs[-1] + 1
+            self._save_checkpoint(epoch)
+            summary = self._write_results()  # after every checkpoint, so an interrupted run is readable
             if bar is not None:
                 rate = (self.runner.total_steps - steps0) / max(dt, 1e-9)
                 bar.set_postfix(J=f"{stats.J.mean():.2f}", L=f"{stats.L.mean():.0f}", steps_s=f"{rate:,.0f}")
-                bar.update(1)
+                bar.update(len(epochs))
         if bar is not None:
             bar.close()
         if summary is None:  # resumed after the last epoch: nothing ran, write once
@@ -264,6 +284,8 @@ class Experiment:
             return
         saved = json.loads(path.read_text())
         current = json.loads(json.dumps(asdict(self.config), default=str))
+        for config in (saved, current):  # folders from before the switch ran in step
+            config.get("options", {}).setdefault("async_epochs", 0)
         differ = [k for k, v in current.items() if k not in ("epochs", "out") and k in saved and saved[k] != v]
         if differ:
             detail = ", ".join(f"{k}: saved {saved[k]!r}, now {current[k]!r}" for k in differ)

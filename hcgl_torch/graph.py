@@ -193,9 +193,10 @@ class ControlGraph(TensorDictSequential):
         return keys
 
     # ------------------------------------------------------------------ passes
-    def set_learning(self, learning: bool) -> ControlGraph:
-        """Enable (runner's learn) or disable (evaluate, rollout) storing and fitting."""
-        self.learning = bool(learning)
+    def set_learning(self, learning: bool | Tensor) -> ControlGraph:
+        """Enable (runner's learn) or disable (evaluate, rollout) storing and fitting; a bool
+        ``[*batch]`` mask enables it for those elements only (runs in different phases)."""
+        self.learning = learning if isinstance(learning, Tensor) else bool(learning)
         return self
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:

@@ -19,6 +19,7 @@ STATE = "hcgl"
 FIRST = (STATE, "first")
 LAST = (STATE, "last")
 LIVE = (STATE, "live")
+LEARNING = (STATE, "learning")  # runner callbacks: elements whose run is learning
 #: Interface keys the environment provides to blocks.
 OBSERVATION = "observation"
 REWARD = "reward"

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,7 +11,8 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from hcgl_torch.graph import ControlGraph
-from hcgl_torch.keys import LIVE, Frame
+from hcgl_torch.keys import LEARNING, LIVE, Frame
+from hcgl_torch.run_logging import learn_snapshot, log_eval, log_learn
 
 DONE = ("done",)
 REWARD_KEY = ("reward",)
@@ -19,6 +20,15 @@ REWARD_KEY = ("reward",)
 
 Callback = Callable[[TensorDictBase], None]
 Progress = Callable[[int, int], None]
+EpochHook = Callable[[int, ControlGraph, Tensor], None]
+
+
+@dataclass
+class Phase:
+    """One learn (``learning=True``) or evaluate call: ``episodes`` per run."""
+
+    learning: bool
+    episodes: int
 
 
 @dataclass
@@ -49,7 +59,8 @@ class Runner:
     episodes are counted does not depend on their lengths (taking the first n to *finish*
     would over-count short ones, e.g. failures), and a long episode does not hold back the
     rest of its element's share. An element with nothing left idles: it is not reset, its
-    graph is frozen, nothing more of it is counted.
+    graph is frozen, nothing more of it is counted. :meth:`run_epochs` instead lets every
+    run go through several epochs (learn, evaluate, learn, ...) on its own.
 
     Parameters
     ----------
@@ -111,50 +122,102 @@ class Runner:
         """Run ``n_episodes`` episodes per run with learning on.
 
         ``callback(td)`` is called after every control cycle with the cycle tensordict
-        (observation, reward, done flags and every block output, before the partial reset)
-        and ``td["hcgl", "live"]``: the elements that were in an episode this cycle (an idle
-        element's flags are stale, e.g. ``done`` stays True).
+        (observation, reward, done flags and every block output, before the partial reset),
+        ``td["hcgl", "live"]``: the elements that were in an episode this cycle (an idle
+        element's flags are stale, e.g. ``done`` stays True), and ``td["hcgl", "learning"]``:
+        the elements whose run is learning.
         """
-        stats = self._run(n_episodes, learning=True, callback=callback)
-        if self.writer is not None:
-            for block in self.graph.learning_blocks:
-                mean, count = block.pop_returns()
-                has = count > 0
-                if bool(has.any()):
-                    self.writer.add_scalar(f"{block.name}/return", mean[has].mean().item(), self.epoch)
-                self.writer.add_scalar(f"{block.name}/param_norm", block.agent.parameter_norm().mean().item(),
-                                       self.epoch)
-                self.writer.add_scalar(f"{block.name}/fits", block.n_fits.float().mean().item(), self.epoch)
-            self.writer.add_scalar("learn/J", stats.J.mean().item(), self.epoch)
-            self.writer.add_scalar("learn/L", stats.L.mean().item(), self.epoch)
+        stats = self._run_phases([Phase(True, n_episodes)], callback)[0]
+        self._log_learn(stats, self._learn_snapshot())
         return stats
 
     def evaluate(self, n_episodes: int, callback: Callback | None = None, log: bool = True) -> EpisodeStats:
         """Run ``n_episodes`` episodes per run with learning off; logs J/L at the current
         epoch, then advances the epoch counter (``log=False``: neither). ``callback`` as in
         :meth:`learn`."""
-        stats = self._run(n_episodes, learning=False, callback=callback)
-        if not log:
-            return stats
-        if self.writer is not None:
-            self.writer.add_scalar("J/mean", stats.J.mean().item(), self.epoch)
-            self.writer.add_scalar("L/mean", stats.L.mean().item(), self.epoch)
-            if self.log_per_run:
-                for r in range(self.runs):
-                    self.writer.add_scalar(f"J/run_{r:03d}", stats.J[r].item(), self.epoch)
-                    self.writer.add_scalar(f"L/run_{r:03d}", stats.L[r].item(), self.epoch)
-            self.writer.flush()
-        self.epoch += 1
+        stats = self._run_phases([Phase(False, n_episodes)], callback)[0]
+        if log:
+            self._log_eval(stats)
         return stats
+
+    def run_epochs(self, epochs: Sequence[int], episodes: int, eval_episodes: int,
+                   before_epoch: EpochHook | None = None, callback: Callback | None = None) -> list[EpisodeStats]:
+        """Each epoch of ``epochs`` in order, *every run on its own*: epoch 0 evaluates,
+        a later epoch learns ``episodes`` then evaluates ``eval_episodes`` episodes. A run
+        goes on to its next phase on the cycle after its last episode of the current one
+        ended, without waiting for the other runs; each run's numbers are those of
+        :meth:`learn` / :meth:`evaluate` called in turn (the runs are independent), in fewer
+        cycles. Logs like those calls and returns the evaluations' stats, one per epoch.
+
+        ``before_epoch(epoch, graph, runs)`` is called before the runs in the bool ``[R]``
+        mask ``runs`` start learning epoch ``epoch`` (per-run schedules, freezing);
+        ``callback`` as in :meth:`learn`, every cycle (``td["hcgl", "learning"]`` tells the
+        learning elements). Agents must act stochastically in evaluation (the
+        ``deterministic`` flag is shared by all runs).
+        """
+        phases, tags = [], []
+        for e in epochs:
+            if e > 0:
+                phases.append(Phase(True, episodes))
+                tags.append(e)
+            phases.append(Phase(False, eval_episodes))
+            tags.append(None)
+        snapshots: dict[int, dict] = {}
+
+        def on_start(p: int, runs: Tensor) -> None:
+            if tags[p] is not None and before_epoch is not None:
+                before_epoch(tags[p], self.graph, runs)
+
+        def on_end(p: int, runs: Tensor) -> None:
+            if tags[p] is not None:  # a learn phase: what learn() logs, taken per run
+                snapshots[p] = self._learn_snapshot(runs, snapshots.get(p))
+
+        stats = self._run_phases(phases, callback, on_start, on_end)
+        evals = []
+        for p, st in enumerate(stats):
+            if tags[p] is not None:
+                self._log_learn(st, snapshots[p])
+            else:
+                self._log_eval(st)
+                evals.append(st)
+        return evals
 
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
 
+    # ------------------------------------------------------------------ logging
+    def _learn_snapshot(self, runs: Tensor | None = None, into: dict | None = None) -> dict:
+        return learn_snapshot(self.graph, runs, into)
+
+    def _log_learn(self, stats: EpisodeStats, snapshot: dict) -> None:
+        if self.writer is not None:
+            log_learn(self.writer, self.epoch, stats.J, stats.L, snapshot)
+
+    def _log_eval(self, stats: EpisodeStats) -> None:
+        """Log an evaluation's J/L at the current epoch, then advance the epoch counter."""
+        if self.writer is not None:
+            log_eval(self.writer, self.epoch, stats.J, stats.L, self.log_per_run)
+        self.epoch += 1
+
     # ------------------------------------------------------------------ loop
-    def _run(self, n_episodes: int, learning: bool, callback: Callback | None = None) -> EpisodeStats:
+    def _run_phases(self, phases: list[Phase], callback: Callback | None = None,
+                    on_start: Callable[[int, Tensor], None] | None = None,
+                    on_end: Callable[[int, Tensor], None] | None = None) -> list[EpisodeStats]:
+        """Every run goes through ``phases`` in order, each at its own pace (see
+        :meth:`run_epochs`); returns each phase's per-run stats. All runs start phase 0
+        together (full reset); a run whose phase ended is reset (all its elements), its
+        partial fit batches dropped, and starts the next phase in the same cycle.
+        ``on_start(p, runs)`` is called before the runs in ``runs`` start phase ``p``,
+        ``on_end(p, runs)`` right after their phase ``p`` ended."""
         env, graph, R = self.env, self.graph, self.runs
-        graph.set_learning(learning)
+        if any(ph.episodes < 1 for ph in phases):
+            raise ValueError(f"every learn/evaluate call needs n_episodes >= 1, got {[ph.episodes for ph in phases]}")
+        P = len(phases)
+        everyone = torch.ones(R, dtype=torch.bool)
+        if on_start is not None:
+            on_start(0, everyone)
+        graph.set_learning(phases[0].learning)
         for block in graph.learning_blocks:
             block.reset_counters()
         td = env.reset()
@@ -168,21 +231,29 @@ class Runner:
         per_run = (R, -1)
         E = batch.numel() // R
         element = torch.arange(E, device=dev)
-        playing = (element < n_episodes).expand(R, E).clone()  # [R, E]: elements in an episode
+        n_of = torch.tensor([ph.episodes for ph in phases] + [0], device=dev)  # [P + 1]: P = finished
+        learning_of = torch.tensor([ph.learning for ph in phases] + [False], device=dev)
+        phase = torch.zeros(R, dtype=torch.int64, device=dev)  # [R]: each run's current phase
+        target = n_of[phase]  # [R] episodes of the current phase
+        playing = element < target.unsqueeze(1)  # [R, E]: elements in an episode
         started = playing.sum(1)  # [R] episodes started so far (each is counted when it ends)
         counts = torch.zeros(R, dtype=torch.int64, device=dev)
         sum_j = torch.zeros(R, dtype=torch.float64, device=dev)
         sum_l = torch.zeros(R, dtype=torch.float64, device=dev)
         steps = torch.zeros(R, dtype=torch.int64, device=dev)
         busy = torch.zeros(R, dtype=torch.int64, device=dev)
+        out = {k: torch.zeros(P, R, dtype=torch.float64) for k in ("J", "L")}
+        out.update({k: torch.zeros(P, R, dtype=torch.int64) for k in ("episodes", "steps", "busy")})
         all_live_cycles = 0
+        ended_before = 0  # episodes of finished phases (progress)
+        total = R * sum(ph.episodes for ph in phases)
         ret = torch.zeros(batch, dtype=torch.float64, device=dev)
         disc = torch.ones(batch, dtype=torch.float64, device=dev)
         length = torch.zeros(batch, dtype=torch.int64, device=dev)
-        rounds = self.rounds and learning
+        learning = phases[0].learning  # bool, or a [*batch] mask while runs are in different phases
         all_live = bool(playing.all())
         live = ones if all_live else playing.reshape(batch)
-        while all_live or bool(playing.any()):
+        while True:
             if all_live:
                 all_live_cycles += 1
             else:
@@ -192,6 +263,8 @@ class Runner:
             if callback is not None:
                 cycle_td = frame_to_tensordict(frame)
                 cycle_td.set(LIVE, live)
+                cycle_td.set(LEARNING, learning if isinstance(learning, Tensor)
+                             else torch.full(batch, learning, dtype=torch.bool, device=dev))
                 callback(cycle_td)
             done = frame[DONE].reshape(batch)
             ret = ret + disc * frame[REWARD_KEY].reshape(batch)
@@ -203,17 +276,32 @@ class Runner:
             counts += ended.sum(1)
             steps += live.reshape(per_run).sum(1)
             playing = playing & ~ended
-            left = (n_episodes - started).unsqueeze(1)
-            if rounds:
-                # a run's next round starts when none of its elements is in an episode
-                start = ~playing.any(1, keepdim=True) & (element < left)
-            else:
-                start = ended & (torch.cumsum(ended, 1) <= left)
+            left = (target - started).unsqueeze(1)
+            start = ended & (torch.cumsum(ended, 1) <= left)
+            if self.rounds and learning is not False:
+                # a learning run's next round starts when none of its elements is in an episode
+                rounds = ~playing.any(1, keepdim=True) & (element < left)
+                start = rounds if learning is True else torch.where(learning_of[phase].unsqueeze(1), rounds, start)
             started += start.sum(1)
             playing = playing | start
+            reset = start
+            over = ~playing.any(1) & (phase < P)  # runs whose phase just ended
+            if bool(over.any()):
+                busy += all_live_cycles
+                all_live_cycles = 0
+                ended_before += int(counts[over].sum())
+                phase, learning, reset = self._next_phase(
+                    over, phase, P, out, (sum_j, sum_l, counts, steps, busy), on_start, on_end, learning_of, batch)
+                if phase is None:
+                    break
+                target = n_of[phase]
+                new = over.unsqueeze(1) & (element < target.unsqueeze(1))
+                started = torch.where(over, new.sum(1), started)
+                playing = playing | new
+                reset = reset | start
             all_live = bool(playing.all())
             live = ones if all_live else playing.reshape(batch)
-            reset = start.reshape(batch)
+            reset = reset.reshape(batch)
             fresh = done | reset
             ret = torch.where(fresh, 0.0, ret)
             disc = torch.where(fresh, 1.0, disc)
@@ -221,14 +309,46 @@ class Runner:
             if bool(reset.any()):
                 td = self._reset_done(td, reset)
             if self.progress is not None and self.total_cycles % self.progress_every == 0:
-                self.progress(int(counts.sum()), R * n_episodes)
+                self.progress(ended_before + int(counts.sum()), total)
         if self.progress is not None:
-            self.progress(int(counts.sum()), R * n_episodes)
-        self.total_steps += int(steps.sum())
-        busy += all_live_cycles
-        self.run_cycles = self.run_cycles + busy.cpu()
-        n = counts.clamp(min=1).to(torch.float64)
-        return EpisodeStats(J=sum_j / n, L=sum_l / n, episodes=counts, steps=steps, busy_cycles=busy)
+            self.progress(total, total)
+        self.total_steps += int(out["steps"].sum())
+        self.run_cycles = self.run_cycles + out["busy"].sum(0)
+        n = out["episodes"].clamp(min=1).to(torch.float64)
+        return [EpisodeStats(J=out["J"][p] / n[p], L=out["L"][p] / n[p], episodes=out["episodes"][p],
+                             steps=out["steps"][p], busy_cycles=out["busy"][p]) for p in range(P)]
+
+    def _next_phase(self, over: Tensor, phase: Tensor, P: int, out: dict, sums: tuple, on_start, on_end,
+                    learning_of: Tensor, batch: torch.Size):
+        """The runs in ``over`` finished their current phase: store its sums (and zero them),
+        move them on, drop their partial batches. Returns the new phases (``None`` when every
+        run is done), the learning flag or mask, and the elements to reset ``[R, E]``."""
+        rows = over.nonzero().squeeze(1)
+        done_phase = phase[rows]
+        for key, value in zip(("J", "L", "episodes", "steps", "busy"), sums):
+            out[key][done_phase.cpu(), rows.cpu()] = value[rows].to(out[key].dtype).cpu()
+            value.masked_fill_(over, 0)
+        for p in done_phase.unique().tolist():
+            if on_end is not None:
+                on_end(p, (over & (phase == p)).cpu())
+        phase = phase + over.to(torch.int64)
+        if bool((phase >= P).all()):
+            return None, False, over
+        moving = over & (phase < P)
+        for p in phase[moving].unique().tolist():
+            runs = moving & (phase == p)
+            if on_start is not None:
+                on_start(p, runs.cpu())
+            for block in self.graph.learning_blocks:
+                block.reset_counters(runs)
+        flags = learning_of[phase]
+        going = phase < P  # finished runs idle: their flag does not matter
+        if bool((flags[going] == flags[going][0]).all()):
+            learning = bool(flags[going][0])
+        else:
+            learning = flags.unsqueeze(1).expand(self.runs, batch.numel() // self.runs).reshape(batch)
+        self.graph.set_learning(learning)
+        return phase, learning, moving.unsqueeze(1).expand(self.runs, batch.numel() // self.runs)
 
     def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool) -> tuple[TensorDictBase, Frame]:
         """Step the env with the current action, then run the graph pass on what it returned."""

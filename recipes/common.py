@@ -76,6 +76,9 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     p.add_argument("--resume", default=None, metavar="FOLDER", help="continue an interrupted run")
     p.add_argument("--evaluation", choices=["stochastic", "deterministic"], default="stochastic",
                    help="evaluation policy: the paper's (stochastic) or the mean")
+    p.add_argument("--async-epochs", type=int, default=0, metavar="K",
+                   help="let every run go through K epochs on its own between checkpoints (fewer cycles: "
+                        "no run waits for the slowest; checkpoints every K epochs); 0: all runs in step")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="torch.compile the env step (falls back to eager where compiling fails)")
@@ -89,7 +92,8 @@ def config_from_args(experiment: str, args: argparse.Namespace, **options) -> Ex
                             epochs=args.epochs, episodes=args.episodes, eval_episodes=args.eval_episodes,
                             seed=args.seed, out=args.out,
                             options={"evaluation": args.evaluation, "threads": args.threads,
-                                     "compile": args.compile, "rounds": args.rounds, **options})
+                                     "compile": args.compile, "rounds": args.rounds,
+                                     "async_epochs": args.async_epochs, **options})
 
 
 

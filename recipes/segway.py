@@ -106,10 +106,10 @@ def main(argv: list[str] | None = None) -> None:
     hierarchical = args.setting.startswith("H_")
     graph = (hierarchical_graph if hierarchical else flat_graph)(env, args.runs, args.setting)
 
-    def unfreeze_high(epoch: int, graph: ControlGraph) -> None:
+    def unfreeze_high(epoch: int, graph: ControlGraph, runs: torch.Tensor) -> None:
         # learning epochs are numbered from 1 (epoch 0 is the evaluation before learning)
         if hierarchical:
-            graph.block("high").frozen = epoch <= args.high_frozen_epochs
+            graph.block("high").set_frozen(epoch <= args.high_frozen_epochs, runs)
 
     config = config_from_args("segway", args, high_frozen_epochs=args.high_frozen_epochs)
     Experiment(config, env, graph, before_epoch=unfreeze_high, trajectories=draw_trajectories,

@@ -122,30 +122,36 @@ def ghavamzadeh_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
 
 class EpsilonSchedule:
     """epsilon = 0.1 for the first ``hold_epochs`` learning epochs, then divided by 1.01 every
-    50 learning episodes, per run. Derived from the epoch number and the episodes finished in
-    the current epoch, so a resumed run gets the same schedule."""
+    50 learning episodes, per run. Derived from each run's epoch number and the episodes it
+    finished in its current learning epoch, so a resumed run gets the same schedule, and runs
+    may be in different epochs (``--async-epochs``)."""
 
     def __init__(self, runs: int, episodes_per_epoch: int, hold_epochs: int = 5) -> None:
         self.runs, self.per_epoch, self.hold_epochs = runs, episodes_per_epoch, hold_epochs
-        self.base = 0
+        self.base = torch.zeros(runs, dtype=torch.int64)  # learning episodes before the epoch
+        self.decaying = torch.zeros(runs, dtype=torch.bool)
+        self.any_decaying = False
         self.in_epoch = torch.zeros(runs, dtype=torch.int64)
         self.q = None
 
-    def before_epoch(self, epoch: int, graph: ControlGraph) -> None:
+    def before_epoch(self, epoch: int, graph: ControlGraph, runs: torch.Tensor | None = None) -> None:
+        runs = torch.ones(self.runs, dtype=torch.bool) if runs is None else runs
         self.q = graph.block("high").agent
-        self.base = max(0, epoch - self.hold_epochs - 1) * self.per_epoch
-        self.decaying = epoch > self.hold_epochs
-        self.in_epoch.zero_()
+        self.base = torch.where(runs, max(0, epoch - self.hold_epochs - 1) * self.per_epoch, self.base)
+        self.decaying = torch.where(runs, epoch > self.hold_epochs, self.decaying)
+        self.any_decaying = bool(self.decaying.any())
+        self.in_epoch.masked_fill_(runs, 0)
         self._apply()
 
     def on_cycle(self, td) -> None:
-        if self.decaying:
+        if self.any_decaying:  # count the learning elements' ended episodes
             ended = td["done"].reshape(self.runs, -1) & td["hcgl", "live"].reshape(self.runs, -1)
+            ended = ended & td["hcgl", "learning"].reshape(self.runs, -1)
             self.in_epoch += ended.sum(-1)
             self._apply()
 
     def _apply(self) -> None:
-        episodes = self.base + torch.clamp(self.in_epoch, max=self.per_epoch) if self.decaying else self.in_epoch * 0
+        episodes = torch.where(self.decaying, self.base + torch.clamp(self.in_epoch, max=self.per_epoch), 0)
         self.q.epsilon = 0.1 / 1.01 ** torch.div(episodes, 50, rounding_mode="floor").double()
 
 

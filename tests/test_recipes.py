@@ -128,6 +128,16 @@ def test_ghavamzadeh_epsilon_schedule_counts_only_live_episode_ends():
     assert torch.allclose(q.epsilon, torch.full((2,), 0.1 / 1.01**2, dtype=torch.float64))
     done = torch.ones(2, 3, 1, dtype=torch.bool)
     live = torch.tensor([[True, True, False], [False, False, False]])  # idle elements' done is stale
+    learning = torch.ones(2, 3, dtype=torch.bool)
     for _ in range(25):  # run 0: 2 live ends per cycle -> 50 more episodes; run 1: none
-        schedule.on_cycle(TensorDict({"done": done, ("hcgl", "live"): live}, batch_size=[2, 3]))
+        schedule.on_cycle(TensorDict({"done": done, ("hcgl", "live"): live, ("hcgl", "learning"): learning},
+                                     batch_size=[2, 3]))
     assert torch.allclose(q.epsilon, torch.tensor([0.1 / 1.01**3, 0.1 / 1.01**2], dtype=torch.float64))
+    # async epochs: run 0 starts epoch 8 (200 episodes before it) while run 1 stays in epoch 7
+    schedule.before_epoch(8, graph, torch.tensor([True, False]))
+    assert torch.allclose(q.epsilon, torch.tensor([0.1 / 1.01**4, 0.1 / 1.01**2], dtype=torch.float64))
+    learning = torch.tensor([[False] * 3, [True] * 3])  # run 0 evaluates: its ends do not count
+    for _ in range(25):  # run 1: 3 ends per cycle -> 100 + 75 episodes
+        schedule.on_cycle(TensorDict({"done": done, ("hcgl", "live"): torch.ones(2, 3, dtype=torch.bool),
+                                      ("hcgl", "learning"): learning}, batch_size=[2, 3]))
+    assert torch.allclose(q.epsilon, torch.tensor([0.1 / 1.01**4, 0.1 / 1.01**3], dtype=torch.float64))

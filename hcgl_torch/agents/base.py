@@ -107,8 +107,9 @@ class Agent(nn.Module, ABC):
         """Update the runs in ``run_mask`` ``[R]`` from what they stored since their last
         fit, then forget it. Returns per-run diagnostics (``[R]`` tensors) for logging."""
 
-    def clear(self) -> None:
-        """Drop everything stored since the last fit (a new learn/evaluate call starts)."""
+    def clear(self, runs: Tensor | None = None) -> None:
+        """Drop everything stored since the last fit (a new learn/evaluate call starts), of
+        every run or only of the runs in the bool ``[R]`` mask ``runs``."""
 
     def parameter_norm(self) -> Tensor:
         """Per-run norm ``[R]`` of the learned parameters (for logging)."""

@@ -157,10 +157,15 @@ class BlackBoxAgent(Agent):
         self._count = torch.where(run_mask, torch.zeros_like(self._count), self._count)
         return info
 
-    def clear(self) -> None:
+    def clear(self, runs: Tensor | None = None) -> None:
         if self._capacity:
-            self._count.zero_()
-            self._restart(torch.ones_like(self._steps, dtype=torch.bool))
+            if runs is None:
+                self._count.zero_()
+                self._restart(torch.ones_like(self._steps, dtype=torch.bool))
+                return
+            runs = runs.reshape(self.runs).to(self._count.device)
+            self._count.masked_fill_(runs, 0)
+            self._restart(runs.unsqueeze(1).expand_as(self._steps))
 
     def parameter_norm(self) -> Tensor:
         return self.distribution.get_flat().norm(dim=-1)

@@ -351,6 +351,17 @@ class DeepAgent(Agent):
     def built(self) -> bool:
         return len(self.models) == self.runs
 
+    def clear(self, runs: Tensor | None = None) -> None:
+        if not self.built:
+            return
+        if runs is None:
+            self._since_fit = [0] * self.runs
+            self._rollouts = [[] for _ in range(self.runs)]
+            return
+        for r in runs.reshape(self.runs).nonzero().flatten().tolist():
+            self._since_fit[r] = 0
+            self._rollouts[r] = []
+
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
         if action_dim != self.action_dim:
             raise ValueError(

@@ -87,8 +87,17 @@ class GPOMDP(Agent):
     def _device(self) -> torch.device:
         return self.policy.weights.device
 
-    def clear(self) -> None:
+    def clear(self, runs: Tensor | None = None) -> None:
         if not self._ready:
+            return
+        if runs is not None:  # those runs' in-flight segments and batch statistics only
+            runs = runs.reshape(self.runs).to(self._t.device)
+            in_flight = runs.unsqueeze(1).expand_as(self._t)
+            self._g.masked_fill_(in_flight.unsqueeze(-1), 0.0)
+            self._t.masked_fill_(in_flight, 0)
+            self._s.masked_fill_(in_flight, 0.0)
+            self._disc.masked_fill_(in_flight, 1.0)
+            self._reset_runs(runs, runs.nonzero().squeeze(-1))
             return
         R, E, d, dev, dt = self.runs, self.envs, self.policy.n_params, self._device(), self.dtype
         self._g = torch.zeros(R, E, d, dtype=dt, device=dev)  # running score G per element

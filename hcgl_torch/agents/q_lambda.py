@@ -107,8 +107,14 @@ class QLambda(Agent):
         self._decay = torch.tensor(self.gamma * self.lambda_, dtype=self.dtype, device=dev)
         self.clear()
 
-    def clear(self) -> None:
+    def clear(self, runs: Tensor | None = None) -> None:
         if self.envs is None:
+            return
+        if runs is not None:  # those runs' pending transitions and traces only
+            el = runs.reshape(self.runs, 1).to(self._has.device).expand_as(self._has)
+            for buf in (self._has, self._s, self._a, self._r, self._s_next, self._absorbing, self._decay_pending):
+                buf.masked_fill_(el, 0)
+            self.traces.masked_fill_(el.reshape(*el.shape, 1, 1), 0.0)
             return
         R, E, dev = self.runs, self.envs, self.q.device
         self._has = torch.zeros(R, E, dtype=torch.bool, device=dev)

@@ -344,11 +344,6 @@ class SB3Agent(DeepAgent):
             self._maybe_dump(r)
         return self._diagnostics(per_run)
 
-    def clear(self) -> None:
-        if self.built:
-            self._since_fit = [0] * self.runs
-            self._rollouts = [[] for _ in range(self.runs)]
-
     # ------------------------------------------------------------------ fits
     def _train_diagnostics(self, model) -> dict[str, float]:  # noqa: ANN001
         return {

@@ -393,11 +393,6 @@ class TorchRLAgent(DeepAgent):
             self._rollouts[r] = []
         return self._diagnostics(per_run)
 
-    def clear(self) -> None:
-        if self.built:
-            self._since_fit = [0] * self.runs
-            self._rollouts = [[] for _ in range(self.runs)]
-
     # ------------------------------------------------------------------ fits
     def _fit_off_policy(self, r: int) -> dict[str, float]:
         m = self.models[r]

@@ -46,7 +46,7 @@ class Pass:
     frame: Frame
     states: dict[str, dict]
     prev_alarms: dict[tuple[str, ...], Tensor]
-    learning: bool
+    learning: bool | Tensor
     any_first: bool = True
     all_live: bool = False
     reset_only: bool = False
@@ -58,7 +58,8 @@ class Cycle:
 
     ``first``: reset semantics (env episode start, or a selector chain's first activation);
     ``last``: the env episode ended at this cycle; ``active``: the block is evaluated
-    (elsewhere it holds); ``learning``: learning blocks store and fit;
+    (elsewhere it holds); ``learning``: learning blocks store and fit (a bool for the whole
+    batch, or a bool ``[*batch]`` mask: only those elements store, only their runs fit);
     ``prev_alarms``: alarm values of the previous cycle; ``live``: elements taking part in
     this pass at all.
     """
@@ -66,7 +67,7 @@ class Cycle:
     first: Tensor
     last: Tensor
     active: Tensor
-    learning: bool
+    learning: bool | Tensor
     prev_alarms: dict = field(default_factory=dict)
     any_first: bool = True
     live: Tensor | None = None

@@ -56,7 +56,8 @@ class LearningBlock(Block):
     episodes_per_fit / steps_per_fit:
         fit trigger per run: finished sub-episodes or stored transitions since the last fit.
     frozen:
-        a frozen (masked) block acts and collects but never fits.
+        a frozen (masked) block acts and collects but never fits (a bool, or a bool ``[R]``
+        per run; see :meth:`set_frozen`).
     check_nan:
         raise if the agent emits a NaN action (one host sync per cycle).
     """
@@ -75,7 +76,7 @@ class LearningBlock(Block):
         termination: Callable[[Tensor], Tensor] | None = None,
         episodes_per_fit: int | None = None,
         steps_per_fit: int | None = None,
-        frozen: bool = False,
+        frozen: bool | Tensor = False,
         check_nan: bool = True,
     ) -> None:
         super().__init__(name, in_keys, [out_key, (name, "alarm")], alarm_keys)
@@ -136,19 +137,42 @@ class LearningBlock(Block):
         self.agent.setup(obs_dim, int(action_dim), envs, self._rng)
         self._bound = True
 
-    def reset_counters(self) -> None:
-        """Drop partial fit batches and logging sums (a new learn/evaluate call starts)."""
-        self.since_fit.zero_()
-        self.returns_sum.zero_()
-        self.returns_count.zero_()
-        self.agent.clear()
+    def set_frozen(self, frozen: bool, runs: Tensor | None = None) -> None:
+        """Freeze (or unfreeze) every run, or only the runs in the bool ``[R]`` mask ``runs``
+        (the others keep their flag; the flag becomes per run)."""
+        if runs is None:
+            self.frozen = bool(frozen)
+            return
+        current = self.frozen
+        if not isinstance(current, Tensor):
+            current = torch.full((self.runs,), bool(current), dtype=torch.bool)
+        self.frozen = torch.where(runs.reshape(self.runs).to(current.device), bool(frozen), current)
 
-    def pop_returns(self) -> tuple[Tensor, Tensor]:
-        """Mean sub-episode return (own gamma) per run since the last call, and the counts."""
+    def reset_counters(self, runs: Tensor | None = None) -> None:
+        """Drop partial fit batches and logging sums (a new learn/evaluate call starts), of
+        every run or only of the runs in the bool ``[R]`` mask ``runs``."""
+        if runs is None:
+            self.since_fit.zero_()
+            self.returns_sum.zero_()
+            self.returns_count.zero_()
+            self.agent.clear()
+            return
+        runs = runs.reshape(self.runs)
+        for buf in (self.since_fit, self.returns_sum, self.returns_count):
+            buf.masked_fill_(runs, 0)
+        self.agent.clear(runs)
+
+    def pop_returns(self, runs: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Mean sub-episode return (own gamma) per run since the last call, and the counts
+        (``[R]``); the sums restart for every run, or only for the runs in ``runs``."""
         mean = self.returns_sum / self.returns_count.clamp(min=1)
         counts = self.returns_count.clone()
-        self.returns_sum.zero_()
-        self.returns_count.zero_()
+        if runs is None:
+            self.returns_sum.zero_()
+            self.returns_count.zero_()
+        else:
+            self.returns_sum.masked_fill_(runs.reshape(self.runs), 0)
+            self.returns_count.masked_fill_(runs.reshape(self.runs), 0)
         return mean, counts
 
     # ------------------------------------------------------------------ cycle
@@ -192,10 +216,13 @@ class LearningBlock(Block):
             sub_last = last | local_last
             ends = cont & sub_last
             any_end = bool(ends.any())
-            if cycle.learning:
-                self._store(frame, state, obs, r, local_abs, sub_last, held, cont)
+            learning = cycle.learning
+            if learning is not False:
+                # a mask: only the elements of learning runs store (and so only those runs fit)
+                stores, fits = (cont, ends) if learning is True else (cont & learning, ends & learning)
+                self._store(frame, state, obs, r, local_abs, sub_last, held, stores)
                 if any_end or self.steps_per_fit is not None:
-                    self._maybe_fit(view(cont), view(ends))
+                    self._maybe_fit(view(stores), view(fits))
             self._log_returns(state, r, cont, ends, any_end)
             emit = start | (cont & ~last)
         restart = start if cycle.reset_only else start | ends
@@ -254,7 +281,15 @@ class LearningBlock(Block):
             self.since_fit += cont.sum(-1)
             ready = self.since_fit >= self.steps_per_fit
         if bool(ready.any()):
-            if not self.frozen:
+            frozen = self.frozen
+            if isinstance(frozen, Tensor):  # per run: the frozen runs drop their batch
+                fit, drop = ready & ~frozen, ready & frozen
+                if bool(fit.any()):
+                    self.agent.fit(fit)
+                    self.n_fits += fit.to(torch.int64)
+                if bool(drop.any()):
+                    self.agent.clear(drop)
+            elif not frozen:
                 self.agent.fit(ready)
                 self.n_fits += ready.to(torch.int64)
             else:
@@ -272,4 +307,5 @@ class LearningBlock(Block):
         self.returns_count += self._runs_view(ends).sum(-1)
 
     def describe(self) -> str:
-        return f"{type(self.agent).__name__} H={self.horizon}" + (" (frozen)" if self.frozen else "")
+        frozen = bool(self.frozen.any()) if isinstance(self.frozen, Tensor) else self.frozen
+        return f"{type(self.agent).__name__} H={self.horizon}" + (" (frozen)" if frozen else "")
