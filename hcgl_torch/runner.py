@@ -318,8 +318,9 @@ class Runner:
         return [EpisodeStats(J=out["J"][p] / n[p], L=out["L"][p] / n[p], episodes=out["episodes"][p],
                              steps=out["steps"][p], busy_cycles=out["busy"][p]) for p in range(P)]
 
-    def _next_phase(self, over: Tensor, phase: Tensor, P: int, out: dict, sums: tuple, on_start, on_end,
-                    learning_of: Tensor, batch: torch.Size):
+    def _next_phase(self, over: Tensor, phase: Tensor, P: int, out: dict, sums: tuple,
+                    on_start: Callable[[int, Tensor], None] | None, on_end: Callable[[int, Tensor], None] | None,
+                    learning_of: Tensor, batch: torch.Size) -> tuple[Tensor | None, bool | Tensor, Tensor]:
         """The runs in ``over`` finished their current phase: store its sums (and zero them),
         move them on, drop their partial batches. Returns the new phases (``None`` when every
         run is done), the learning flag or mask, and the elements to reset ``[R, E]``."""
