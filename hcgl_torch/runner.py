@@ -128,7 +128,8 @@ class Runner:
         the elements whose run is learning.
         """
         stats = self._run_phases([Phase(True, n_episodes)], callback)[0]
-        self._log_learn(stats, self._learn_snapshot())
+        if self.writer is not None:
+            log_learn(self.writer, self.epoch, stats.J, stats.L, learn_snapshot(self.graph))
         return stats
 
     def evaluate(self, n_episodes: int, callback: Callback | None = None, log: bool = True) -> EpisodeStats:
@@ -169,14 +170,15 @@ class Runner:
                 before_epoch(tags[p], self.graph, runs)
 
         def on_end(p: int, runs: Tensor) -> None:
-            if tags[p] is not None:  # a learn phase: what learn() logs, taken per run
-                snapshots[p] = self._learn_snapshot(runs, snapshots.get(p))
+            if tags[p] is not None and self.writer is not None:  # what learn() logs, taken per run
+                snapshots[p] = learn_snapshot(self.graph, runs, snapshots.get(p))
 
         stats = self._run_phases(phases, callback, on_start, on_end)
         evals = []
         for p, st in enumerate(stats):
             if tags[p] is not None:
-                self._log_learn(st, snapshots[p])
+                if self.writer is not None:
+                    log_learn(self.writer, self.epoch, st.J, st.L, snapshots[p])
             else:
                 self._log_eval(st)
                 evals.append(st)
@@ -187,13 +189,6 @@ class Runner:
             self.writer.close()
 
     # ------------------------------------------------------------------ logging
-    def _learn_snapshot(self, runs: Tensor | None = None, into: dict | None = None) -> dict:
-        return learn_snapshot(self.graph, runs, into)
-
-    def _log_learn(self, stats: EpisodeStats, snapshot: dict) -> None:
-        if self.writer is not None:
-            log_learn(self.writer, self.epoch, stats.J, stats.L, snapshot)
-
     def _log_eval(self, stats: EpisodeStats) -> None:
         """Log an evaluation's J/L at the current epoch, then advance the epoch counter."""
         if self.writer is not None:
@@ -251,6 +246,7 @@ class Runner:
         disc = torch.ones(batch, dtype=torch.float64, device=dev)
         length = torch.zeros(batch, dtype=torch.int64, device=dev)
         learning = phases[0].learning  # bool, or a [*batch] mask while runs are in different phases
+        learning_mask = torch.full(batch, learning, dtype=torch.bool, device=dev)  # for the callback
         all_live = bool(playing.all())
         live = ones if all_live else playing.reshape(batch)
         while True:
@@ -263,8 +259,7 @@ class Runner:
             if callback is not None:
                 cycle_td = frame_to_tensordict(frame)
                 cycle_td.set(LIVE, live)
-                cycle_td.set(LEARNING, learning if isinstance(learning, Tensor)
-                             else torch.full(batch, learning, dtype=torch.bool, device=dev))
+                cycle_td.set(LEARNING, learning_mask)
                 callback(cycle_td)
             done = frame[DONE].reshape(batch)
             ret = ret + disc * frame[REWARD_KEY].reshape(batch)
@@ -277,11 +272,14 @@ class Runner:
             steps += live.reshape(per_run).sum(1)
             playing = playing & ~ended
             left = (target - started).unsqueeze(1)
-            start = ended & (torch.cumsum(ended, 1) <= left)
             if self.rounds and learning is not False:
                 # a learning run's next round starts when none of its elements is in an episode
-                rounds = ~playing.any(1, keepdim=True) & (element < left)
-                start = rounds if learning is True else torch.where(learning_of[phase].unsqueeze(1), rounds, start)
+                start = ~playing.any(1, keepdim=True) & (element < left)
+                if learning is not True:  # the evaluating runs start episodes as they end
+                    start = torch.where(learning.reshape(per_run), start,
+                                        ended & (torch.cumsum(ended, 1) <= left))
+            else:
+                start = ended & (torch.cumsum(ended, 1) <= left)
             started += start.sum(1)
             playing = playing | start
             reset = start
@@ -294,6 +292,8 @@ class Runner:
                     over, phase, P, out, (sum_j, sum_l, counts, steps, busy), on_start, on_end, learning_of, batch)
                 if phase is None:
                     break
+                learning_mask = learning if isinstance(learning, Tensor) else \
+                    torch.full(batch, learning, dtype=torch.bool, device=dev)
                 target = n_of[phase]
                 new = over.unsqueeze(1) & (element < target.unsqueeze(1))
                 started = torch.where(over, new.sum(1), started)
@@ -344,12 +344,13 @@ class Runner:
                 block.reset_counters(runs)
         flags = learning_of[phase]
         going = phase < P  # finished runs idle: their flag does not matter
+        per_element = (self.runs, batch.numel() // self.runs)
         if bool((flags[going] == flags[going][0]).all()):
             learning = bool(flags[going][0])
         else:
-            learning = flags.unsqueeze(1).expand(self.runs, batch.numel() // self.runs).reshape(batch)
+            learning = flags.unsqueeze(1).expand(per_element).reshape(batch)
         self.graph.set_learning(learning)
-        return phase, learning, moving.unsqueeze(1).expand(self.runs, batch.numel() // self.runs)
+        return phase, learning, moving.unsqueeze(1).expand(per_element)
 
     def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool) -> tuple[TensorDictBase, Frame]:
         """Step the env with the current action, then run the graph pass on what it returned."""
