@@ -202,17 +202,33 @@ class BatchedEnv(EnvBase):
             self._set_buf(self._initial_state(None).clone())
             self._t = torch.zeros_like(self._t)
             self._alive = torch.ones_like(self._alive)
-        else:
-            mask = mask.reshape(self._elem_shape).to(self._tensor_device)
-            self._set_buf(torch.where(mask, self._initial_state(mask), self._buf))
-            self._t = self._t.masked_fill(mask, 0)
-            self._alive = self._alive | mask
-        return self._out(None)
+            return self._out(None)
+        return self.fast_reset(mask)
 
     def _set_seed(self, seed: int | None) -> None:
         """Re-seeds the streams: run r gets ``seed + r``; counters restart at 0."""
         seed = 0 if seed is None else int(seed)
         self.rng = RunRNG(seeds_for_runs(seed, self.runs).to(self._tensor_device), salt=self._salt)
+
+    # ------------------------------------------------------------------ hot-loop API
+    def fast_step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """What ``env.step(td)["next"]`` holds (observation, reward, done flags), without
+        TorchRL's generic per-call processing, which adds nothing here: the output already
+        carries every done key. ``tensordict`` needs only ``"action"``. For hot loops (the
+        :class:`~hcgl_torch.runner.Runner`); transforms are not applied, so call it on this
+        class only, not through a wrapper."""
+        return self._step(tensordict)
+
+    def fast_reset(self, mask: Tensor) -> TensorDictBase:
+        """Partial reset of the elements in the bool ``mask`` (``[*batch]`` or
+        ``[*batch, 1]``), without TorchRL's generic processing: returns the observation and
+        done flags of *every* element (the others' are unchanged, no reward entry). See
+        :meth:`fast_step`."""
+        mask = mask.reshape(self._elem_shape).to(self._tensor_device)
+        self._set_buf(torch.where(mask, self._initial_state(mask), self._buf))
+        self._t = self._t.masked_fill(mask, 0)
+        self._alive = self._alive | mask
+        return self._out(None)
 
     # ------------------------------------------------------------------ state access
     @property

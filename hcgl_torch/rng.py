@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 _MASK32 = 0xFFFFFFFF
+KEY_BLOCK = 64  # counter values whose keys RunRNG hashes at once
 
 
 # Both multipliers are below 2**31, so a 32-bit value times one fits in int64 (no overflow).
@@ -36,6 +37,13 @@ def hash32(x: Tensor) -> Tensor:
     x = (x * _C2) & _MASK32
     x = x ^ (x >> 16)
     return x
+
+
+def _mix(x: Tensor) -> Tensor:
+    """:func:`hash32` of values already below 2**32, in place on ``x`` (a fresh tensor)."""
+    x.bitwise_xor_(x >> 16).mul_(_C1).bitwise_and_(_MASK32)
+    x.bitwise_xor_(x >> 15).mul_(_C2).bitwise_and_(_MASK32)
+    return x.bitwise_xor_(x >> 16)
 
 
 def seeds_for_runs(seed: int, runs: int) -> Tensor:
@@ -61,6 +69,9 @@ class RunRNG:
         self.salt = int(salt) & _MASK32
         self.counter = torch.zeros_like(self.seeds)
         self._idx_cache: dict[int, Tensor] = {}
+        self._keys: Tensor | None = None  # [R, KEY_BLOCK] keys of counters base .. base + KEY_BLOCK - 1
+        self._keys_base = self.counter
+        self._draws_since_keys = 0
 
     @property
     def runs(self) -> int:
@@ -75,6 +86,7 @@ class RunRNG:
         self.salt = int(state["salt"])
         self.counter = state["counter"].clone()
         self._idx_cache = {}
+        self._keys = None
 
     @staticmethod
     def active_from(mask: Tensor, runs: int) -> Tensor:
@@ -94,13 +106,26 @@ class RunRNG:
         if idx_hash is None:
             idx = torch.arange(per_run, dtype=torch.int64, device=self.seeds.device)
             idx_hash = self._idx_cache.setdefault(per_run, hash32(idx[None, :] + 0x632BE5AB))
-        key = hash32((self.seeds * 0x61C88647) ^ hash32(self.counter + self.salt * 0x27D4EB2F))
-        out = hash32(key[:, None] ^ idx_hash)
+        out = _mix(self._key()[:, None] ^ idx_hash)
         if active is None:
             self.counter = self.counter + 1
         else:
             self.counter = self.counter + active.to(torch.int64).reshape(-1)
         return out.reshape(shape)
+
+    def _key(self) -> Tensor:
+        """Each run's key for its current counter: ``hash32(seed * c ^ hash32(counter + salt * c'))``.
+
+        The keys of the next ``KEY_BLOCK`` counter values are hashed in one go and looked
+        up (a draw advances a counter by at most one, so ``KEY_BLOCK`` draws stay inside the
+        block): two ops per draw instead of two hashes on ``[R]``. Same numbers."""
+        if self._keys is None or self._draws_since_keys >= KEY_BLOCK:
+            counters = self.counter[:, None] + torch.arange(KEY_BLOCK, dtype=torch.int64, device=self.seeds.device)
+            self._keys = hash32((self.seeds[:, None] * 0x61C88647) ^ hash32(counters + self.salt * 0x27D4EB2F))
+            self._keys_base = self.counter
+            self._draws_since_keys = 0
+        self._draws_since_keys += 1
+        return self._keys.gather(1, (self.counter - self._keys_base)[:, None]).squeeze(1)
 
     def uniform(
         self, shape: tuple[int, ...], active: Tensor | None = None, dtype: torch.dtype = torch.float32

@@ -99,6 +99,11 @@ class Runner:
                  log_dir: str | Path | None = None, log_per_run: bool = False, rounds: bool = False) -> None:
         self.env, self.graph = env, graph
         self.rounds = bool(rounds)
+        # the toolkit's batched envs step and partially reset without TorchRL's generic
+        # per-call processing (same outputs, ~0.2-0.8 ms less per call at B = 1000); any
+        # other env, or one inside a TransformedEnv, goes through env.step / env.reset
+        self.fast_env = callable(getattr(type(env), "fast_step", None)) and \
+            callable(getattr(type(env), "fast_reset", None))
         bs = env.batch_size
         self.runs = bs[0] if len(bs) >= 2 else 1
         self.gamma = float(gamma if gamma is not None else getattr(env, "gamma", 1.0))
@@ -249,6 +254,11 @@ class Runner:
         learning_mask = torch.full(batch, learning, dtype=torch.bool, device=dev)  # for the callback
         all_live = bool(playing.all())
         live = ones if all_live else playing.reshape(batch)
+
+        def report() -> None:
+            if self.progress is not None and self.total_cycles % self.progress_every == 0:
+                self.progress(ended_before + int(counts.sum()), total)
+
         while True:
             if all_live:
                 all_live_cycles += 1
@@ -265,11 +275,21 @@ class Runner:
             ret = ret + disc * frame[REWARD_KEY].reshape(batch)
             disc = disc * self.gamma
             length = length + 1
-            ended = (done & live).reshape(per_run)
+            if all_live:
+                steps += E
+            else:
+                steps += live.reshape(per_run).sum(1)
+            ended = done if all_live else done & live
+            if not bool(ended.any()):
+                # nothing is counted, started or reset: every run has an element in an episode
+                # (a run's last end moves it on at once), and stale values of idle elements are
+                # cleared when they start again
+                report()
+                continue
+            ended = ended.reshape(per_run)
             sum_j += torch.where(ended, ret.reshape(per_run), 0.0).sum(1)
             sum_l += torch.where(ended, length.reshape(per_run), 0).sum(1)
             counts += ended.sum(1)
-            steps += live.reshape(per_run).sum(1)
             playing = playing & ~ended
             left = (target - started).unsqueeze(1)
             if self.rounds and learning is not False:
@@ -308,8 +328,7 @@ class Runner:
             length = torch.where(fresh, 0, length)
             if bool(reset.any()):
                 td = self._reset_done(td, reset)
-            if self.progress is not None and self.total_cycles % self.progress_every == 0:
-                self.progress(ended_before + int(counts.sum()), total)
+            report()
         if self.progress is not None:
             self.progress(total, total)
         self.total_steps += int(out["steps"].sum())
@@ -354,7 +373,7 @@ class Runner:
 
     def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool) -> tuple[TensorDictBase, Frame]:
         """Step the env with the current action, then run the graph pass on what it returned."""
-        nxt = self.env.step(td).get("next")
+        nxt = self.env.fast_step(td) if self.fast_env else self.env.step(td).get("next")
         frame = Frame.from_tensordict(nxt)
         done = frame[DONE].reshape(nxt.batch_size)
         self.graph.run_pass(frame, self.state, first=self._no, last=done, live=live,
@@ -364,8 +383,11 @@ class Runner:
 
     def _reset_done(self, td: TensorDictBase, reset: Tensor) -> TensorDictBase:
         """Partial env reset of the ``reset`` elements, then the graph's reset pass on them."""
-        td.set("_reset", reset.reshape(*td.batch_size, 1))
-        td = self.env.reset(td)
+        if self.fast_env:
+            td = self.env.fast_reset(reset)
+        else:
+            td.set("_reset", reset.reshape(*td.batch_size, 1))
+            td = self.env.reset(td)
         frame = Frame.from_tensordict(td)
         self.graph.run_pass(frame, self.state, first=reset, last=torch.zeros_like(reset), live=reset,
                             reset_only=True)

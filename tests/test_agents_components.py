@@ -313,3 +313,37 @@ def test_tiles_linear_equals_dense_product(n_tilings: int) -> None:
         torch.testing.assert_close(tiles.linear(w, x), dense, rtol=1e-12, atol=1e-12)
     outside = torch.tensor([[[-50.0, -50.0, 0.0]]], dtype=F64)
     assert tiles.linear(torch.ones(1, 1, tiles.n_features, dtype=F64), outside).item() == 0.0
+
+
+def _hash32_py(x: int) -> int:
+    x &= 0xFFFFFFFF
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & 0xFFFFFFFF
+    x ^= x >> 15
+    x = (x * 0x5BD1E995) & 0xFFFFFFFF
+    return x ^ (x >> 16)
+
+
+def test_run_rng_bits_follow_the_counter_formula_across_key_blocks() -> None:
+    """bits[r, i] = hash32(key_r ^ hash32(i + c)), key_r = hash32(seed_r * m ^ hash32(counter_r + salt * m'));
+    a run's counter advances only where it is active; checked in plain Python over 3 key blocks
+    and through a state_dict round trip."""
+    from hcgl_torch.rng import KEY_BLOCK
+
+    seeds, salt = [5, 6, 7], 0xABC
+    rng = RunRNG(torch.tensor(seeds), salt=salt)
+    counters = [0, 0, 0]
+    gen = torch.Generator().manual_seed(1)
+    for step in range(3 * KEY_BLOCK + 5):
+        active = torch.rand(3, generator=gen) < 0.7
+        if step == KEY_BLOCK + 3:  # a restored stream goes on identically
+            state = rng.state_dict()
+            rng = RunRNG(torch.tensor([0, 0, 0]))
+            rng.load_state_dict(state)
+        got = rng.bits((3, 2), active)
+        for r in range(3):
+            key = _hash32_py(((seeds[r] * 0x61C88647) ^ _hash32_py(counters[r] + salt * 0x27D4EB2F)) & 0xFFFFFFFF)
+            want = [_hash32_py(key ^ _hash32_py(i + 0x632BE5AB)) for i in range(2)]
+            assert got[r].tolist() == want, (step, r)
+            counters[r] += int(active[r])
+    assert rng.counter.tolist() == counters

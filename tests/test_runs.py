@@ -50,3 +50,39 @@ def test_batched_runs_equal_separate_runs(kind, episodes):
     separate = torch.cat([curve(kind, 1, seed=5 + r, episodes=episodes) for r in range(3)])
     torch.testing.assert_close(batched, separate, rtol=1e-6, atol=1e-6)
     assert not torch.equal(batched[0], batched[1])  # the runs really differ
+
+
+def _learn_and_evaluate(kind: str, fast: bool | None) -> tuple[torch.Tensor, Runner]:
+    env, graph = build(kind, 3, seed=5)
+    env = ShipSteering(small=True, batch_size=[3, 4], seed=5) if kind == "ship_small_H" else env
+    graph = small_recipe.hierarchical_graph(env, 3, ARGS) if kind == "ship_small_H" else graph
+    runner = Runner(env, graph, seed=5)
+    if fast is not None:
+        runner.fast_env = fast
+    out = []
+    for _ in range(2):
+        out.append(runner.learn(12).J)
+        out.append(runner.evaluate(4).J)
+    return torch.stack(out, 1), runner
+
+
+@pytest.mark.parametrize("kind", ["ship_small_H", "ship_big_ghavamzadeh"])
+def test_fast_env_path_equals_torchrl_step_and_reset(kind):
+    """The runner's direct env.fast_step / fast_reset give the numbers of env.step / env.reset."""
+    fast, runner_fast = _learn_and_evaluate(kind, None)
+    assert runner_fast.fast_env  # taken by default for the toolkit's envs
+    slow, runner_slow = _learn_and_evaluate(kind, False)
+    assert torch.equal(fast, slow)
+    assert runner_fast.total_cycles == runner_slow.total_cycles
+    assert runner_fast.total_steps == runner_slow.total_steps
+
+
+def test_fast_env_path_is_not_taken_through_a_transform():
+    from torchrl.envs import RewardScaling, TransformedEnv
+
+    env = TransformedEnv(ShipSteering(small=True, batch_size=[2, 2], seed=0), RewardScaling(0.0, 2.0))
+    runner = Runner(env, small_recipe.hierarchical_graph(env, 2, ARGS), seed=0)
+    assert not runner.fast_env
+    plain = ShipSteering(small=True, batch_size=[2, 2], seed=0)
+    want = Runner(plain, small_recipe.hierarchical_graph(plain, 2, ARGS), seed=0).evaluate(3).J
+    assert torch.equal(runner.evaluate(3).J, 2 * want)  # the transform is applied (same actions)

@@ -101,6 +101,7 @@ class LearningBlock(Block):
         self.register_buffer("returns_sum", torch.zeros(agent.runs, dtype=torch.float64))
         self.register_buffer("returns_count", torch.zeros(agent.runs, dtype=torch.int64))
         self._bound = False
+        self._runs = agent.runs  # plain int: the hot path skips the agent lookup of ``runs``
         self.seed(0)
 
     # ------------------------------------------------------------------ set-up
@@ -177,11 +178,14 @@ class LearningBlock(Block):
 
     # ------------------------------------------------------------------ cycle
     def _runs_view(self, x: Tensor) -> Tensor:
-        return x.reshape(self.runs, -1, *x.shape[self._nb:])
+        return x.reshape(self._runs, -1, *x.shape[self._nb:])
 
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
         batch = frame.batch_size
-        self._nb = len(batch)
+        if self.gated and not cycle.reset_only and "steps" in state and not bool(cycle.active.any()):
+            self._hold(frame, state, cycle)  # one host sync; most cycles of a level above another
+            return
+        self.__dict__["_nb"] = len(batch)  # not nn.Module.__setattr__ (slow) for a plain int
         agent = self.agent
         obs = flat_cat([frame.read(k) for k in self.inputs], batch)
         if not self._bound:
@@ -199,11 +203,7 @@ class LearningBlock(Block):
             emit = start
             steps = state["steps"]
         else:
-            try:
-                r = frame.read(self.reward_key).reshape(batch)
-            except KeyError as err:
-                raise GraphError(
-                    f"block '{self.name}' could not read its reward key '{key_str(self.reward_key)}'") from err
+            r = self._reward(frame).reshape(batch)
             start = active & (first | (need_start & ~last)) if cycle.any_first else active & need_start & ~last
             cont = active & ~first & ~need_start if cycle.any_first else active & ~need_start
             steps = state["steps"] + cont.to(torch.int64)
@@ -245,6 +245,25 @@ class LearningBlock(Block):
         frame.write(self.out_key, action)
         frame.write(self.alarm_key, local_last)
 
+    def _reward(self, frame: Frame) -> Tensor:
+        try:
+            return frame.read(self.reward_key)
+        except KeyError as err:
+            raise GraphError(
+                f"block '{self.name}' could not read its reward key '{key_str(self.reward_key)}'") from err
+
+    def _hold(self, frame: Frame, state: dict, cycle: Cycle) -> None:
+        """A pass in which no element is active: what :meth:`compute` does then, without its
+        ops. Nothing starts, continues, stores, fits or acts; the action is held, the alarm is
+        False, and only the steps since the held action was emitted advance."""
+        for key in self.inputs:
+            frame.read(key)  # a missing input still fails here, not only on active passes
+        self._reward(frame)
+        if self._tracks_steps:
+            state["held_for"] = state["held_for"] + cycle.live.to(torch.int64)
+        frame.write(self.out_key, state["action"])
+        frame.write(self.alarm_key, cycle.active)  # all False
+
     def _store(self, frame: Frame, state: dict, obs: Tensor, r: Tensor, local_abs: Tensor | None,
                sub_last: Tensor, held: Tensor | None, cont: Tensor) -> None:
         """Hand the agent this cycle's transitions (only the entries it reads)."""
@@ -275,10 +294,10 @@ class LearningBlock(Block):
 
     def _maybe_fit(self, cont: Tensor, ends: Tensor) -> None:
         if self.episodes_per_fit is not None:
-            self.since_fit += ends.sum(-1)
+            self.since_fit.add_(ends.sum(-1))
             ready = self.since_fit >= self.episodes_per_fit
         else:
-            self.since_fit += cont.sum(-1)
+            self.since_fit.add_(cont.sum(-1))
             ready = self.since_fit >= self.steps_per_fit
         if bool(ready.any()):
             frozen = self.frozen
@@ -286,12 +305,12 @@ class LearningBlock(Block):
                 fit, drop = ready & ~frozen, ready & frozen
                 if bool(fit.any()):
                     self.agent.fit(fit)
-                    self.n_fits += fit.to(torch.int64)
+                    self.n_fits.add_(fit.to(torch.int64))
                 if bool(drop.any()):
                     self.agent.clear(drop)
             elif not frozen:
                 self.agent.fit(ready)
-                self.n_fits += ready.to(torch.int64)
+                self.n_fits.add_(ready.to(torch.int64))
             else:
                 self.agent.clear()
             self.since_fit.masked_fill_(ready, 0)
@@ -303,8 +322,8 @@ class LearningBlock(Block):
         state["ret"] = ret
         if not any_end:
             return
-        self.returns_sum += self._runs_view(torch.where(ends, ret, 0.0)).sum(-1)
-        self.returns_count += self._runs_view(ends).sum(-1)
+        self.returns_sum.add_(self._runs_view(torch.where(ends, ret, 0.0)).sum(-1))
+        self.returns_count.add_(self._runs_view(ends).sum(-1))
 
     def describe(self) -> str:
         frozen = bool(self.frozen.any()) if isinstance(self.frozen, Tensor) else self.frozen
