@@ -145,6 +145,8 @@ class Experiment:
         if self.async_epochs and config.options.get("evaluation") == "deterministic":
             raise ValueError("async_epochs needs stochastic evaluation: the agents' deterministic flag is shared "
                              "by all runs, and with async epochs runs evaluate while others learn")
+        if self.resumed:  # before the runner opens a TensorBoard file in the folder
+            self._check_same_config()
         self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True,
                              rounds=bool(config.options.get("rounds", False)))
         self.metrics: list[tuple[int, int, float, float]] = []
@@ -156,7 +158,6 @@ class Experiment:
         cfg = self.config
         start = 0
         if self.resumed:
-            self._check_same_config()
             start = self._load_checkpoint()
         else:
             self._write_config()

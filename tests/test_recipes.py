@@ -78,9 +78,11 @@ def test_resume_gives_identical_results(tmp_path):
     b = (folder / "metrics.csv").read_text()
     assert a == b
     assert len(a.strip().splitlines()) == 1 + 3 * 2
+    files = sorted(folder.iterdir())
     with pytest.raises(ValueError, match="envs: saved 3, now 2"):  # a resume must continue the same run
         run_recipe("ship_steering_small", [*base, "--envs", "2", "--epochs", "3", "--out", str(part),
                                            "--resume", str(folder)])
+    assert sorted(folder.iterdir()) == files  # and a refused one writes nothing (no new TensorBoard file)
 
 
 def test_compare_overlays_runs(tmp_path, capsys):
