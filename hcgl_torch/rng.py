@@ -30,13 +30,7 @@ _C2 = 0x5BD1E995
 def hash32(x: Tensor) -> Tensor:
     """An xor-shift-multiply integer hash (lowbias32 structure) on int64 tensors holding
     32-bit values."""
-    x = x & _MASK32
-    x = x ^ (x >> 16)
-    x = (x * _C1) & _MASK32
-    x = x ^ (x >> 15)
-    x = (x * _C2) & _MASK32
-    x = x ^ (x >> 16)
-    return x
+    return _mix(x & _MASK32)
 
 
 def _mix(x: Tensor) -> Tensor:

@@ -21,14 +21,14 @@ from hcgl_torch import Runner  # noqa: E402
 ARGS = SimpleNamespace(gpomdp_estimator="2018", accumulator_mode="episode", heading="original")
 
 
-def build(kind: str, runs: int, seed: int):
+def build(kind: str, runs: int, seed: int, envs: int = 1):
     if kind == "ship_small_H":
-        env = ShipSteering(small=True, batch_size=[runs, 1], seed=seed)
+        env = ShipSteering(small=True, batch_size=[runs, envs], seed=seed)
         return env, small_recipe.hierarchical_graph(env, runs, ARGS)
     if kind == "ship_big_ghavamzadeh":
-        env = ShipSteering(small=False, batch_size=[runs, 1], seed=seed)
+        env = ShipSteering(small=False, batch_size=[runs, envs], seed=seed)
         return env, big_recipe.ghavamzadeh_graph(env, runs, ARGS)
-    env = SegwayLinearMotion(batch_size=[runs, 1], seed=seed)
+    env = SegwayLinearMotion(batch_size=[runs, envs], seed=seed)
     return env, segway_recipe.hierarchical_graph(env, runs, "H_REPS_RWR")
 
 
@@ -53,9 +53,7 @@ def test_batched_runs_equal_separate_runs(kind, episodes):
 
 
 def _learn_and_evaluate(kind: str, fast: bool | None) -> tuple[torch.Tensor, Runner]:
-    env, graph = build(kind, 3, seed=5)
-    env = ShipSteering(small=True, batch_size=[3, 4], seed=5) if kind == "ship_small_H" else env
-    graph = small_recipe.hierarchical_graph(env, 3, ARGS) if kind == "ship_small_H" else graph
+    env, graph = build(kind, 3, seed=5, envs=4 if kind == "ship_small_H" else 1)
     runner = Runner(env, graph, seed=5)
     if fast is not None:
         runner.fast_env = fast
