@@ -21,10 +21,12 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from hcgl_torch import ControlGraph, LearningBlock, Runner
-from hcgl_torch.agents.deep_common import GlobalStreams, action_bounds, scale_action, unscale_action
+from hcgl_torch.agents.deep_common import action_bounds, scale_action, unscale_action
+from hcgl_torch.agents.deep_seeding import GlobalStreams
 from hcgl_torch.agents.sb3 import SB3Agent
 from hcgl_torch.agents.sb3_buffers import SemiMarkovReplayBuffer, semi_markov_gae
-from hcgl_torch.agents.torchrl_agents import TorchRLAgent, element_sequences
+from hcgl_torch.agents.torchrl_agents import TorchRLAgent
+from hcgl_torch.agents.torchrl_modules import element_sequences
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 from hcgl_torch.testing import CounterEnv, RecordingAgent
 

@@ -23,24 +23,20 @@ Semi-Markov discount. A transition whose action was held ``k = duration`` env st
 discounted by ``gamma**k``. SAC, TD3 and DQN of SB3 2.9 take the per-sample
 ``ReplayBufferSamples.discounts`` in their TD targets (``r + (1 - done) * discounts * Q'``,
 the n-step support); :class:`SemiMarkovReplayBuffer` stores ``gamma**k`` per transition and
-returns it there. PPO's advantages are computed here (semi-Markov GAE:
-``delta = r + gamma**k (1 - absorbing) V(s') - V(s)``, ``A = delta + gamma**k lambda (1 - last)
-A_next``), equal to SB3's ``compute_returns_and_advantage`` when every ``k = 1``.
+returns it there. PPO's advantages are semi-Markov GAE, computed by
+:func:`~hcgl_torch.agents.sb3_ppo.ppo_batch` (SB3's ``compute_returns_and_advantage`` when every
+``k = 1``).
 """
 
 from __future__ import annotations
 
 import copy
 import os
-import time
-from collections import deque
 from typing import Any
 
 import numpy as np
 import torch
-from gymnasium import spaces
 from stable_baselines3 import DQN, PPO, SAC, TD3
-from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.logger import KVWriter, Logger, TensorBoardOutputFormat
 from stable_baselines3.common.noise import NormalActionNoise, VectorizedActionNoise
 from tensordict import TensorDict
@@ -55,7 +51,9 @@ from hcgl_torch.agents.deep_common import (
     observation_space,
     run_rows,
 )
-from hcgl_torch.agents.sb3_buffers import SemiMarkovReplayBuffer, _TagPrefix, semi_markov_gae
+from hcgl_torch.agents.sb3_buffers import SemiMarkovReplayBuffer, _TagPrefix
+from hcgl_torch.agents.sb3_model import load_model_state, model_state, off_policy_action, prepare_model
+from hcgl_torch.agents.sb3_ppo import ppo_action, ppo_batch, rollout_buffer
 
 ALGORITHMS = {"SAC": SAC, "TD3": TD3, "DQN": DQN, "PPO": PPO}
 OFF_POLICY = ("SAC", "TD3", "DQN")
@@ -193,23 +191,11 @@ class SB3Agent(DeepAgent):
         model = ALGORITHMS[self.algo](
             self.sb3_policy, env, gamma=self.gamma, seed=self.seeds[r], device=self.device, verbose=0, **kwargs
         )
-        noise = getattr(model, "action_noise", None)
-        if noise is not None and self.envs > 1 and not isinstance(noise, VectorizedActionNoise):
-            model.action_noise = VectorizedActionNoise(noise, self.envs)
-        # what _setup_learn would set (it also resets the env, which the graph owns)
-        model._total_timesteps = self.total_timesteps
-        model.num_timesteps = 0
-        model.start_time = time.time_ns()
-        model.ep_info_buffer = deque(maxlen=model._stats_window_size)
-        model.ep_success_buffer = deque(maxlen=model._stats_window_size)
-        if self.algo == "DQN":
-            model.exploration_rate = model.exploration_schedule(1.0)
         outputs: list[KVWriter] = []
         if self._tb is not None:
             prefix = f"{self.name}/" if self.runs == 1 else f"{self.name}/run_{r:03d}/"
             outputs.append(_TagPrefix(self._tb, prefix))
-        model.set_logger(Logger(self.tensorboard_log, outputs))
-        model.policy.set_training_mode(False)
+        prepare_model(model, self.algo, self.envs, self.total_timesteps, Logger(self.tensorboard_log, outputs))
         return model
 
     # ------------------------------------------------------------------ protocol
@@ -259,40 +245,11 @@ class SB3Agent(DeepAgent):
     def _act_run(self, r: int, obs: np.ndarray, m: Tensor) -> tuple[np.ndarray, tuple[Tensor, Tensor] | None]:
         """Actions of run r for the rows ``obs`` (the elements ``m`` of its E)."""
         model = self.models[r]
-        n = obs.shape[0]
         if self.deterministic:
             return model.predict(obs, deterministic=True)[0], None
         if self.algo == "PPO":
-            with torch.no_grad():
-                actions, _, log_prob = model.policy(torch.as_tensor(obs, device=model.device))
-            raw = actions.cpu().reshape(n, -1).float()
-            act = raw.numpy()
-            if isinstance(self.act_space, spaces.Box):
-                act = (
-                    model.policy.unscale_action(act)
-                    if model.policy.squash_output
-                    else np.clip(act, self.act_space.low, self.act_space.high)
-                )
-            return act, (raw, log_prob.cpu().reshape(n).float())
-        if model.num_timesteps < model.learning_starts:  # SB3's warm-up: uniform actions
-            return np.array([model.action_space.sample() for _ in range(n)]), None
-        if self.algo == "DQN":  # epsilon-greedy per element with SB3's exploration_rate
-            greedy, _ = model.policy.predict(obs, deterministic=True)
-            explore = np.random.rand(n) < model.exploration_rate
-            if explore.any():
-                rand = np.array([model.action_space.sample() for _ in range(n)])
-                greedy = np.where(explore, rand, greedy)
-            return greedy, None
-        # SAC / TD3: OffPolicyAlgorithm._sample_action (policy sample, then the action noise in
-        # the scaled [-1, 1] space), restricted to the emitting elements' noise processes
-        unscaled, _ = model.predict(obs, deterministic=False)
-        scaled = model.policy.scale_action(unscaled)
-        if model.action_noise is not None:
-            noise = np.asarray(model.action_noise())
-            if noise.ndim == 2:
-                noise = noise[m.numpy()]
-            scaled = np.clip(scaled + noise, -1, 1)
-        return model.policy.unscale_action(scaled), None
+            return ppo_action(model, self.act_space, obs)
+        return off_policy_action(model, self.algo, obs, m), None
 
     def store(self, transition: TensorDict, mask: Tensor) -> None:
         self.emitted.mark(mask)
@@ -364,74 +321,14 @@ class SB3Agent(DeepAgent):
         return self._train_diagnostics(model)
 
     def ppo_batch(self, r: int) -> dict[str, Tensor] | None:
-        """Run r's on-policy batch since its last fit, flattened to the N stored transitions:
-        ``observation``, ``action`` (as sampled), ``value``, ``log_prob``, ``advantage``
-        (semi-Markov GAE), ``returns``; ``None`` if nothing was stored."""
-        model, rollouts = self.models[r], self._rollouts[r]
-        if not rollouts:
-            return None
-        e, c = self.envs, len(rollouts)
-        mask = torch.stack([x["mask"] for x in rollouts])  # [C, E]
-
-        def dense(key: str, fill: float | bool = 0.0) -> Tensor:
-            first = rollouts[0][key]
-            out = torch.full((c, e, *first.shape[1:]), fill, dtype=first.dtype)
-            for i, x in enumerate(rollouts):
-                out[i][x["mask"]] = x[key]
-            return out
-
-        obs, next_obs = dense("observation"), dense("next_observation")
-        with torch.no_grad():
-            v = model.policy.predict_values(obs.reshape(c * e, -1).to(model.device)).reshape(c, e).cpu()
-            v_next = (
-                model.policy.predict_values(next_obs.reshape(c * e, -1).to(model.device)).reshape(c, e).cpu()
-            )
-        adv = semi_markov_gae(
-            v,
-            v_next,
-            dense("reward"),
-            dense("discount", 1.0),
-            dense("absorbing", True),
-            dense("last", True),
-            mask,
-            model.gae_lambda,
-        )
-        valid = mask.reshape(-1)
-
-        def flat(x: Tensor) -> Tensor:
-            return x.reshape(c * e, *x.shape[2:])[valid]
-
-        return {
-            "observation": flat(obs),
-            "action": flat(dense("raw_action")),
-            "value": flat(v),
-            "log_prob": flat(dense("log_prob")),
-            "advantage": flat(adv),
-            "returns": flat(adv + v),
-        }
+        """Run r's on-policy batch since its last fit (see :func:`~hcgl_torch.agents.sb3_ppo.ppo_batch`)."""
+        return ppo_batch(self.models[r], self._rollouts[r], self.envs)
 
     def _fit_ppo(self, r: int) -> dict[str, float]:
         model, batch = self.models[r], self.ppo_batch(r)
         if batch is None:
             return {}
-        n = batch["value"].shape[0]
-        buf = RolloutBuffer(
-            n,
-            model.observation_space,
-            model.action_space,
-            device=model.device,
-            gae_lambda=model.gae_lambda,
-            gamma=model.gamma,
-            n_envs=1,
-        )
-        buf.observations[:, 0] = batch["observation"].numpy()
-        buf.actions[:, 0] = batch["action"].reshape(n, -1).numpy()
-        buf.values[:, 0] = batch["value"].numpy()
-        buf.log_probs[:, 0] = batch["log_prob"].numpy()
-        buf.advantages[:, 0] = batch["advantage"].numpy()
-        buf.returns[:, 0] = batch["returns"].numpy()
-        buf.pos, buf.full = n, True
-        model.rollout_buffer = buf
+        model.rollout_buffer = rollout_buffer(model, batch)
         model.train()
         model.policy.set_training_mode(False)
         return self._train_diagnostics(model)
@@ -455,57 +352,16 @@ class SB3Agent(DeepAgent):
             self._tb = None
 
     # ------------------------------------------------------------------ state
-    def _torch_objects(self, model) -> tuple[dict[str, Any], dict[str, Tensor]]:  # noqa: ANN001
-        """SB3's own list of what to save: modules/optimizers with a state_dict, and tensors."""
-        names, variables = model._get_torch_save_params()
-        objs = {}
-        for name in names:
-            obj = model
-            for part in name.split("."):
-                obj = getattr(obj, part)
-            objs[name] = obj
-        tensors = {}
-        for name in variables:
-            obj = model
-            for part in name.split("."):
-                obj = getattr(obj, part)
-            tensors[name] = obj
-        return objs, tensors
-
-    _COUNTERS = (
-        "num_timesteps",
-        "_n_updates",
-        "_n_calls",
-        "exploration_rate",
-        "_current_progress_remaining",
-        "_episode_num",
-    )
-
     def _run_state(self, r: int) -> dict:
         model = self.models[r]
-        objs, tensors = self._torch_objects(model)
-        state: dict[str, Any] = {
-            "state_dicts": {k: _clone(o.state_dict()) for k, o in objs.items()},
-            "tensors": {k: t.detach().clone() for k, t in tensors.items()},
-            "counters": {k: getattr(model, k) for k in self._COUNTERS if hasattr(model, k)},
-            "action_space_rng": model.action_space.np_random.bit_generator.state,
-            "last_dump": self._last_dump[r],
-        }
+        state: dict[str, Any] = {**model_state(model), "last_dump": self._last_dump[r]}
         if self.off_policy and self.save_replay_buffer:
             state["replay_buffer"] = model.replay_buffer.state_dict()
         return state
 
     def _load_run_state(self, r: int, state: dict) -> None:
         model = self.models[r]
-        objs, tensors = self._torch_objects(model)
-        for k, o in objs.items():
-            o.load_state_dict(_clone(state["state_dicts"][k]))
-        with torch.no_grad():
-            for k, t in tensors.items():
-                t.copy_(state["tensors"][k])
-        for k, v in state["counters"].items():
-            setattr(model, k, v)
-        model.action_space.np_random.bit_generator.state = state["action_space_rng"]
+        load_model_state(model, state)
         self._last_dump[r] = state.get("last_dump", 0)
         if "replay_buffer" in state and self.off_policy:
             model.replay_buffer.load_state_dict(state["replay_buffer"])
@@ -520,12 +376,3 @@ def _copy(x):  # noqa: ANN001, ANN202
     except Exception:  # noqa: BLE001  (an uncopyable object is shared)
         return x
 
-
-def _clone(x):  # noqa: ANN001, ANN202
-    if isinstance(x, Tensor):
-        return x.detach().clone()
-    if isinstance(x, dict):
-        return {k: _clone(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_clone(v) for v in x]
-    return x

@@ -4,7 +4,7 @@
 
 One set of networks, loss module, optimizers and replay buffer per run; every call into run
 r's modules runs inside run r's global-generator streams
-(:class:`~hcgl_torch.agents.deep_common.GlobalStreams`), so same seed => same numbers.
+(:class:`~hcgl_torch.agents.deep_seeding.GlobalStreams`), so same seed => same numbers.
 
 =========== ========================================================================================
 algo        pieces
@@ -34,75 +34,13 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import Tensor, nn
-from torchrl.data import Bounded, Categorical, LazyTensorStorage, ReplayBuffer
-from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import MLP, EGreedyModule, ProbabilisticActor, QValueActor, TanhNormal, ValueOperator
-from torchrl.objectives import ClipPPOLoss, DQNLoss, SACLoss, SoftUpdate, ValueEstimators
 
-from hcgl_torch.agents.deep_common import DeepAgent, EmittedActions, check_algorithm, run_rows
+from hcgl_torch.agents.deep_common import DeepAgent, EmittedActions, check_algorithm, clone_state, run_rows
+from hcgl_torch.agents.torchrl_modules import RunModules, build_run_modules, element_sequences, replay_tensordict
 
 ALGORITHMS = ("SAC", "PPO", "DQN")
-
-
-def replay_tensordict(rows: dict[str, Tensor], discrete: bool = False) -> TensorDict:
-    """Rows of :func:`~hcgl_torch.agents.deep_common.run_rows` as a TorchRL transition batch
-    ``[N]``: ``observation``, ``action``, ``("next", observation | reward | done | terminated)``,
-    ``steps_to_next_obs`` (= duration)."""
-    n = rows["reward"].shape[0]
-    action = rows["action"].round().long().reshape(n) if discrete else rows["action"].float()
-    return TensorDict(
-        {
-            "observation": rows["observation"],
-            "action": action,
-            "steps_to_next_obs": rows["duration"].reshape(n, 1),
-            "next": {
-                "observation": rows["next_observation"],
-                "reward": rows["reward"].reshape(n, 1),
-                "done": rows["last"].reshape(n, 1),
-                "terminated": rows["absorbing"].reshape(n, 1),
-            },
-        },
-        batch_size=[n],
-    )
-
-
-def element_sequences(batches: list[TensorDict], masks: list[Tensor], envs: int) -> tuple[TensorDict, Tensor]:
-    """Per-element time sequences ``[E, T]`` from per-cycle row batches.
-
-    ``batches[c]`` holds the rows stored at cycle c by the elements ``masks[c]`` (``[E]``).
-    Element e's rows are packed left in time order; padding (``valid`` False) is terminal.
-    The last valid row of every element gets ``done`` (GAE's trace stops at the end of the
-    batch; it still bootstraps unless terminated).
-    """
-    rows = torch.cat(batches)
-    eid = torch.cat([torch.nonzero(m).flatten() for m in masks])
-    counts = torch.zeros(envs, dtype=torch.int64)
-    pos = []
-    for m in masks:
-        pos.append(counts[m].clone())
-        counts = counts + m.to(torch.int64)
-    pos_t = torch.cat(pos)
-    t_max = int(counts.max())
-    out = rows[:1].expand(envs, t_max).clone().zero_()  # a [E, T] tensordict of zeros, same keys
-    out[eid, pos_t] = rows
-    valid = torch.zeros(envs, t_max, dtype=torch.bool)
-    valid[eid, pos_t] = True
-    out.set(("next", "done"), out.get(("next", "done")) | ~valid.unsqueeze(-1))
-    out.set(("next", "terminated"), out.get(("next", "terminated")) | ~valid.unsqueeze(-1))
-    last_pos = (counts - 1).clamp(min=0)
-    has = counts > 0
-    done = out.get(("next", "done"))
-    done[torch.arange(envs)[has], last_pos[has]] = True
-    steps = out.get("steps_to_next_obs")
-    out.set("steps_to_next_obs", torch.where(valid.unsqueeze(-1), steps, torch.ones_like(steps)))
-    return out, valid
-
-
-class _RunModules(nn.Module):
-    """Everything of one run (a plain container; not registered in the agent)."""
 
 
 class TorchRLAgent(DeepAgent):
@@ -226,103 +164,31 @@ class TorchRLAgent(DeepAgent):
             self.emitted = EmittedActions(self.runs, envs)
         super().setup(obs_dim, action_dim, envs, rng)
 
-    def _mlp(self, n_in: int, n_out: int) -> nn.Module:
-        return MLP(
-            in_features=n_in,
-            out_features=n_out,
-            num_cells=list(self.hidden),
-            activation_class=nn.ReLU,
+    def _build(self, r: int) -> RunModules:
+        return build_run_modules(
+            self.algo,
+            self.obs_dim,
+            self.action_dim,
+            self.n_actions,
+            self.low,
+            self.high,
+            hidden=self.hidden,
             device=self.device,
+            gamma=self.gamma,
+            lr=self.lr,
+            batch_size=self.batch_size,
+            buffer_size=self.buffer_size,
+            tau=self.tau,
+            alpha_init=self.alpha_init,
+            clip_epsilon=self.clip_epsilon,
+            gae_lambda=self.gae_lambda,
+            entropy_coeff=self.entropy_coeff,
+            critic_coeff=self.critic_coeff,
+            eps_init=self.eps_init,
+            eps_end=self.eps_end,
+            eps_steps=self.eps_steps,
+            loss_kwargs=self.loss_kwargs,
         )
-
-    def _continuous_actor(self) -> ProbabilisticActor:
-        low = torch.as_tensor(self.low, device=self.device)
-        high = torch.as_tensor(self.high, device=self.device)
-        net = nn.Sequential(self._mlp(self.obs_dim, 2 * self.action_dim), NormalParamExtractor())
-        return ProbabilisticActor(
-            TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
-            in_keys=["loc", "scale"],
-            spec=Bounded(low, high, (self.action_dim,), device=self.device),
-            distribution_class=TanhNormal,
-            distribution_kwargs={"low": low, "high": high},
-            return_log_prob=True,
-            default_interaction_type=ExplorationType.RANDOM,
-        )
-
-    def _build(self, r: int) -> _RunModules:
-        m = _RunModules()
-        od, a = self.obs_dim, self.action_dim
-        if self.algo == "SAC":
-            m.actor = self._continuous_actor()
-            m.action_spec = m.actor.spec["action"]
-            m.qvalue = ValueOperator(self._mlp(od + a, 1), in_keys=["observation", "action"])
-            m.loss = SACLoss(
-                m.actor,
-                m.qvalue,
-                num_qvalue_nets=2,
-                loss_function="l2",
-                alpha_init=self.alpha_init,
-                action_spec=m.action_spec,
-                delay_qvalue=True,
-                **self.loss_kwargs,
-            )
-            m.loss.make_value_estimator(ValueEstimators.TD0, gamma=self.gamma)
-            m.optimizers = {
-                "actor": torch.optim.Adam(
-                    list(m.loss.actor_network_params.flatten_keys().values()), lr=self.lr
-                ),
-                "critic": torch.optim.Adam(
-                    list(m.loss.qvalue_network_params.flatten_keys().values()), lr=self.lr
-                ),
-                "alpha": torch.optim.Adam([m.loss.log_alpha], lr=self.lr),
-            }
-        elif self.algo == "DQN":
-            spec = m.action_spec = Categorical(self.n_actions, device=self.device)
-            m.actor = QValueActor(self._mlp(od, self.n_actions), in_keys=["observation"], spec=spec)
-            m.egreedy = EGreedyModule(
-                spec=spec, eps_init=self.eps_init, eps_end=self.eps_end, annealing_num_steps=self.eps_steps
-            )
-            m.policy = TensorDictSequential(m.actor, m.egreedy)
-            m.loss = DQNLoss(
-                m.actor, action_space="categorical", delay_value=True, loss_function="l2", **self.loss_kwargs
-            )
-            m.loss.make_value_estimator(ValueEstimators.TD0, gamma=self.gamma)
-            m.optimizers = {"q": torch.optim.Adam(m.loss.parameters(), lr=self.lr)}
-        else:  # PPO
-            if self.discrete:
-                m.actor = ProbabilisticActor(
-                    TensorDictModule(
-                        self._mlp(od, self.n_actions), in_keys=["observation"], out_keys=["logits"]
-                    ),
-                    in_keys=["logits"],
-                    spec=Categorical(self.n_actions, device=self.device),
-                    distribution_class=torch.distributions.Categorical,
-                    return_log_prob=True,
-                    default_interaction_type=ExplorationType.RANDOM,
-                )
-            else:
-                m.actor = self._continuous_actor()
-            m.critic = ValueOperator(self._mlp(od, 1), in_keys=["observation"])
-            kwargs = {
-                "clip_epsilon": self.clip_epsilon,
-                "entropy_bonus": self.entropy_coeff > 0,
-                "entropy_coeff": self.entropy_coeff,
-                "critic_coeff": self.critic_coeff,
-                "loss_critic_type": "l2",
-                "normalize_advantage": True,
-                **self.loss_kwargs,
-            }
-            m.loss = ClipPPOLoss(m.actor, m.critic, **kwargs)
-            m.loss.make_value_estimator(ValueEstimators.GAE, gamma=self.gamma, lmbda=self.gae_lambda)
-            m.optimizers = {"ppo": torch.optim.Adam(m.loss.parameters(), lr=self.lr)}
-        if self.algo in ("SAC", "DQN"):
-            m.updater = SoftUpdate(m.loss, tau=self.tau)
-            m.buffer = ReplayBuffer(
-                storage=LazyTensorStorage(self.buffer_size, device=self.device),
-                sampler=RandomSampler(),
-                batch_size=self.batch_size,
-            )
-        return m
 
     # ------------------------------------------------------------------ protocol
     def start_episode(self, obs: Tensor, mask: Tensor) -> None:
@@ -458,39 +324,28 @@ class TorchRLAgent(DeepAgent):
         m = self.models[r]
         state: dict[str, Any] = {
             "loss": {k: v.detach().clone() for k, v in m.loss.state_dict().items()},
-            "optimizers": {k: _clone(o.state_dict()) for k, o in m.optimizers.items()},
+            "optimizers": {k: clone_state(o.state_dict()) for k, o in m.optimizers.items()},
             "num_timesteps": self.num_timesteps[r],
             "n_updates": self.n_updates[r],
         }
         if self.algo == "DQN":
             state["egreedy"] = {k: v.clone() for k, v in m.egreedy.state_dict().items()}
         if self.algo != "PPO" and self.save_replay_buffer:
-            state["replay_buffer"] = _clone(m.buffer.state_dict())
+            state["replay_buffer"] = clone_state(m.buffer.state_dict())
         return state
 
     def _load_run_state(self, r: int, state: dict) -> None:
         m = self.models[r]
         m.loss.load_state_dict({k: v.clone() for k, v in state["loss"].items()})
         for k, o in m.optimizers.items():
-            o.load_state_dict(_clone(state["optimizers"][k]))
+            o.load_state_dict(clone_state(state["optimizers"][k]))
         self.num_timesteps[r] = state["num_timesteps"]
         self.n_updates[r] = state["n_updates"]
         if "egreedy" in state:
             m.egreedy.load_state_dict(state["egreedy"])
         if "replay_buffer" in state and self.algo != "PPO":
-            m.buffer.load_state_dict(_clone(state["replay_buffer"]))
+            m.buffer.load_state_dict(clone_state(state["replay_buffer"]))
 
     def _run_parameters(self, r: int) -> list[Tensor]:
         return list(self.models[r].loss.parameters())
 
-
-def _clone(x):  # noqa: ANN001, ANN202
-    if isinstance(x, Tensor):
-        return x.detach().clone()
-    if isinstance(x, dict):
-        return {k: _clone(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_clone(v) for v in x]
-    if hasattr(x, "clone") and hasattr(x, "batch_size"):  # TensorDict
-        return x.clone()
-    return x
