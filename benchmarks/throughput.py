@@ -2,7 +2,10 @@
 
     python benchmarks/throughput.py [--threads 1] [--batches 1 16 256 4096] [--repeats 3]
 
-(a) raw batched ShipSteering (small) ``env.step`` with random actions;
+(a) raw batched ShipSteering (small) with random actions through TorchRL's
+    ``env.step_and_maybe_reset`` (what a TorchRL user calls);
+(a') the same through ``fast_step`` / ``fast_reset`` (what the ``Runner`` calls for the
+    toolkit's envs; the fair baseline of (b)-(d));
 (b) the same env through a graph of trivial function blocks with an alarm-gated hold;
 (c) the hierarchical ship-small H_GPOMDP_PGPE graph with learning (``Runner.learn``);
 (d) Segway H_RWR_RWR with learning.
@@ -45,7 +48,7 @@ def median_rate(fn, repeats: int) -> float:
 COMPILE = False  # --compile: every env runs its step through torch.compile
 
 
-def raw_env(b: int, cycles: int):
+def raw_env(b: int, cycles: int, fast: bool = False):
     env = ShipSteering(small=True, batch_size=[b, 1], compile_step=COMPILE)
     td = env.reset()
     gen = torch.Generator().manual_seed(0)
@@ -53,8 +56,16 @@ def raw_env(b: int, cycles: int):
     def run() -> int:
         nonlocal td
         for _ in range(cycles):
-            td.set("action", (torch.rand(b, 1, 1, generator=gen) - 0.5) * 0.5)
-            td = env.step_and_maybe_reset(td)[1]
+            action = (torch.rand(b, 1, 1, generator=gen) - 0.5) * 0.5
+            if fast:  # the runner's path: a step, and a partial reset on cycles where one ended
+                td.set("action", action)
+                td = env.fast_step(td)
+                done = td.get("done").reshape(b, 1)
+                if bool(done.any()):
+                    td = env.fast_reset(done)
+            else:
+                td.set("action", action)
+                td = env.step_and_maybe_reset(td)[1]
         return b * cycles
 
     return run
@@ -106,15 +117,18 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), median of {args.repeats}, "
           f"env step {'compiled' if args.compile else 'eager'}")
-    header = f"{'B':>6} {'(a) env':>12} {'(b) engine':>12} {'(c) ship H':>12} {'(d) segway H':>12} " \
-             f"{'(b)/(a)':>8} {'(c)/(a)':>8}"
+    names = ["(a) TorchRL", "(a') fast", "(b) engine", "(c) ship H", "(d) segway H"]
+    ratios = ["(b)/(a')", "(c)/(a')", "(c)/(a)"]
+    header = f"{'B':>6} " + " ".join(f"{n:>12}" for n in names) + " " + " ".join(f"{n:>8}" for n in ratios)
     print(header)
     for b in args.batches:
         a = median_rate(raw_env(b, args.cycles), args.repeats)
+        f = median_rate(raw_env(b, args.cycles, fast=True), args.repeats)
         e = median_rate(engine_only(b, args.cycles), args.repeats)
         c = median_rate(learning_graph("ship", b), args.repeats)
         d = median_rate(learning_graph("segway", b), args.repeats)
-        print(f"{b:>6} {a:>12,.0f} {e:>12,.0f} {c:>12,.0f} {d:>12,.0f} {e / a:>8.3f} {c / a:>8.3f}", flush=True)
+        print(f"{b:>6} {a:>12,.0f} {f:>12,.0f} {e:>12,.0f} {c:>12,.0f} {d:>12,.0f} {e / f:>8.3f} {c / f:>8.3f} "
+              f"{c / a:>8.3f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -323,9 +323,9 @@ class Runner:
             live = ones if all_live else playing.reshape(batch)
             reset = reset.reshape(batch)
             fresh = done | reset
-            ret = torch.where(fresh, 0.0, ret)
-            disc = torch.where(fresh, 1.0, disc)
-            length = torch.where(fresh, 0, length)
+            ret = ret.masked_fill(fresh, 0.0)
+            disc = disc.masked_fill(fresh, 1.0)
+            length = length.masked_fill(fresh, 0)
             if bool(reset.any()):
                 td = self._reset_done(td, reset)
             report()

@@ -123,7 +123,8 @@ class BlackBoxAgent(Agent):
         mask = as_mask(mask, self.runs, self.envs)
         r = transition_reward(transition, self.runs, self.envs).to(torch.float64)
         self._ret = torch.where(mask, self._ret + self._disc * r, self._ret)
-        self._disc = torch.where(mask, self._disc * self.gamma, self._disc)
+        if self.gamma != 1.0:  # an undiscounted return keeps disc = 1
+            self._disc = torch.where(mask, self._disc * self.gamma, self._disc)
         self._steps = self._steps + mask.to(torch.int64)
         end = mask & as_mask(transition["last"], self.runs, self.envs)
         if bool(end.any()):
@@ -179,9 +180,9 @@ class BlackBoxAgent(Agent):
 
     # ------------------------------------------------------------------ helpers
     def _restart(self, mask: Tensor) -> None:
-        self._ret = torch.where(mask, torch.zeros_like(self._ret), self._ret)
-        self._disc = torch.where(mask, torch.ones_like(self._disc), self._disc)
-        self._steps = torch.where(mask, torch.zeros_like(self._steps), self._steps)
+        self._ret = self._ret.masked_fill(mask, 0.0)
+        self._disc = self._disc.masked_fill(mask, 1.0)
+        self._steps = self._steps.masked_fill(mask, 0)
 
     def _append(self, end: Tensor) -> None:
         """Append ``(theta, J)`` of the elements in ``end [R, E]`` to their runs' buffers."""

@@ -68,9 +68,13 @@ class PolynomialBasis(FeatureMap):
         self.n_features = 1
 
     def forward(self, x: Tensor) -> Tensor:
-        out = torch.ones(x.shape[:-1], dtype=x.dtype, device=x.device)
+        if not self.dims:
+            return torch.ones(*x.shape[:-1], 1, dtype=x.dtype, device=x.device)
+        # no leading ones factor, no power of 1: fewer ops per act, the same values exactly
+        out = None
         for d, p in zip(self.dims, self.degrees):
-            out = out * x[..., d] ** p
+            term = x[..., d] if p == 1 else x[..., d] ** p
+            out = term if out is None else out * term
         return out.unsqueeze(-1)
 
 

@@ -61,7 +61,7 @@ class Cycle:
     (elsewhere it holds); ``learning``: learning blocks store and fit (a bool for the whole
     batch, or a bool ``[*batch]`` mask: only those elements store, only their runs fit);
     ``prev_alarms``: alarm values of the previous cycle; ``live``: elements taking part in
-    this pass at all.
+    this pass at all; ``all_live``: a Python-level fact, every element of the batch is live.
     """
 
     first: Tensor
@@ -72,6 +72,7 @@ class Cycle:
     any_first: bool = True
     live: Tensor | None = None
     reset_only: bool = False
+    all_live: bool = False
 
     def alarm(self, keys: list[tuple[str, ...]]) -> Tensor:
         """OR of the previous cycle's values of ``keys``."""
@@ -165,7 +166,7 @@ class Block(TensorDictModuleBase):
                 active = active & live
         else:
             active = live
-        cycle = Cycle(first, last, active, p.learning, p.prev_alarms, any_first, live, p.reset_only)
+        cycle = Cycle(first, last, active, p.learning, p.prev_alarms, any_first, live, p.reset_only, all_live)
         frame = p.frame
         if not (self.has_state or self.gated or self.masks_itself):
             self._compute_checked(frame, None, cycle)

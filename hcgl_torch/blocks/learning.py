@@ -204,8 +204,12 @@ class LearningBlock(Block):
             steps = state["steps"]
         else:
             r = self._reward(frame).reshape(batch)
-            start = active & (first | (need_start & ~last)) if cycle.any_first else active & need_start & ~last
-            cont = active & ~first & ~need_start if cycle.any_first else active & ~need_start
+            if cycle.any_first:
+                start, cont = first | (need_start & ~last), ~(first | need_start)
+            else:
+                start, cont = need_start & ~last, ~need_start
+            if not (cycle.all_live and not self.gated):  # else every element is active
+                start, cont = active & start, active & cont
             steps = state["steps"] + cont.to(torch.int64)
             local_abs = None
             if self.termination is not None:
@@ -226,8 +230,9 @@ class LearningBlock(Block):
             self._log_returns(state, r, cont, ends, any_end)
             emit = start | (cont & ~last)
         restart = start if cycle.reset_only else start | ends
-        state["ret"] = torch.where(restart, 0.0, state["ret"])
-        state["disc"] = torch.where(restart, 1.0, state["disc"])
+        # masked_fill, not torch.where with a Python scalar: one op instead of two
+        state["ret"] = state["ret"].masked_fill(restart, 0.0)
+        state["disc"] = state["disc"].masked_fill(restart, 1.0)
         # one host sync: skip the agent entirely on cycles where no element needs an action
         action = state["action"]
         if bool(emit.any()):
@@ -238,9 +243,9 @@ class LearningBlock(Block):
                 raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
         state["action"] = action
         if self._tracks_steps:
-            state["held_for"] = torch.where(emit, 0, held)
+            state["held_for"] = held.masked_fill(emit, 0)
             state["prev_obs"] = where(emit, obs, state["prev_obs"])
-        state["steps"] = torch.where(start, 0, steps)
+        state["steps"] = steps.masked_fill(start, 0)
         state["need_start"] = (need_start | local_last) & ~start
         frame.write(self.out_key, action)
         frame.write(self.alarm_key, local_last)
@@ -317,8 +322,9 @@ class LearningBlock(Block):
 
     def _log_returns(self, state: dict, r: Tensor, cont: Tensor, ends: Tensor, any_end: bool) -> None:
         disc = state["disc"]
-        ret = state["ret"] + torch.where(cont, disc * r.to(torch.float64), 0.0)
-        state["disc"] = torch.where(cont, disc * self.agent.gamma, disc)
+        ret = torch.where(cont, state["ret"] + disc * r.to(torch.float64), state["ret"])
+        if self.agent.gamma != 1.0:  # an undiscounted return keeps disc = 1
+            state["disc"] = torch.where(cont, disc * self.agent.gamma, disc)
         state["ret"] = ret
         if not any_end:
             return
