@@ -6,7 +6,7 @@ from collections.abc import Iterable, Sequence
 from typing import Union
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 NestedKey = Union[str, tuple[str, ...]]  # noqa: UP007
@@ -123,6 +123,15 @@ class Frame(dict):
             if k[0] not in exclude:
                 frame[k] = v
         return frame
+
+    def to_tensordict(self) -> TensorDict:
+        """A nested TensorDict of the frame's tensors (for callbacks and recording)."""
+        td = TensorDict({}, batch_size=self.batch_size, device=self.device)
+        for key in sorted(self, key=len):
+            value = self[key]
+            if not isinstance(value, dict):
+                td.set(key, value)
+        return td
 
 
 def _flatten(d: dict, prefix: tuple[str, ...] = ()):

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import Tensor
 
 from hcgl_torch.graph import ControlGraph
@@ -267,7 +267,7 @@ class Runner:
             td, frame = self._cycle(td, live, all_live)
             self.total_cycles += 1
             if callback is not None:
-                cycle_td = frame_to_tensordict(frame)
+                cycle_td = frame.to_tensordict()
                 cycle_td.set(LIVE, live)
                 cycle_td.set(LEARNING, learning_mask)
                 callback(cycle_td)
@@ -401,14 +401,3 @@ class Runner:
             no = torch.zeros(self.env.batch_size, dtype=torch.bool)
             self._no_cache = no
         return no
-
-
-def frame_to_tensordict(frame: Frame) -> TensorDict:
-    """A nested TensorDict view of a pass's data (for callbacks and recording)."""
-    td = TensorDict({}, batch_size=frame.batch_size, device=frame.device)
-    for key in sorted(frame, key=len):
-        value = frame[key]
-        if isinstance(value, dict):
-            continue
-        td.set(key, value)
-    return td
