@@ -26,6 +26,20 @@ from hcgl_torch.experiment import new_run_dir, plot_curves, read_metrics, summar
 
 # keys that may differ between shards (or describe one process only)
 PER_SHARD = {"seed", "runs", "out", "started", "git_commit", "batch_size"}
+# options that only schedule the runs (when each moves on to its next phase, when checkpoints
+# are written) and change no number (tests/test_async_epochs.py): shards may differ in them,
+# or predate them
+SCHEDULING_OPTIONS = {"async_epochs"}
+
+
+def config_differences(a: dict, b: dict) -> list[str]:
+    """The configuration keys (``options.<name>`` for recipe options) in which two shards
+    differ, apart from the per-shard keys and the scheduling options."""
+    differ = [k for k in set(a) | set(b) if k not in PER_SHARD | {"options"} and a.get(k) != b.get(k)]
+    opts_a, opts_b = a.get("options") or {}, b.get("options") or {}
+    differ += [f"options.{k}" for k in set(opts_a) | set(opts_b)
+               if k not in SCHEDULING_OPTIONS and opts_a.get(k) != opts_b.get(k)]
+    return sorted(differ)
 
 
 def read_shard(folder: Path) -> tuple[dict, list[tuple[int, int, float, float]], dict]:
@@ -40,8 +54,7 @@ def merge(folders: list[Path], out: Path) -> Path:
     shards = sorted((read_shard(f) + (f,) for f in folders), key=lambda s: s[0]["seed"])
     first = shards[0][0]
     for config, _, _, folder in shards[1:]:
-        differ = sorted(k for k in set(first) | set(config)
-                        if k not in PER_SHARD and first.get(k) != config.get(k))
+        differ = config_differences(first, config)
         if differ:
             raise ValueError(f"{folder}: configuration differs from {shards[0][3]} in {differ}")
     seed = first["seed"]

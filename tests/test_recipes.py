@@ -113,6 +113,18 @@ def test_merged_seed_shards_equal_one_batched_process(tmp_path):
     assert json.loads((merged / "summary.json").read_text())["runs"] == 3
     with pytest.raises(ValueError, match="expected seed 6, found 4"):  # seeds 4, 5 twice
         run_recipe("merge_runs", [a, one, "--out", str(tmp_path / "bad")])
+    # a shard from before --async-epochs existed (or with another K) still merges; a shard
+    # with another option that changes numbers does not
+    config_b = Path(b) / "config.json"
+    cfg = json.loads(config_b.read_text())
+    del cfg["options"]["async_epochs"]
+    config_b.write_text(json.dumps(cfg))
+    run_recipe("merge_runs", [a, b, "--out", str(tmp_path / "merged_old")])
+    assert read_metrics(only_run_dir(tmp_path / "merged_old")) == got
+    cfg["options"]["accumulator_mode"] = "option"
+    config_b.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match=r"in \['options.accumulator_mode'\]"):
+        run_recipe("merge_runs", [a, b, "--out", str(tmp_path / "bad_option")])
 
 
 def test_ghavamzadeh_epsilon_schedule_counts_only_live_episode_ends():
