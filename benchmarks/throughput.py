@@ -56,15 +56,13 @@ def raw_env(b: int, cycles: int, fast: bool = False):
     def run() -> int:
         nonlocal td
         for _ in range(cycles):
-            action = (torch.rand(b, 1, 1, generator=gen) - 0.5) * 0.5
+            td.set("action", (torch.rand(b, 1, 1, generator=gen) - 0.5) * 0.5)
             if fast:  # the runner's path: a step, and a partial reset on cycles where one ended
-                td.set("action", action)
                 td = env.fast_step(td)
                 done = td.get("done").reshape(b, 1)
                 if bool(done.any()):
                     td = env.fast_reset(done)
             else:
-                td.set("action", action)
                 td = env.step_and_maybe_reset(td)[1]
         return b * cycles
 
