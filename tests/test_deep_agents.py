@@ -1,8 +1,8 @@
 """Deep-RL adapters (SB3 and TorchRL) driven through real learning blocks.
 
-Shapes and learning on the counter env, the semi-Markov discount inside the TD targets /
-GAE (hand-checked against constant target networks), save/load through the graph's
-state_dict, per-run reproducibility, TensorBoard tags, and (slow) Pendulum learning.
+Shapes and learning on the counter env, save/load through the graph's state_dict, per-run
+reproducibility, TensorBoard tags, and (slow) Pendulum learning. The semi-Markov TD targets
+and GAE: test_deep_semi_markov.py.
 """
 
 from __future__ import annotations
@@ -12,114 +12,28 @@ import importlib.util
 import math
 import random
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
-from tensordict import TensorDict
 
-from hcgl_torch import ControlGraph, LearningBlock, Runner
+from hcgl_torch import Runner
 from hcgl_torch.agents.deep_common import action_bounds, scale_action, unscale_action
 from hcgl_torch.agents.deep_seeding import GlobalStreams
 from hcgl_torch.agents.sb3 import SB3Agent
-from hcgl_torch.agents.sb3_buffers import SemiMarkovReplayBuffer, semi_markov_gae
 from hcgl_torch.agents.torchrl_agents import TorchRLAgent
-from hcgl_torch.agents.torchrl_modules import element_sequences
-from hcgl_torch.rng import RunRNG, seeds_for_runs
-from hcgl_torch.testing import CounterEnv, RecordingAgent
+from tests.deep_toys import (
+    CASES,
+    HIGH,
+    LOW,
+    flat_graph,
+    make_agent,
+    run_params,
+)
 
 torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parent.parent
-LOW, HIGH = -0.5, 2.0
-SMALL = {"policy_kwargs": {"net_arch": [16, 16]}}
-
-
-def make_agent(case: str, runs: int = 1, **kw):  # noqa: ANN201
-    """Small, fast versions of every adapter (CounterEnv: reward = the action); ``kw``
-    overrides the defaults."""
-    cont = {"action_low": LOW, "action_high": HIGH}
-    algo = case.split("-")[1].upper()
-    if case.startswith("sb3"):
-        base = {
-            "SAC": {"learning_starts": 20, "batch_size": 16, "gradient_steps": 1, **cont},
-            "TD3": {"learning_starts": 20, "batch_size": 16, "gradient_steps": 1, "policy_delay": 1, **cont},
-            "DQN": {
-                "n_actions": 3,
-                "learning_starts": 20,
-                "batch_size": 16,
-                "gradient_steps": 1,
-                "target_update_interval": 20,
-                "exploration_fraction": 0.5,
-                "total_timesteps": 300,
-            },
-            "PPO": {"batch_size": 16, "n_epochs": 2, **cont},
-        }[algo]
-        return SB3Agent(algo, runs=runs, **{**base, **copy.deepcopy(SMALL), **kw})
-    base = {
-        "SAC": {"learning_starts": 20, "batch_size": 16, "gradient_steps": 1, **cont},
-        "DQN": {
-            "n_actions": 3,
-            "learning_starts": 20,
-            "batch_size": 16,
-            "gradient_steps": 1,
-            "eps_steps": 200,
-        },
-        "PPO": {"batch_size": 16, "n_epochs": 2, **cont},
-    }[algo]
-    return TorchRLAgent(algo, runs=runs, **{**base, "hidden": (16, 16), **kw})
-
-
-CASES = ["sb3-sac", "sb3-td3", "sb3-dqn", "sb3-ppo", "torchrl-sac", "torchrl-dqn", "torchrl-ppo"]
-
-
-def flat_graph(agent, runs: int, envs: int, horizon: int = 10):  # noqa: ANN001, ANN201
-    env = CounterEnv((runs, envs), horizon=horizon)
-    fit = 20 if agent.algo == "PPO" else 4
-    block = LearningBlock(
-        "deep", agent, ["observation"], "action", "reward", horizon=horizon, steps_per_fit=fit
-    )
-    return env, ControlGraph([block], env=env)
-
-
-def run_params(agent, r: int) -> torch.Tensor:  # noqa: ANN001
-    return torch.cat([p.detach().reshape(-1).clone() for p in agent._run_parameters(r)])
-
-
-def one_transition(obs, action, reward, next_obs, absorbing, duration, last=False) -> TensorDict:  # noqa: ANN001
-    """A hand transition for one run and one element (batch [1, 1])."""
-    t = lambda x, dt=torch.float32: torch.as_tensor(x, dtype=dt).reshape(1, 1, -1)  # noqa: E731
-    return TensorDict(
-        observation=t(obs),
-        action=t(action),
-        reward=torch.tensor([[float(reward)]]),
-        next_observation=t(next_obs),
-        absorbing=torch.tensor([[bool(absorbing)]]),
-        last=torch.tensor([[bool(last)]]),
-        duration=torch.tensor([[int(duration)]]),
-        batch_size=(1, 1),
-    )
-
-
-def constant_net(params, value: float) -> None:  # noqa: ANN001
-    """Zero every weight/bias of an MLP's parameters and set the output bias to ``value``
-    (the net then outputs ``value`` everywhere: ReLU(0) = 0 in the hidden layers)."""
-    with torch.no_grad():
-        for p in params:
-            p.zero_()
-        params[-1].fill_(value)
-
-
-def constant_td_params(td, value: float) -> None:  # noqa: ANN001
-    """As :func:`constant_net` for TorchRL's functional (TensorDictParams) parameters."""
-    keys = list(td.keys(True, True))
-    with torch.no_grad():
-        for k in keys:
-            td.get(k).zero_()
-        out_bias = max((k for k in keys if k[-1] == "bias"), key=lambda k: int(k[-2]))
-        td.get(out_bias).fill_(value)
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -236,261 +150,6 @@ def test_sb3_schedules_and_counters_follow_the_graph():
     assert model.exploration_rate < model.exploration_initial_eps
     assert model._n_updates > 0
 
-
-# ---------------------------------------------------------------------------- semi-Markov targets
-
-
-def _setup(agent, obs_dim: int = 2, envs: int = 1) -> None:  # noqa: ANN001
-    agent.setup(obs_dim, agent.action_dim, envs, RunRNG(seeds_for_runs(0, agent.runs)))
-
-
-@pytest.mark.parametrize("algo", ["SAC", "TD3", "DQN"])
-@pytest.mark.parametrize("absorbing", [False, True])
-def test_sb3_td_target_uses_gamma_to_the_duration(algo, absorbing, monkeypatch):
-    gamma, k, c, reward = 0.9, 3, 2.0, 1.5
-    kw = {"n_actions": 2} if algo == "DQN" else {"action_low": -1.0, "action_high": 1.0}
-    agent = SB3Agent(
-        algo,
-        gamma=gamma,
-        learning_starts=0,
-        gradient_steps=1,
-        batch_size=4,
-        policy_kwargs={"net_arch": [8, 8]},
-        **kw,
-    )
-    _setup(agent)
-    model = agent.models[0]
-    if algo == "DQN":
-        constant_net(list(model.q_net_target.parameters()), c)
-    else:
-        for q in model.critic_target.q_networks:
-            constant_net(list(q.parameters()), c)
-    if algo == "SAC":
-        with torch.no_grad():
-            model.log_ent_coef.fill_(-30.0)  # entropy term ~ 1e-13
-    agent.store(
-        one_transition([0.1, 0.2], [1.0] if algo == "DQN" else [0.5], reward, [0.3, 0.4], absorbing, k),
-        torch.ones(1, 1, dtype=torch.bool),
-    )
-    assert model.replay_buffer.discounts[0, 0] == pytest.approx(gamma**k)
-    targets = []
-
-    def record(inp, target, *a, **kw):  # noqa: ANN001, ANN002, ANN003
-        targets.append(target.detach().clone())
-        return getattr(F, name)(inp, target, *a, **kw)
-
-    name = "smooth_l1_loss" if algo == "DQN" else "mse_loss"
-    module = {
-        "SAC": "stable_baselines3.sac.sac",
-        "TD3": "stable_baselines3.td3.td3",
-        "DQN": "stable_baselines3.dqn.dqn",
-    }
-    monkeypatch.setattr(f"{module[algo]}.F", SimpleNamespace(**{name: record}))
-    agent.fit(torch.tensor([True]))
-    expected = reward + (0.0 if absorbing else gamma**k * c)
-    assert targets and torch.allclose(targets[0], torch.full_like(targets[0], expected), atol=1e-5)
-
-
-def test_semi_markov_replay_buffer_extend_wraps_and_samples_discounts():
-    from gymnasium import spaces
-
-    buf = SemiMarkovReplayBuffer(4, spaces.Box(-1, 1, (1,)), spaces.Box(-1, 1, (1,)), device="cpu", gamma=0.5)
-    n = 6
-    x = np.arange(n, dtype=np.float32).reshape(n, 1)
-    buf.extend(x, x + 1, x / 10, x[:, 0], np.zeros(n, np.float32), 0.5 ** (x[:, 0] + 1))
-    assert buf.full and buf.pos == 2
-    assert sorted(buf.observations[:, 0, 0].tolist()) == [2.0, 3.0, 4.0, 5.0]
-    s = buf.sample(16)
-    assert torch.allclose(s.discounts, 0.5 ** (s.observations + 1))
-    buf.add(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros(1), [{}])
-    assert buf.discounts[2, 0] == 0.5
-
-
-@pytest.mark.parametrize("algo", ["SAC", "DQN"])
-@pytest.mark.parametrize("absorbing", [False, True])
-def test_torchrl_td_target_uses_steps_to_next_obs(algo, absorbing):
-    gamma, k, c, reward = 0.9, 3, 2.0, 1.5
-    kw = {"n_actions": 2} if algo == "DQN" else {"action_low": -1.0, "action_high": 1.0}
-    agent = TorchRLAgent(algo, gamma=gamma, learning_starts=0, batch_size=4, hidden=(8, 8), **kw)
-    _setup(agent)
-    m = agent.models[0]
-    if algo == "SAC":
-        constant_td_params(m.loss.qvalue_network_params, 0.0)
-        constant_td_params(m.loss.target_qvalue_network_params, c)
-        with torch.no_grad():
-            m.loss.log_alpha.fill_(-30.0)
-    else:
-        constant_td_params(m.loss.value_network_params, 0.0)
-        constant_td_params(m.loss.target_value_network_params, c)
-    agent.store(
-        one_transition([0.1, 0.2], [1.0] if algo == "DQN" else [0.5], reward, [0.3, 0.4], absorbing, k),
-        torch.ones(1, 1, dtype=torch.bool),
-    )
-    batch = m.buffer.sample()
-    assert torch.all(batch["steps_to_next_obs"] == k)
-    m.loss(batch)  # the online Q is 0, so the td error is the target (SAC: |.|, DQN: squared)
-    target = batch["td_error"].reshape(-1)
-    target = target.sqrt() if algo == "DQN" else target
-    expected = reward + (0.0 if absorbing else gamma**k * c)
-    assert torch.allclose(target, torch.full((4,), expected), atol=1e-5)
-
-
-def _two_cycles(agent) -> None:  # noqa: ANN001
-    """E = 2: cycle 1 both elements store (e0: r=1, k=2; e1: r=3, k=1, absorbing), cycle 2
-    only e0 (r=2, k=3)."""
-    obs = torch.zeros(1, 2, 1)
-    both, first = torch.ones(1, 2, dtype=torch.bool), torch.tensor([[True, False]])
-    agent.start_episode(obs, both)
-    agent.act(obs, both)
-    t1 = TensorDict(
-        observation=obs,
-        action=torch.zeros(1, 2, 1),
-        reward=torch.tensor([[1.0, 3.0]]),
-        next_observation=obs,
-        absorbing=torch.tensor([[False, True]]),
-        last=torch.tensor([[False, True]]),
-        duration=torch.tensor([[2, 1]]),
-        batch_size=(1, 2),
-    )
-    agent.store(t1, both)
-    agent.act(obs, first)
-    t2 = TensorDict(
-        observation=obs,
-        action=torch.zeros(1, 2, 1),
-        reward=torch.tensor([[2.0, 0.0]]),
-        next_observation=obs,
-        absorbing=torch.zeros(1, 2, dtype=torch.bool),
-        last=torch.zeros(1, 2, dtype=torch.bool),
-        duration=torch.tensor([[3, 1]]),
-        batch_size=(1, 2),
-    )
-    agent.store(t2, first)
-
-
-def _hand_gae(gamma: float, lam: float, c: float) -> list[float]:
-    a1 = 2 + gamma**3 * c - c  # e0, second transition: end of batch, bootstraps
-    a0 = (1 + gamma**2 * c - c) + gamma**2 * lam * a1
-    return [a0, a1, 3 - c]  # e1: absorbing
-
-
-def test_torchrl_ppo_gae_uses_steps_to_next_obs():
-    gamma, lam, c = 0.9, 0.8, 2.0
-    agent = TorchRLAgent("PPO", gamma=gamma, gae_lambda=lam, hidden=(8, 8), action_low=-1.0, action_high=1.0)
-    _setup(agent, obs_dim=1, envs=2)
-    constant_td_params(agent.models[0].loss.critic_network_params, c)
-    _two_cycles(agent)
-    rollouts = agent._rollouts[0]
-    seq, valid = element_sequences([td for td, _ in rollouts], [mk for _, mk in rollouts], 2)
-    assert valid.tolist() == [[True, True], [True, False]]
-    assert seq["steps_to_next_obs"][valid].reshape(-1).tolist() == [2, 3, 1]
-    out = agent.advantages(0, seq)
-    assert torch.allclose(
-        out["advantage"][valid].reshape(-1), torch.tensor(_hand_gae(gamma, lam, c)), atol=1e-5
-    )
-    assert torch.isfinite(seq["action_log_prob"][valid]).all()
-
-
-def test_sb3_ppo_gae_is_semi_markov():
-    gamma, lam, c = 0.9, 0.8, 2.0
-    agent = SB3Agent("PPO", gamma=gamma, gae_lambda=lam, action_low=-1.0, action_high=1.0, **SMALL)
-    _setup(agent, obs_dim=1, envs=2)
-    model = agent.models[0]
-    with torch.no_grad():
-        model.policy.value_net.weight.zero_()
-        model.policy.value_net.bias.fill_(c)
-    _two_cycles(agent)
-    batch = agent.ppo_batch(0)
-    # rows in cycle order: (c1, e0), (c1, e1), (c2, e0)
-    a0, a1, a_e1 = _hand_gae(gamma, lam, c)
-    assert torch.allclose(batch["advantage"], torch.tensor([a0, a_e1, a1]), atol=1e-5)
-    assert torch.allclose(batch["returns"], batch["advantage"] + c)
-    assert torch.isfinite(batch["log_prob"]).all()
-
-
-def test_semi_markov_gae_equals_sb3_rollout_buffer_when_durations_are_one():
-    from gymnasium import spaces
-    from stable_baselines3.common.buffers import RolloutBuffer
-
-    steps, envs, gamma, lam = 7, 3, 0.95, 0.9
-    g = torch.Generator().manual_seed(0)
-    rewards = torch.randn(steps, envs, generator=g)
-    values = torch.randn(steps, envs, generator=g)
-    last_values = torch.randn(envs, generator=g)
-    starts = torch.rand(steps, envs, generator=g) < 0.3
-    dones = torch.rand(envs, generator=g) < 0.5
-    buf = RolloutBuffer(steps, spaces.Box(-1, 1, (1,)), spaces.Box(-1, 1, (1,)), "cpu", lam, gamma, envs)
-    buf.rewards[:] = rewards.numpy()
-    buf.values[:] = values.numpy()
-    buf.episode_starts[:] = starts.float().numpy()
-    buf.compute_returns_and_advantage(last_values, dones.numpy())
-    # SB3's layout: episode_starts[t + 1] ends transition t (terminal, no bootstrap)
-    ends = torch.cat([starts[1:], dones[None]])
-    next_values = torch.cat([values[1:], last_values[None]])
-    adv = semi_markov_gae(
-        values,
-        next_values,
-        rewards,
-        torch.full_like(rewards, gamma),
-        ends,
-        ends,
-        torch.ones(steps, envs, dtype=torch.bool),
-        lam,
-    )
-    assert torch.allclose(adv, torch.as_tensor(buf.advantages), atol=1e-5)
-
-
-def _gated_graph(high_agent, horizon: int = 13):  # noqa: ANN001, ANN201
-    """High level alarmed by a low level of horizon 3: its options last 4 env steps."""
-    env = CounterEnv((1, 1), horizon=horizon)
-    low = LearningBlock(
-        "low",
-        RecordingAgent(scale=0.0),
-        ["observation", "setpoint"],
-        "action",
-        "reward",
-        horizon=3,
-        steps_per_fit=100,
-    )
-    fit = 2 if high_agent.algo == "PPO" else 1
-    high = LearningBlock(
-        "high",
-        high_agent,
-        ["observation"],
-        "setpoint",
-        "reward",
-        alarm_keys=[("low", "alarm")],
-        steps_per_fit=fit,
-    )
-    return env, ControlGraph([high, low], env=env)
-
-
-@pytest.mark.parametrize("case", ["sb3-sac", "torchrl-sac", "sb3-ppo", "torchrl-ppo"])
-def test_alarm_gated_block_durations_reach_the_learner(case):
-    gamma = 0.9
-    agent = (
-        make_agent(case, gamma=gamma) if "ppo" in case else make_agent(case, gamma=gamma, learning_starts=0)
-    )
-    env, graph = _gated_graph(agent)
-    seen: list[torch.Tensor] = []
-    store = agent.store
-    agent.store = lambda t, m: (seen.append(t["duration"][m].clone()), store(t, m))[1]
-    Runner(env, graph).learn(2)
-    durations = torch.cat(seen).tolist()
-    assert durations[:3] == [4, 4, 4]
-    model = agent.models[0]
-    if case == "sb3-sac":
-        n = model.replay_buffer.pos
-        assert np.allclose(
-            model.replay_buffer.discounts[:n, 0], gamma ** np.array(durations, dtype=np.float64)
-        )
-    elif case == "torchrl-sac":
-        stored = model.buffer[: len(model.buffer)]["steps_to_next_obs"].reshape(-1).tolist()
-        assert stored == durations
-    else:
-        assert (
-            agent.fit is not None
-            and (agent.models[0]._n_updates if case == "sb3-ppo" else agent.n_updates[0]) > 0
-        )
 
 
 # ---------------------------------------------------------------------------- state
