@@ -44,10 +44,11 @@ def to_dot(graph) -> str:
 
 def render(graph, path: str | Path) -> list[Path]:
     """Write ``path.dot`` and ``path.svg`` + ``path.png`` (Graphviz if installed, else a
-    matplotlib drawing in ``path.png``). Returns the written files."""
+    matplotlib drawing in ``path.png``), creating missing folders. Returns the written files."""
     base = Path(path)
     base = base.with_suffix("") if base.suffix in (".dot", ".svg", ".png") else base
     dot_src = to_dot(graph)
+    base.parent.mkdir(parents=True, exist_ok=True)
     dot_path = base.with_suffix(".dot")
     dot_path.write_text(dot_src)
     written = [dot_path]
