@@ -135,29 +135,15 @@ def _two_cycles(agent) -> None:  # noqa: ANN001
     both, first = torch.ones(1, 2, dtype=torch.bool), torch.tensor([[True, False]])
     agent.start_episode(obs, both)
     agent.act(obs, both)
-    t1 = TensorDict(
-        observation=obs,
-        action=torch.zeros(1, 2, 1),
-        reward=torch.tensor([[1.0, 3.0]]),
-        next_observation=obs,
-        absorbing=torch.tensor([[False, True]]),
-        last=torch.tensor([[False, True]]),
-        duration=torch.tensor([[2, 1]]),
-        batch_size=(1, 2),
-    )
-    agent.store(t1, both)
+
+    def transition(reward: list, absorbing: list, last: list, duration: list) -> TensorDict:
+        return TensorDict(observation=obs, action=torch.zeros(1, 2, 1), reward=torch.tensor([reward]),
+                          next_observation=obs, absorbing=torch.tensor([absorbing]), last=torch.tensor([last]),
+                          duration=torch.tensor([duration]), batch_size=(1, 2))
+
+    agent.store(transition([1.0, 3.0], [False, True], [False, True], [2, 1]), both)
     agent.act(obs, first)
-    t2 = TensorDict(
-        observation=obs,
-        action=torch.zeros(1, 2, 1),
-        reward=torch.tensor([[2.0, 0.0]]),
-        next_observation=obs,
-        absorbing=torch.zeros(1, 2, dtype=torch.bool),
-        last=torch.zeros(1, 2, dtype=torch.bool),
-        duration=torch.tensor([[3, 1]]),
-        batch_size=(1, 2),
-    )
-    agent.store(t2, first)
+    agent.store(transition([2.0, 0.0], [False, False], [False, False], [3, 1]), first)
 
 
 def _hand_gae(gamma: float, lam: float, c: float) -> list[float]:
