@@ -17,11 +17,12 @@ $(STAMP): pyproject.toml constraints.txt
 .PHONY: install test test-all demo lint bench
 install: $(STAMP)
 
+# two pytest workers: the tests are single-threaded (tests/conftest.py pins torch to one thread)
 test: $(STAMP)
-	$(PY) -m pytest -m "not slow"
+	$(PY) -m pytest -m "not slow" -n 2
 
 test-all: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2
 
 demo: $(STAMP)
 	$(PY) recipes/ship_steering_small.py --setting H_GPOMDP_PGPE --runs 4 --envs 10 --epochs 3 --episodes 40 --eval-episodes 10
