@@ -13,8 +13,6 @@ from hcgl_torch.agents import GPOMDP, DiagonalGaussianPolicy, Features, Identity
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 from tests.agent_toys import AGENTS, F64, PER_FIT, drive, script, toy_env, transition
 
-torch.set_num_threads(1)
-
 
 # ---------------------------------------------------------------------------- batched == separate
 @pytest.mark.parametrize("name", list(AGENTS))
@@ -42,8 +40,6 @@ def test_improves_on_toy_task(name: str) -> None:
         assert torch.all(returns[:, :5].mean(1) < -12) and torch.all(last > -8), (first, last)  # optimum: -7
     else:
         assert first.mean() < -8 and torch.all(last > first + 4), (first, last)  # w = 0 gives about -10
-
-
 
 
 def _brute_gpomdp(segments: list[tuple[np.ndarray, np.ndarray]], estimator: str) -> np.ndarray:

@@ -28,7 +28,6 @@ from hcgl_torch.agents import (
 from hcgl_torch.agents.reps import ETA_MIN
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 
-torch.set_num_threads(1)
 F64 = torch.float64
 
 

@@ -24,8 +24,6 @@ from hcgl_torch.agents import (
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 from tests.agent_toys import AGENTS, F64, PointMass, drive, linear_policy, script, toy_env, transition
 
-torch.set_num_threads(1)
-
 
 # ---------------------------------------------------------------------------- black-box updates
 def _run_black_box_script(agent, R: int, E: int, seed: int):  # noqa: ANN001, ANN202

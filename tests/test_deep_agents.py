@@ -31,8 +31,6 @@ from tests.deep_toys import (
     run_params,
 )
 
-torch.set_num_threads(1)
-
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -149,7 +147,6 @@ def test_sb3_schedules_and_counters_follow_the_graph():
     assert model.exploration_rate == pytest.approx(model.exploration_schedule(1 - 100 / 300))
     assert model.exploration_rate < model.exploration_initial_eps
     assert model._n_updates > 0
-
 
 
 # ---------------------------------------------------------------------------- state

@@ -27,9 +27,6 @@ from tests.deep_toys import (
     one_transition,
 )
 
-torch.set_num_threads(1)
-
-
 # ---------------------------------------------------------------------------- semi-Markov targets
 
 

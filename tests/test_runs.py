@@ -52,7 +52,7 @@ def test_batched_runs_equal_separate_runs(kind, episodes):
     assert not torch.equal(batched[0], batched[1])  # the runs really differ
 
 
-def _learn_and_evaluate(kind: str, fast: bool | None, episodes: int) -> tuple[torch.Tensor, Runner]:
+def _learn_and_evaluate(kind: str, fast: bool | None, episodes: int, eval_episodes: int) -> tuple[torch.Tensor, Runner]:
     env, graph = build(kind, 3, seed=5, envs=4 if kind == "ship_small_H" else 1)
     runner = Runner(env, graph, seed=5)
     if fast is not None:
@@ -60,19 +60,19 @@ def _learn_and_evaluate(kind: str, fast: bool | None, episodes: int) -> tuple[to
     out = []
     for _ in range(2):
         out.append(runner.learn(episodes).J)
-        out.append(runner.evaluate(2).J)
+        out.append(runner.evaluate(eval_episodes).J)
     return torch.stack(out, 1), runner
 
 
 # Ghavamzadeh's early episodes run to thousands of steps at E = 1: one learning episode per
 # call and two evaluation episodes already cross many partial resets (18 episodes end, on
 # different cycles for the 3 runs)
-@pytest.mark.parametrize("kind,episodes", [("ship_small_H", 12), ("ship_big_ghavamzadeh", 1)])
-def test_fast_env_path_equals_torchrl_step_and_reset(kind, episodes):
+@pytest.mark.parametrize("kind,episodes,eval_episodes", [("ship_small_H", 12, 4), ("ship_big_ghavamzadeh", 1, 2)])
+def test_fast_env_path_equals_torchrl_step_and_reset(kind, episodes, eval_episodes):
     """The runner's direct env.fast_step / fast_reset give the numbers of env.step / env.reset."""
-    fast, runner_fast = _learn_and_evaluate(kind, None, episodes)
+    fast, runner_fast = _learn_and_evaluate(kind, None, episodes, eval_episodes)
     assert runner_fast.fast_env  # taken by default for the toolkit's envs
-    slow, runner_slow = _learn_and_evaluate(kind, False, episodes)
+    slow, runner_slow = _learn_and_evaluate(kind, False, episodes, eval_episodes)
     assert torch.equal(fast, slow)
     assert runner_fast.total_cycles == runner_slow.total_cycles
     assert runner_fast.total_steps == runner_slow.total_steps
