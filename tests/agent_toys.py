@@ -29,6 +29,7 @@ F64 = torch.float64
 
 
 def transition(obs, action, reward, next_obs, absorbing, last) -> TensorDict:  # noqa: ANN001
+    """The transition an agent's ``store`` takes, batch ``[R, E]`` from ``obs``."""
     r, e = obs.shape[:2]
     return TensorDict(
         {
@@ -139,10 +140,12 @@ def drive(
 
 
 def linear_policy() -> DeterministicPolicy:
+    """The black-box agents' policy: linear in ``[1, s]`` (two parameters)."""
     return DeterministicPolicy(Features(PolynomialBasis(), Identity(1)))
 
 
 def gaussian(sigma: float = 0.5) -> GaussianDiagonalDistribution:
+    """The black-box agents' search distribution over the two policy parameters."""
     return GaussianDiagonalDistribution(torch.zeros(2), torch.full((2,), sigma))
 
 
@@ -177,12 +180,13 @@ PER_FIT = {
 
 
 def toy_env(name: str, runs: int, seed: int) -> PointMass | Chain:
+    """The toy task of agent ``name`` (Q(lambda) on the chain, the rest on the point mass), E = 2."""
     return Chain(runs, 2, seed) if name in ("qlambda", "watkins") else PointMass(runs, 2, seed)
-
 
 
 # ---------------------------------------------------------------------------- scripted data
 def script(R: int, E: int, cycles: int, seed: int) -> list[dict[str, torch.Tensor]]:
+    """Random per-cycle data (obs, action, reward, last, store mask) for ``cycles`` cycles."""
     g = torch.Generator().manual_seed(seed)
     steps = []
     for _ in range(cycles):

@@ -55,6 +55,7 @@ CASES = ["sb3-sac", "sb3-td3", "sb3-dqn", "sb3-ppo", "torchrl-sac", "torchrl-dqn
 
 
 def flat_graph(agent, runs: int, envs: int, horizon: int = 10):  # noqa: ANN001, ANN201
+    """The counter env and a one-block graph with ``agent`` as its learning block."""
     env = CounterEnv((runs, envs), horizon=horizon)
     fit = 20 if agent.algo == "PPO" else 4
     block = LearningBlock(
@@ -64,6 +65,7 @@ def flat_graph(agent, runs: int, envs: int, horizon: int = 10):  # noqa: ANN001,
 
 
 def run_params(agent, r: int) -> torch.Tensor:  # noqa: ANN001
+    """Run ``r``'s network parameters, flattened into one copy."""
     return torch.cat([p.detach().reshape(-1).clone() for p in agent._run_parameters(r)])
 
 
