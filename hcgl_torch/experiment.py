@@ -133,18 +133,19 @@ class Experiment:
         self.config, self.env, self.graph = config, env, graph
         self.before_epoch, self.trajectories, self.progress = before_epoch, trajectories, progress
         self.learn_callback = learn_callback
-        if run_dir is None:
-            self.dir = new_run_dir(config.out, f"{config.experiment}_{config.setting}")
-            self.resumed = False
-        else:
-            self.dir = Path(run_dir)
-            self.resumed = (self.dir / "checkpoint.pt").exists()
+        # options are checked before a run folder is made, so a rejected config leaves none behind
         self.async_epochs = int(config.options.get("async_epochs", 0) or 0)
         if self.async_epochs < 0:
             raise ValueError(f"async_epochs must be >= 0, got {self.async_epochs}")
         if self.async_epochs and config.options.get("evaluation") == "deterministic":
             raise ValueError("async_epochs needs stochastic evaluation: the agents' deterministic flag is shared "
                              "by all runs, and with async epochs runs evaluate while others learn")
+        if run_dir is None:
+            self.dir = new_run_dir(config.out, f"{config.experiment}_{config.setting}")
+            self.resumed = False
+        else:
+            self.dir = Path(run_dir)
+            self.resumed = (self.dir / "checkpoint.pt").exists()
         if self.resumed:  # before the runner opens a TensorBoard file in the folder
             self._check_same_config()
         self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True,

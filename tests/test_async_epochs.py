@@ -115,4 +115,5 @@ def test_async_epochs_refuse_deterministic_evaluation(tmp_path):
     with pytest.raises(ValueError, match="stochastic evaluation"):
         run_recipe(["--runs", "2", "--envs", "2", "--epochs", "1", "--episodes", "2", "--eval-episodes", "1",
                     "--no-progress", "--threads", "1", "--no-compile", "--async-epochs", "2",
-                    "--evaluation", "deterministic", "--out", str(tmp_path)])
+                    "--evaluation", "deterministic", "--out", str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())  # no empty run folder left
