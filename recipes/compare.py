@@ -4,7 +4,8 @@
 
 Writes ``fig_J.png`` and ``fig_L.png`` (mean and 95% t-interval over runs per epoch) and
 prints the final J and L of each folder (``--markdown``: as a table with the budget and
-wall clock, as in ``docs/results.md``).
+wall clock, as in ``docs/results.md``). A run's label names the reference-quirk switches it
+changed from the paper's values (e.g. ``ship_big H_GPOMDP_PGPE gpomdp_estimator=correct``).
 """
 
 from __future__ import annotations
@@ -18,9 +19,17 @@ from common import ROOT  # noqa: F401  (makes the repository importable)
 from hcgl_torch.experiment import plot_curves
 
 
+# the paper's choice for each reference-quirk switch; a label names the switches a run changed
+PAPER_OPTIONS = {"gpomdp_estimator": "2018", "accumulator_mode": "episode", "evaluation": "stochastic",
+                 "heading": "original"}
+
+
 def label_of(folder: Path) -> str:
+    """``experiment setting``, plus ``option=value`` for each reference quirk not at the paper's value."""
     config = json.loads((folder / "config.json").read_text())
-    return f"{config['experiment']} {config['setting']}"
+    options = config.get("options", {})
+    changed = [f"{k}={options[k]}" for k, paper in PAPER_OPTIONS.items() if options.get(k, paper) != paper]
+    return " ".join([config["experiment"], config["setting"], *changed])
 
 
 def main(argv: list[str] | None = None) -> None:

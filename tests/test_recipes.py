@@ -95,6 +95,18 @@ def test_compare_overlays_runs(tmp_path, capsys):
     assert len(rows) == 2 and all("| 2 x 2 | yes | 1 |" in row for row in rows), rows
 
 
+def test_compare_labels_name_the_changed_reference_quirks(tmp_path, capsys):
+    for quirk in [[], ["--accumulator-mode", "option", "--evaluation", "deterministic"]]:
+        run_recipe("ship_steering_small", ["--setting", "H_GPOMDP_PGPE", "--out", str(tmp_path / "runs"), *TINY,
+                                           *quirk])
+    folders = sorted(str(d) for d in (tmp_path / "runs").iterdir())
+    run_recipe("compare", [*folders, "-o", str(tmp_path / "fig.png")])
+    labels = sorted(line.split(" final J")[0].strip() for line in capsys.readouterr().out.splitlines()
+                    if line.startswith("ship_small"))
+    assert labels == ["ship_small H_GPOMDP_PGPE",
+                      "ship_small H_GPOMDP_PGPE accumulator_mode=option evaluation=deterministic"], labels
+
+
 def test_merged_seed_shards_equal_one_batched_process(tmp_path):
     base = ["--setting", "H_GPOMDP_PGPE", "--envs", "2", "--epochs", "1", "--episodes", "3", "--eval-episodes", "2",
             "--no-progress", "--threads", "1", "--no-compile"]
