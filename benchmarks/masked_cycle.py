@@ -21,11 +21,16 @@ mask and every write a ``torch.where`` / ``scatter_add``, with no host sync, so
   action and discounted return, its termination (distance, 100 steps, episode end), and
   the write of (parameter, return) into a per-run fit buffer slot (``scatter``).
 
-It leaves out the fits (every 10 low / 20 high episodes per run; ``benchmarks/fit_timing.py``)
-and the logging. It is not the toolkit's semantics to the last detail (e.g. the fit-batch
-and evaluation bookkeeping), so it is a floor for the redesign, not a drop-in engine.
+A second compiled variant adds both levels' fits in the same masked form (a PGPE step with
+the componentwise baseline on the low level's buffer, a GPOMDP step with the per-step
+baseline from the scattered sums, each with the adaptive step size), computed for every run
+at every cycle and applied where a run has its batch: an upper bound of their cost, as the
+event-driven Runner fits only when a batch is full. Logging is left out. It is not the
+toolkit's semantics to the last detail (e.g. the fit-batch and evaluation bookkeeping, the
+2018 estimator), so it is a cost floor for the redesign, not a drop-in engine.
 Printed: µs per cycle of the Runner (real graph, after a warm-up like
-``benchmarks/ops_per_cycle.py``), of the env step alone, of this cycle eagerly, and compiled.
+``benchmarks/ops_per_cycle.py``), of the env step alone, of this cycle eagerly, compiled, and
+compiled with the fits.
 """
 
 from __future__ import annotations
@@ -65,8 +70,43 @@ def run_normal(seeds, counter, salt: int, idx_hash, active):  # noqa: ANN001, AN
     return z.to(torch.float32), counter + active.to(torch.int64)
 
 
-def cycle(s: dict, c, init):  # noqa: ANN001, ANN201
-    """One control cycle of every element; ``s`` holds the whole state (tensors only)."""
+def _adaptive(grads: list, eps: float) -> list:
+    """The reference's adaptive step: ``sqrt(eps) g / ||g||`` per run (``[R]`` components)."""
+    norm = torch.sqrt(sum(g * g for g in grads)).clamp_min(1e-12)
+    return [math.sqrt(eps) * g / norm for g in grads]
+
+
+def masked_fits(s: dict) -> None:
+    """Both levels' fits for every run, applied where the run has its batch (sync-free):
+    PGPE (componentwise baseline) on the low level's buffer at 10 sub-episodes, GPOMDP
+    (per-step baseline, from the scattered sums) at 20 episodes; then clears what they used."""
+    th, J = s["buf_theta"][:, :CAP], s["buf_ret"][:, :CAP]
+    w = (torch.arange(CAP)[None] < s["n_l"][:, None]).to(torch.float32)
+    mu, sg = s["mu_l"][:, None], s["sigma_l"][:, None]
+    grads = []
+    for g in ((th - mu) / (sg * sg), (th - mu) ** 2 / sg**3 - 1.0 / sg):
+        g2w = g * g * w
+        b = torch.nan_to_num((J * g2w).sum(1, keepdim=True) / g2w.sum(1, keepdim=True), 0.0, 0.0, 0.0)
+        grads.append((g * (J - b) * w).sum(1) / w.sum(1).clamp_min(1.0))
+    d_mu, d_sg = _adaptive(grads, 5e-4)
+    fit = s["n_l"] >= 10
+    s["mu_l"] = torch.where(fit, s["mu_l"] + d_mu, s["mu_l"])
+    s["sigma_l"] = torch.where(fit, s["sigma_l"] + d_sg, s["sigma_l"])
+    s["n_l"] = torch.where(fit, 0, s["n_l"])
+    base = torch.nan_to_num(s["S_g2r"] / s["S_g2"], 0.0, 0.0, 0.0)
+    grad = (s["S_gr"] - base * s["S_g"])[:, :K].sum(1) / s["n_h"].clamp_min(1)[:, None]  # [R, 4]
+    step = torch.stack(_adaptive(list(grad.unbind(1)), 10.0), 1)
+    fit = s["n_h"] >= 20
+    s["mu_h"] = torch.where(fit[:, None], s["mu_h"] + step[:, :2], s["mu_h"])
+    s["std_h"] = torch.where(fit[:, None], s["std_h"] + step[:, 2:], s["std_h"])
+    s["n_h"] = torch.where(fit, 0, s["n_h"])
+    for name in ("S_gr", "S_g2r", "S_g2", "S_g"):
+        s[name] = s[name].masked_fill(fit[:, None, None], 0.0)
+
+
+def cycle(s: dict, c, init, fits: bool = False):  # noqa: ANN001, ANN201
+    """One control cycle of every element; ``s`` holds the whole state (tensors only).
+    ``fits``: also run :func:`masked_fits` (every cycle: an upper bound of their cost)."""
     R, E = s["alive"].shape
     start, alarm = s["start"], s["alarm"] | s["start"]
     # accumulator (episode mode): discounted from the episode's start, reset at the alarm
@@ -85,7 +125,7 @@ def cycle(s: dict, c, init):  # noqa: ANN001, ANN201
     mu, std = s["mu_h"][:, None], s["std_h"][:, None]
     sp_new = mu + std * z
     setpoint = torch.where(alarm[..., None], sp_new, s["setpoint"])
-    g = torch.cat([z / std, z * z - 1.0], -1)  # score w.r.t. mean and log-std
+    g = torch.cat([z / std, (z * z - 1.0) / std], -1)  # score w.r.t. mean and std
     G = torch.where(alarm[..., None], torch.where(start[..., None], 0.0, G) + g, G)
     k = torch.where(start, 0, s["k"]) + alarm.to(torch.int64)
     # f1, f2
@@ -112,6 +152,8 @@ def cycle(s: dict, c, init):  # noqa: ANN001, ANN201
     s["buf_ret"] = s["buf_ret"].scatter(1, slot, ret_l)
     s["n_l"] = s["n_l"] + low_end.sum(1)
     s["n_h"] = s["n_h"] + (env_done | (k >= K)).sum(1)
+    if fits:
+        masked_fits(s)
     # masked reset of the ended episodes
     s["state"] = torch.where(env_done, init, new)
     s["alive"] = alive | env_done
@@ -196,6 +238,12 @@ def main() -> None:
         print(f"(compiling took {time.perf_counter() - t0:.0f} s)")
         comp_us = us_per_cycle(compiled, s, args.cycles)
         print(f"| masked, compiled | {comp_us:.0f} | {runner_us / comp_us:.2f}x |")
+        with_fits = torch.compile(lambda s: cycle(s, c, init, fits=True), dynamic=False, fullgraph=True)
+        s, init = initial_state(R, E, env)
+        fits_us = us_per_cycle(with_fits, s, args.cycles)
+        print(f"| masked with both fits every cycle, compiled | {fits_us:.0f} | {runner_us / fits_us:.2f}x |")
+        print(f"(the fits updated the low level of {int((s['sigma_l'] != 1e-3).sum())} and the high level of "
+              f"{int((s['std_h'] != 40.0).any(1).sum())} of {R} runs)")
     s, init = initial_state(R, E, env)
     for _ in range(args.cycles):
         s = eager(s)
