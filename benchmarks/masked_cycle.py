@@ -196,9 +196,10 @@ def us_per_cycle(step, s: dict, cycles: int) -> float:  # noqa: ANN001
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--batch", type=int, nargs=2, default=[100, 10], metavar=("RUNS", "ENVS"))
-    p.add_argument("--cycles", type=int, default=2000)
-    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--batch", type=int, nargs=2, default=[100, 10], metavar=("RUNS", "ENVS"), help="R x E")
+    p.add_argument("--cycles", type=int, default=2000, help="timed cycles per variant")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
+                   help="also time the compiled variants (a C++ compiler is needed)")
     args = p.parse_args()
     torch.set_num_threads(1)
     R, E = args.batch
