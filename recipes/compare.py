@@ -18,7 +18,6 @@ from common import ROOT  # noqa: F401  (makes the repository importable)
 
 from hcgl_torch.experiment import plot_curves
 
-
 # the paper's choice for each reference-quirk switch; a label names the switches a run changed
 PAPER_OPTIONS = {"gpomdp_estimator": "2018", "accumulator_mode": "episode", "evaluation": "stochastic",
                  "heading": "original"}
