@@ -18,16 +18,25 @@ from common import ROOT  # noqa: F401  (makes the repository importable)
 
 from hcgl_torch.experiment import plot_curves
 
-# the paper's choice for each reference-quirk switch; a label names the switches a run changed
-PAPER_OPTIONS = {"gpomdp_estimator": "2018", "accumulator_mode": "episode", "evaluation": "stochastic",
-                 "heading": "original"}
+QUIRKS = ("gpomdp_estimator", "accumulator_mode", "evaluation", "heading")  # the reference-quirk switches
 
 
-def label_of(folder: Path) -> str:
-    """``experiment setting``, plus ``option=value`` for each reference quirk not at the paper's value."""
+def paper_options() -> dict[str, str]:
+    """Each reference-quirk switch's paper value: its default in the recipes' parsers (the
+    ship parsers hold every switch; Segway's only one, ``evaluation``, comes from the shared
+    ``base_parser``)."""
+    import ship_steering_big
+    import ship_steering_small
+
+    parsers = [ship_steering_small.make_parser(), ship_steering_big.make_parser()]
+    return {q: p.get_default(q) for p in parsers for q in QUIRKS if p.get_default(q) is not None}
+
+
+def label_of(folder: Path, paper: dict[str, str]) -> str:
+    """``experiment setting``, plus ``option=value`` for each reference quirk not at its ``paper`` value."""
     config = json.loads((folder / "config.json").read_text())
     options = config.get("options", {})
-    changed = [f"{k}={options[k]}" for k, paper in PAPER_OPTIONS.items() if options.get(k, paper) != paper]
+    changed = [f"{k}={options[k]}" for k, value in paper.items() if options.get(k, value) != value]
     return " ".join([config["experiment"], config["setting"], *changed])
 
 
@@ -38,8 +47,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--markdown", action="store_true", help="print a markdown table of the final results")
     args = p.parse_args(argv)
     summaries, configs = {}, {}
+    paper = paper_options()
     for f in map(Path, args.folders):
-        label = label_of(f)
+        label = label_of(f, paper)
         while label in summaries:
             label += "'"
         summaries[label] = json.loads((f / "summary.json").read_text())
