@@ -48,6 +48,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(ROOT))
 
 import ship_steering_small as small  # noqa: E402
+from compile_floor import per_call_us  # noqa: E402  (benchmarks/ is the script's folder)
 
 from envs import ShipSteering  # noqa: E402
 from envs.ship_steering import OMEGA_MAX, ship_transition, wrap_angle  # noqa: E402
@@ -105,7 +106,8 @@ def masked_fits(s: dict) -> None:
 
 
 def cycle(s: dict, c, init, fits: bool = False):  # noqa: ANN001, ANN201
-    """One control cycle of every element; ``s`` holds the whole state (tensors only).
+    """One control cycle of every element; updates ``s``, the whole state (tensors only), in
+    place and returns it.
     ``fits``: also run :func:`masked_fits` (every cycle: an upper bound of their cost)."""
     R, E = s["alive"].shape
     start, alarm = s["start"], s["alarm"] | s["start"]
@@ -163,9 +165,15 @@ def cycle(s: dict, c, init, fits: bool = False):  # noqa: ANN001, ANN201
     return s
 
 
-def initial_state(R: int, E: int, env: ShipSteering) -> tuple[dict, torch.Tensor]:
+def start_state(R: int, E: int, env: ShipSteering) -> torch.Tensor:
+    """The small ship's fixed start ``[4, R, E]``, what a masked reset writes."""
+    return env._init_small.reshape(4, 1, 1).expand(4, R, E).contiguous()
+
+
+def initial_state(R: int, E: int, env: ShipSteering) -> dict:
+    """The whole state of :func:`cycle` before the first cycle (every element starts)."""
     f32, i64 = torch.float32, torch.int64
-    init = env._init_small.reshape(4, 1, 1).expand(4, R, E).contiguous()
+    init = start_state(R, E, env)
     s = {
         "seeds": torch.arange(R, dtype=i64), "cnt_h": torch.zeros(R, dtype=i64), "cnt_l": torch.zeros(R, dtype=i64),
         "idx_h": hash32(torch.arange(4 * E, dtype=i64)[None] + 0x632BE5AB),
@@ -182,16 +190,7 @@ def initial_state(R: int, E: int, env: ShipSteering) -> tuple[dict, torch.Tensor
         "n_l": torch.zeros(R, dtype=i64), "n_h": torch.zeros(R, dtype=i64),
         **{name: torch.zeros(R, K + 1, 4, dtype=f32) for name in ("S_gr", "S_g2r", "S_g2", "S_g")},
     }
-    return s, init
-
-
-def us_per_cycle(step, s: dict, cycles: int) -> float:  # noqa: ANN001
-    for _ in range(50):
-        s = step(s)
-    t0 = time.perf_counter()
-    for _ in range(cycles):
-        s = step(s)
-    return (time.perf_counter() - t0) / cycles * 1e6
+    return s
 
 
 def main() -> None:
@@ -212,44 +211,38 @@ def main() -> None:
     runner.learn(E * 10)
     runner_us = (time.perf_counter() - t0) / (runner.total_cycles - c0) * 1e6
 
-    c = env._c
+    c, init = env._c, start_state(R, E, env)
 
     def eager(s):  # noqa: ANN001, ANN202
         return cycle(s, c, init)
 
-    s, init = initial_state(R, E, env)
     print(f"batch [{R}, {E}], 1 thread, {args.cycles} cycles")
     print("| cycle | µs per cycle | vs Runner |\n|---|---|---|")
     print(f"| Runner (real graph, event driven) | {runner_us:.0f} | 1.00 |")
     td = env.fast_reset(torch.ones(R, E, dtype=torch.bool))
     td.set("action", torch.zeros(R, E, 1))
 
-    def env_step(_):  # noqa: ANN001, ANN202
-        return env.fast_step(td)
-
-    env_us = us_per_cycle(env_step, None, args.cycles)
+    env_us = per_call_us(lambda: env.fast_step(td), (), args.cycles)
     print(f"| env step alone (`fast_step`, eager), for scale | {env_us:.0f} | {runner_us / env_us:.2f}x |")
-    eager_us = us_per_cycle(eager, s, args.cycles)
+    s_eager = initial_state(R, E, env)  # the cycles update it in place
+    eager_us = per_call_us(eager, (s_eager,), args.cycles)
     print(f"| masked, eager | {eager_us:.0f} | {runner_us / eager_us:.2f}x |")
     if args.compile:
         compiled = torch.compile(eager, dynamic=False, fullgraph=True)
-        s, init = initial_state(R, E, env)
+        s = initial_state(R, E, env)
         t0 = time.perf_counter()
         compiled(s)
         print(f"(compiling took {time.perf_counter() - t0:.0f} s)")
-        comp_us = us_per_cycle(compiled, s, args.cycles)
+        comp_us = per_call_us(compiled, (s,), args.cycles)
         print(f"| masked, compiled | {comp_us:.0f} | {runner_us / comp_us:.2f}x |")
         with_fits = torch.compile(lambda s: cycle(s, c, init, fits=True), dynamic=False, fullgraph=True)
-        s, init = initial_state(R, E, env)
-        fits_us = us_per_cycle(with_fits, s, args.cycles)
+        s = initial_state(R, E, env)
+        fits_us = per_call_us(with_fits, (s,), args.cycles)
         print(f"| masked with both fits every cycle, compiled | {fits_us:.0f} | {runner_us / fits_us:.2f}x |")
         print(f"(the fits updated the low level of {int((s['sigma_l'] != 1e-3).sum())} and the high level of "
               f"{int((s['std_h'] != 40.0).any(1).sum())} of {R} runs)")
-    s, init = initial_state(R, E, env)
-    for _ in range(args.cycles):
-        s = eager(s)
-    print(f"after {args.cycles} eager cycles: {int(s['n_l'].sum())} low and {int(s['n_h'].sum())} high "
-          f"episode ends recorded")
+    print(f"after the {args.cycles + 50} eager cycles: {int(s_eager['n_l'].sum())} low and "
+          f"{int(s_eager['n_h'].sum())} high episode ends recorded")
 
 
 if __name__ == "__main__":
