@@ -19,8 +19,7 @@ the ``"_reset"`` mask.
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from types import SimpleNamespace
 
 import torch
@@ -42,34 +41,6 @@ def scalar_consts(
     scalar. Parameters: the dtype/device of the state and ``name=value`` pairs.
     """
     return SimpleNamespace(**{k: torch.tensor(v, dtype=dtype, device=device) for k, v in values.items()})
-
-
-def maybe_compile(fn: Callable, enabled: bool) -> Callable:
-    """``fn`` itself, or ``torch.compile(fn)`` (static shapes, one graph) with an eager fallback.
-
-    Compilation happens on the first call (seconds). If it fails there, e.g. on a machine
-    without a C++ compiler, a warning is issued and every later call runs ``fn`` eagerly.
-    The compiled kernels fuse the step's elementwise ops; they agree with eager to float
-    rounding (not bit for bit), so compare runs only within one mode.
-    """
-    if not enabled:
-        return fn
-    compiled = torch.compile(fn, dynamic=False, fullgraph=True)
-    impl = [compiled]
-
-    def call(*args: object) -> object:
-        try:
-            return impl[0](*args)
-        except Exception as err:
-            if impl[0] is fn:
-                raise
-            warnings.warn(f"torch.compile of {fn.__name__} failed ({type(err).__name__}: {err}); running eagerly",
-                          RuntimeWarning, stacklevel=2)
-            impl[0] = fn
-            return fn(*args)
-
-    call.__name__ = f"compiled_{fn.__name__}"
-    return call
 
 
 def run_count(batch_size: Sequence[int]) -> int:

@@ -23,8 +23,9 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.data import Bounded, Composite, Unbounded
 
-from envs.base import BatchedEnv, maybe_compile, scalar_consts
+from envs.base import BatchedEnv, scalar_consts
 from envs.ship_steering import wrap_angle
+from hcgl_torch.compiling import maybe_compile
 
 MR, MP, IP, IR = 0.6, 2.55, 2.6e-2, 9.08e-4
 L, R_WHEEL, G = 0.138, 0.055, 9.81

@@ -23,7 +23,8 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.data import Bounded, Composite
 
-from envs.base import BatchedEnv, maybe_compile, scalar_consts
+from envs.base import BatchedEnv, scalar_consts
+from hcgl_torch.compiling import maybe_compile
 
 V = 3.0
 T = 5.0

@@ -13,6 +13,7 @@ from torch import Tensor
 from hcgl_torch.blocks.base import Block, GraphError, Pass
 from hcgl_torch.blocks.learning import LearningBlock
 from hcgl_torch.blocks.selector import Selector
+from hcgl_torch.compiling import maybe_compile
 from hcgl_torch.keys import (
     ACTION,
     DONE_KEYS,
@@ -83,6 +84,13 @@ class ControlGraph(TensorDictSequential):
         the action interface key (default ``"action"``).
     check_finite:
         raise if the action written to the environment is not finite (one host sync).
+    compile_pass:
+        run every pass after the first through ``torch.compile`` as one graph (eager fallback
+        with a warning where compiling fails; see :func:`~hcgl_torch.compiling.maybe_compile`).
+        Only for graphs whose blocks are all ``sync_free`` (function and dynamical blocks, the
+        reward accumulator): a learning block or a selector asks the host which elements
+        act, so its pass would split into many small graphs, which costs more than it saves.
+        The pass's fixed cost falls about 2x at small batches (``benchmarks/graph_overhead.py``).
     """
 
     def __init__(
@@ -91,6 +99,7 @@ class ControlGraph(TensorDictSequential):
         env=None,
         action_key: NestedKey = ACTION,
         check_finite: bool = True,
+        compile_pass: bool = False,
     ) -> None:
         blocks = list(blocks)
         for b in blocks:
@@ -110,6 +119,13 @@ class ControlGraph(TensorDictSequential):
         self._action_spec = env.full_action_spec if env is not None else None
         self._env_batch_dims = len(env.batch_size) if env is not None else 0
         self._checked_action = False
+        if compile_pass:
+            syncing = [f"'{b.name}' ({type(b).__name__})" for b in everything if not b.sync_free]
+            if syncing:
+                raise GraphError(f"compile_pass=True needs blocks without host syncs; {', '.join(syncing)} "
+                                 "decide on the host which elements act (use compile_pass=False)")
+        self.compile_pass = bool(compile_pass)
+        self._compiled_body = maybe_compile(self._pass_body, True, reraise=(GraphError,)) if compile_pass else None
 
     # ------------------------------------------------------------------ validation
     def _validate(self, top: list[Block], everything: list[Block], env_keys: list[tuple[str, ...]]) -> None:
@@ -231,6 +247,15 @@ class ControlGraph(TensorDictSequential):
         dict from :meth:`new_state`. ``any_first=False`` promises ``first`` is all False,
         ``all_live=True`` that ``live`` is all True, ``reset_only=True`` that ``first == live``
         (all three let blocks skip work)."""
+        # the first pass creates the state (its structure changes), so it always runs eagerly
+        compiled = self._compiled_body is not None and state["last_action"] is not None
+        body = self._compiled_body if compiled else self._pass_body
+        body(frame, state, first, last, live, any_first, all_live, reset_only)
+        self._check_action(frame[self.action_key], frame.batch_size)
+
+    def _pass_body(self, frame: Frame, state: dict, first: Tensor, last: Tensor, live: Tensor,
+                   any_first: bool, all_live: bool, reset_only: bool) -> None:
+        """:meth:`run_pass` without the action check (host syncs stay out of a compiled pass)."""
         batch = frame.batch_size
         if any_first:
             first = first & live
@@ -252,14 +277,15 @@ class ControlGraph(TensorDictSequential):
         if last_action is not None:
             frame[LAST_ACTION_KEY] = where(first, torch.zeros_like(last_action), last_action) if any_first \
                 else last_action
-        p = Pass(frame, state["blocks"], prev, self.learning, any_first, all_live, reset_only)
+        # a graph without learning blocks ignores the flag: a compiled pass is not re-traced for it
+        learning = self.learning if self.learning_blocks else False
+        p = Pass(frame, state["blocks"], prev, learning, any_first, all_live, reset_only)
         for block in self.blocks:
             block.run(p, first, last, live, any_first, all_live)
         for k in self.alarm_keys:
             value = frame[k].reshape(batch)
             prev[k] = value if all_live else torch.where(live, value, prev[k])
         action = frame[self.action_key]
-        self._check_action(action, batch)
         state["last_action"] = action if (last_action is None or all_live) else where(live, action, last_action)
 
     def _check_action(self, action: Tensor, batch: torch.Size) -> None:

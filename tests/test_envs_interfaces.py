@@ -120,18 +120,3 @@ def test_compiled_step_matches_eager(make):
         outs.append(torch.stack(rows))
     # fused kernels round differently, nothing more
     torch.testing.assert_close(outs[1], outs[0], rtol=1e-4, atol=1e-4)
-
-
-def test_compile_falls_back_to_eager_with_a_warning(monkeypatch):
-    def no_compiler(fn, **kwargs):  # what a machine without a C++ compiler does on the first call
-        def fail(*args):
-            raise RuntimeError("InvalidCxxCompiler: no working C++ compiler found")
-        return fail
-
-    monkeypatch.setattr(torch, "compile", no_compiler)
-    f = envs.base.maybe_compile(lambda x: x * 3, True)
-    with pytest.warns(RuntimeWarning, match="running eagerly"):
-        assert f(torch.ones(2)).tolist() == [3.0, 3.0]
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # later calls stay eager, silently
-        assert f(torch.full((2,), 2.0)).tolist() == [6.0, 6.0]

@@ -106,6 +106,9 @@ class Block(TensorDictModuleBase):
     masks_itself: bool = False
     #: True for blocks with state of their own (besides held outputs).
     has_state: bool = False
+    #: True for blocks whose pass has no host sync and no data-dependent shape, so a graph of
+    #: such blocks can be compiled as one graph (``ControlGraph(compile_pass=True)``).
+    sync_free: bool = False
 
     def __init__(
         self,

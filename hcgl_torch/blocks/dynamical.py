@@ -29,6 +29,8 @@ class SampleHold(Block):
     ========== ============================================================
     """
 
+    sync_free = True
+
     def __init__(
         self,
         name: str,
@@ -62,6 +64,7 @@ class Integrator(Block):
     """
 
     has_state = True
+    sync_free = True
 
     def __init__(self, name: str, in_key: NestedKey, out_key: NestedKey, dt: float = 1.0,
                  init: float = 0.0, alarm_keys: list[NestedKey] | None = None) -> None:
@@ -85,6 +88,7 @@ class PID(Block):
     ``I_k = I_{k-1} + e_k dt``; at episode start ``I_{-1} = 0`` and ``e_{-1} = e_0``."""
 
     has_state = True
+    sync_free = True
 
     def __init__(self, name: str, in_key: NestedKey, out_key: NestedKey, kp: float = 1.0,
                  ki: float = 0.0, kd: float = 0.0, dt: float = 1.0,
@@ -132,6 +136,7 @@ class RewardAccumulator(Block):
     """
 
     has_state = True
+    sync_free = True
 
     def __init__(self, name: str, in_key: NestedKey = "reward", out_key: NestedKey | None = None,
                  reset_keys: list[NestedKey] | NestedKey | None = None, gamma: float = 1.0,

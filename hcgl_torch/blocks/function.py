@@ -32,6 +32,8 @@ class FunctionBlock(Block):
         defaults to ``fn.__name__``.
     """
 
+    sync_free = True  # as long as fn itself does not sync (else compiling falls back to eager)
+
     def __init__(
         self,
         fn: Callable[..., Tensor | tuple | Mapping],
