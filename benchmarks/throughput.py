@@ -45,7 +45,7 @@ def median_rate(fn, repeats: int) -> float:
     return statistics.median(rates)
 
 
-COMPILE = False  # --compile: every env runs its step through torch.compile
+COMPILE = False  # --compile: every env runs its step through torch.compile, (b) also its graph pass
 
 
 def raw_env(b: int, cycles: int, fast: bool = False):
@@ -77,7 +77,7 @@ def engine_only(b: int, cycles: int):
         SampleHold("hold", ["observation"], ["held"], alarm_keys=[("tick", "alarm")]),
         FunctionBlock(lambda o, h: 0.01 * (o[..., 2:3] - h[..., 2:3]), ["observation", "held"], ["action"],
                       name="act"),
-    ], env=env, check_finite=False)
+    ], env=env, check_finite=False, compile_pass=COMPILE)
     runner = Runner(env, graph)
 
     def run() -> int:
@@ -108,7 +108,7 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 4096])
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--cycles", type=int, default=200, help="cycles per repeat for (a)")
-    p.add_argument("--compile", action="store_true", help="torch.compile the env steps (warm-up compiles)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the env steps and (b)'s graph pass (warm-up compiles)")
     args = p.parse_args()
     global COMPILE
     COMPILE = args.compile
