@@ -25,12 +25,16 @@ A second compiled variant adds both levels' fits in the same masked form (a PGPE
 the componentwise baseline on the low level's buffer, a GPOMDP step with the per-step
 baseline from the scattered sums, each with the adaptive step size), computed for every run
 at every cycle and applied where a run has its batch: an upper bound of their cost, as the
-event-driven Runner fits only when a batch is full. Logging is left out. It is not the
+event-driven Runner fits only when a batch is full. A third keeps the toolkit's order
+within the cycle exactly (store, fit, act per level) with the fits outside the compiled
+code: two compiled segments split at the fit points, and each level's fit (compiled) called
+only on cycles where some run's batch is full, which the host learns from one flag per
+level. Logging is left out. It is not the
 toolkit's semantics to the last detail (e.g. the fit-batch and evaluation bookkeeping, the
 2018 estimator), so it is a cost floor for the redesign, not a drop-in engine.
 Printed: µs per cycle of the Runner (real graph, after a warm-up like
-``benchmarks/ops_per_cycle.py``), of the env step alone, of this cycle eagerly, compiled, and
-compiled with the fits.
+``benchmarks/ops_per_cycle.py``), of the env step alone, of this cycle eagerly, compiled,
+compiled with the fits every cycle, and split at the fit points.
 """
 
 from __future__ import annotations
@@ -77,10 +81,9 @@ def _adaptive(grads: list, eps: float) -> list:
     return [math.sqrt(eps) * g / norm for g in grads]
 
 
-def masked_fits(s: dict) -> None:
-    """Both levels' fits for every run, applied where the run has its batch (sync-free):
-    PGPE (componentwise baseline) on the low level's buffer at 10 sub-episodes, GPOMDP
-    (per-step baseline, from the scattered sums) at 20 episodes; then clears what they used."""
+def fit_low(s: dict) -> None:
+    """The low level's PGPE fit (componentwise baseline) for every run, applied where a run
+    has its 10 sub-episodes (sync-free)."""
     th, J = s["buf_theta"][:, :CAP], s["buf_ret"][:, :CAP]
     w = (torch.arange(CAP)[None] < s["n_l"][:, None]).to(torch.float32)
     mu, sg = s["mu_l"][:, None], s["sigma_l"][:, None]
@@ -94,6 +97,11 @@ def masked_fits(s: dict) -> None:
     s["mu_l"] = torch.where(fit, s["mu_l"] + d_mu, s["mu_l"])
     s["sigma_l"] = torch.where(fit, s["sigma_l"] + d_sg, s["sigma_l"])
     s["n_l"] = torch.where(fit, 0, s["n_l"])
+
+
+def fit_high(s: dict) -> None:
+    """The high level's GPOMDP fit (per-step baseline, from the scattered sums) for every
+    run, applied where a run has its 20 episodes; clears the sums it used (sync-free)."""
     base = torch.nan_to_num(s["S_g2r"] / s["S_g2"], 0.0, 0.0, 0.0)
     grad = (s["S_gr"] - base * s["S_g"])[:, :K].sum(1) / s["n_h"].clamp_min(1)[:, None]  # [R, 4]
     step = torch.stack(_adaptive(list(grad.unbind(1)), 10.0), 1)
@@ -105,13 +113,17 @@ def masked_fits(s: dict) -> None:
         s[name] = s[name].masked_fill(fit[:, None, None], 0.0)
 
 
-def cycle(s: dict, c, init, fits: bool = False):  # noqa: ANN001, ANN201
-    """One control cycle of every element; updates ``s``, the whole state (tensors only), in
-    place and returns it.
-    ``fits``: also run :func:`masked_fits` (every cycle: an upper bound of their cost)."""
+def masked_fits(s: dict) -> None:
+    """Both levels' fits for every run, applied where the run has its batch."""
+    fit_low(s)
+    fit_high(s)
+
+
+def high_store(s: dict) -> dict:
+    """The cycle up to the high level's fit: the accumulator (episode-mode discount) and the
+    store of the option that ended last cycle (its per-step statistics)."""
     R, E = s["alive"].shape
-    start, alarm = s["start"], s["alarm"] | s["start"]
-    # accumulator (episode mode): discounted from the episode's start, reset at the alarm
+    start = s["start"]
     acc = s["acc"] + s["disc"] * s["reward"]
     closing = s["alarm"] & ~start  # an option ended last cycle: its reward is acc
     k_idx = torch.where(closing, s["k"] - 1, K).clamp(0, K)
@@ -119,7 +131,25 @@ def cycle(s: dict, c, init, fits: bool = False):  # noqa: ANN001, ANN201
     idx = k_idx[..., None].expand(R, E, 4)
     for name, val in (("S_gr", G * r_opt), ("S_g2r", G * G * r_opt), ("S_g2", G * G), ("S_g", G)):
         s[name] = s[name].scatter_add(1, idx, val)
-    acc = torch.where(alarm, 0.0, acc)
+    s["acc_out"] = acc
+    s["due_h"] = (s["n_h"] >= 20).any()
+    return s
+
+
+def cycle(s: dict, c, init, fits: bool = False):  # noqa: ANN001, ANN201
+    """One control cycle of every element; updates ``s``, the whole state (tensors only), in
+    place and returns it.
+    ``fits``: also run :func:`masked_fits` (every cycle: an upper bound of their cost)."""
+    high_store(s)
+    return act_and_step(s, c, init, fits)
+
+
+def act_and_step(s: dict, c, init, fits: bool = False):  # noqa: ANN001, ANN201
+    """The cycle after the high level's fit: both levels' acts, the env step, the low
+    level's store and the masked reset."""
+    R, E = s["alive"].shape
+    start, alarm = s["start"], s["alarm"] | s["start"]
+    G, acc = s["G"], torch.where(alarm, 0.0, s["acc_out"])
     disc = torch.where(start, 1.0, s["disc"]) * 0.99
     # high level: a Gaussian setpoint drawn on the alarm, held otherwise
     z, s["cnt_h"] = run_normal(s["seeds"], s["cnt_h"], 11, s["idx_h"], alarm.any(1))
@@ -154,6 +184,7 @@ def cycle(s: dict, c, init, fits: bool = False):  # noqa: ANN001, ANN201
     s["buf_ret"] = s["buf_ret"].scatter(1, slot, ret_l)
     s["n_l"] = s["n_l"] + low_end.sum(1)
     s["n_h"] = s["n_h"] + (env_done | (k >= K)).sum(1)
+    s["due_l"] = (s["n_l"] >= 10).any()
     if fits:
         masked_fits(s)
     # masked reset of the ended episodes
@@ -180,7 +211,9 @@ def initial_state(R: int, E: int, env: ShipSteering) -> dict:
         "idx_l": hash32(torch.arange(2 * E, dtype=i64)[None] + 0x632BE5AB),
         "state": init.clone(), "alive": torch.ones(R, E, dtype=torch.bool), "t": torch.zeros(R, E, dtype=i64),
         "start": torch.ones(R, E, dtype=torch.bool), "alarm": torch.zeros(R, E, dtype=torch.bool),
-        "acc": torch.zeros(R, E), "disc": torch.ones(R, E), "reward": torch.zeros(R, E),
+        "acc": torch.zeros(R, E), "acc_out": torch.zeros(R, E), "disc": torch.ones(R, E),
+        "reward": torch.zeros(R, E), "due_h": torch.zeros((), dtype=torch.bool),
+        "due_l": torch.zeros((), dtype=torch.bool),
         "G": torch.zeros(R, E, 4), "k": torch.zeros(R, E, dtype=i64), "setpoint": torch.zeros(R, E, 2),
         "mu_h": torch.full((R, 2), 75.0), "std_h": torch.full((R, 2), 40.0),
         "mu_l": torch.zeros(R), "sigma_l": torch.full((R,), 1e-3),
@@ -191,6 +224,35 @@ def initial_state(R: int, E: int, env: ShipSteering) -> dict:
         **{name: torch.zeros(R, K + 1, 4, dtype=f32) for name in ("S_gr", "S_g2r", "S_g2", "S_g")},
     }
     return s
+
+
+def split_at_fits(c, init, R: int, E: int, env: ShipSteering, cycles: int) -> tuple[float, tuple[float, float]]:  # noqa: ANN001
+    """The cycle in the toolkit's exact order, with the fits out of the compiled segments:
+    the high level's store, its fit where a run is due, the rest of the cycle, the low
+    level's fit where a run is due. Each segment and each fit is one compiled call; the
+    host reads two flags per cycle. µs per cycle, and the fraction of cycles with each fit."""
+    opts = {"dynamic": False, "fullgraph": True}
+    seg_a, fit_h = torch.compile(high_store, **opts), torch.compile(fit_high, **opts)
+    seg_b, fit_l = torch.compile(lambda s: act_and_step(s, c, init), **opts), torch.compile(fit_low, **opts)
+    s = initial_state(R, E, env)
+    counts = [0, 0]
+
+    def split(s):  # noqa: ANN001, ANN202
+        seg_a(s)
+        if bool(s["due_h"]):
+            fit_h(s)
+            counts[1] += 1
+        seg_b(s)
+        if bool(s["due_l"]):
+            fit_l(s)
+            counts[0] += 1
+        return s
+
+    for _ in range(300):  # compile all four (fits are due only after the first episodes)
+        split(s)
+    counts[:] = [0, 0]
+    us = per_call_us(split, (s,), cycles)
+    return us, (counts[0] / (cycles + 50), counts[1] / (cycles + 50))
 
 
 def main() -> None:
@@ -241,6 +303,10 @@ def main() -> None:
         print(f"| masked with both fits every cycle, compiled | {fits_us:.0f} | {runner_us / fits_us:.2f}x |")
         print(f"(the fits updated the low level of {int((s['sigma_l'] != 1e-3).sum())} and the high level of "
               f"{int((s['std_h'] != 40.0).any(1).sum())} of {R} runs)")
+        split_us, fitted = split_at_fits(c, init, R, E, env, args.cycles)
+        print(f"| split at the fit points (2 compiled segments, each fit compiled and run only on cycles "
+              f"where a run is due; 2 host syncs) | {split_us:.0f} | {runner_us / split_us:.2f}x |")
+        print(f"(low fits ran on {fitted[0]:.0%}, high fits on {fitted[1]:.0%} of the timed cycles)")
     print(f"after the {args.cycles + 50} eager cycles: {int(s_eager['n_l'].sum())} low and "
           f"{int(s_eager['n_h'].sum())} high episode ends recorded")
 
