@@ -62,6 +62,19 @@ def test_compiled_pass_equals_eager_through_partial_resets():
     torch.testing.assert_close(returns[1], returns[0], rtol=1e-6, atol=1e-6)
 
 
+def test_compiled_graph_as_a_torchrl_policy():
+    """``env.rollout(policy=graph)``: the state travels in the tensordict; same actions."""
+    actions = []
+    for compile_pass in (False, True):
+        env = CounterEnv((2, 3), horizon=7)
+        graph = control_graph(env, compile_pass)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", message=".*running eagerly", category=RuntimeWarning)
+            actions.append(env.rollout(12, policy=graph, break_when_any_done=False)["action"])
+    assert actions[0].abs().sum() > 0
+    torch.testing.assert_close(actions[1], actions[0], rtol=1e-6, atol=1e-6)
+
+
 def test_compile_pass_refuses_blocks_that_sync():
     env = CounterEnv((1, 2), horizon=5)
     policy = DeterministicPolicy(PolynomialBasis())
