@@ -108,7 +108,8 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 4096])
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--cycles", type=int, default=200, help="cycles per repeat for (a)")
-    p.add_argument("--compile", action="store_true", help="torch.compile the env steps and (b)'s graph pass (warm-up compiles)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the env steps and (b)'s graph pass (warm-up compiles)")
     args = p.parse_args()
     global COMPILE
     COMPILE = args.compile
