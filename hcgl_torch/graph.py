@@ -90,7 +90,7 @@ class ControlGraph(TensorDictSequential):
         Only for graphs whose blocks are all ``sync_free`` (function and dynamical blocks, the
         reward accumulator): a learning block or a selector asks the host which elements
         act, so its pass would split into many small graphs, which costs more than it saves.
-        The pass's fixed cost falls about 2x at small batches (``benchmarks/graph_overhead.py``).
+        A pass costs 1.3-1.7x less (``benchmarks/graph_overhead.py``, ``docs/performance.md``).
     """
 
     def __init__(
@@ -124,7 +124,6 @@ class ControlGraph(TensorDictSequential):
             if syncing:
                 raise GraphError(f"compile_pass=True needs blocks without host syncs; {', '.join(syncing)} "
                                  "decide on the host which elements act (use compile_pass=False)")
-        self.compile_pass = bool(compile_pass)
         self._compiled_body = maybe_compile(self._pass_body, True, reraise=(GraphError,)) if compile_pass else None
 
     # ------------------------------------------------------------------ validation
