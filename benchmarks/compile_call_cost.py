@@ -3,8 +3,8 @@
     python benchmarks/compile_call_cost.py [--batch 1000] [--tensors 8 64 256] [--calls 1000]
 
 A control cycle compiled as one or a few calls carries the whole graph state in and out.
-This times a function that reads N state tensors ``[B]`` (three elementwise ops on each, a
-sum over all), compiled (``fullgraph``, static shapes) and eager, with the state as one
+This times a function that reads N state tensors ``[B]`` (two elementwise ops on each, added
+into a running sum), compiled (``fullgraph``, static shapes) and eager, with the state as one
 flat dict or as 8 nested dicts, and with or without writing each result back into the
 dict (what a block's state update is to dynamo: a rebound input, i.e. one more graph
 output and a Python-side write after the call). Printed: µs per call.
