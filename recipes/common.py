@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -41,14 +42,29 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 class RecipeParser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose ``--envs`` default may depend on ``--setting``."""
+    """An ``ArgumentParser`` whose ``--envs`` default may depend on ``--setting``, and whose
+    setting-specific switches are refused (not silently ignored) where they do not apply."""
 
     envs_by_setting: dict[str, int] | None = None
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.scopes: dict[str, tuple[Callable[[argparse.Namespace], bool], str]] = {}
+
+    def scope(self, dest: str, applies: Callable[[argparse.Namespace], bool], where: str) -> None:
+        """Refuse a non-default value of option ``dest`` when ``applies(args)`` is False;
+        ``where`` names what it applies to, for the error message."""
+        self.scopes[dest] = (applies, where)
 
     def parse_args(self, args=None, namespace=None):  # type: ignore[override]
         ns = super().parse_args(args, namespace)
         if ns.envs is None:
             ns.envs = self.envs_by_setting[ns.setting]
+        for dest, (applies, where) in self.scopes.items():
+            value = getattr(ns, dest)
+            if value != self.get_default(dest) and not applies(ns):
+                self.error(f"--{dest.replace('_', '-')} {value} applies only to {where}, "
+                           f"so with --setting {ns.setting} it would have no effect")
         return ns
 
 

@@ -98,6 +98,7 @@ def main(argv: list[str] | None = None) -> None:
                          envs=25)
     parser.add_argument("--high-frozen-epochs", type=int, default=2,
                         help="learning epochs during which the high level is masked (does not fit)")
+    parser.scope("high_frozen_epochs", lambda a: a.setting.startswith("H_"), "the hierarchical settings (H_*)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 

@@ -111,7 +111,9 @@ def ghavamzadeh_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
     return ControlGraph([
         FunctionBlock(grid_state, ["observation"], ["grid"], name="grid"),
         FunctionBlock(option_bonus, ["reward"], ["bonus_reward"], name="bonus"),
-        RewardAccumulator("option_reward", in_key="bonus_reward", reset_keys=LOW_ALARMS, gamma=1.0),
+        # gamma 1: df stays 1, so the two accumulator modes give identical rewards (docs/results.md)
+        RewardAccumulator("option_reward", in_key="bonus_reward", reset_keys=LOW_ALARMS, gamma=1.0,
+                          mode=args.accumulator_mode),
         high,
         SampleHold("origin", [("observation",)], ["origin"], alarm_keys=LOW_ALARMS),
         FunctionBlock(rototranslation, ["observation", "origin", "option"], ["local"], name="rototranslation"),
@@ -159,10 +161,15 @@ def make_parser() -> argparse.ArgumentParser:
     """The recipe's command line; its defaults are the paper's settings."""
     parser = base_parser(__doc__, SETTINGS, epochs=50, episodes=800, eval_episodes=50,
                          default_setting="H_GPOMDP_PGPE", envs=50, rounds=False)
-    parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018")
-    parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode")
+    parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
+                        help="GPOMDP gradient (H: the high level; ghavamzadeh: the low levels): "
+                             "the original's executed estimator or the correct one")
+    parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",
+                        help="high-level reward discount counted from the episode (original) or option start; "
+                             "ghavamzadeh's accumulator has gamma 1, so there both modes are the same")
     parser.add_argument("--heading", choices=["original", "fixed"], default="original",
                         help="ghavamzadeh low-level heading error: the original's stale convention or fixed")
+    parser.scope("heading", lambda a: a.setting == "ghavamzadeh", "--setting ghavamzadeh")
     return parser
 
 

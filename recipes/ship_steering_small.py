@@ -139,6 +139,12 @@ def make_parser() -> argparse.ArgumentParser:
                         help="H setting: the low level's agent (the paper: pgpe)")
     parser.add_argument("--high-agent", choices=["gpomdp", "sb3-td3", "sb3-sac", "torchrl-sac"], default="gpomdp",
                         help="H setting: the high level's agent (the paper: gpomdp)")
+    hierarchical = "--setting H_GPOMDP_PGPE"
+    parser.scope("gpomdp_estimator", lambda a: a.setting == "GPOMDP" or
+                 (a.setting == "H_GPOMDP_PGPE" and a.high_agent == "gpomdp"),
+                 "a GPOMDP agent (--setting GPOMDP, or H_GPOMDP_PGPE with --high-agent gpomdp)")
+    for dest in ("accumulator_mode", "low_agent", "high_agent"):
+        parser.scope(dest, lambda a: a.setting == "H_GPOMDP_PGPE", hierarchical)
     return parser
 
 

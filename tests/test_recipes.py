@@ -167,3 +167,50 @@ def test_ghavamzadeh_epsilon_schedule_counts_only_live_episode_ends():
         schedule.on_cycle(TensorDict({"done": done, ("hcgl", "live"): torch.ones(2, 3, dtype=torch.bool),
                                       ("hcgl", "learning"): learning}, batch_size=[2, 3]))
     assert torch.allclose(q.epsilon, torch.tensor([0.1 / 1.01**4, 0.1 / 1.01**3], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("module,argv", [
+    ("ship_steering_big", ["--setting", "H_GPOMDP_PGPE", "--heading", "fixed"]),
+    ("ship_steering_small", ["--setting", "REPS", "--gpomdp-estimator", "correct"]),
+    ("ship_steering_small", ["--setting", "GPOMDP", "--accumulator-mode", "option"]),
+    ("ship_steering_small", ["--setting", "PGPE", "--low-agent", "sb3-sac"]),
+    ("ship_steering_small", ["--high-agent", "sb3-td3", "--gpomdp-estimator", "correct"]),
+    ("segway", ["--setting", "RWR", "--high-frozen-epochs", "0"]),
+])
+def test_a_switch_that_does_not_apply_to_the_setting_is_refused(module, argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        run_recipe(module, argv + ["--out", "/nonexistent"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "applies only to" in err and argv[-2] in err and "no effect" in err
+
+
+def test_switches_that_apply_are_accepted():
+    small = importlib.import_module("ship_steering_small").make_parser()
+    args = small.parse_args(["--setting", "GPOMDP", "--gpomdp-estimator", "correct"])
+    assert args.gpomdp_estimator == "correct"
+    args = small.parse_args(["--accumulator-mode", "option", "--high-agent", "sb3-td3"])
+    assert (args.accumulator_mode, args.high_agent) == ("option", "sb3-td3")
+    big = importlib.import_module("ship_steering_big").make_parser()
+    args = big.parse_args(["--setting", "ghavamzadeh", "--heading", "fixed", "--accumulator-mode", "option"])
+    assert (args.heading, args.accumulator_mode) == ("fixed", "option")
+
+
+def test_ghavamzadeh_accumulator_modes_give_identical_results():
+    """Its accumulator has gamma 1, so df stays 1 and the option mode's reset of df changes
+    nothing: the switch reaches the block, and every cycle's option reward and the learned
+    Q-table are the same (one learning episode per element, R = 2, E = 2)."""
+    from hcgl_torch import Runner
+
+    big = importlib.import_module("ship_steering_big")
+    seen, q = {}, {}
+    for mode in ("episode", "option"):
+        args = big.make_parser().parse_args(["--setting", "ghavamzadeh", "--runs", "2", "--accumulator-mode", mode])
+        env = big.ShipSteering(small=False, batch_size=[2, 2], seed=0, compile_step=False)
+        graph = big.ghavamzadeh_graph(env, 2, args)
+        assert graph.block("option_reward").mode == mode
+        rewards: list[torch.Tensor] = []
+        Runner(env, graph, seed=0).learn(2, callback=lambda td, out=rewards: out.append(td["option_reward"].clone()))
+        seen[mode], q[mode] = torch.stack(rewards), graph.block("high").agent.q.detach().clone()
+    assert seen["episode"].shape[0] > 10 and seen["episode"].abs().sum() > 0
+    assert torch.equal(seen["episode"], seen["option"]) and torch.equal(q["episode"], q["option"])
