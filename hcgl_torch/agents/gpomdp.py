@@ -252,5 +252,8 @@ class GPOMDP(Agent):
         self._p.index_fill_(0, rows, 0.0)
         self._used.index_fill_(0, rows, 0)
         self._segments = torch.where(run_mask, torch.zeros_like(self._segments), self._segments)
-        # the per-step arrays keep their length: the next batch's segments are as long, and
-        # regrowing them by doubling after each fit copied [R, T, d] arrays log2(T) times
+        if not bool((self._t > 0).any()) and not bool((self._segments > 0).any()):
+            self._a, self._b = self._a[:, :0], self._b[:, :0]  # free the per-step arrays
+            self._used.zero_()
+            if self._c is not None:
+                self._c = self._c[:, :0]
