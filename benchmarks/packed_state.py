@@ -6,7 +6,7 @@
 every tensor it reads and ~10 µs more for every tensor it rebinds, so the design note
 (`docs/masked_engine.md`) asks the engine to own its state as a few packed tensors. This
 script tests that on the hand-written masked ship-small H cycle of
-`benchmarks/masked_cycle.py`, whose state is a dict of 40 tensors:
+`benchmarks/masked_cycle.py`, whose state is a dict of 35 tensors:
 
 * **dict**: the cycle compiled as it is (it rebinds the dict's entries; dynamo replays
   those writes after each call);
@@ -31,6 +31,8 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -95,6 +97,36 @@ def flag(packing: Packing, bufs: tuple[torch.Tensor, ...], name: str) -> bool:
     return bool(bufs[group][at])
 
 
+@dataclass
+class Form:
+    """One way to hold the state: how a step function is wrapped before compiling, how the
+    state starts, how a compiled step is called on it (returning the state after the
+    call), and how the host reads a flag of it."""
+
+    wrap: Callable[[Callable[[State], object]], Callable]
+    start: Callable[[State], object]
+    call: Callable[[Callable, object], object]
+    flag: Callable[[object, str], bool]
+
+
+def forms(packing: Packing) -> dict[str, Form]:
+    def call_dict(fn: Callable, s: State) -> State:
+        fn(s)  # the dict's entries are rebound in place
+        return s
+
+    def call_in_place(fn: Callable, bufs: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        fn(*bufs)
+        return bufs
+
+    packed_flag = partial(flag, packing)
+    return {
+        "dict of 35 tensors": Form(lambda f: f, lambda s: s, call_dict, lambda s, name: bool(s[name])),
+        "packed, functional": Form(partial(packed_functional, packing=packing), packing.pack,
+                                   lambda fn, bufs: fn(*bufs), packed_flag),
+        "packed, in place": Form(partial(packed_in_place, packing=packing), packing.pack, call_in_place, packed_flag),
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batch", type=int, nargs=2, default=[100, 10], metavar=("RUNS", "ENVS"), help="R x E")
@@ -114,77 +146,58 @@ def main() -> None:
     def seg_b(s: State) -> None:
         mc.act_and_step(s, c, init)
 
-    # the whole cycle, three ways
-    dict_cycle = torch.compile(whole, **opts)
-    func_cycle = torch.compile(packed_functional(whole, packing), **opts)
-    inpl_cycle = torch.compile(packed_in_place(whole, packing), **opts)
-    # split at the fit points, three ways
-    d_parts = [torch.compile(f, **opts) for f in (mc.high_store, mc.fit_high, seg_b, mc.fit_low)]
-    f_parts = [torch.compile(packed_functional(f, packing), **opts) for f in (mc.high_store, mc.fit_high, seg_b,
-                                                                              mc.fit_low)]
-    i_parts = [torch.compile(packed_in_place(f, packing), **opts) for f in (mc.high_store, mc.fit_high, seg_b,
-                                                                            mc.fit_low)]
+    states: dict[str, object] = {}  # each variant's state, threaded through its calls
 
-    states: dict[str, object] = {}
+    def whole_cycle(key: str, form: Form) -> Callable[[], None]:
+        compiled = torch.compile(form.wrap(whole), **opts)
+        states[key] = form.start(mc.initial_state(R, E, env))
 
-    def fresh() -> None:
-        states["dict"] = mc.initial_state(R, E, env)
-        states["func"] = packing.pack(mc.initial_state(R, E, env))
-        states["inpl"] = packing.pack(mc.initial_state(R, E, env))
-        states["dict_split"] = mc.initial_state(R, E, env)
-        states["func_split"] = packing.pack(mc.initial_state(R, E, env))
-        states["inpl_split"] = packing.pack(mc.initial_state(R, E, env))
+        def run() -> None:
+            states[key] = form.call(compiled, states[key])
 
-    def dict_split() -> None:
-        s = states["dict_split"]
-        d_parts[0](s)
-        if bool(s["due_h"]):
-            d_parts[1](s)
-        d_parts[2](s)
-        if bool(s["due_l"]):
-            d_parts[3](s)
+        return run
 
-    def func_split() -> None:
-        b = f_parts[0](*states["func_split"])
-        if flag(packing, b, "due_h"):
-            b = f_parts[1](*b)
-        b = f_parts[2](*b)
-        if flag(packing, b, "due_l"):
-            b = f_parts[3](*b)
-        states["func_split"] = b
+    def split_cycle(key: str, form: Form) -> Callable[[], None]:
+        """The toolkit's order: the high level's store, its fit where a run is due, the rest
+        of the cycle, the low level's fit where a run is due."""
+        store_h, fit_h, act_step, fit_l = (torch.compile(form.wrap(f), **opts)
+                                           for f in (mc.high_store, mc.fit_high, seg_b, mc.fit_low))
+        states[key] = form.start(mc.initial_state(R, E, env))
 
-    def inpl_split() -> None:
-        b = states["inpl_split"]
-        i_parts[0](*b)
-        if flag(packing, b, "due_h"):
-            i_parts[1](*b)
-        i_parts[2](*b)
-        if flag(packing, b, "due_l"):
-            i_parts[3](*b)
+        def run() -> None:
+            st = form.call(store_h, states[key])
+            if form.flag(st, "due_h"):
+                st = form.call(fit_h, st)
+            st = form.call(act_step, st)
+            if form.flag(st, "due_l"):
+                st = form.call(fit_l, st)
+            states[key] = st
 
-    variants: dict[str, Callable[[], None]] = {
-        "dict of 40 tensors, whole cycle": lambda: dict_cycle(states["dict"]),
-        "packed, functional, whole cycle": lambda: states.__setitem__("func", func_cycle(*states["func"])),
-        "packed, in place, whole cycle": lambda: inpl_cycle(*states["inpl"]),
-        "dict, split at the fit points": dict_split,
-        "packed, functional, split": func_split,
-        "packed, in place, split": inpl_split,
-    }
+        return run
+
+    all_forms = forms(packing)
+    variants: dict[str, Callable[[], None]] = {}
+    for name, form in all_forms.items():
+        variants[f"{name}, whole cycle"] = whole_cycle(f"{name}, whole cycle", form)
+    for name, form in all_forms.items():
+        variants[f"{name}, split at the fit points"] = split_cycle(f"{name}, split at the fit points", form)
 
     # compile everything and check that the six agree (fits are due after the first episodes)
-    fresh()
     t0 = time.perf_counter()
     for _ in range(400):
         for fn in variants.values():
             fn()
     print(f"batch [{R}, {E}], 1 thread; compiling and 400 check cycles took {time.perf_counter() - t0:.0f} s")
     # the whole cycle has no fits; the split one fits when due: each packed form against its dict form
-    for key, ref_key in (("func", "dict"), ("inpl", "dict"), ("func_split", "dict_split"),
-                         ("inpl_split", "dict_split")):
-        got, ref = packing.unpack(states[key]), states[ref_key]
-        for name in ("mu_h", "std_h", "mu_l", "sigma_l", "n_l", "n_h", "t", "state", "S_gr"):
-            torch.testing.assert_close(got[name], ref[name], rtol=1e-4, atol=1e-4, msg=f"{key}: {name}")
-    fitted = int((states["dict_split"]["std_h"] != 40.0).any(1).sum())
+    ref_name = next(iter(all_forms))
+    for cycle_kind in ("whole cycle", "split at the fit points"):
+        ref = states[f"{ref_name}, {cycle_kind}"]
+        for name in list(all_forms)[1:]:
+            got = packing.unpack(states[f"{name}, {cycle_kind}"])
+            for key in ("mu_h", "std_h", "mu_l", "sigma_l", "n_l", "n_h", "t", "state", "S_gr"):
+                torch.testing.assert_close(got[key], ref[key], rtol=1e-4, atol=1e-4,
+                                           msg=f"{name}, {cycle_kind}: {key}")
+    fitted = int((states[f"{ref_name}, split at the fit points"]["std_h"] != 40.0).any(1).sum())
     print(f"states agree after 400 cycles; the split forms fitted the high level of {fitted} of {R} runs")
 
     times: dict[str, list[float]] = {name: [] for name in variants}
@@ -196,7 +209,7 @@ def main() -> None:
             for _ in range(args.cycles):
                 fn()
             times[name].append((time.perf_counter() - t0) / args.cycles * 1e6)
-    base = statistics.median(times["dict of 40 tensors, whole cycle"])
+    base = statistics.median(times[f"{ref_name}, whole cycle"])
     print("| variant | µs per cycle (median) | repeats | vs dict, whole |\n|---|---|---|---|")
     for name, ts in times.items():
         med = statistics.median(ts)
