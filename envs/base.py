@@ -28,7 +28,7 @@ from torch import Tensor
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from hcgl_torch.rng import RunRNG, seeds_for_runs
+from hcgl_torch.rng import CounterRNG, RunRNG, seeds_for_runs
 
 
 def scalar_consts(
@@ -134,10 +134,10 @@ class BatchedEnv(EnvBase):
         """Per-run ``any`` of an element mask ``[*batch, 1]`` (returns ``[R]`` bool)."""
         return mask.reshape(self.runs, -1).any(-1)
 
-    def _initial_state(self, mask: Tensor | None) -> Tensor:
+    def _initial_state(self, mask: Tensor | None, rng: RunRNG | None = None) -> Tensor:
         """Initial states ``[obs_dim, *batch, 1]`` for the elements in ``mask`` (``[*batch, 1]``;
-        None = all). Entries outside ``mask`` may hold anything. Random draws must pass
-        ``active=self._per_run(mask)``."""
+        None = all). Entries outside ``mask`` may hold anything. Random draws come from
+        ``rng`` (default ``self.rng``) and must pass ``active=self._per_run(mask)``."""
         raise NotImplementedError
 
     def _commit(self, buf: Tensor, alive: Tensor, alive0: Tensor, reward: Tensor) -> TensorDictBase:
@@ -150,10 +150,13 @@ class BatchedEnv(EnvBase):
 
     def _out(self, reward: Tensor | None) -> TensorDictBase:
         """Output tensordict of the current state, counters and flags (+ reward ``[*batch, 1]``)."""
-        alive = self._alive
-        over = self._t >= self._horizon_t
+        src = self._out_dict(self._buf, self._t, self._alive, reward)
+        return TensorDict._new_unsafe(src, batch_size=self.batch_size, device=self.device)
+
+    def _out_dict(self, buf: Tensor, t: Tensor, alive: Tensor, reward: Tensor | None) -> dict[str, Tensor]:
+        over = t >= self._horizon_t
         dead = ~alive
-        obs = self._buf.squeeze(-1).movedim(0, -1)
+        obs = buf.squeeze(-1).movedim(0, -1)
         src = {
             "observation": obs.contiguous() if self.contiguous_obs else obs,
             "done": over | dead,
@@ -162,7 +165,7 @@ class BatchedEnv(EnvBase):
         }
         if reward is not None:
             src["reward"] = reward
-        return TensorDict._new_unsafe(src, batch_size=self.batch_size, device=self.device)
+        return src
 
     # ------------------------------------------------------------------ EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: object) -> TensorDictBase:
@@ -200,6 +203,45 @@ class BatchedEnv(EnvBase):
         self._t = self._t.masked_fill(mask, 0)
         self._alive = self._alive | mask
         return self._out(None)
+
+    # ------------------------------------------------------------------ masked engine API
+    def pure_state(self) -> dict[str, Tensor]:
+        """The state as a dict of tensors, for the masked engine (:mod:`hcgl_torch.masked`),
+        which steps it with :meth:`pure_step` / :meth:`pure_reset` and hands it back with
+        :meth:`load_pure_state`."""
+        return {"buf": self._buf, "t": self._t, "alive": self._alive, "rng": self.rng.counter}
+
+    def load_pure_state(self, es: dict[str, Tensor]) -> None:
+        """Adopt a state from :meth:`pure_state` / :meth:`pure_step`."""
+        self._set_buf(es["buf"])
+        self._t, self._alive = es["t"], es["alive"]
+        self.rng.counter, self.rng._keys = es["rng"], None
+
+    def pure_step(self, es: dict[str, Tensor], action: Tensor) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """:meth:`fast_step` as a pure function of the state ``es``: the new state and the
+        step's entries (observation, reward, done flags)."""
+        alive0 = es["alive"]
+        buf, alive, reward = self._pure_transition(es["buf"], alive0, action)
+        t = es["t"] + alive0
+        return {"buf": buf, "t": t, "alive": alive, "rng": es["rng"]}, self._out_dict(buf, t, alive, reward)
+
+    def pure_reset(self, es: dict[str, Tensor], mask: Tensor) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """:meth:`fast_reset` as a pure function of the state ``es`` (same draws)."""
+        mask = mask.reshape(self._elem_shape)
+        rng = CounterRNG(self.rng.seeds, self.rng.salt, es["rng"])
+        buf = torch.where(mask, self._initial_state(mask, rng), es["buf"])
+        t, alive = es["t"].masked_fill(mask, 0), es["alive"] | mask
+        return {"buf": buf, "t": t, "alive": alive, "rng": rng.counter}, self._out_dict(buf, t, alive, None)
+
+    @property
+    def has_pure_step(self) -> bool:
+        """Whether this env implements :meth:`_pure_transition` (can run in the masked engine)."""
+        return type(self)._pure_transition is not BatchedEnv._pure_transition
+
+    def _pure_transition(self, buf: Tensor, alive0: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """One step of every element, pure: ``(new buf, alive, reward)``; an env that
+        implements it can run in the masked engine."""
+        raise NotImplementedError(f"{type(self).__name__} has no pure step (the masked engine needs one)")
 
     # ------------------------------------------------------------------ state access
     @property

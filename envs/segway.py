@@ -26,6 +26,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from envs.base import BatchedEnv, scalar_consts
 from envs.ship_steering import wrap_angle
 from hcgl_torch.compiling import maybe_compile
+from hcgl_torch.rng import RunRNG
 
 MR, MP, IP, IR = 0.6, 2.55, 2.6e-2, 9.08e-4
 L, R_WHEEL, G = 0.138, 0.055, 9.81
@@ -202,7 +203,7 @@ class SegwayLinearMotion(BatchedEnv):
         self._init = torch.tensor(INITIAL_STATE, dtype=dtype, device=dev)
         self._c = segway_consts(dtype, dev)
 
-    def _initial_state(self, mask: Tensor | None) -> Tensor:
+    def _initial_state(self, mask: Tensor | None, rng: RunRNG | None = None) -> Tensor:
         return self._init.reshape(4, *([1] * len(self._elem_shape))).expand(4, *self._elem_shape)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -211,3 +212,6 @@ class SegwayLinearMotion(BatchedEnv):
         alive0 = self._alive
         buf, alive, reward = self._transition(self._buf, alive0, u, self._c, self.substeps)
         return self._commit(buf, alive, alive0, reward)
+
+    def _pure_transition(self, buf: Tensor, alive0: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        return segway_transition(buf, alive0, action.to(self.dtype).clamp(-MAX_U, MAX_U), self._c, self.substeps)

@@ -25,6 +25,7 @@ from torchrl.data import Bounded, Composite
 
 from envs.base import BatchedEnv, scalar_consts
 from hcgl_torch.compiling import maybe_compile
+from hcgl_torch.rng import RunRNG
 
 V = 3.0
 T = 5.0
@@ -232,13 +233,14 @@ class ShipSteering(BatchedEnv):
         self._c.out_reward = torch.tensor(OUT_REWARD, dtype=dtype, device=dev)
         self._c.step_reward = torch.tensor(STEP_REWARD, dtype=dtype, device=dev)
 
-    def _initial_state(self, mask: Tensor | None) -> Tensor:
+    def _initial_state(self, mask: Tensor | None, rng: RunRNG | None = None) -> Tensor:
         ones = [1] * len(self._elem_shape)
         if self.small:
             return self._init_small.reshape(4, *ones).expand(4, *self._elem_shape)
         active = None if mask is None else self._per_run(mask)
         n = self.batch_size.numel() // self.runs
-        u = self.rng.uniform((self.runs, n, 4), active, torch.float64).to(self._tensor_device)
+        u = (self.rng if rng is None else rng).uniform((self.runs, n, 4), active, torch.float64)
+        u = u.to(self._tensor_device)
         u = u.reshape(*self._elem_shape, 4).movedim(-1, 0)
         low = self._obs_low.to(torch.float64).reshape(4, *ones)
         high = self._obs_high.to(torch.float64).reshape(4, *ones)
@@ -250,3 +252,6 @@ class ShipSteering(BatchedEnv):
         alive0 = self._alive
         buf, alive, reward = self._transition(self._buf, alive0, r, self._c)
         return self._commit(buf, alive, alive0, reward)
+
+    def _pure_transition(self, buf: Tensor, alive0: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        return ship_transition(buf, alive0, action.to(self.dtype).clamp(-OMEGA_MAX, OMEGA_MAX), self._c)

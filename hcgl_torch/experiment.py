@@ -123,6 +123,8 @@ class Experiment:
     With ``config.options["async_epochs"] = K > 0`` each run goes through K epochs on its
     own (:meth:`~hcgl_torch.runner.Runner.run_epochs`) between checkpoints, which are then
     written every K epochs (and each epoch's wall clock is the K epochs' share).
+    ``config.options["engine"] = "masked"`` runs the learn / evaluate calls on the masked
+    engine (:class:`~hcgl_torch.masked.MaskedRunner`; not with async epochs or rounds).
     """
 
     def __init__(self, config: ExperimentConfig, env, graph: ControlGraph,
@@ -140,6 +142,17 @@ class Experiment:
         if self.async_epochs and config.options.get("evaluation") == "deterministic":
             raise ValueError("async_epochs needs stochastic evaluation: the agents' deterministic flag is shared "
                              "by all runs, and with async epochs runs evaluate while others learn")
+        engine = config.options.get("engine", "runner")
+        if engine not in ("runner", "masked"):
+            raise ValueError(f"engine must be 'runner' or 'masked', got {engine!r}")
+        if engine == "masked":
+            from hcgl_torch.masked import MaskedRunner
+
+            MaskedRunner.check_supported(env, graph)
+            if self.async_epochs:
+                raise ValueError("the masked engine runs all runs in step: it does not support async_epochs")
+            if config.options.get("rounds", False) and env.batch_size.numel() > config.runs:
+                raise ValueError("the masked engine does not support learning rounds (rounds=True with E > 1)")
         if run_dir is None:
             self.dir = new_run_dir(config.out, f"{config.experiment}_{config.setting}")
             self.resumed = False
@@ -148,8 +161,14 @@ class Experiment:
             self.resumed = (self.dir / "checkpoint.pt").exists()
         if self.resumed:  # before the runner opens a TensorBoard file in the folder
             self._check_same_config()
-        self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True,
-                             rounds=bool(config.options.get("rounds", False)))
+        if engine == "masked":
+            from hcgl_torch.masked import MaskedRunner
+
+            self.runner = MaskedRunner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True,
+                                       compile=bool(config.options.get("compile", True)))
+        else:
+            self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True,
+                                 rounds=bool(config.options.get("rounds", False)))
         self.metrics: list[tuple[int, int, float, float]] = []
         self.epoch_seconds: list[float] = []
 
@@ -286,8 +305,9 @@ class Experiment:
             return
         saved = json.loads(path.read_text())
         current = json.loads(json.dumps(asdict(self.config), default=str))
-        for config in (saved, current):  # folders from before the switch ran in step
+        for config in (saved, current):  # folders from before these switches: in step, on the Runner
             config.get("options", {}).setdefault("async_epochs", 0)
+            config.get("options", {}).setdefault("engine", "runner")
         differ = [k for k, v in current.items() if k not in ("epochs", "out") and k in saved and saved[k] != v]
         if differ:
             detail = ", ".join(f"{k}: saved {saved[k]!r}, now {current[k]!r}" for k in differ)

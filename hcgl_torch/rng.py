@@ -142,3 +142,26 @@ class RunRNG:
         u = self.uniform(shape, active, dtype=torch.float64)
         high_t = torch.as_tensor(high, dtype=torch.float64)
         return torch.minimum(torch.floor(u * high_t), high_t - 1).to(torch.int64)
+
+
+class CounterRNG(RunRNG):
+    """:class:`RunRNG`'s draws with the counters held by the caller (the masked engine keeps
+    them in its state): no host-side key cache, so a draw traces into a compiled graph. The
+    numbers are those of a :class:`RunRNG` with the same seeds, salt and counters.
+
+    Parameters
+    ----------
+    seeds:
+        int64 ``[R]`` (already masked to 32 bits, as ``RunRNG.seeds``).
+    salt:
+        the stream's salt.
+    counter:
+        int64 ``[R]``; each draw rebinds :attr:`counter` (advanced where ``active``).
+    """
+
+    def __init__(self, seeds: Tensor, salt: int, counter: Tensor) -> None:  # noqa: D107
+        self.seeds, self.salt, self.counter = seeds, int(salt) & _MASK32, counter
+        self._idx_cache = {}
+
+    def _key(self) -> Tensor:
+        return hash32((self.seeds * 0x61C88647) ^ hash32(self.counter + self.salt * 0x27D4EB2F))

@@ -95,6 +95,9 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     p.add_argument("--async-epochs", type=int, default=0, metavar="K",
                    help="let every run go through K epochs on its own between checkpoints (fewer cycles: "
                         "no run waits for the slowest; checkpoints every K epochs); 0: all runs in step")
+    p.add_argument("--engine", choices=["runner", "masked"], default="runner",
+                   help="runner: the event-driven Runner; masked: the whole cycle as one compiled, sync-free "
+                        "function (hcgl_torch.masked; GPOMDP/PGPE graphs, runs in step, no rounds)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="torch.compile the env step (falls back to eager where compiling fails)")
@@ -109,7 +112,7 @@ def config_from_args(experiment: str, args: argparse.Namespace, **options) -> Ex
                             seed=args.seed, out=args.out,
                             options={"evaluation": args.evaluation, "threads": args.threads,
                                      "compile": args.compile, "rounds": args.rounds,
-                                     "async_epochs": args.async_epochs, **options})
+                                     "async_epochs": args.async_epochs, "engine": args.engine, **options})
 
 
 

@@ -79,10 +79,14 @@ class GaussianDiagonalDistribution(nn.Module):
         self.runs = int(runs)
 
     # ------------------------------------------------------------------ draws
-    def sample(self, rng: RunRNG, envs: int, active: Tensor | None = None) -> Tensor:
-        """``theta [R, envs, d]``; run r's stream advances iff ``active[r]`` (default all)."""
-        z = rng.normal((self.runs, envs, self.dim), active, dtype=self.mu.dtype)
-        return self.mu.unsqueeze(1) + self.sigma.unsqueeze(1) * z.to(self.mu.device)
+    def sample(self, rng: RunRNG, envs: int, active: Tensor | None = None, mu: Tensor | None = None,
+               sigma: Tensor | None = None) -> Tensor:
+        """``theta [R, envs, d]``; run r's stream advances iff ``active[r]`` (default all).
+        ``mu`` / ``sigma``: use these instead of the distribution's own."""
+        mu = self.mu if mu is None else mu
+        sigma = self.sigma if sigma is None else sigma
+        z = rng.normal((self.runs, envs, self.dim), active, dtype=mu.dtype)
+        return mu.unsqueeze(1) + sigma.unsqueeze(1) * z.to(mu.device)
 
     # ------------------------------------------------------------------ densities
     def log_prob(self, theta: Tensor) -> Tensor:

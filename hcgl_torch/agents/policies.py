@@ -211,21 +211,23 @@ class DiagonalGaussianPolicy(LinearPolicy):
         )
         self.std = nn.Parameter(std, requires_grad=False)
 
-    def mean(self, obs: Tensor) -> Tensor:
-        """Mean action ``[R, E, A]``."""
-        return self._linear(self.weights, obs)
+    def mean(self, obs: Tensor, weights: Tensor | None = None) -> Tensor:
+        """Mean action ``[R, E, A]`` (with ``weights`` instead of the policy's own, if given)."""
+        return self._linear(self.weights if weights is None else weights, obs)
 
     def act(self, obs: Tensor) -> Tensor:
         return self.mean(obs)
 
-    def sample(self, obs: Tensor, rng: RunRNG, deterministic: bool = False, active: Tensor | None = None) -> Tensor:
+    def sample(self, obs: Tensor, rng: RunRNG, deterministic: bool = False, active: Tensor | None = None,
+               weights: Tensor | None = None, std: Tensor | None = None) -> Tensor:
         """``a = mean + std * z`` with ``z`` from ``rng`` (runs in ``active`` draw, default all);
-        the mean if deterministic."""
-        mu = self.mean(obs)
+        the mean if deterministic. ``weights`` / ``std``: use these instead of the policy's own
+        (the masked engine keeps the parameters in its state)."""
+        mu = self.mean(obs, weights)
         if deterministic:
             return mu
         z = rng.normal(tuple(mu.shape), active, dtype=mu.dtype).to(mu.device)
-        return mu + self.std.unsqueeze(1) * z
+        return mu + (self.std if std is None else std).unsqueeze(1) * z
 
     def log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
         """``log pi(a | s)`` ``[R, E]``."""
@@ -233,14 +235,17 @@ class DiagonalGaussianPolicy(LinearPolicy):
         delta = action - self.mean(obs)
         return (-0.5 * _LOG_2PI - torch.log(std.abs()) - delta**2 / (2 * std**2)).sum(-1)
 
-    def grad_log_prob(self, obs: Tensor, action: Tensor, runs: Tensor | None = None) -> Tensor:
+    def grad_log_prob(self, obs: Tensor, action: Tensor, runs: Tensor | None = None,
+                      weights: Tensor | None = None, std: Tensor | None = None) -> Tensor:
         """Closed-form ``d log pi / d [W, std]`` ``[R, E, A*F + A]``.
 
         ``dW_kf = (a_k - mu_k) / std_k^2 * phi_f``; ``dstd_k = (a_k - mu_k)^2 / std_k^3 - 1/std_k``.
         With ``runs [n]`` (int64), ``obs [n, E', obs_dim]`` and ``action [n, E', A]`` are rows
-        of the batch and row i uses the parameters of run ``runs[i]``.
+        of the batch and row i uses the parameters of run ``runs[i]``. ``weights`` / ``std``:
+        use these instead of the policy's own.
         """
-        w, std = self.weights, self.std
+        w = self.weights if weights is None else weights
+        std = self.std if std is None else std
         if runs is not None:
             w, std = w.index_select(0, runs), std.index_select(0, runs)
         std = std.unsqueeze(1)

@@ -40,7 +40,8 @@ class Pass:
     ``states``: block name -> state dict; ``prev_alarms``: alarm key -> bool ``[*batch]``
     of the previous cycle; ``any_first`` / ``all_live``: Python-level facts about the masks
     that let blocks skip work (no host sync needed); ``reset_only``: every live element is
-    at episode start (the runner's reset pass), so no transition can be stored.
+    at episode start (the runner's reset pass), so no transition can be stored; ``masked``:
+    the masked engine's pass (learning blocks compute every element, without host syncs).
     """
 
     frame: Frame
@@ -50,6 +51,7 @@ class Pass:
     any_first: bool = True
     all_live: bool = False
     reset_only: bool = False
+    masked: bool = False
 
 
 @dataclass
@@ -61,7 +63,8 @@ class Cycle:
     (elsewhere it holds); ``learning``: learning blocks store and fit (a bool for the whole
     batch, or a bool ``[*batch]`` mask: only those elements store, only their runs fit);
     ``prev_alarms``: alarm values of the previous cycle; ``live``: elements taking part in
-    this pass at all; ``all_live``: a Python-level fact, every element of the batch is live.
+    this pass at all; ``all_live``: a Python-level fact, every element of the batch is live;
+    ``masked``: see :class:`Pass`.
     """
 
     first: Tensor
@@ -73,6 +76,7 @@ class Cycle:
     live: Tensor | None = None
     reset_only: bool = False
     all_live: bool = False
+    masked: bool = False
 
     def alarm(self, keys: list[tuple[str, ...]]) -> Tensor:
         """OR of the previous cycle's values of ``keys``."""
@@ -169,7 +173,8 @@ class Block(TensorDictModuleBase):
                 active = active & live
         else:
             active = live
-        cycle = Cycle(first, last, active, p.learning, p.prev_alarms, any_first, live, p.reset_only, all_live)
+        cycle = Cycle(first, last, active, p.learning, p.prev_alarms, any_first, live, p.reset_only, all_live,
+                      p.masked)
         frame = p.frame
         if not (self.has_state or self.gated or self.masks_itself):
             self._compute_checked(frame, None, cycle)

@@ -181,6 +181,9 @@ class LearningBlock(Block):
         return x.reshape(self._runs, -1, *x.shape[self._nb:])
 
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
+        if cycle.masked:  # the masked engine's evaluation (hcgl_torch.masked.learning)
+            self.__dict__["_masked"].compute(frame, state, cycle)
+            return
         batch = frame.batch_size
         if self.gated and not cycle.reset_only and "steps" in state and not bool(cycle.active.any()):
             self._hold(frame, state, cycle)  # one host sync; most cycles of a level above another

@@ -1,0 +1,219 @@
+"""The masked engine: a whole control cycle as one sync-free function, compiled once.
+
+:class:`MaskedRunner` runs the same control cycle as :class:`~hcgl_torch.runner.Runner`
+(``docs/semantics.md``) with another execution model. The Runner is event driven: each
+cycle asks the host 5-8 times which elements act, fit, end or reset, and runs only those
+parts, as ~540 small eager ops. Here every event is a mask: one cycle (env step, graph
+pass, episode bookkeeping, masked partial reset, reset pass) touches every element with
+``torch.where`` / scatters into fixed-size buffers, has no host sync, and is traced by
+``torch.compile`` into one call. The host reads one small flag tensor per cycle (all runs
+done, a bad action, a full buffer).
+
+What is the same as the Runner: the order within a cycle and within each learning block
+(store, fit the due runs, start sub-episodes, act), the episode rules (elements take their
+run's episodes in turn, lowest index first; every started episode is counted), the random
+numbers (per-run counters advance iff the run draws), the results returned and logged. A
+run's numbers agree with the Runner's to float rounding per cycle (compiled kernels and
+zero-padded sums reduce in another order), so over a long run they drift apart the way two
+machines' would; compare runs within one engine.
+
+What it supports (refused with a clear error otherwise): envs with a pure step
+(``BatchedEnv._pure_transition``: ShipSteering, Segway); function and dynamical blocks and
+reward accumulators; learning blocks with GPOMDP or PGPE agents (episode- or step-count fit
+triggers, frozen runs); :meth:`learn` and :meth:`evaluate`. A call with a per-cycle callback
+(e.g. recording trajectories) runs on the Runner's event-driven path, with the same
+semantics. Not (yet): selectors, the other agents, ``run_epochs`` (runs at their own pace),
+``rounds``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from hcgl_torch.blocks.base import GraphError
+from hcgl_torch.blocks.learning import LearningBlock
+from hcgl_torch.compiling import maybe_compile
+from hcgl_torch.graph import ControlGraph
+from hcgl_torch.keys import Frame, key_str
+from hcgl_torch.masked.agents import masked_agent
+from hcgl_torch.masked.learning import MaskedLearning
+from hcgl_torch.runner import EpisodeStats, Phase, Runner
+
+
+class MaskedRunner(Runner):
+    """A :class:`~hcgl_torch.runner.Runner` whose learn / evaluate calls run masked.
+
+    Parameters are the Runner's, plus:
+
+    compile:
+        trace the cycle with ``torch.compile`` (one graph per learning on / off; the first
+        call of each compiles, ~1 min); ``False`` runs the same masked cycle eagerly, which
+        is slower than the Runner (it computes every element every cycle).
+    slack:
+        extra slots per run in the fit buffers beyond ``episodes_per_fit + E`` (a fit batch
+        can end up to E sub-episodes past its trigger in one cycle).
+    """
+
+    def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
+                 log_dir=None, log_per_run: bool = False, rounds: bool = False,  # noqa: ANN001
+                 compile: bool = True, slack: int = 0) -> None:
+        if rounds:
+            raise NotImplementedError("MaskedRunner: rounds=True is not supported (use Runner)")
+        self.check_supported(env, graph)
+        super().__init__(env, graph, gamma, seed, log_dir, log_per_run, rounds)
+        self.slack = int(slack)
+        self.compile = bool(compile)
+        self._cycle_fn: Callable = maybe_compile(self._masked_cycle, self.compile, reraise=(GraphError,))
+
+    @staticmethod
+    def check_supported(env, graph: ControlGraph) -> None:  # noqa: ANN001
+        """Raise ``NotImplementedError`` naming the env, block or agent the engine cannot run."""
+        if not getattr(env, "has_pure_step", False):
+            raise NotImplementedError(f"MaskedRunner: {type(env).__name__} has no pure step "
+                                      "(BatchedEnv._pure_transition)")
+        for b in graph.all_blocks:
+            if not (b.sync_free or isinstance(b, LearningBlock)):
+                raise NotImplementedError(f"MaskedRunner: block '{b.name}' ({type(b).__name__}) has no masked "
+                                          "evaluation (function, dynamical, accumulator and learning blocks do)")
+            if isinstance(b, LearningBlock):
+                masked_agent(b.agent, 1, 1, 1)  # raises for agents without a masked version
+
+    # ------------------------------------------------------------------ one call
+    def run_epochs(self, *args, **kwargs):  # noqa: ANN002, ANN003, ANN201
+        raise NotImplementedError("MaskedRunner: run_epochs (runs at their own pace) is not supported; "
+                                  "call learn / evaluate per epoch, or use Runner")
+
+    def _run_phases(self, phases: list[Phase], callback=None, on_start=None, on_end=None) -> list[EpisodeStats]:  # noqa: ANN001
+        if len(phases) != 1 or on_start is not None or on_end is not None:
+            raise NotImplementedError("MaskedRunner runs one learn / evaluate call at a time")
+        if callback is not None:  # a callback sees every cycle's data: the event-driven path has it
+            return super()._run_phases(phases, callback, on_start, on_end)
+        phase = phases[0]
+        if phase.episodes < 1:
+            raise ValueError(f"every learn/evaluate call needs n_episodes >= 1, got {phase.episodes}")
+        env, graph, R = self.env, self.graph, self.runs
+        graph.set_learning(phase.learning)
+        for block in graph.learning_blocks:
+            block.reset_counters()
+        td = env.reset()
+        batch = td.batch_size
+        E = batch.numel() // R
+        ones = torch.ones(batch, dtype=torch.bool)
+        self.state = graph.new_state()
+        frame = Frame.from_tensordict(td)
+        graph.run_pass(frame, self.state, first=ones, last=~ones, live=ones)  # creates the state (eager)
+        masked = self._enter(E)
+        self._batch = batch
+        target = torch.full((R,), phase.episodes, dtype=torch.int64)
+        playing = torch.arange(E).unsqueeze(0) < target.unsqueeze(1)
+        f64, i64 = torch.float64, torch.int64
+        run = {"playing": playing, "started": playing.sum(1), "target": target,
+               "counts": torch.zeros(R, dtype=i64), "sum_j": torch.zeros(R, dtype=f64),
+               "sum_l": torch.zeros(R, dtype=f64), "steps": torch.zeros(R, dtype=i64),
+               "busy": torch.zeros(R, dtype=i64), "ret": torch.zeros(batch, dtype=f64),
+               "disc": torch.ones(batch, dtype=f64), "length": torch.zeros(batch, dtype=i64)}
+        S = {"graph": self.state, "env": env.pure_state(), "action": frame[graph.action_key], "run": run}
+        try:
+            while True:
+                flags = self._cycle_fn(S)
+                self.total_cycles += 1
+                over, bad, broken = flags.tolist()
+                if bad or broken:
+                    self._raise(S, masked, bad)
+                if self.progress is not None and self.total_cycles % self.progress_every == 0:
+                    self.progress(int(S["run"]["counts"].sum()), R * phase.episodes)
+                if over:
+                    break
+        finally:
+            self._exit(S, masked)
+        run = S["run"]
+        if self.progress is not None:
+            self.progress(R * phase.episodes, R * phase.episodes)
+        self.total_steps += int(run["steps"].sum())
+        self.run_cycles = self.run_cycles + run["busy"]
+        n = run["counts"].clamp(min=1).to(f64)
+        return [EpisodeStats(J=run["sum_j"] / n, L=run["sum_l"] / n, episodes=run["counts"].clone(),
+                             steps=run["steps"].clone(), busy_cycles=run["busy"].clone())]
+
+    def _enter(self, envs: int) -> list[MaskedLearning]:
+        """Move every learning block's statistics into the graph state (fixed-size buffers)."""
+        out = []
+        for b in self.graph.learning_blocks:
+            steps = min(b.horizon, int(getattr(self.env, "horizon", b.horizon)))
+            trigger = b.episodes_per_fit if b.episodes_per_fit is not None else b.steps_per_fit
+            m = MaskedLearning(b, masked_agent(b.agent, envs, steps, trigger + envs + self.slack))
+            m.enter(self.state["blocks"][b.name])
+            out.append(m)
+        return out
+
+    def _exit(self, S: dict, masked: list[MaskedLearning]) -> None:
+        """Hand the state back to the blocks, agents and env (also after an error)."""
+        for m in masked:
+            m.exit(S["graph"]["blocks"][m.block.name])
+        self.env.load_pure_state(S["env"])
+
+    def _raise(self, S: dict, masked: list[MaskedLearning], bad_action: bool) -> None:
+        graph = self.graph
+        for m in masked:
+            st = S["graph"]["blocks"][m.block.name]
+            if bool(st["nan"]):
+                raise GraphError(f"block '{m.block.name}' produced a NaN action for key '{key_str(m.block.out_key)}'")
+            if bool(st["agent"]["overflow"]):
+                raise RuntimeError(f"MaskedRunner: block '{m.block.name}': a fit batch outgrew its {m.agent.slots} "
+                                   f"slots or a segment its {m.agent.steps} steps (raise slack=)")
+        if bad_action:
+            writer = graph._writer[graph.action_key].name
+            raise GraphError(f"block '{writer}' wrote a non-finite (NaN/inf) action to '{key_str(graph.action_key)}'")
+
+    # ------------------------------------------------------------------ the cycle
+    def _masked_cycle(self, S: dict) -> Tensor:
+        """One control cycle of every element (updates ``S`` in place): step the env with the
+        current action, the graph pass, the episode bookkeeping, the partial reset of the
+        elements that start an episode and the reset pass on them. Returns the flags
+        ``[all runs done, non-finite action, agent problem]``."""
+        env, graph, batch, R = self.env, self.graph, self._batch, self.runs
+        run = S["run"]
+        es, out = env.pure_step(S["env"], S["action"])
+        frame = Frame(batch)
+        for k, v in out.items():
+            frame[(k,)] = v
+        playing = run["playing"]
+        live = playing.reshape(batch)
+        done = out["done"].reshape(batch)
+        no = torch.zeros(batch, dtype=torch.bool)
+        graph._pass_body(frame, S["graph"], no, done, live, False, False, False, masked=True)
+        bad = ~torch.isfinite(frame[graph.action_key]).all() if graph.check_finite else no.any()
+        # episode bookkeeping (the Runner's, as masks)
+        ret = run["ret"] + run["disc"] * out["reward"].reshape(batch).to(torch.float64)
+        length = run["length"] + 1
+        run["busy"] = run["busy"] + playing.any(1)
+        run["steps"] = run["steps"] + playing.sum(1)
+        ended = done.reshape(R, -1) & playing
+        run["sum_j"] = run["sum_j"] + torch.where(ended, ret.reshape(R, -1), 0.0).sum(1)
+        run["sum_l"] = run["sum_l"] + torch.where(ended, length.reshape(R, -1), 0).sum(1)
+        run["counts"] = run["counts"] + ended.sum(1)
+        left = (run["target"] - run["started"]).unsqueeze(1)
+        start = ended & (torch.cumsum(ended, 1) <= left)
+        run["started"] = run["started"] + start.sum(1)
+        playing = (playing & ~ended) | start
+        run["playing"] = playing
+        reset = start.reshape(batch)
+        fresh = done | reset
+        run["ret"] = ret.masked_fill(fresh, 0.0)
+        run["disc"] = (run["disc"] * self.gamma).masked_fill(fresh, 1.0)
+        run["length"] = length.masked_fill(fresh, 0)
+        # the elements that start an episode: partial reset, then the reset pass on them
+        es, out0 = env.pure_reset(es, reset)
+        frame0 = Frame(batch)
+        for k, v in out0.items():
+            frame0[(k,)] = v
+        graph._pass_body(frame0, S["graph"], reset, no, reset, True, False, True, masked=True)
+        S["env"], S["action"] = es, frame0[graph.action_key]
+        broken = no.any()
+        for b in graph.learning_blocks:
+            st = S["graph"]["blocks"][b.name]
+            broken = broken | st["nan"] | st["agent"]["overflow"]
+        return torch.stack([~playing.any(), bad, broken])

@@ -1,0 +1,122 @@
+"""The masked engine (hcgl_torch.masked) against the event-driven Runner on ship small H."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from envs import ShipSteering
+from hcgl_torch.agents import REPS, GaussianDiagonalDistribution
+from hcgl_torch.agents.policies import DeterministicPolicy
+from hcgl_torch.blocks import LearningBlock
+from hcgl_torch.graph import ControlGraph
+from hcgl_torch.masked import MaskedRunner
+from hcgl_torch.runner import Runner
+
+RECIPES = Path(__file__).resolve().parent.parent / "recipes"
+if str(RECIPES) not in sys.path:
+    sys.path.insert(0, str(RECIPES))
+
+import ship_steering_small as small  # noqa: E402
+
+
+def ship_small_h(cls: type, R: int, E: int, estimator: str, **kw: object) -> Runner:
+    """The recipe's graph, fitting the high level every 4 episodes and the low level every 3
+    sub-episodes (several fits in a short test)."""
+    env = ShipSteering(small=True, batch_size=[R, E], seed=0)
+    args = small.make_parser().parse_args(["--gpomdp-estimator", estimator])
+    graph = small.hierarchical_graph(env, R, args, high_episodes_per_fit=4)
+    graph.block("low").episodes_per_fit = 3
+    return cls(env, graph, seed=5, **kw)
+
+
+def learned(runner: Runner) -> list[torch.Tensor]:
+    high, low = runner.graph.block("high"), runner.graph.block("low")
+    return [high.agent.policy.weights, high.agent.policy.std, low.agent.distribution.mu,
+            low.agent.distribution.sigma, high.n_fits, low.n_fits, high.returns_sum, low.returns_count]
+
+
+def play(runner: Runner, frozen: bool) -> list:
+    if frozen:  # run 0's low level acts and collects but drops its batches
+        runner.graph.block("low").set_frozen(True, torch.tensor([True, False]))
+    stats = [runner.learn(8), runner.evaluate(3, log=False), runner.learn(5)]
+    return stats + [runner.total_cycles, runner.total_steps, runner.env.rng.counter.clone(),
+                    runner.graph.block("high")._rng.counter.clone()]
+
+
+@pytest.mark.parametrize("estimator,frozen", [("2018", False), ("correct", True)])
+def test_masked_eager_equals_runner(estimator, frozen):
+    """Same episodes, cycles, fits, random streams and J/L as the Runner; the learned
+    parameters and statistics equal up to float rounding (zero-padded sums)."""
+    ref, masked = ship_small_h(Runner, 2, 3, estimator), ship_small_h(MaskedRunner, 2, 3, estimator, compile=False)
+    a, b = play(ref, frozen), play(masked, frozen)
+    for sa, sb in zip(a[:3], b[:3]):
+        assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)
+        assert torch.equal(sa.busy_cycles, sb.busy_cycles)
+        torch.testing.assert_close(sa.J, sb.J, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(sa.L, sb.L, rtol=0, atol=0)
+    assert a[3:5] == b[3:5]
+    assert torch.equal(a[5], b[5]) and torch.equal(a[6], b[6])
+    assert ref.graph.block("low").n_fits.tolist() != [0, 0] and ref.graph.block("high").n_fits.min() >= 2
+    if frozen:
+        assert ref.graph.block("low").n_fits[0] == 0
+    for x, y in zip(learned(ref), learned(masked)):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+    assert not torch.equal(ref.graph.block("high").agent.policy.std, torch.full((2, 2), 40.0))  # it learned
+
+
+def test_masked_compiled_agrees_with_eager():
+    """The compiled cycle plays the same episodes as the eager one, parameters to float rounding."""
+    eager, comp = (ship_small_h(MaskedRunner, 2, 3, "2018", compile=c) for c in (False, True))
+    a, b = eager.learn(8), comp.learn(8)
+    assert torch.equal(a.episodes, b.episodes) and torch.equal(a.steps, b.steps)
+    assert eager.total_cycles == comp.total_cycles
+    for x, y in zip(learned(eager), learned(comp)):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
+
+
+def test_after_a_masked_call_the_runner_continues_identically():
+    """A masked call hands every statistic back to the agents: mixing engines gives the numbers
+    of the Runner alone (and a call with a per-cycle callback runs on the Runner's path)."""
+    ref, mixed = ship_small_h(Runner, 2, 2, "2018"), ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
+    ref.learn(6)
+    mixed.learn(6)
+    seen = []
+    a = ref.evaluate(2, log=False)
+    b = mixed.evaluate(2, callback=lambda td: seen.append(td["observation"].shape), log=False)
+    assert seen and torch.equal(a.steps, b.steps)
+    torch.testing.assert_close(a.J, b.J, rtol=1e-5, atol=1e-5)
+    a, b = ref.learn(6), Runner.learn(mixed, 6)
+    assert torch.equal(a.steps, b.steps)
+    torch.testing.assert_close(learned(ref)[3], learned(mixed)[3], rtol=1e-4, atol=1e-6)
+
+
+def test_unsupported_graphs_and_calls_are_refused():
+    env = ShipSteering(small=True, batch_size=[2, 2], seed=0)
+    policy = DeterministicPolicy(small.ship_tiles())
+    agent = REPS(policy, GaussianDiagonalDistribution(torch.zeros(policy.n_params), 0.4), eps=1.0, runs=2)
+    graph = ControlGraph([LearningBlock("reps", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
+                         env=env)
+    with pytest.raises(NotImplementedError, match="REPS"):
+        MaskedRunner(env, graph)
+    runner = ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
+    with pytest.raises(NotImplementedError, match="run_epochs"):
+        runner.run_epochs([0, 1], 2, 1)
+    with pytest.raises(NotImplementedError, match="rounds"):
+        ship_small_h(MaskedRunner, 2, 2, "2018", rounds=True)
+
+
+def test_recipe_runs_on_the_masked_engine(tmp_path, capsys):
+    from tests.test_recipes import TINY, only_run_dir, run_recipe
+
+    run_recipe("ship_steering_small", ["--engine", "masked", "--out", str(tmp_path), *TINY])
+    folder = only_run_dir(tmp_path)
+    assert (folder / "DONE").exists() and (folder / "trajectories.png").exists()
+    with pytest.raises(ValueError, match="async_epochs"):
+        run_recipe("ship_steering_small", ["--engine", "masked", "--async-epochs", "2", "--out", str(tmp_path),
+                                           *TINY])
+    with pytest.raises(NotImplementedError, match="REPS"):
+        run_recipe("ship_steering_small", ["--engine", "masked", "--setting", "REPS", "--out", str(tmp_path), *TINY])
