@@ -13,6 +13,7 @@ from hcgl_torch.blocks import (
     Selector,
 )
 from hcgl_torch.graph import ControlGraph
+from hcgl_torch.masked import MaskedRunner
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 from hcgl_torch.runner import EpisodeStats, Runner
 
@@ -20,6 +21,6 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Block", "Cycle", "ControlGraph", "EpisodeStats", "FunctionBlock", "GraphError", "Integrator",
-    "LearningBlock", "PID", "RewardAccumulator", "Runner", "RunRNG", "SampleHold", "Selector",
+    "LearningBlock", "MaskedRunner", "PID", "RewardAccumulator", "Runner", "RunRNG", "SampleHold", "Selector",
     "seeds_for_runs",
 ]

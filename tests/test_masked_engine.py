@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -71,7 +72,10 @@ def test_masked_eager_equals_runner(estimator, frozen):
 def test_masked_compiled_agrees_with_eager():
     """The compiled cycle plays the same episodes as the eager one, parameters to float rounding."""
     eager, comp = (ship_small_h(MaskedRunner, 2, 3, "2018", compile=c) for c in (False, True))
-    a, b = eager.learn(8), comp.learn(8)
+    a = eager.learn(8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # an eager fallback would make this test vacuous
+        b = comp.learn(8)
     assert torch.equal(a.episodes, b.episodes) and torch.equal(a.steps, b.steps)
     assert eager.total_cycles == comp.total_cycles
     for x, y in zip(learned(eager), learned(comp)):
@@ -120,3 +124,21 @@ def test_recipe_runs_on_the_masked_engine(tmp_path, capsys):
                                            *TINY])
     with pytest.raises(NotImplementedError, match="REPS"):
         run_recipe("ship_steering_small", ["--engine", "masked", "--setting", "REPS", "--out", str(tmp_path), *TINY])
+
+
+def test_ship_big_h_random_starts_are_the_same():
+    """Ship big H: episodes start at random states, drawn in the masked partial reset from the
+    env's per-run stream, as in the Runner's."""
+    import ship_steering_big as big
+
+    def make(cls: type, **kw: object) -> Runner:
+        env = ShipSteering(small=False, batch_size=[2, 2], seed=0)
+        return cls(env, big.hierarchical_graph(env, 2, big.make_parser().parse_args([])), seed=1, **kw)
+
+    ref, masked = make(Runner), make(MaskedRunner, compile=False)
+    a, b = ref.learn(3), masked.learn(3)  # the third episode of each run starts in a partial reset
+    assert torch.equal(a.steps, b.steps) and ref.total_cycles == masked.total_cycles
+    torch.testing.assert_close(a.J, b.J, rtol=1e-5, atol=1e-5)
+    assert torch.equal(ref.env.rng.counter, masked.env.rng.counter)
+    assert ref.env.rng.counter.tolist() == [2, 2]  # the full reset's draw and the partial one's
+    torch.testing.assert_close(ref.env.state, masked.env.state)

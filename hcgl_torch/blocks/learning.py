@@ -214,12 +214,7 @@ class LearningBlock(Block):
             if not (cycle.all_live and not self.gated):  # else every element is active
                 start, cont = active & start, active & cont
             steps = state["steps"] + cont.to(torch.int64)
-            local_abs = None
-            if self.termination is not None:
-                local_abs = self.termination(obs).reshape(batch).to(torch.bool)
-                local_last = cont & (local_abs | (steps >= self.horizon))
-            else:
-                local_last = cont & (steps >= self.horizon)
+            local_abs, local_last = self.local_ends(obs, cont, steps, batch)
             sub_last = last | local_last
             ends = cont & sub_last
             any_end = bool(ends.any())
@@ -252,6 +247,14 @@ class LearningBlock(Block):
         state["need_start"] = (need_start | local_last) & ~start
         frame.write(self.out_key, action)
         frame.write(self.alarm_key, local_last)
+
+    def local_ends(self, obs: Tensor, cont: Tensor, steps: Tensor, batch: torch.Size) -> tuple[Tensor | None, Tensor]:
+        """The termination predicate's value (``None`` without one) and ``local_last``: the
+        continuing elements whose sub-episode ends by the predicate or the horizon."""
+        if self.termination is None:
+            return None, cont & (steps >= self.horizon)
+        local_abs = self.termination(obs).reshape(batch).to(torch.bool)
+        return local_abs, cont & (local_abs | (steps >= self.horizon))
 
     def _reward(self, frame: Frame) -> Tensor:
         try:

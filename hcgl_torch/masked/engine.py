@@ -7,7 +7,9 @@ parts, as ~540 small eager ops. Here every event is a mask: one cycle (env step,
 pass, episode bookkeeping, masked partial reset, reset pass) touches every element with
 ``torch.where`` / scatters into fixed-size buffers, has no host sync, and is traced by
 ``torch.compile`` into one call. The host reads one small flag tensor per cycle (all runs
-done, a bad action, a full buffer).
+done, a bad action, a full buffer). The one branch left is data-dependent inside the
+compiled code: the partial reset and the reset pass run only on cycles where some element
+starts an episode (``torch.cond``; while episodes are long, most cycles have none).
 
 What is the same as the Runner: the order within a cycle and within each learning block
 (store, fit the due runs, start sub-episodes, act), the episode rules (elements take their
@@ -56,6 +58,10 @@ class MaskedRunner(Runner):
         extra slots per run in the fit buffers beyond ``episodes_per_fit + E`` (a fit batch
         can end up to E sub-episodes past its trigger in one cycle).
     """
+
+    #: skip the partial reset and the reset pass on cycles where no element starts an episode
+    #: (``torch.cond`` when compiled)
+    skip_idle_resets: bool = True
 
     def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
                  log_dir=None, log_per_run: bool = False, rounds: bool = False,  # noqa: ANN001
@@ -128,6 +134,7 @@ class MaskedRunner(Runner):
                 if over:
                     break
         finally:
+            self.state = S["graph"]  # the cycles rebind it
             self._exit(S, masked)
         run = S["run"]
         if self.progress is not None:
@@ -205,15 +212,58 @@ class MaskedRunner(Runner):
         run["ret"] = ret.masked_fill(fresh, 0.0)
         run["disc"] = (run["disc"] * self.gamma).masked_fill(fresh, 1.0)
         run["length"] = length.masked_fill(fresh, 0)
-        # the elements that start an episode: partial reset, then the reset pass on them
-        es, out0 = env.pure_reset(es, reset)
-        frame0 = Frame(batch)
-        for k, v in out0.items():
-            frame0[(k,)] = v
-        graph._pass_body(frame0, S["graph"], reset, no, reset, True, False, True, masked=True)
-        S["env"], S["action"] = es, frame0[graph.action_key]
+        # the elements that start an episode: partial reset, then the reset pass on them; on
+        # cycles where none does (most of them while episodes are long) both are skipped
+        part = {"graph": S["graph"], "env": es, "action": frame[graph.action_key]}
+        if not self.skip_idle_resets:
+            part = self._reset_part(part, reset, distinct=False)
+        elif torch.compiler.is_compiling():
+            part = torch.cond(reset.any(), self._reset_part, _copy_of, (part, reset))
+        elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
+            part = self._reset_part(part, reset, distinct=False)
+        S.update(part)
         broken = no.any()
         for b in graph.learning_blocks:
             st = S["graph"]["blocks"][b.name]
             broken = broken | st["nan"] | st["agent"]["overflow"]
         return torch.stack([~playing.any(), bad, broken])
+
+    def _reset_part(self, part: dict, reset: Tensor, distinct: bool = True) -> dict:
+        """The partial reset of the ``reset`` elements and the reset pass on them, as a pure
+        function of ``part`` (graph state, env state, action): a branch of ``torch.cond``,
+        whose outputs must be new tensors, distinct from each other (``distinct``)."""
+        inputs = [v for _, _, v in _leaves(part)] if distinct else []
+        part = _copy_of(part, None, clone=False)
+        es, out0 = self.env.pure_reset(part["env"], reset)
+        frame0 = Frame(self._batch)
+        for k, v in out0.items():
+            frame0[(k,)] = v
+        no = torch.zeros_like(reset)
+        self.graph._pass_body(frame0, part["graph"], reset, no, reset, True, False, True, masked=True)
+        part["env"], part["action"] = es, frame0[self.graph.action_key]
+        if distinct:
+            seen = list(inputs)
+            for d, k, v in _leaves(part):
+                if any(v is u for u in seen):
+                    v = d[k] = v.clone()
+                seen.append(v)
+        return part
+
+
+def _copy_of(d: dict, reset: Tensor | None = None, clone: bool = True) -> dict:
+    """A copy of a nested dict of tensors: new dicts, and new tensors if ``clone`` (a branch of
+    ``torch.cond`` may not return its inputs)."""
+    return {k: _copy_of(v, None, clone) if isinstance(v, dict) else (v.clone() if clone else v)
+            for k, v in d.items()}
+
+
+
+def _leaves(d: dict) -> list[tuple[dict, object, Tensor]]:
+    """``(container, key, tensor)`` of every tensor in a nested dict."""
+    out = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.extend(_leaves(v))
+        elif isinstance(v, Tensor):
+            out.append((d, k, v))
+    return out

@@ -78,12 +78,7 @@ class MaskedLearning:
             start = active & (first | (need_start & ~last))
             cont = active & ~(first | need_start)
             steps = state["steps"] + cont.to(torch.int64)
-            local_abs = None
-            if b.termination is not None:
-                local_abs = b.termination(obs).reshape(batch).to(torch.bool)
-                local_last = cont & (local_abs | (steps >= b.horizon))
-            else:
-                local_last = cont & (steps >= b.horizon)
+            local_abs, local_last = b.local_ends(obs, cont, steps, batch)
             sub_last = last | local_last
             ends = cont & sub_last
             learning = cycle.learning
