@@ -239,12 +239,18 @@ class LearningBlock(Block):
             action = where(emit, new_action.to(action.dtype), action)
             if self.check_nan and bool(torch.isnan(action).any()):
                 raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
+        self.finish(frame, state, obs, action, held, emit, steps, start, local_last)
+
+    def finish(self, frame: Frame, state: dict, obs: Tensor, action: Tensor, held: Tensor | None, emit: Tensor,
+               steps: Tensor, start: Tensor, local_last: Tensor) -> None:
+        """The end of an evaluation (both engines): store the held action and the step
+        bookkeeping, write the action and the alarm."""
         state["action"] = action
         if self._tracks_steps:
             state["held_for"] = held.masked_fill(emit, 0)
             state["prev_obs"] = where(emit, obs, state["prev_obs"])
         state["steps"] = steps.masked_fill(start, 0)
-        state["need_start"] = (need_start | local_last) & ~start
+        state["need_start"] = (state["need_start"] | local_last) & ~start
         frame.write(self.out_key, action)
         frame.write(self.alarm_key, local_last)
 

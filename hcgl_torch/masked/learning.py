@@ -98,14 +98,7 @@ class MaskedLearning:
         state["rng"] = rng.counter
         if b.check_nan:
             state["nan"] = state["nan"] | torch.isnan(action).any()
-        state["action"] = action
-        if b._tracks_steps:
-            state["held_for"] = held.masked_fill(emit, 0)
-            state["prev_obs"] = where(emit, obs, state["prev_obs"])
-        state["steps"] = steps.masked_fill(start, 0)
-        state["need_start"] = (need_start | local_last) & ~start
-        frame.write(b.out_key, action)
-        frame.write(b.alarm_key, local_last)
+        b.finish(frame, state, obs, action, held, emit, steps, start, local_last)
 
     def _transition(self, frame: Frame, state: dict, obs: Tensor, r: Tensor, local_abs: Tensor | None,
                     sub_last: Tensor, held: Tensor | None, view) -> dict[str, Tensor]:  # noqa: ANN001
