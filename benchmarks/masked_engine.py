@@ -5,8 +5,10 @@
 Both drive the recipe's hierarchical graph (GPOMDP high level, PGPE low level, the paper's
 settings) on the same env batch with the same seed; each repeat runs one ``learn(episodes)``
 call of each, alternated in one process (this VM's speed drifts between minutes), after a
-warm-up call of each that also compiles the masked cycle. Printed: µs per control cycle,
-and the ratio. The two engines play the same episodes (same cycle counts: checked).
+warm-up call of each that also compiles the masked cycle. The masked engine runs twice:
+with the reset pass behind ``torch.cond`` (its default) and on every cycle
+(``skip_idle_resets = False``). Printed: µs per control cycle, and the ratio to the Runner.
+The engines play the same episodes (same cycle counts: checked).
 """
 
 from __future__ import annotations
@@ -52,7 +54,10 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(1)
     R, E = args.batch
+    every_cycle = make(MaskedRunner, R, E, args.estimator, compile=True)
+    every_cycle.skip_idle_resets = False  # the reset pass on every cycle, not behind torch.cond
     engines = {"Runner": make(Runner, R, E, args.estimator),
+               "MaskedRunner, reset pass every cycle": every_cycle,
                "MaskedRunner": make(MaskedRunner, R, E, args.estimator, compile=True)}
     for name, runner in engines.items():  # warm-up (and compile)
         t0 = time.perf_counter()
@@ -64,7 +69,7 @@ def main() -> None:
         for name, runner in engines.items():
             us, cycles[name] = us_per_cycle(runner, args.episodes)
             times[name].append(us)
-        same = cycles["Runner"] == cycles["MaskedRunner"]
+        same = len(set(cycles.values())) == 1
         print(f"repeat {rep}: " + ", ".join(f"{n} {times[n][-1]:.0f} µs" for n in engines)
               + f" ({cycles['Runner']} cycles{'' if same else ', cycle counts differ: ' + str(cycles)})", flush=True)
     med = {n: statistics.median(v) for n, v in times.items()}

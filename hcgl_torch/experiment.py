@@ -145,6 +145,7 @@ class Experiment:
         engine = config.options.get("engine", "runner")
         if engine not in ("runner", "masked"):
             raise ValueError(f"engine must be 'runner' or 'masked', got {engine!r}")
+        runner_kw = {"rounds": bool(config.options.get("rounds", False))}
         if engine == "masked":
             from hcgl_torch.masked import MaskedRunner
 
@@ -153,6 +154,9 @@ class Experiment:
                 raise ValueError("the masked engine runs all runs in step: it does not support async_epochs")
             if config.options.get("rounds", False) and env.batch_size.numel() > config.runs:
                 raise ValueError("the masked engine does not support learning rounds (rounds=True with E > 1)")
+            runner_cls, runner_kw = MaskedRunner, {"compile": bool(config.options.get("compile", True))}
+        else:
+            runner_cls = Runner
         if run_dir is None:
             self.dir = new_run_dir(config.out, f"{config.experiment}_{config.setting}")
             self.resumed = False
@@ -161,14 +165,7 @@ class Experiment:
             self.resumed = (self.dir / "checkpoint.pt").exists()
         if self.resumed:  # before the runner opens a TensorBoard file in the folder
             self._check_same_config()
-        if engine == "masked":
-            from hcgl_torch.masked import MaskedRunner
-
-            self.runner = MaskedRunner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True,
-                                       compile=bool(config.options.get("compile", True)))
-        else:
-            self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True,
-                                 rounds=bool(config.options.get("rounds", False)))
+        self.runner = runner_cls(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True, **runner_kw)
         self.metrics: list[tuple[int, int, float, float]] = []
         self.epoch_seconds: list[float] = []
 

@@ -210,24 +210,17 @@ class Runner:
         partial fit batches dropped, and starts the next phase in the same cycle.
         ``on_start(p, runs)`` is called before the runs in ``runs`` start phase ``p``,
         ``on_end(p, runs)`` right after their phase ``p`` ended."""
-        env, graph, R = self.env, self.graph, self.runs
+        R = self.runs
         if any(ph.episodes < 1 for ph in phases):
             raise ValueError(f"every learn/evaluate call needs n_episodes >= 1, got {[ph.episodes for ph in phases]}")
         P = len(phases)
         everyone = torch.ones(R, dtype=torch.bool)
         if on_start is not None:
             on_start(0, everyone)
-        graph.set_learning(phases[0].learning)
-        for block in graph.learning_blocks:
-            block.reset_counters()
-        td = env.reset()
+        td = self._begin_call(phases[0].learning)
         batch = td.batch_size
         dev = td.device
         ones = torch.ones(batch, dtype=torch.bool, device=dev)
-        self.state = graph.new_state()
-        frame = Frame.from_tensordict(td)
-        graph.run_pass(frame, self.state, first=ones, last=~ones, live=ones)
-        td.set(graph.action_key, frame[graph.action_key])
         per_run = (R, -1)
         E = batch.numel() // R
         element = torch.arange(E, device=dev)
@@ -336,6 +329,22 @@ class Runner:
         n = out["episodes"].clamp(min=1).to(torch.float64)
         return [EpisodeStats(J=out["J"][p] / n[p], L=out["L"][p] / n[p], episodes=out["episodes"][p],
                              steps=out["steps"][p], busy_cycles=out["busy"][p]) for p in range(P)]
+
+    def _begin_call(self, learning: bool) -> TensorDictBase:
+        """The start of a learn/evaluate call: set the learning flag, drop partial fit batches,
+        reset every env and run the episode-start pass, which creates the graph state. Returns
+        the reset tensordict with the first action set."""
+        graph = self.graph
+        graph.set_learning(learning)
+        for block in graph.learning_blocks:
+            block.reset_counters()
+        td = self.env.reset()
+        ones = torch.ones(td.batch_size, dtype=torch.bool, device=td.device)
+        self.state = graph.new_state()
+        frame = Frame.from_tensordict(td)
+        graph.run_pass(frame, self.state, first=ones, last=~ones, live=ones)
+        td.set(graph.action_key, frame[graph.action_key])
+        return td
 
     def _next_phase(self, over: Tensor, phase: Tensor, P: int, out: dict, sums: tuple,
                     on_start: Callable[[int, Tensor], None] | None, on_end: Callable[[int, Tensor], None] | None,

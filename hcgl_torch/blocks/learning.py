@@ -285,17 +285,23 @@ class LearningBlock(Block):
                sub_last: Tensor, held: Tensor | None, cont: Tensor) -> None:
         """Hand the agent this cycle's transitions (only the entries it reads)."""
         agent, view = self.agent, self._runs_view
-        want = agent.transition_keys
+        entries = self.transition_entries(frame, state, obs, r, local_abs, sub_last, held, view)
+        transition = TensorDict(entries, batch_size=(agent.runs, obs.numel() // (obs.shape[-1] * agent.runs)))
+        agent.store(transition, view(cont))
+
+    def transition_entries(self, frame: Frame, state: dict, obs: Tensor, r: Tensor, local_abs: Tensor | None,
+                           sub_last: Tensor, held: Tensor | None, view: Callable[[Tensor], Tensor]) -> dict:
+        """This cycle's transitions as ``[R, E, ...]`` tensors (``view`` reshapes a batch tensor),
+        only the entries the agent reads (both engines)."""
         entries = {"reward": view(r), "last": view(sub_last)}
-        if "absorbing" in want:
+        if "absorbing" in self.agent.transition_keys:
             absorbing = frame.get(("terminated",))
-            absorbing = absorbing.reshape(cont.shape) if absorbing is not None else torch.zeros_like(cont)
+            absorbing = absorbing.reshape(sub_last.shape) if absorbing is not None else torch.zeros_like(sub_last)
             entries["absorbing"] = view(absorbing if local_abs is None else absorbing | local_abs)
         if self._tracks_steps:
             entries.update(observation=view(state["prev_obs"]), action=view(state["action"]),
                            next_observation=view(obs), duration=view(held))
-        transition = TensorDict(entries, batch_size=(agent.runs, obs.numel() // (obs.shape[-1] * agent.runs)))
-        agent.store(transition, view(cont))
+        return entries
 
     def _init_state(self, state: dict, obs: Tensor, batch: torch.Size) -> None:
         probe = self.agent.act(self._runs_view(obs), torch.zeros(self._runs_view(obs).shape[:2], dtype=torch.bool,

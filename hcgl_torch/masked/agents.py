@@ -48,15 +48,38 @@ class MaskedAgent:
     :param segments: the most sub-episodes a fit batch can hold (``N``).
     """
 
+    #: the agent's attributes taken as they are, and those padded to a number of slots
+    _keys: tuple[str, ...] = ()
+
     def __init__(self, agent: Agent, envs: int, steps: int, segments: int) -> None:
         self.agent, self.runs, self.envs = agent, agent.runs, int(envs)
         self.steps, self.slots = int(steps), int(segments)
+        if getattr(agent, "fit_partial", False):
+            raise NotImplementedError(f"the masked engine does not support {type(agent).__name__}(fit_partial=True)")
+
+    def _padded(self) -> dict[str, int]:
+        """Attributes with a slot dim (dim 1) and the slots they get in the engine."""
+        return {}
+
+    def _params(self) -> dict[str, Tensor]:
+        """The learned parameters (``nn.Parameter`` s of the agent), by state key."""
+        raise NotImplementedError
 
     def enter(self) -> dict[str, Tensor]:
-        raise NotImplementedError
+        """The agent's statistics and parameters as the engine's state dict."""
+        a = self.agent
+        st = {k: getattr(a, k) for k in self._keys}
+        st.update({k: _fit_to(getattr(a, k), n) for k, n in self._padded().items()})
+        st.update({k: p.detach().clone() for k, p in self._params().items()})
+        st["overflow"] = torch.zeros((), dtype=torch.bool)
+        return st
 
     def exit(self, st: dict[str, Tensor]) -> None:
-        raise NotImplementedError
+        """Write the state back into the agent (the event-driven agent's layout)."""
+        for k in (*self._keys, *self._padded()):
+            setattr(self.agent, k, st[k])
+        for k, p in self._params().items():
+            p.data.copy_(st[k])
 
 
 class MaskedGPOMDP(MaskedAgent):
@@ -64,30 +87,20 @@ class MaskedGPOMDP(MaskedAgent):
 
     _keys = ("_g", "_t", "_disc", "_s", "_segments", "_used", "_p")
 
-    def enter(self) -> dict[str, Tensor]:
+    def _padded(self) -> dict[str, int]:
         a = self.agent
-        if a.fit_partial:
-            raise NotImplementedError("the masked engine does not support GPOMDP(fit_partial=True)")
-        st = {k: getattr(a, k) for k in self._keys}
-        for k in ("_a", "_b", "_c"):
-            if getattr(a, k) is not None:
-                st[k] = _fit_to(getattr(a, k), self.steps)
+        out = {k: self.steps for k in ("_a", "_b", "_c") if getattr(a, k) is not None}
         if a.estimator == "2018":
-            for k in ("_seg_g", "_seg_s", "_seg_t"):
-                st[k] = _fit_to(getattr(a, k), self.slots + 1)
-        st["W"], st["std"] = a.policy.weights.detach().clone(), a.policy.std.detach().clone()
-        st["overflow"] = torch.zeros((), dtype=torch.bool)
-        return st
+            out.update({k: self.slots + 1 for k in ("_seg_g", "_seg_s", "_seg_t")})
+        return out
+
+    def _params(self) -> dict[str, Tensor]:
+        return {"W": self.agent.policy.weights, "std": self.agent.policy.std}
 
     def exit(self, st: dict[str, Tensor]) -> None:
-        a = self.agent
-        for k, v in st.items():
-            if k.startswith("_"):
-                setattr(a, k, v)
-        if a.estimator == "2018":
-            a._cap = self.slots + 1
-        a.policy.weights.data.copy_(st["W"])
-        a.policy.std.data.copy_(st["std"])
+        super().exit(st)
+        if self.agent.estimator == "2018":
+            self.agent._cap = self.slots + 1
 
     def start(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> None:
         self._close(st, mask & (st["_t"] > 0))  # an unfinished segment still counts
@@ -186,25 +199,15 @@ class MaskedPGPE(MaskedAgent):
 
     _keys = ("theta", "_ret", "_disc", "_steps", "_origin", "_count")
 
-    def enter(self) -> dict[str, Tensor]:
-        a = self.agent
-        if a.fit_partial:
-            raise NotImplementedError("the masked engine does not support PGPE(fit_partial=True)")
-        st = {k: getattr(a, k) for k in self._keys}
-        for k in ("_buf_theta", "_buf_j", "_buf_origin"):
-            st[k] = _fit_to(getattr(a, k), self.slots + 1)
-        st["mu"], st["sigma"] = a.distribution.mu.detach().clone(), a.distribution.sigma.detach().clone()
-        st["overflow"] = torch.zeros((), dtype=torch.bool)
-        return st
+    def _padded(self) -> dict[str, int]:
+        return {k: self.slots + 1 for k in ("_buf_theta", "_buf_j", "_buf_origin")}
+
+    def _params(self) -> dict[str, Tensor]:
+        return {"mu": self.agent.distribution.mu, "sigma": self.agent.distribution.sigma}
 
     def exit(self, st: dict[str, Tensor]) -> None:
-        a = self.agent
-        for k, v in st.items():
-            if k.startswith("_") or k == "theta":
-                setattr(a, k, v)
-        a._capacity = self.slots + 1
-        a.distribution.mu.data.copy_(st["mu"])
-        a.distribution.sigma.data.copy_(st["sigma"])
+        super().exit(st)
+        self.agent._capacity = self.slots + 1
 
     def start(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> None:
         a, m = self.agent, mask.unsqueeze(-1)

@@ -101,16 +101,9 @@ class MaskedRunner(Runner):
         if phase.episodes < 1:
             raise ValueError(f"every learn/evaluate call needs n_episodes >= 1, got {phase.episodes}")
         env, graph, R = self.env, self.graph, self.runs
-        graph.set_learning(phase.learning)
-        for block in graph.learning_blocks:
-            block.reset_counters()
-        td = env.reset()
+        td = self._begin_call(phase.learning)  # the first pass creates the state (eagerly)
         batch = td.batch_size
         E = batch.numel() // R
-        ones = torch.ones(batch, dtype=torch.bool)
-        self.state = graph.new_state()
-        frame = Frame.from_tensordict(td)
-        graph.run_pass(frame, self.state, first=ones, last=~ones, live=ones)  # creates the state (eager)
         masked = self._enter(E)
         self._batch = batch
         target = torch.full((R,), phase.episodes, dtype=torch.int64)
@@ -121,7 +114,7 @@ class MaskedRunner(Runner):
                "sum_l": torch.zeros(R, dtype=f64), "steps": torch.zeros(R, dtype=i64),
                "busy": torch.zeros(R, dtype=i64), "ret": torch.zeros(batch, dtype=f64),
                "disc": torch.ones(batch, dtype=f64), "length": torch.zeros(batch, dtype=i64)}
-        S = {"graph": self.state, "env": env.pure_state(), "action": frame[graph.action_key], "run": run}
+        S = {"graph": self.state, "env": env.pure_state(), "action": td.get(graph.action_key), "run": run}
         try:
             while True:
                 flags = self._cycle_fn(S)

@@ -84,7 +84,7 @@ class MaskedLearning:
             learning = cycle.learning
             if learning is not False:
                 stores, fits = (cont, ends) if learning is True else (cont & learning, ends & learning)
-                tr = self._transition(frame, state, obs, r, local_abs, sub_last, held, view)
+                tr = b.transition_entries(frame, state, obs, r, local_abs, sub_last, held, view)
                 ag.store(st, tr, view(stores))
                 self._fit(state, st, view(stores), view(fits))
             self._log_returns(state, r, cont, ends, view)
@@ -99,20 +99,6 @@ class MaskedLearning:
         if b.check_nan:
             state["nan"] = state["nan"] | torch.isnan(action).any()
         b.finish(frame, state, obs, action, held, emit, steps, start, local_last)
-
-    def _transition(self, frame: Frame, state: dict, obs: Tensor, r: Tensor, local_abs: Tensor | None,
-                    sub_last: Tensor, held: Tensor | None, view) -> dict[str, Tensor]:  # noqa: ANN001
-        """This cycle's transitions (only the entries the agent reads), as ``LearningBlock._store``."""
-        b = self.block
-        entries = {"reward": view(r), "last": view(sub_last)}
-        if "absorbing" in b.agent.transition_keys:
-            absorbing = frame.get(("terminated",))
-            absorbing = absorbing.reshape(sub_last.shape) if absorbing is not None else torch.zeros_like(sub_last)
-            entries["absorbing"] = view(absorbing if local_abs is None else absorbing | local_abs)
-        if b._tracks_steps:
-            entries.update(observation=view(state["prev_obs"]), action=view(state["action"]),
-                           next_observation=view(obs), duration=view(held))
-        return entries
 
     def _fit(self, state: dict, st: dict, stores: Tensor, ends: Tensor) -> None:
         """Count toward each run's fit trigger; fit the due runs (frozen ones drop their batch)."""
