@@ -1,13 +1,17 @@
 """Runs in step against runs on their own (``Runner.run_epochs``): cycles and wall clock.
 
     python benchmarks/async_epochs.py [--runs 100] [--envs 10] [--epochs 2] [--episodes 200] [--repeats 2]
+                                      [--engine runner|masked]
 
 Plays ship-small H_GPOMDP_PGPE, built as ``recipes/ship_steering_small.py`` does (eager env
 step), for epochs 0..``--epochs`` both ways, alternating, in one process: in step
 (``learn`` / ``evaluate`` in turn: every phase ends with the batch's slowest run) and with
 every run on its own (``run_epochs``: a run goes on as soon as its own phase ends). Prints
 the cycles and seconds of each (median over repeats) and their ratios, and checks that both
-give every run the same J and L.
+give every run the same J and L. With ``--engine masked`` both protocols run on the compiled
+``MaskedRunner`` (after an untimed warm-up of each that compiles its cycles); its two
+protocols use different compiled graphs, whose rounding makes some runs' trajectories drift
+apart, so it prints how many (run, epoch) values differ instead of checking them.
 """
 
 from __future__ import annotations
@@ -27,24 +31,28 @@ sys.path.insert(0, str(ROOT))
 import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
-from hcgl_torch import Runner  # noqa: E402
+from hcgl_torch import MaskedRunner, Runner  # noqa: E402
 
 
-def play(on_their_own: bool, args: argparse.Namespace) -> tuple[int, float, torch.Tensor]:
+def play(on_their_own: bool, args: argparse.Namespace, epochs: int | None = None, episodes: int | None = None,
+         eval_episodes: int | None = None) -> tuple[int, float, torch.Tensor]:
     """(cycles, seconds, per-run J and L ``[R, epochs, 2]``) of one protocol."""
     env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=0, compile_step=False)
     recipe_args = small.make_parser().parse_args(["--runs", str(args.runs)])
-    runner = Runner(env, small.hierarchical_graph(env, args.runs, recipe_args), seed=0)
-    epochs = list(range(args.epochs + 1))
+    graph = small.hierarchical_graph(env, args.runs, recipe_args)
+    runner = MaskedRunner(env, graph, seed=0) if args.engine == "masked" else Runner(env, graph, seed=0)
+    epochs = list(range((args.epochs if epochs is None else epochs) + 1))
+    episodes = args.episodes if episodes is None else episodes
+    eval_episodes = args.eval_episodes if eval_episodes is None else eval_episodes
     t0 = time.perf_counter()
     if on_their_own:
-        stats = runner.run_epochs(epochs, args.episodes, args.eval_episodes)
+        stats = runner.run_epochs(epochs, episodes, eval_episodes)
     else:
         stats = []
         for epoch in epochs:
             if epoch > 0:
-                runner.learn(args.episodes)
-            stats.append(runner.evaluate(args.eval_episodes))
+                runner.learn(episodes)
+            stats.append(runner.evaluate(eval_episodes))
     dt = time.perf_counter() - t0
     return runner.total_cycles, dt, torch.stack([torch.stack([s.J, s.L], 1) for s in stats], 1)
 
@@ -58,19 +66,32 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--engine", choices=["runner", "masked"], default="runner")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), ship small H, R x E = {args.runs} x {args.envs}, "
-          f"epochs 0..{args.epochs}, {args.episodes} learning / {args.eval_episodes} evaluation episodes")
+          f"epochs 0..{args.epochs}, {args.episodes} learning / {args.eval_episodes} evaluation episodes, "
+          f"engine {args.engine}")
+    if args.engine == "masked":
+        for mode in (False, True):
+            t0 = time.perf_counter()
+            play(mode, args, epochs=1, episodes=2, eval_episodes=1)
+            print(f"warm-up ({'on their own' if mode else 'in step'}): {time.perf_counter() - t0:.0f} s", flush=True)
     results: dict[bool, list[tuple[int, float]]] = {False: [], True: []}
     reference = None
     for _ in range(args.repeats):
         for mode in (False, True):  # alternated, so that both see the same machine
             cycles, seconds, jl = play(mode, args)
             results[mode].append((cycles, seconds))
+            print(f"{'on their own' if mode else 'in step'}: {cycles} cycles, {seconds:.1f} s", flush=True)
             if reference is None:
                 reference = jl
-            torch.testing.assert_close(jl, reference, rtol=1e-6, atol=1e-6)
+            if args.engine == "runner":
+                torch.testing.assert_close(jl, reference, rtol=1e-6, atol=1e-6)
+            else:  # two compiled graphs round differently, and trajectories drift apart from there
+                off = ~torch.isclose(jl, reference, rtol=1e-6, atol=1e-6)
+                print(f"  {int(off.any(-1).sum())} of {off.shape[0] * off.shape[1]} (run, epoch) J/L differ "
+                      f"from the first play; mean J per epoch {jl[..., 0].mean(0).tolist()}", flush=True)
     rows = {}
     for mode, label in ((False, "in step"), (True, "on their own")):
         cycles = results[mode][0][0]
@@ -78,7 +99,8 @@ def main() -> None:
         rows[mode] = (cycles, seconds)
         print(f"{label:>13}: {cycles:8d} cycles  {seconds:7.1f} s  {1e3 * seconds / cycles:5.2f} ms/cycle")
     (c0, s0), (c1, s1) = rows[False], rows[True]
-    print(f"ratio in step / on their own: cycles {c0 / c1:.2f}x, wall clock {s0 / s1:.2f}x; same J and L per run")
+    same = "same J and L per run" if args.engine == "runner" else "J and L as printed above"
+    print(f"ratio in step / on their own: cycles {c0 / c1:.2f}x, wall clock {s0 / s1:.2f}x; {same}")
 
 
 if __name__ == "__main__":

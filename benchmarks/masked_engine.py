@@ -1,6 +1,7 @@
 """The masked engine (`MaskedRunner`) against the event-driven `Runner` on ship small H.
 
-    python benchmarks/masked_engine.py [--batch 100 10] [--episodes 20] [--repeats 3]
+    python benchmarks/masked_engine.py [--batch 100 10] [--episodes 20] [--repeats 3] [--threads 1]
+                                       [--skip-every-cycle]
 
 Both drive the recipe's hierarchical graph (GPOMDP high level, PGPE low level, the paper's
 settings) on the same env batch with the same seed; each repeat runs one ``learn(episodes)``
@@ -51,14 +52,17 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=20, help="episodes per run in each timed learn call")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--estimator", default="2018", choices=["2018", "correct"])
+    p.add_argument("--threads", type=int, default=1, help="torch threads (2: OpenMP kernels; only on a quiet machine)")
+    p.add_argument("--skip-every-cycle", action="store_true", help="leave out the reset-pass-every-cycle variant")
     args = p.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     R, E = args.batch
-    every_cycle = make(MaskedRunner, R, E, args.estimator, compile=True)
-    every_cycle.skip_idle_resets = False  # the reset pass on every cycle, not behind torch.cond
-    engines = {"Runner": make(Runner, R, E, args.estimator),
-               "MaskedRunner, reset pass every cycle": every_cycle,
-               "MaskedRunner": make(MaskedRunner, R, E, args.estimator, compile=True)}
+    engines = {"Runner": make(Runner, R, E, args.estimator)}
+    if not args.skip_every_cycle:
+        every_cycle = make(MaskedRunner, R, E, args.estimator, compile=True)
+        every_cycle.skip_idle_resets = False  # the reset pass on every cycle, not behind torch.cond
+        engines["MaskedRunner, reset pass every cycle"] = every_cycle
+    engines["MaskedRunner"] = make(MaskedRunner, R, E, args.estimator, compile=True)
     for name, runner in engines.items():  # warm-up (and compile)
         t0 = time.perf_counter()
         runner.learn(args.episodes)
@@ -73,7 +77,8 @@ def main() -> None:
         print(f"repeat {rep}: " + ", ".join(f"{n} {times[n][-1]:.0f} µs" for n in engines)
               + f" ({cycles['Runner']} cycles{'' if same else ', cycle counts differ: ' + str(cycles)})", flush=True)
     med = {n: statistics.median(v) for n, v in times.items()}
-    print(f"\nship small H, batch [{R}, {E}], 1 thread, learn({args.episodes}), median of {args.repeats}")
+    print(f"\nship small H, batch [{R}, {E}], {args.threads} thread(s), learn({args.episodes}), "
+          f"median of {args.repeats}")
     print("| engine | µs per cycle | speed-up |\n|---|---|---|")
     for n in engines:
         print(f"| {n} | {med[n]:.0f} | {med['Runner'] / med[n]:.2f}x |")

@@ -124,7 +124,8 @@ class Experiment:
     own (:meth:`~hcgl_torch.runner.Runner.run_epochs`) between checkpoints, which are then
     written every K epochs (and each epoch's wall clock is the K epochs' share).
     ``config.options["engine"] = "masked"`` runs the learn / evaluate calls on the masked
-    engine (:class:`~hcgl_torch.masked.MaskedRunner`; not with async epochs or rounds).
+    engine (:class:`~hcgl_torch.masked.MaskedRunner`; not with rounds, nor with async epochs and a
+    ``before_epoch`` hook).
     """
 
     def __init__(self, config: ExperimentConfig, env, graph: ControlGraph,
@@ -150,8 +151,9 @@ class Experiment:
             from hcgl_torch.masked import MaskedRunner
 
             MaskedRunner.check_supported(env, graph)
-            if self.async_epochs:
-                raise ValueError("the masked engine runs all runs in step: it does not support async_epochs")
+            if self.async_epochs and before_epoch is not None:
+                raise ValueError("the masked engine runs async epochs without before_epoch hooks (use the runner "
+                                 "engine, or no async_epochs)")
             if config.options.get("rounds", False) and env.batch_size.numel() > config.runs:
                 raise ValueError("the masked engine does not support learning rounds (rounds=True with E > 1)")
             runner_cls, runner_kw = MaskedRunner, {"compile": bool(config.options.get("compile", True))}

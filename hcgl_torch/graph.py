@@ -253,9 +253,11 @@ class ControlGraph(TensorDictSequential):
         self._check_action(frame[self.action_key], frame.batch_size)
 
     def _pass_body(self, frame: Frame, state: dict, first: Tensor, last: Tensor, live: Tensor,
-                   any_first: bool, all_live: bool, reset_only: bool, masked: bool = False) -> None:
+                   any_first: bool, all_live: bool, reset_only: bool, masked: bool = False,
+                   learning: Tensor | None = None) -> None:
         """:meth:`run_pass` without the action check (host syncs stay out of a compiled pass);
-        ``masked``: the masked engine's pass (:mod:`hcgl_torch.masked`)."""
+        ``masked``: the masked engine's pass (:mod:`hcgl_torch.masked`); ``learning``: a bool
+        ``[*batch]`` mask that replaces the :meth:`set_learning` flag for this pass."""
         batch = frame.batch_size
         if any_first:
             first = first & live
@@ -278,7 +280,9 @@ class ControlGraph(TensorDictSequential):
             frame[LAST_ACTION_KEY] = where(first, torch.zeros_like(last_action), last_action) if any_first \
                 else last_action
         # a graph without learning blocks ignores the flag: a compiled pass is not re-traced for it
-        learning = self.learning if self.learning_blocks else False
+        if learning is None:
+            learning = self.learning
+        learning = learning if self.learning_blocks else False
         p = Pass(frame, state["blocks"], prev, learning, any_first, all_live, reset_only, masked)
         for block in self.blocks:
             block.run(p, first, last, live, any_first, all_live)

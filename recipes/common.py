@@ -97,7 +97,7 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
                         "no run waits for the slowest; checkpoints every K epochs); 0: all runs in step")
     p.add_argument("--engine", choices=["runner", "masked"], default="runner",
                    help="runner: the event-driven Runner; masked: the whole cycle as one compiled, sync-free "
-                        "function (hcgl_torch.masked; GPOMDP/PGPE graphs, runs in step, no rounds)")
+                        "function (hcgl_torch.masked; GPOMDP/PGPE graphs, no rounds)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="torch.compile the env step (falls back to eager where compiling fails)")

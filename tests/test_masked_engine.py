@@ -70,13 +70,16 @@ def test_masked_eager_equals_runner(estimator, frozen):
 
 
 def test_masked_compiled_agrees_with_eager():
-    """The compiled cycle plays the same episodes as the eager one, parameters to float rounding."""
+    """The compiled cycle plays the same episodes as the eager one, parameters to float
+    rounding: runs at their own pace (the per-element learning mask), then a learn call (its
+    own compiled cycle, on the state keys the first one was specialised on)."""
     eager, comp = (ship_small_h(MaskedRunner, 2, 3, "2018", compile=c) for c in (False, True))
-    a = eager.learn(8)
+    a = [*eager.run_epochs([1, 2], 6, 3), eager.learn(8)]
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # an eager fallback would make this test vacuous
-        b = comp.learn(8)
-    assert torch.equal(a.episodes, b.episodes) and torch.equal(a.steps, b.steps)
+        b = [*comp.run_epochs([1, 2], 6, 3), comp.learn(8)]
+    for sa, sb in zip(a, b):
+        assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)
     assert eager.total_cycles == comp.total_cycles
     for x, y in zip(learned(eager), learned(comp)):
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
@@ -107,10 +110,46 @@ def test_unsupported_graphs_and_calls_are_refused():
     with pytest.raises(NotImplementedError, match="REPS"):
         MaskedRunner(env, graph)
     runner = ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
-    with pytest.raises(NotImplementedError, match="run_epochs"):
-        runner.run_epochs([0, 1], 2, 1)
+    with pytest.raises(NotImplementedError, match="before_epoch"):
+        runner.run_epochs([0, 1], 2, 1, before_epoch=lambda epoch, graph, runs: None)
     with pytest.raises(NotImplementedError, match="rounds"):
         ship_small_h(MaskedRunner, 2, 2, "2018", rounds=True)
+
+
+def scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(folder))
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+@pytest.mark.parametrize("estimator", ["2018", "correct"])
+def test_masked_run_epochs_equals_runner(tmp_path, estimator):
+    """Runs at their own pace: each run moves on to its next phase inside the masked cycle.
+    Same per-epoch stats, cycles, random streams, learned parameters and logged scalars as
+    the Runner's ``run_epochs`` (runs in different phases on the same cycles)."""
+    ref = ship_small_h(Runner, 2, 3, estimator, log_dir=tmp_path / "ref")
+    masked = ship_small_h(MaskedRunner, 2, 3, estimator, compile=False, log_dir=tmp_path / "masked")
+    a, b = ref.run_epochs([0, 1, 2, 3], 8, 3), masked.run_epochs([0, 1, 2, 3], 8, 3)
+    assert len(a) == len(b) == 4
+    for sa, sb in zip(a, b):
+        assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)
+        assert torch.equal(sa.busy_cycles, sb.busy_cycles)
+        torch.testing.assert_close(sa.J, sb.J, rtol=1e-5, atol=1e-5)
+    assert (ref.total_cycles, ref.total_steps) == (masked.total_cycles, masked.total_steps)
+    assert torch.equal(ref.run_cycles, masked.run_cycles) and ref.run_cycles[0] != ref.run_cycles[1]
+    assert torch.equal(ref.env.rng.counter, masked.env.rng.counter)
+    for x, y in zip(learned(ref), learned(masked)):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+    ref.close()
+    masked.close()
+    want, got = scalars(tmp_path / "ref"), scalars(tmp_path / "masked")
+    assert set(want) == set(got) and "low/return" in want and "learn/J" in want
+    for tag in want:
+        assert [s for s, _ in want[tag]] == [s for s, _ in got[tag]], tag
+        torch.testing.assert_close(torch.tensor([v for _, v in got[tag]]), torch.tensor([v for _, v in want[tag]]),
+                                   rtol=1e-4, atol=1e-4, msg=tag)
 
 
 def test_recipe_runs_on_the_masked_engine(tmp_path, capsys):
@@ -119,9 +158,9 @@ def test_recipe_runs_on_the_masked_engine(tmp_path, capsys):
     run_recipe("ship_steering_small", ["--engine", "masked", "--out", str(tmp_path), *TINY])
     folder = only_run_dir(tmp_path)
     assert (folder / "DONE").exists() and (folder / "trajectories.png").exists()
-    with pytest.raises(ValueError, match="async_epochs"):
-        run_recipe("ship_steering_small", ["--engine", "masked", "--async-epochs", "2", "--out", str(tmp_path),
-                                           *TINY])
+    run_recipe("ship_steering_small", ["--engine", "masked", "--async-epochs", "2", "--out", str(tmp_path / "async"),
+                                       *TINY])
+    assert (only_run_dir(tmp_path / "async") / "DONE").exists()
     with pytest.raises(NotImplementedError, match="REPS"):
         run_recipe("ship_steering_small", ["--engine", "masked", "--setting", "REPS", "--out", str(tmp_path), *TINY])
 

@@ -7,7 +7,7 @@ parts, as ~540 small eager ops. Here every event is a mask: one cycle (env step,
 pass, episode bookkeeping, masked partial reset, reset pass) touches every element with
 ``torch.where`` / scatters into fixed-size buffers, has no host sync, and is traced by
 ``torch.compile`` into one call. The host reads one small flag tensor per cycle (all runs
-done, a bad action, a full buffer). The one branch left is data-dependent inside the
+done, a bad action, a full buffer, a run moved on to its next phase). The one branch left is data-dependent inside the
 compiled code: the partial reset and the reset pass run only on cycles where some element
 starts an episode (``torch.cond``; while episodes are long, most cycles have none).
 
@@ -22,9 +22,10 @@ machines' would; compare runs within one engine.
 What it supports (refused with a clear error otherwise): envs with a pure step
 (``BatchedEnv._pure_transition``: ShipSteering, Segway); function and dynamical blocks and
 reward accumulators; learning blocks with GPOMDP or PGPE agents (episode- or step-count fit
-triggers, frozen runs); :meth:`learn` and :meth:`evaluate`. A call with a per-cycle callback
-(e.g. recording trajectories) runs on the Runner's event-driven path, with the same
-semantics. Not (yet): selectors, the other agents, ``run_epochs`` (runs at their own pace),
+triggers, frozen runs); :meth:`learn`, :meth:`evaluate` and :meth:`run_epochs` (runs at their
+own pace: a run moves on to its next phase inside the cycle; without ``before_epoch``
+hooks). A call with a per-cycle callback (e.g. recording trajectories) runs on the Runner's
+event-driven path, with the same semantics. Not (yet): selectors, the other agents,
 ``rounds``.
 """
 
@@ -43,6 +44,10 @@ from hcgl_torch.keys import Frame, key_str
 from hcgl_torch.masked.agents import masked_agent
 from hcgl_torch.masked.learning import MaskedLearning
 from hcgl_torch.runner import EpisodeStats, Phase, Runner
+
+#: a run's sums over its current phase, and their dtypes
+SUMS = {"counts": torch.int64, "sum_j": torch.float64, "sum_l": torch.float64, "steps": torch.int64,
+        "busy": torch.int64}
 
 
 class MaskedRunner(Runner):
@@ -71,6 +76,7 @@ class MaskedRunner(Runner):
         self.check_supported(env, graph)
         super().__init__(env, graph, gamma, seed, log_dir, log_per_run, rounds)
         self.slack = int(slack)
+        self._learning_mask = False  # set per call: the cycle reads a per-element learning mask
         self.compile = bool(compile)
         self._cycle_fn: Callable = maybe_compile(self._masked_cycle, self.compile, reraise=(GraphError,))
 
@@ -87,56 +93,114 @@ class MaskedRunner(Runner):
             if isinstance(b, LearningBlock):
                 masked_agent(b.agent, 1, 1, 1)  # raises for agents without a masked version
 
-    # ------------------------------------------------------------------ one call
-    def run_epochs(self, *args, **kwargs):  # noqa: ANN002, ANN003, ANN201
-        raise NotImplementedError("MaskedRunner: run_epochs (runs at their own pace) is not supported; "
-                                  "call learn / evaluate per epoch, or use Runner")
+    # ------------------------------------------------------------------ calls
+    def run_epochs(self, epochs, episodes: int, eval_episodes: int, before_epoch=None,  # noqa: ANN001
+                   callback=None) -> list[EpisodeStats]:  # noqa: ANN001
+        """:meth:`Runner.run_epochs <hcgl_torch.runner.Runner.run_epochs>`, masked: a run moves
+        on to its next phase inside the compiled cycle. Not with ``before_epoch`` (the hook
+        would run after the run's first reset pass of the epoch, not before)."""
+        if before_epoch is not None:
+            raise NotImplementedError("MaskedRunner.run_epochs: before_epoch hooks are not supported "
+                                      "(use Runner, or learn / evaluate per epoch)")
+        return super().run_epochs(epochs, episodes, eval_episodes, None, callback)
 
     def _run_phases(self, phases: list[Phase], callback=None, on_start=None, on_end=None) -> list[EpisodeStats]:  # noqa: ANN001
-        if len(phases) != 1 or on_start is not None or on_end is not None:
-            raise NotImplementedError("MaskedRunner runs one learn / evaluate call at a time")
+        """:meth:`Runner._run_phases <hcgl_torch.runner.Runner._run_phases>`, masked. The
+        cycle moves the runs whose phase ended on (their sums saved and zeroed, the next
+        phase's episodes started, the fit counters and partial batches dropped, before the
+        reset pass); on the host, after that cycle, their sums are filed, ``on_end`` called
+        (with the blocks and agents holding the engine's state) and their logged returns
+        zeroed. ``on_start`` is only called for phase 0 (:meth:`run_epochs` refuses hooks)."""
         if callback is not None:  # a callback sees every cycle's data: the event-driven path has it
             return super()._run_phases(phases, callback, on_start, on_end)
-        phase = phases[0]
-        if phase.episodes < 1:
-            raise ValueError(f"every learn/evaluate call needs n_episodes >= 1, got {phase.episodes}")
-        env, graph, R = self.env, self.graph, self.runs
-        td = self._begin_call(phase.learning)  # the first pass creates the state (eagerly)
+        if any(ph.episodes < 1 for ph in phases):
+            raise ValueError(f"every learn/evaluate call needs n_episodes >= 1, got {[ph.episodes for ph in phases]}")
+        env, graph, R, P = self.env, self.graph, self.runs, len(phases)
+        if on_start is not None:
+            on_start(0, torch.ones(R, dtype=torch.bool))
+        td = self._begin_call(phases[0].learning)  # the first pass creates the state (eagerly)
         batch = td.batch_size
         E = batch.numel() // R
         masked = self._enter(E)
         self._batch = batch
-        target = torch.full((R,), phase.episodes, dtype=torch.int64)
+        n_of = torch.tensor([ph.episodes for ph in phases] + [0, 0])  # [P + 2]: 0 = no next phase
+        learning_of = torch.tensor([ph.learning for ph in phases] + [False, False])
+        phase = torch.zeros(R, dtype=torch.int64)  # host side: each run's current phase
+        target = torch.full((R,), phases[0].episodes, dtype=torch.int64)
         playing = torch.arange(E).unsqueeze(0) < target.unsqueeze(1)
         f64, i64 = torch.float64, torch.int64
         run = {"playing": playing, "started": playing.sum(1), "target": target,
-               "counts": torch.zeros(R, dtype=i64), "sum_j": torch.zeros(R, dtype=f64),
-               "sum_l": torch.zeros(R, dtype=f64), "steps": torch.zeros(R, dtype=i64),
-               "busy": torch.zeros(R, dtype=i64), "ret": torch.zeros(batch, dtype=f64),
-               "disc": torch.ones(batch, dtype=f64), "length": torch.zeros(batch, dtype=i64)}
+               "next_target": n_of[phase + 1], "finished": torch.zeros(R, dtype=torch.bool),
+               "moved": torch.zeros(R, dtype=torch.bool),
+               "ret": torch.zeros(batch, dtype=f64), "disc": torch.ones(batch, dtype=f64),
+               "length": torch.zeros(batch, dtype=i64)}
+        for k, dt in SUMS.items():  # distinct tensors: the compiled cycle is specialised on aliasing
+            run[k], run["done_" + k] = torch.zeros(R, dtype=dt), torch.zeros(R, dtype=dt)
+        # runs in different phases (P > 1): learning is a per-element mask; one phase: the
+        # graph's flag, so that its compiled cycle leaves out the stores and fits it skips.
+        # The keys are there either way: the compiled cycles' guards read them.
+        self._learning_mask = P > 1
+        run["learning"] = torch.full(batch, phases[0].learning)
+        run["next_learning"] = learning_of[phase + 1]
         S = {"graph": self.state, "env": env.pure_state(), "action": td.get(graph.action_key), "run": run}
+        out = {k: torch.zeros(P, R, dtype=dt) for k, dt in SUMS.items()}
+        ended_before, total = 0, R * sum(ph.episodes for ph in phases)
         try:
             while True:
                 flags = self._cycle_fn(S)
                 self.total_cycles += 1
-                over, bad, broken = flags.tolist()
+                over, bad, broken, moved = flags.tolist()
                 if bad or broken:
                     self._raise(S, masked, bad)
+                if moved:
+                    phase, ended_before = self._moved_on(S, masked, phase, out, n_of, learning_of, on_end,
+                                                         ended_before)
                 if self.progress is not None and self.total_cycles % self.progress_every == 0:
-                    self.progress(int(S["run"]["counts"].sum()), R * phase.episodes)
+                    self.progress(ended_before + int(S["run"]["counts"].sum()), total)
                 if over:
                     break
         finally:
             self.state = S["graph"]  # the cycles rebind it
             self._exit(S, masked)
-        run = S["run"]
         if self.progress is not None:
-            self.progress(R * phase.episodes, R * phase.episodes)
-        self.total_steps += int(run["steps"].sum())
-        self.run_cycles = self.run_cycles + run["busy"]
-        n = run["counts"].clamp(min=1).to(f64)
-        return [EpisodeStats(J=run["sum_j"] / n, L=run["sum_l"] / n, episodes=run["counts"].clone(),
-                             steps=run["steps"].clone(), busy_cycles=run["busy"].clone())]
+            self.progress(total, total)
+        self.total_steps += int(out["steps"].sum())
+        self.run_cycles = self.run_cycles + out["busy"].sum(0)
+        n = out["counts"].clamp(min=1).to(f64)
+        return [EpisodeStats(J=out["sum_j"][p] / n[p], L=out["sum_l"][p] / n[p], episodes=out["counts"][p],
+                             steps=out["steps"][p], busy_cycles=out["busy"][p]) for p in range(P)]
+
+    def _moved_on(self, S: dict, masked: list[MaskedLearning], phase: Tensor, out: dict, n_of: Tensor,
+                  learning_of: Tensor, on_end, ended_before: int) -> tuple[Tensor, int]:  # noqa: ANN001
+        """The host's part of the runs that moved on to their next phase in the last cycle
+        (``S["run"]["moved"]``): file their sums, call ``on_end``, zero their logged returns,
+        set their next phase's episodes and learning flag. Returns the phases and the episodes
+        of the finished phases."""
+        run = S["run"]
+        moved = run["moved"].clone()
+        rows = moved.nonzero().squeeze(1)
+        done = phase[rows]
+        for k in SUMS:
+            out[k][done, rows] = run["done_" + k][rows].to(out[k].dtype)
+        ended_before += int(run["done_counts"][rows].sum())
+        if on_end is not None:  # the blocks and agents hold the engine's state meanwhile
+            for m in masked:
+                m.exit(S["graph"]["blocks"][m.block.name])
+            try:
+                for p in done.unique().tolist():
+                    on_end(p, moved & (phase == p))
+            finally:
+                for m in masked:
+                    m.enter(S["graph"]["blocks"][m.block.name])
+        phase = phase + moved.to(torch.int64)
+        moving = moved & (phase < len(out["counts"]))
+        for m in masked:  # the rest of LearningBlock.reset_counters (the cycle did the fit counters)
+            st = S["graph"]["blocks"][m.block.name]
+            st["returns_sum"] = st["returns_sum"].masked_fill(moving, 0)
+            st["returns_count"] = st["returns_count"].masked_fill(moving, 0)
+        run["next_target"] = torch.where(moving, n_of[phase + 1], run["next_target"])
+        run["next_learning"] = torch.where(moving, learning_of[phase + 1], run["next_learning"])
+        return phase, ended_before
 
     def _enter(self, envs: int) -> list[MaskedLearning]:
         """Move every learning block's statistics into the graph state (fixed-size buffers)."""
@@ -184,7 +248,8 @@ class MaskedRunner(Runner):
         live = playing.reshape(batch)
         done = out["done"].reshape(batch)
         no = torch.zeros(batch, dtype=torch.bool)
-        graph._pass_body(frame, S["graph"], no, done, live, False, False, False, masked=True)
+        graph._pass_body(frame, S["graph"], no, done, live, False, False, False, masked=True,
+                         learning=run["learning"] if self._learning_mask else None)
         bad = ~torch.isfinite(frame[graph.action_key]).all() if graph.check_finite else no.any()
         # episode bookkeeping (the Runner's, as masks)
         ret = run["ret"] + run["disc"] * out["reward"].reshape(batch).to(torch.float64)
@@ -199,6 +264,9 @@ class MaskedRunner(Runner):
         start = ended & (torch.cumsum(ended, 1) <= left)
         run["started"] = run["started"] + start.sum(1)
         playing = (playing & ~ended) | start
+        over = ~playing.any(1) & ~run["finished"]  # runs whose phase just ended
+        start = start | self._move_on(S, over)
+        playing = playing | start
         run["playing"] = playing
         reset = start.reshape(batch)
         fresh = done | reset
@@ -219,7 +287,31 @@ class MaskedRunner(Runner):
         for b in graph.learning_blocks:
             st = S["graph"]["blocks"][b.name]
             broken = broken | st["nan"] | st["agent"]["overflow"]
-        return torch.stack([~playing.any(), bad, broken])
+        return torch.stack([~playing.any(), bad, broken, over.any()])
+
+    def _move_on(self, S: dict, over: Tensor) -> Tensor:
+        """The runs in ``over [R]`` finished their phase: save their sums (``done_*``) and zero
+        them, start their next phase's episodes (the elements returned, ``[R, E]``) and drop
+        their fit counters and partial batches (the Runner's ``_next_phase``)."""
+        run = S["run"]
+        for k in SUMS:
+            run["done_" + k] = run[k]
+            run[k] = run[k].masked_fill(over, 0)
+        nxt = run["next_target"]
+        moving = over & (nxt > 0)
+        new = moving.unsqueeze(1) & (torch.arange(run["playing"].shape[1]).unsqueeze(0) < nxt.unsqueeze(1))
+        run["target"] = torch.where(moving, nxt, run["target"])
+        run["started"] = torch.where(over, new.sum(1), run["started"])
+        run["finished"] = run["finished"] | (over & (nxt == 0))
+        run["moved"] = over
+        learning = run["learning"].reshape(new.shape)
+        run["learning"] = torch.where(moving.unsqueeze(1), run["next_learning"].unsqueeze(1),
+                                      learning).reshape(run["learning"].shape)
+        for b in self.graph.learning_blocks:
+            st = S["graph"]["blocks"][b.name]
+            st["since_fit"] = st["since_fit"].masked_fill(moving, 0)
+            b._masked.agent.clear(st["agent"], moving)
+        return new
 
     def _reset_part(self, part: dict, reset: Tensor, distinct: bool = True) -> dict:
         """The partial reset of the ``reset`` elements and the reset pass on them, as a pure
