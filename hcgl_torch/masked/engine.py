@@ -76,7 +76,7 @@ class MaskedRunner(Runner):
         self.check_supported(env, graph)
         super().__init__(env, graph, gamma, seed, log_dir, log_per_run, rounds)
         self.slack = int(slack)
-        self._learning_mask = False  # set per call: the cycle reads a per-element learning mask
+        self._multi_phase = False  # set per call: runs move on to later phases inside the cycle
         self.compile = bool(compile)
         self._cycle_fn: Callable = maybe_compile(self._masked_cycle, self.compile, reraise=(GraphError,))
 
@@ -136,10 +136,11 @@ class MaskedRunner(Runner):
                "length": torch.zeros(batch, dtype=i64)}
         for k, dt in SUMS.items():  # distinct tensors: the compiled cycle is specialised on aliasing
             run[k], run["done_" + k] = torch.zeros(R, dtype=dt), torch.zeros(R, dtype=dt)
-        # runs in different phases (P > 1): learning is a per-element mask; one phase: the
-        # graph's flag, so that its compiled cycle leaves out the stores and fits it skips.
-        # The keys are there either way: the compiled cycles' guards read them.
-        self._learning_mask = P > 1
+        # several phases: runs move on inside the cycle and learning is a per-element mask;
+        # one phase: neither, and the graph's flag, so that its compiled cycle leaves out the
+        # stores and fits it skips. The keys are there either way: the compiled cycles' guards
+        # read them.
+        self._multi_phase = P > 1
         run["learning"] = torch.full(batch, phases[0].learning)
         run["next_learning"] = learning_of[phase + 1]
         S = {"graph": self.state, "env": env.pure_state(), "action": td.get(graph.action_key), "run": run}
@@ -249,7 +250,7 @@ class MaskedRunner(Runner):
         done = out["done"].reshape(batch)
         no = torch.zeros(batch, dtype=torch.bool)
         graph._pass_body(frame, S["graph"], no, done, live, False, False, False, masked=True,
-                         learning=run["learning"] if self._learning_mask else None)
+                         learning=run["learning"] if self._multi_phase else None)
         bad = ~torch.isfinite(frame[graph.action_key]).all() if graph.check_finite else no.any()
         # episode bookkeeping (the Runner's, as masks)
         ret = run["ret"] + run["disc"] * out["reward"].reshape(batch).to(torch.float64)
@@ -265,8 +266,10 @@ class MaskedRunner(Runner):
         run["started"] = run["started"] + start.sum(1)
         playing = (playing & ~ended) | start
         over = ~playing.any(1) & ~run["finished"]  # runs whose phase just ended
-        start = start | self._move_on(S, over)
-        playing = playing | start
+        self._end_phase(run, over)
+        if self._multi_phase:  # their next phase starts in this cycle's reset pass
+            new = self._move_on(S, over)
+            start, playing = start | new, playing | new
         run["playing"] = playing
         reset = start.reshape(batch)
         fresh = done | reset
@@ -289,21 +292,26 @@ class MaskedRunner(Runner):
             broken = broken | st["nan"] | st["agent"]["overflow"]
         return torch.stack([~playing.any(), bad, broken, over.any()])
 
-    def _move_on(self, S: dict, over: Tensor) -> Tensor:
-        """The runs in ``over [R]`` finished their phase: save their sums (``done_*``) and zero
-        them, start their next phase's episodes (the elements returned, ``[R, E]``) and drop
-        their fit counters and partial batches (the Runner's ``_next_phase``)."""
-        run = S["run"]
+    @staticmethod
+    def _end_phase(run: dict, over: Tensor) -> None:
+        """The runs in ``over [R]`` finished their phase: save their sums (``done_*``), zero
+        them, flag them (``moved``) and mark those without a next phase ``finished``."""
         for k in SUMS:
             run["done_" + k] = run[k]
             run[k] = run[k].masked_fill(over, 0)
+        run["finished"] = run["finished"] | (over & (run["next_target"] == 0))
+        run["moved"] = over
+
+    def _move_on(self, S: dict, over: Tensor) -> Tensor:
+        """The runs in ``over [R]`` that have a next phase start its episodes (the elements
+        returned, ``[R, E]``) and drop their fit counters and partial batches (the Runner's
+        ``_next_phase``)."""
+        run = S["run"]
         nxt = run["next_target"]
         moving = over & (nxt > 0)
         new = moving.unsqueeze(1) & (torch.arange(run["playing"].shape[1]).unsqueeze(0) < nxt.unsqueeze(1))
         run["target"] = torch.where(moving, nxt, run["target"])
         run["started"] = torch.where(over, new.sum(1), run["started"])
-        run["finished"] = run["finished"] | (over & (nxt == 0))
-        run["moved"] = over
         learning = run["learning"].reshape(new.shape)
         run["learning"] = torch.where(moving.unsqueeze(1), run["next_learning"].unsqueeze(1),
                                       learning).reshape(run["learning"].shape)
@@ -340,7 +348,6 @@ def _copy_of(d: dict, reset: Tensor | None = None, clone: bool = True) -> dict:
     ``torch.cond`` may not return its inputs)."""
     return {k: _copy_of(v, None, clone) if isinstance(v, dict) else (v.clone() if clone else v)
             for k, v in d.items()}
-
 
 
 def _leaves(d: dict) -> list[tuple[dict, object, Tensor]]:
