@@ -156,7 +156,8 @@ class Experiment:
                                  "engine, or no async_epochs)")
             if config.options.get("rounds", False) and env.batch_size.numel() > config.runs:
                 raise ValueError("the masked engine does not support learning rounds (rounds=True with E > 1)")
-            runner_cls, runner_kw = MaskedRunner, {"compile": bool(config.options.get("compile", True))}
+            backend = config.options.get("masked_compile", "aot") if config.options.get("compile", True) else False
+            runner_cls, runner_kw = MaskedRunner, {"compile": backend}
         else:
             runner_cls = Runner
         if run_dir is None:

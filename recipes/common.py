@@ -98,6 +98,9 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     p.add_argument("--engine", choices=["runner", "masked"], default="runner",
                    help="runner: the event-driven Runner; masked: the whole cycle as one compiled, sync-free "
                         "function (hcgl_torch.masked; GPOMDP/PGPE graphs, no rounds)")
+    p.add_argument("--masked-compile", choices=["aot", "dynamo"], default="aot",
+                   help="--engine masked: compile the cycle ahead of time with AOTInductor (faster per cycle; "
+                        "packages cached in ~/.cache/hcgl_torch/aot) or with torch.compile")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="torch.compile the env step (falls back to eager where compiling fails)")
@@ -112,7 +115,8 @@ def config_from_args(experiment: str, args: argparse.Namespace, **options) -> Ex
                             seed=args.seed, out=args.out,
                             options={"evaluation": args.evaluation, "threads": args.threads,
                                      "compile": args.compile, "rounds": args.rounds,
-                                     "async_epochs": args.async_epochs, "engine": args.engine, **options})
+                                     "async_epochs": args.async_epochs, "engine": args.engine,
+                                     "masked_compile": args.masked_compile, **options})
 
 
 

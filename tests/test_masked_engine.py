@@ -85,6 +85,29 @@ def test_masked_compiled_agrees_with_eager():
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
 
 
+def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch):
+    """The ahead-of-time compiled cycle (AOTInductor) plays the same episodes as the eager
+    one, parameters to float rounding, over runs at their own pace (phase moves replace the
+    agents' state dicts between cycles); a second runner loads the package from the disk
+    cache instead of compiling it."""
+    monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
+    eager = ship_small_h(MaskedRunner, 2, 3, "2018", compile=False)
+    a = eager.run_epochs([1, 2], 6, 3)
+    for attempt in range(2):
+        aot = ship_small_h(MaskedRunner, 2, 3, "2018", compile="aot")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)  # a fallback would make this test vacuous
+            b = aot.run_epochs([1, 2], 6, 3)
+        for sa, sb in zip(a, b):
+            assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)
+            torch.testing.assert_close(sa.J, sb.J, rtol=1e-4, atol=1e-4)
+        assert eager.total_cycles == aot.total_cycles
+        for x, y in zip(learned(eager), learned(aot)):
+            torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
+        assert (aot._aot.compiled, aot._aot.loaded_from_disk) == ((1, 0) if attempt == 0 else (0, 1))
+    assert len(list(tmp_path.glob("cycle-*.pt2"))) == 1
+
+
 def test_after_a_masked_call_the_runner_continues_identically():
     """A masked call hands every statistic back to the agents: mixing engines gives the numbers
     of the Runner alone (and a call with a per-cycle callback runs on the Runner's path)."""

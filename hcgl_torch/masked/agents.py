@@ -152,12 +152,13 @@ class MaskedGPOMDP(MaskedAgent):
             grad = torch.where(valid.unsqueeze(-1), seg_g * inner, torch.zeros_like(seg_g)).sum(1) / n
         grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
         W, std = st["W"], st["std"]
-        flat = torch.cat([W.reshape(self.runs, -1), std], -1)
-        new = torch.where(do.unsqueeze(-1), flat + a.step(grad), flat)
-        n_w = W[0].numel()
-        # contiguous: a compiled cycle is specialised on its inputs' strides
-        st["W"] = new[:, :n_w].reshape(W.shape).to(W.dtype).contiguous()
-        st["std"] = new[:, n_w:].to(std.dtype).contiguous()
+        n_w, due = W[0].numel(), do.unsqueeze(-1)
+        # each parameter updated on its own rather than sliced out of one concatenated
+        # result: AOTInductor returned such slices as wrong views (the same numbers)
+        step = a.step(grad)
+        w = W.reshape(self.runs, -1)
+        st["W"] = torch.where(due, w + step[:, :n_w], w).reshape(W.shape).to(W.dtype).contiguous()
+        st["std"] = torch.where(due, std + step[:, n_w:], std).to(std.dtype).contiguous()
         self._reset_runs(st, run_mask)
 
     def clear(self, st: dict, runs: Tensor) -> None:
@@ -258,9 +259,10 @@ class MaskedPGPE(MaskedAgent):
         baseline = torch.where(torch.isfinite(baseline), baseline, torch.zeros_like(baseline))
         grad = torch.where(valid.unsqueeze(-1), g * (jj - baseline.unsqueeze(1)), 0.0).sum(1) / count
         grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
-        new = torch.where(do.unsqueeze(-1), omega + a.step(grad), omega)
-        st["mu"] = new[:, :d].to(st["mu"].dtype).contiguous()
-        st["sigma"] = new[:, d:].to(st["sigma"].dtype).contiguous()
+        step, due = a.step(grad), do.unsqueeze(-1)  # per parameter: see MaskedGPOMDP.fit
+        mu, sigma = omega[:, :d], omega[:, d:]
+        st["mu"] = torch.where(due, mu + step[:, :d], mu).to(st["mu"].dtype).contiguous()
+        st["sigma"] = torch.where(due, sigma + step[:, d:], sigma).to(st["sigma"].dtype).contiguous()
         st["_count"] = st["_count"].masked_fill(run_mask, 0)
 
     def clear(self, st: dict, runs: Tensor) -> None:

@@ -42,6 +42,7 @@ from hcgl_torch.compiling import maybe_compile
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import Frame, key_str
 from hcgl_torch.masked.agents import masked_agent
+from hcgl_torch.masked.aot import AOTCycle
 from hcgl_torch.masked.learning import MaskedLearning
 from hcgl_torch.runner import EpisodeStats, Phase, Runner
 
@@ -56,9 +57,12 @@ class MaskedRunner(Runner):
     Parameters are the Runner's, plus:
 
     compile:
-        trace the cycle with ``torch.compile`` (one graph per learning on / off; the first
-        call of each compiles, ~1 min); ``False`` runs the same masked cycle eagerly, which
-        is slower than the Runner (it computes every element every cycle).
+        ``"aot"``: compile the cycle ahead of time with AOTInductor (:mod:`hcgl_torch.masked.aot`;
+        one package per variant, kept on disk, ~2 min to compile each; block, agent and env
+        attributes other than the learning and frozen flags are fixed at a runner's first
+        call); ``True`` / ``"dynamo"``: ``torch.compile`` (one graph per variant, guarded;
+        slower per cycle); ``False``: the same masked cycle eagerly, which is slower than the
+        Runner (it computes every element every cycle).
     slack:
         extra slots per run in the fit buffers beyond ``episodes_per_fit + E`` (a fit batch
         can end up to E sub-episodes past its trigger in one cycle).
@@ -70,15 +74,32 @@ class MaskedRunner(Runner):
 
     def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
                  log_dir=None, log_per_run: bool = False, rounds: bool = False,  # noqa: ANN001
-                 compile: bool = True, slack: int = 0) -> None:
+                 compile: bool | str = "aot", slack: int = 0) -> None:
         if rounds:
             raise NotImplementedError("MaskedRunner: rounds=True is not supported (use Runner)")
         self.check_supported(env, graph)
         super().__init__(env, graph, gamma, seed, log_dir, log_per_run, rounds)
         self.slack = int(slack)
         self._multi_phase = False  # set per call: runs move on to later phases inside the cycle
-        self.compile = bool(compile)
-        self._cycle_fn: Callable = maybe_compile(self._masked_cycle, self.compile, reraise=(GraphError,))
+        if compile not in (True, False, "dynamo", "aot"):
+            raise ValueError(f"MaskedRunner: compile must be True, False, 'dynamo' or 'aot', got {compile!r}")
+        self.compile = compile if isinstance(compile, str) else ("dynamo" if compile else False)
+        self._cycle_fn: Callable = maybe_compile(self._masked_cycle, bool(self.compile), reraise=(GraphError,))
+        if self.compile == "aot":
+            aot = AOTCycle(self._masked_cycle, reraise=(GraphError,), fallback=self._cycle_fn)
+            self._aot = aot
+            self._cycle_fn = lambda S: aot(S, self._variant())
+
+    def _variant(self) -> tuple:
+        """The Python-level facts an engine call can change and the cycle is specialised on
+        (the ahead-of-time compiled cycle's key)."""
+        key: list = [self._multi_phase, self.skip_idle_resets, self.gamma, self.graph.check_finite,
+                     self.graph.learning if isinstance(self.graph.learning, bool) else "mask"]
+        for b in self.graph.learning_blocks:
+            frozen = tuple(b.frozen.tolist()) if isinstance(b.frozen, Tensor) else bool(b.frozen)
+            key.append((b.name, frozen, b.check_nan, bool(b.agent.deterministic), b.episodes_per_fit,
+                        b.steps_per_fit))
+        return tuple(key)
 
     @staticmethod
     def check_supported(env, graph: ControlGraph) -> None:  # noqa: ANN001

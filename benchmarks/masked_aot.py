@@ -1,0 +1,78 @@
+"""The masked cycle compiled ahead of time (AOTInductor) against torch.compile, on ship small H.
+
+    python benchmarks/masked_aot.py [--batch 100 10] [--block 50] [--episodes 20] [--threads 1]
+
+One MaskedRunner plays ``learn(episodes)`` twice (the first untimed: it compiles both
+backends, minutes on a cold cache) with its cycle function switching between the two
+backends every ``--block`` cycles, so that both see the same states and the same drift of
+this VM's speed. The two compute the same kernels: their J must agree. Prints µs per cycle
+(median, p10, mean) of each backend, the ratio, and how often an AOT output had to be
+copied into the strides its package expects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT))
+
+import ship_steering_small as small  # noqa: E402
+
+from envs import ShipSteering  # noqa: E402
+from hcgl_torch.compiling import maybe_compile  # noqa: E402
+from hcgl_torch.masked import MaskedRunner  # noqa: E402
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch", type=int, nargs=2, default=[100, 10], metavar=("RUNS", "ENVS"))
+    p.add_argument("--block", type=int, default=50, help="cycles per backend before switching")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    R, E = args.batch
+    env = ShipSteering(small=True, batch_size=[R, E], seed=0)
+    runner = MaskedRunner(env, small.hierarchical_graph(env, R, small.make_parser().parse_args([])), seed=3,
+                          compile="aot")
+    aot = runner._cycle_fn
+    dynamo = maybe_compile(runner._masked_cycle, True)
+    times: dict[str, list[float]] = {"torch.compile": [], "aot": []}
+    n = [0]
+
+    def cycle(S: dict) -> torch.Tensor:
+        name = "aot" if (n[0] // args.block) % 2 else "torch.compile"
+        n[0] += 1
+        t0 = time.perf_counter()
+        flags = (aot if name == "aot" else dynamo)(S)
+        times[name].append(time.perf_counter() - t0)
+        return flags
+
+    runner._cycle_fn = cycle
+    t0 = time.perf_counter()
+    runner.learn(args.episodes)
+    print(f"warm-up learn({args.episodes}): {time.perf_counter() - t0:.1f} s (compiles; AOT packages compiled "
+          f"{runner._aot.compiled}, loaded from disk {runner._aot.loaded_from_disk})", flush=True)
+    for v in times.values():
+        v.clear()
+    stats = runner.learn(args.episodes)
+    med = {}
+    for name, v in times.items():
+        s = sorted(v)
+        med[name] = statistics.median(s)
+        print(f"{name:>13}: {len(s)} cycles, median {med[name] * 1e6:,.0f} µs, p10 {s[len(s) // 10] * 1e6:,.0f}, "
+              f"mean {statistics.fmean(s) * 1e6:,.0f}")
+    print(f"torch.compile / aot (median): {med['torch.compile'] / med['aot']:.2f}x; AOT outputs re-strided: "
+          f"{runner._aot.restrided}; J {stats.J.mean():.4f}")
+
+
+if __name__ == "__main__":
+    main()

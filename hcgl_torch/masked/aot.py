@@ -1,0 +1,213 @@
+"""The masked cycle compiled ahead of time: ``torch.export`` + AOTInductor.
+
+``torch.compile`` (dynamo) runs the compiled cycle behind two layers of Python: the guard
+checks on the ~85 state tensors and the engine's Python attributes, and inductor's generated
+Python wrapper, which allocates the ~250 buffers and calls the kernels one by one. Both are
+per-call costs of the same size as the kernels at ship small H's batch (``docs/masked_engine.md``).
+AOTInductor compiles the same graph into a shared library whose C++ wrapper does that work;
+the call is one C++ entry point on the flat list of state tensors.
+
+What that costs: the cycle is traced once per *variant* (:meth:`AOTCycle.__call__`'s ``key``)
+and every Python-level fact it reads that is not in the key is baked in, as in any
+ahead-of-time compiled model. The engine's key holds the facts an engine call can change
+(the learning flag, the per-element learning mask, the frozen runs, the state's shapes and
+dtypes); other attributes of the blocks, agents or env changed after a runner's first call
+are not seen (make a new runner).
+
+Packages are kept in memory per key and on disk (``cache_dir``) under a hash of the exported
+program, so a later process that exports the same graph loads it instead of compiling it
+(``HCGL_AOT_CACHE`` overrides the folder).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from collections.abc import Callable, Hashable
+from pathlib import Path
+
+import torch
+from torch import Tensor
+from torch.utils._pytree import tree_flatten, tree_flatten_with_path, tree_unflatten
+
+#: AOTInductor returned the outputs that a concatenation's inputs were computed into (views
+#: of the concatenated buffer) with the strides of a contiguous tensor: wrong numbers, e.g.
+#: PGPE's ``mu`` and ``sigma`` feeding ``cat([mu, sigma])``. A pointwise cat computes its
+#: inputs into buffers of their own.
+INDUCTOR_CONFIGS = {"force_pointwise_cat": True}
+
+
+def default_cache_dir() -> Path:
+    """``$HCGL_AOT_CACHE``, or ``~/.cache/hcgl_torch/aot``."""
+    return Path(os.environ.get("HCGL_AOT_CACHE", Path.home() / ".cache" / "hcgl_torch" / "aot"))
+
+
+class AOTCycle:
+    """A function ``fn(S) -> flags`` that rebinds tensors in the nested dict ``S``, compiled
+    with AOTInductor per variant key.
+
+    :param fn: the cycle; it must be traceable by ``torch.export`` (non-strict) and keep the
+        structure of ``S``.
+    :param cache_dir: where compiled packages are kept (``None``: :func:`default_cache_dir`).
+    :param reraise: exception types raised by ``fn`` itself (the toolkit's errors), which
+        propagate; any other failure to export or compile warns once and falls back to
+        ``fallback`` for the rest of the process.
+    :param fallback: what runs when ahead-of-time compiling fails (e.g. ``torch.compile`` of
+        ``fn``, or ``fn`` itself).
+    """
+
+    def __init__(self, fn: Callable[[dict], Tensor], cache_dir: Path | None = None,
+                 reraise: tuple[type[BaseException], ...] = (), fallback: Callable | None = None) -> None:
+        self.fn, self.reraise = fn, reraise
+        self.fallback = fallback if fallback is not None else fn
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        self._loaded: dict[Hashable, Callable] = {}
+        self._bound: tuple | None = None  # (S, key, nested dicts, leaf slots, their strides, package)
+        self.failed = False
+        #: packages compiled / loaded from disk in this process (for benchmarks and tests)
+        self.compiled, self.loaded_from_disk = 0, 0
+        #: outputs copied into the strides the package expects of its next inputs
+        self.restrided = 0
+
+    def __call__(self, S: dict, key: Hashable) -> Tensor:
+        """One cycle on ``S`` (rebinding its tensors); ``key``: the caller's variant facts.
+        The leaf slots and the package are looked up again only when ``S``, one of its
+        nested dicts (the host may replace one between cycles) or ``key`` changed."""
+        if self.failed:
+            return self.fallback(S)
+        bound = self._bound
+        if (bound is None or bound[0] is not S or bound[1] != key
+                or any(parent[k] is not child for parent, k, child in bound[2])):
+            bound = self._bind(S, key)
+            if bound is None:
+                return self.fallback(S)
+        _, _, _, slots, strides, run = bound
+        outs = run(*[d[k] for d, k in slots])
+        for (d, k), v, want in zip(slots, outs[1:], strides):
+            if v.stride() != want:  # the package reads its inputs with the strides it was built for
+                v = torch.empty_strided(v.shape, want, dtype=v.dtype).copy_(v)
+                self.restrided += 1
+            d[k] = v
+        return outs[0]
+
+    def _bind(self, S: dict, key: Hashable) -> tuple | None:
+        leaves, spec = tree_flatten(S)
+        full_key = (key, str(spec), tuple((x.shape, x.dtype) for x in leaves))
+        entry = self._loaded.get(full_key)
+        if entry is None:
+            try:
+                run = self._build(leaves, spec)
+            except self.reraise:
+                raise
+            except Exception as err:  # no compiler, an op AOTInductor cannot lower, ...
+                warnings.warn(f"AOTInductor compile of the masked cycle failed ({type(err).__name__}: "
+                              f"{str(err)[:300]}); using the fallback", RuntimeWarning, stacklevel=3)
+                self.failed = True
+                return None
+            bad = self._verify(run, leaves, spec)
+            if bad:
+                warnings.warn(f"the AOTInductor-compiled masked cycle disagrees with the eager one on its first "
+                              f"cycle ({bad}); using the fallback", RuntimeWarning, stacklevel=3)
+                self.failed = True
+                return None
+            entry = self._loaded[full_key] = (run, tuple(x.stride() for x in leaves))
+        run, strides = entry
+        slots = _slots(S)
+        if len(slots) != len(leaves) or any(d[k] is not x for (d, k), x in zip(slots, leaves)):
+            raise RuntimeError("AOTCycle: the state's leaves are not in tree_flatten order")
+        for (d, k), want in zip(slots, strides):  # e.g. buffers the host re-made on a phase move
+            if d[k].stride() != want:
+                d[k] = torch.empty_strided(d[k].shape, want, dtype=d[k].dtype).copy_(d[k])
+                self.restrided += 1
+        self._bound = (S, key, _nested(S), slots, strides, run)
+        return self._bound
+
+    def _verify(self, run: Callable, leaves: list[Tensor], spec) -> str:  # noqa: ANN001
+        """Play one cycle from ``leaves`` both with the package and eagerly (on copies) and
+        name the state entries that differ beyond float rounding ("" if none): a check
+        against miscompiles, once per package and process."""
+        ref = tree_unflatten([x.clone() for x in leaves], spec)
+        flags = self.fn(ref)
+        outs = run(*[x.clone() for x in leaves])
+        expected, _ = tree_flatten(ref)
+        paths = [".".join(str(getattr(k, "key", k)) for k in path) for path, _ in tree_flatten_with_path(ref)[0]]
+        bad = [] if torch.equal(outs[0], flags) else ["flags"]
+        for path, got, want in zip(paths, outs[1:], expected):
+            same = got.shape == want.shape and got.dtype == want.dtype and (
+                torch.allclose(got, want, rtol=1e-4, atol=1e-5, equal_nan=True) if got.is_floating_point()
+                else torch.equal(got, want))
+            if not same:
+                bad.append(path)
+        return ", ".join(bad[:5])
+
+    def _build(self, leaves: list[Tensor], spec) -> Callable:  # noqa: ANN001
+        fn = self.fn
+
+        class Cycle(torch.nn.Module):
+            def forward(self, *flat: Tensor) -> tuple[Tensor, ...]:
+                state = tree_unflatten(list(flat), spec)
+                flags = fn(state)
+                out, out_spec = tree_flatten(state)
+                if out_spec != spec:
+                    raise RuntimeError("the masked cycle changed the structure of its state")
+                return (flags, *out)
+
+        # the cycle rebinds state entries and never writes into its inputs; clones keep the
+        # caller's tensors out of the trace either way
+        program = torch.export.export(Cycle(), tuple(x.clone() for x in leaves), strict=False)
+        path = self.cache_dir / f"cycle-{_program_hash(program)}.pt2"
+        if not path.exists():
+            self.cache_dir.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.pt2")
+            torch._inductor.aoti_compile_and_package(program, package_path=str(tmp),
+                                                     inductor_configs=dict(INDUCTOR_CONFIGS))  # it adds keys
+            os.replace(tmp, path)  # atomic: a concurrent process never loads a partial file
+            self.compiled += 1
+        else:
+            self.loaded_from_disk += 1
+        return torch._inductor.aoti_load_package(str(path))
+
+
+def _program_hash(program: torch.export.ExportedProgram) -> str:
+    """A hash of everything that defines the compiled package: the graph's code, its
+    signature, the input shapes / dtypes / strides, the lifted constants' values, the torch
+    version and the CPU instruction set inductor compiles for."""
+    h = hashlib.sha256()
+    h.update(torch.__version__.encode())
+    h.update(repr(sorted(INDUCTOR_CONFIGS.items())).encode())
+    h.update(str(torch.backends.cpu.get_cpu_capability()).encode())
+    code = program.graph_module.print_readable(print_output=False)  # its comments name trace counters
+    h.update("\n".join(line for line in code.splitlines() if not line.lstrip().startswith("#")).encode())
+    h.update(str(program.graph_signature).encode())
+    for node in program.graph.nodes:
+        if node.op == "placeholder" and "val" in node.meta:
+            v = node.meta["val"]
+            if isinstance(v, Tensor):
+                h.update(f"{node.name}{tuple(v.shape)}{v.dtype}{v.stride()}".encode())
+    for name, value in sorted({**program.constants, **program.state_dict}.items()):
+        h.update(name.encode())
+        if isinstance(value, Tensor):
+            h.update(value.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()[:32]
+
+
+def _nested(d: dict) -> list[tuple[dict, object, dict]]:
+    """``(parent, key, child)`` of every dict nested in ``d``."""
+    out: list[tuple[dict, object, dict]] = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.append((d, k, v))
+            out.extend(_nested(v))
+    return out
+
+
+def _slots(d: dict) -> list[tuple[dict, object]]:
+    """``(container, key)`` of every tensor in a nested dict, in ``tree_flatten`` order."""
+    out: list[tuple[dict, object]] = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.extend(_slots(v))
+        else:
+            out.append((d, k))
+    return out
