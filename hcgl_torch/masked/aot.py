@@ -62,7 +62,7 @@ class AOTCycle:
         self.fn, self.reraise = fn, reraise
         self.fallback = fallback if fallback is not None else fn
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-        self._loaded: dict[Hashable, Callable] = {}
+        self._loaded: dict[Hashable, tuple[Callable, tuple]] = {}  # package, its input strides
         self._bound: tuple | None = None  # (S, key, nested dicts, leaf slots, their strides, package)
         self.failed = False
         #: packages compiled / loaded from disk in this process (for benchmarks and tests)
@@ -85,11 +85,16 @@ class AOTCycle:
         _, _, _, slots, strides, run = bound
         outs = run(*[d[k] for d, k in slots])
         for (d, k), v, want in zip(slots, outs[1:], strides):
-            if v.stride() != want:  # the package reads its inputs with the strides it was built for
-                v = torch.empty_strided(v.shape, want, dtype=v.dtype).copy_(v)
-                self.restrided += 1
-            d[k] = v
+            d[k] = self._with_strides(v, want)
         return outs[0]
+
+    def _with_strides(self, x: Tensor, strides: tuple[int, ...]) -> Tensor:
+        """``x``, or a copy with ``strides``: the package reads its inputs with the strides it
+        was built for."""
+        if x.stride() == strides:
+            return x
+        self.restrided += 1
+        return torch.empty_strided(x.shape, strides, dtype=x.dtype).copy_(x)
 
     def _bind(self, S: dict, key: Hashable) -> tuple | None:
         leaves, spec = tree_flatten(S)
@@ -113,13 +118,12 @@ class AOTCycle:
                 return None
             entry = self._loaded[full_key] = (run, tuple(x.stride() for x in leaves))
         run, strides = entry
-        slots = _slots(S)
-        if len(slots) != len(leaves) or any(d[k] is not x for (d, k), x in zip(slots, leaves)):
+        found = tensor_leaves(S)
+        if len(found) != len(leaves) or any(v is not x for (_, _, v), x in zip(found, leaves)):
             raise RuntimeError("AOTCycle: the state's leaves are not in tree_flatten order")
+        slots = [(d, k) for d, k, _ in found]
         for (d, k), want in zip(slots, strides):  # e.g. buffers the host re-made on a phase move
-            if d[k].stride() != want:
-                d[k] = torch.empty_strided(d[k].shape, want, dtype=d[k].dtype).copy_(d[k])
-                self.restrided += 1
+            d[k] = self._with_strides(d[k], want)
         self._bound = (S, key, _nested(S), slots, strides, run)
         return self._bound
 
@@ -202,12 +206,12 @@ def _nested(d: dict) -> list[tuple[dict, object, dict]]:
     return out
 
 
-def _slots(d: dict) -> list[tuple[dict, object]]:
-    """``(container, key)`` of every tensor in a nested dict, in ``tree_flatten`` order."""
-    out: list[tuple[dict, object]] = []
+def tensor_leaves(d: dict) -> list[tuple[dict, object, Tensor]]:
+    """``(container, key, tensor)`` of every tensor in a nested dict, in ``tree_flatten`` order."""
+    out = []
     for k, v in d.items():
         if isinstance(v, dict):
-            out.extend(_slots(v))
-        else:
-            out.append((d, k))
+            out.extend(tensor_leaves(v))
+        elif isinstance(v, Tensor):
+            out.append((d, k, v))
     return out

@@ -42,7 +42,7 @@ from hcgl_torch.compiling import maybe_compile
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import Frame, key_str
 from hcgl_torch.masked.agents import masked_agent
-from hcgl_torch.masked.aot import AOTCycle
+from hcgl_torch.masked.aot import AOTCycle, tensor_leaves
 from hcgl_torch.masked.learning import MaskedLearning
 from hcgl_torch.runner import EpisodeStats, Phase, Runner
 
@@ -85,10 +85,11 @@ class MaskedRunner(Runner):
             raise ValueError(f"MaskedRunner: compile must be True, False, 'dynamo' or 'aot', got {compile!r}")
         self.compile = compile if isinstance(compile, str) else ("dynamo" if compile else False)
         self._cycle_fn: Callable = maybe_compile(self._masked_cycle, bool(self.compile), reraise=(GraphError,))
+        self._aot: AOTCycle | None = None
+        self._call_variant: tuple = ()  # _variant() of the current call (fixed within a call)
         if self.compile == "aot":
-            aot = AOTCycle(self._masked_cycle, reraise=(GraphError,), fallback=self._cycle_fn)
-            self._aot = aot
-            self._cycle_fn = lambda S: aot(S, self._variant())
+            aot = self._aot = AOTCycle(self._masked_cycle, reraise=(GraphError,), fallback=self._cycle_fn)
+            self._cycle_fn = lambda S: aot(S, self._call_variant)
 
     def _variant(self) -> tuple:
         """The Python-level facts an engine call can change and the cycle is specialised on
@@ -162,6 +163,7 @@ class MaskedRunner(Runner):
         # stores and fits it skips. The keys are there either way: the compiled cycles' guards
         # read them.
         self._multi_phase = P > 1
+        self._call_variant = self._variant()
         run["learning"] = torch.full(batch, phases[0].learning)
         run["next_learning"] = learning_of[phase + 1]
         S = {"graph": self.state, "env": env.pure_state(), "action": td.get(graph.action_key), "run": run}
@@ -346,7 +348,7 @@ class MaskedRunner(Runner):
         """The partial reset of the ``reset`` elements and the reset pass on them, as a pure
         function of ``part`` (graph state, env state, action): a branch of ``torch.cond``,
         whose outputs must be new tensors, distinct from each other (``distinct``)."""
-        inputs = [v for _, _, v in _leaves(part)] if distinct else []
+        inputs = [v for _, _, v in tensor_leaves(part)] if distinct else []
         part = _copy_of(part, None, clone=False)
         es, out0 = self.env.pure_reset(part["env"], reset)
         frame0 = Frame(self._batch)
@@ -357,7 +359,7 @@ class MaskedRunner(Runner):
         part["env"], part["action"] = es, frame0[self.graph.action_key]
         if distinct:
             seen = list(inputs)
-            for d, k, v in _leaves(part):
+            for d, k, v in tensor_leaves(part):
                 if any(v is u for u in seen):
                     v = d[k] = v.clone()
                 seen.append(v)
@@ -369,14 +371,3 @@ def _copy_of(d: dict, reset: Tensor | None = None, clone: bool = True) -> dict:
     ``torch.cond`` may not return its inputs)."""
     return {k: _copy_of(v, None, clone) if isinstance(v, dict) else (v.clone() if clone else v)
             for k, v in d.items()}
-
-
-def _leaves(d: dict) -> list[tuple[dict, object, Tensor]]:
-    """``(container, key, tensor)`` of every tensor in a nested dict."""
-    out = []
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.extend(_leaves(v))
-        elif isinstance(v, Tensor):
-            out.append((d, k, v))
-    return out
