@@ -1,11 +1,15 @@
-"""The masked cycle compiled ahead of time (AOTInductor) against torch.compile, on ship small H.
+"""The masked cycle compiled ahead of time (AOTInductor) against torch.compile, or against a
+vectorised AOT package, on ship small H (or ship big H).
 
-    python benchmarks/masked_aot.py [--batch 100 10] [--block 50] [--episodes 20] [--threads 1]
+    python benchmarks/masked_aot.py [--against dynamo|simd] [--graph small|big] [--batch 100 10]
+                                    [--block 50] [--episodes 20] [--threads 1]
 
 One MaskedRunner plays ``learn(episodes)`` twice (the first untimed: it compiles both
 backends, minutes on a cold cache) with its cycle function switching between the two
 backends every ``--block`` cycles, so that both see the same states and the same drift of
-this VM's speed. The two compute the same kernels: their J must agree. Prints µs per cycle
+this VM's speed. ``--against dynamo``: ``torch.compile``; ``--against simd``: an AOT package
+with inductor's vectorised kernels (its default ISA) instead of the engine's scalar ones.
+Both compute the same cycle: their J must agree (to rounding). Prints µs per cycle
 (median, p10, mean) of each backend, the ratio, and how often an AOT output had to be
 copied into the strides its package expects.
 """
@@ -24,15 +28,19 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(ROOT))
 
+import ship_steering_big as big  # noqa: E402
 import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
 from hcgl_torch.compiling import maybe_compile  # noqa: E402
 from hcgl_torch.masked import MaskedRunner  # noqa: E402
+from hcgl_torch.masked.aot import INDUCTOR_CONFIGS, AOTCycle  # noqa: E402
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--against", choices=["dynamo", "simd"], default="dynamo")
+    p.add_argument("--graph", choices=["small", "big"], default="small", help="ship small H or ship big H")
     p.add_argument("--batch", type=int, nargs=2, default=[100, 10], metavar=("RUNS", "ENVS"))
     p.add_argument("--block", type=int, default=50, help="cycles per backend before switching")
     p.add_argument("--episodes", type=int, default=20)
@@ -40,19 +48,25 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     R, E = args.batch
-    env = ShipSteering(small=True, batch_size=[R, E], seed=0)
-    runner = MaskedRunner(env, small.hierarchical_graph(env, R, small.make_parser().parse_args([])), seed=3,
+    recipe = small if args.graph == "small" else big
+    env = ShipSteering(small=args.graph == "small", batch_size=[R, E], seed=0)
+    runner = MaskedRunner(env, recipe.hierarchical_graph(env, R, recipe.make_parser().parse_args([])), seed=3,
                           compile="aot")
     aot = runner._cycle_fn
-    dynamo = maybe_compile(runner._masked_cycle, True)
-    times: dict[str, list[float]] = {"torch.compile": [], "aot": []}
+    if args.against == "dynamo":
+        other_name, other = "torch.compile", maybe_compile(runner._masked_cycle, True)
+    else:
+        vectorised = AOTCycle(runner._masked_cycle, inductor_configs={
+            k: v for k, v in INDUCTOR_CONFIGS.items() if k != "cpp.simdlen"})
+        other_name, other = "vectorised aot", lambda S: vectorised(S, runner._call_variant)
+    times: dict[str, list[float]] = {other_name: [], "aot": []}
     n = [0]
 
     def cycle(S: dict) -> torch.Tensor:
-        name = "aot" if (n[0] // args.block) % 2 else "torch.compile"
+        name = "aot" if (n[0] // args.block) % 2 else other_name
         n[0] += 1
         t0 = time.perf_counter()
-        flags = (aot if name == "aot" else dynamo)(S)
+        flags = (aot if name == "aot" else other)(S)
         times[name].append(time.perf_counter() - t0)
         return flags
 
@@ -70,7 +84,7 @@ def main() -> None:
         med[name] = statistics.median(s)
         print(f"{name:>13}: {len(s)} cycles, median {med[name] * 1e6:,.0f} µs, p10 {s[len(s) // 10] * 1e6:,.0f}, "
               f"mean {statistics.fmean(s) * 1e6:,.0f}")
-    print(f"torch.compile / aot (median): {med['torch.compile'] / med['aot']:.2f}x; AOT outputs re-strided: "
+    print(f"{other_name} / aot (median): {med[other_name] / med['aot']:.2f}x; AOT outputs re-strided: "
           f"{runner._aot.restrided}; J {stats.J.mean():.4f}")
 
 

@@ -208,8 +208,10 @@ class BatchedEnv(EnvBase):
     def pure_state(self) -> dict[str, Tensor]:
         """The state as a dict of tensors, for the masked engine (:mod:`hcgl_torch.masked`),
         which steps it with :meth:`pure_step` / :meth:`pure_reset` and hands it back with
-        :meth:`load_pure_state`."""
-        return {"buf": self._buf, "t": self._t, "alive": self._alive, "rng": self.rng.counter}
+        :meth:`load_pure_state`. The run seeds are in it too (read, never written), so that a
+        compiled cycle takes them as an input rather than baking them in."""
+        return {"buf": self._buf, "t": self._t, "alive": self._alive, "rng": self.rng.counter,
+                "seeds": self.rng.seeds.clone()}
 
     def load_pure_state(self, es: dict[str, Tensor]) -> None:
         """Adopt a state from :meth:`pure_state` / :meth:`pure_step`."""
@@ -223,15 +225,17 @@ class BatchedEnv(EnvBase):
         alive0 = es["alive"]
         buf, alive, reward = self._pure_transition(es["buf"], alive0, action)
         t = es["t"] + alive0
-        return {"buf": buf, "t": t, "alive": alive, "rng": es["rng"]}, self._out_dict(buf, t, alive, reward)
+        return ({"buf": buf, "t": t, "alive": alive, "rng": es["rng"], "seeds": es["seeds"]},
+                self._out_dict(buf, t, alive, reward))
 
     def pure_reset(self, es: dict[str, Tensor], mask: Tensor) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """:meth:`fast_reset` as a pure function of the state ``es`` (same draws)."""
         mask = mask.reshape(self._elem_shape)
-        rng = CounterRNG(self.rng.seeds, self.rng.salt, es["rng"])
+        rng = CounterRNG(es["seeds"], self.rng.salt, es["rng"])
         buf = torch.where(mask, self._initial_state(mask, rng), es["buf"])
         t, alive = es["t"].masked_fill(mask, 0), es["alive"] | mask
-        return {"buf": buf, "t": t, "alive": alive, "rng": rng.counter}, self._out_dict(buf, t, alive, None)
+        return ({"buf": buf, "t": t, "alive": alive, "rng": rng.counter, "seeds": es["seeds"]},
+                self._out_dict(buf, t, alive, None))
 
     @property
     def has_pure_step(self) -> bool:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import subprocess
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -105,7 +107,74 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="torch.compile the env step (falls back to eager where compiling fails)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes sharing the runs (contiguous seeds, --threads split between them), merged "
+                        "into one run folder as recipes/merge_runs.py does: how one experiment uses several cores")
     return p
+
+
+def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None) -> Path | None:
+    """With ``--workers N > 1``: run ``script`` as N processes on contiguous shards of the runs
+    and seeds (``--runs``/``--seed``/``--out``/``--threads`` rewritten, each with its own log),
+    wait for them and merge their run folders (``recipes/merge_runs.py``). Returns the merged
+    folder, or ``None`` with one worker (the caller then runs the experiment itself).
+
+    Run r's numbers depend only on its seed ``seed + r`` (``tests/test_runs.py``), so the
+    shards give the experiment of one process; the shard folders stay under ``<out>/shards_*``
+    (their TensorBoard logs included)."""
+    n = args.workers
+    if n <= 1:
+        return None
+    if args.resume:
+        raise SystemExit("--workers with --resume: resume each shard folder on its own, then merge them "
+                         "with recipes/merge_runs.py")
+    if n > args.runs:
+        raise SystemExit(f"--workers {n} is more than --runs {args.runs}")
+    base = _without_option(list(sys.argv[1:] if argv is None else argv), "--workers")
+    root = Path(args.out) / time.strftime("shards_%Y%m%d-%H%M%S")
+    sizes = [args.runs // n + (i < args.runs % n) for i in range(n)]
+    threads = max(1, args.threads // n)
+    procs, seed = [], args.seed
+    for size in sizes:
+        out = root / f"seed{seed}"
+        out.mkdir(parents=True)
+        cmd = [sys.executable, str(script), *base, "--runs", str(size), "--seed", str(seed), "--out", str(out),
+               "--threads", str(threads), "--no-progress"]
+        log = (out / "log.txt").open("w")
+        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), out, log))
+        seed += size
+    print(f"{n} workers ({', '.join(map(str, sizes))} runs, {threads} thread(s) each); logs in {root}/seed*/log.txt",
+          flush=True)
+    try:
+        failed = [out for proc, out, _ in procs if proc.wait() != 0]
+    except BaseException:  # e.g. Ctrl-C: stop the shards too
+        for proc, _, _ in procs:
+            proc.terminate()
+        raise
+    finally:
+        for _, _, log in procs:
+            log.close()
+    if failed:
+        raise SystemExit("worker(s) failed, see " + ", ".join(str(f / "log.txt") for f in failed))
+    from merge_runs import merge  # a sibling script; it imports this module
+
+    folders = [next(p for p in out.iterdir() if p.is_dir()) for _, out, _ in procs]
+    merged = merge(folders, Path(args.out))
+    print("wrote", merged, flush=True)
+    return merged
+
+
+def _without_option(argv: list[str], name: str) -> list[str]:
+    """``argv`` without ``name VALUE`` / ``name=VALUE``."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == name:
+            skip = True
+        elif not a.startswith(name + "="):
+            out.append(a)
+    return out
 
 
 def config_from_args(experiment: str, args: argparse.Namespace, **options) -> ExperimentConfig:

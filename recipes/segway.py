@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 
 import torch
-from common import base_parser, config_from_args, record_first_episodes, wrap_angle
+from common import base_parser, config_from_args, record_first_episodes, run_in_workers, wrap_angle
 
 from envs import SegwayLinearMotion
 from envs.render import render_segway_trajectories
@@ -100,6 +100,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="learning epochs during which the high level is masked (does not fit)")
     parser.scope("high_frozen_epochs", lambda a: a.setting.startswith("H_"), "the hierarchical settings (H_*)")
     args = parser.parse_args(argv)
+    if run_in_workers(__file__, args, argv):
+        return
     torch.set_num_threads(args.threads)
 
     env = SegwayLinearMotion(batch_size=[args.runs, args.envs], seed=args.seed,

@@ -16,7 +16,7 @@ import math
 
 import ship_steering_small as small_field
 import torch
-from common import base_parser, config_from_args, wrap_angle
+from common import base_parser, config_from_args, run_in_workers, wrap_angle
 from ship_steering_small import draw_trajectories
 
 from envs import ShipSteering
@@ -175,6 +175,8 @@ def make_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = make_parser().parse_args(argv)
+    if run_in_workers(__file__, args, argv):
+        return
     torch.set_num_threads(args.threads)
 
     env = ShipSteering(small=False, batch_size=[args.runs, args.envs], seed=args.seed,

@@ -13,7 +13,7 @@ import argparse
 import math
 
 import torch
-from common import base_parser, config_from_args, heading_and_distance, record_first_episodes
+from common import base_parser, config_from_args, heading_and_distance, record_first_episodes, run_in_workers
 
 from envs import ShipSteering
 from envs.render import render_ship_trajectories
@@ -150,6 +150,8 @@ def make_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = make_parser().parse_args(argv)
+    if run_in_workers(__file__, args, argv):
+        return
     torch.set_num_threads(args.threads)
 
     env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=args.seed,

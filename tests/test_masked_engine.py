@@ -24,14 +24,14 @@ if str(RECIPES) not in sys.path:
 import ship_steering_small as small  # noqa: E402
 
 
-def ship_small_h(cls: type, R: int, E: int, estimator: str, **kw: object) -> Runner:
+def ship_small_h(cls: type, R: int, E: int, estimator: str, seed: int = 5, **kw: object) -> Runner:
     """The recipe's graph, fitting the high level every 4 episodes and the low level every 3
     sub-episodes (several fits in a short test)."""
-    env = ShipSteering(small=True, batch_size=[R, E], seed=0)
+    env = ShipSteering(small=True, batch_size=[R, E], seed=seed - 5)
     args = small.make_parser().parse_args(["--gpomdp-estimator", estimator])
     graph = small.hierarchical_graph(env, R, args, high_episodes_per_fit=4)
     graph.block("low").episodes_per_fit = 3
-    return cls(env, graph, seed=5, **kw)
+    return cls(env, graph, seed=seed, **kw)
 
 
 def learned(runner: Runner) -> list[torch.Tensor]:
@@ -88,13 +88,13 @@ def test_masked_compiled_agrees_with_eager():
 def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch):
     """The ahead-of-time compiled cycle (AOTInductor) plays the same episodes as the eager
     one, parameters to float rounding, over runs at their own pace (phase moves replace the
-    agents' state dicts between cycles); a second runner loads the package from the disk
-    cache instead of compiling it."""
+    agents' state dicts between cycles); a second runner with other seeds loads the package
+    from the disk cache instead of compiling it (the seeds are inputs, not constants)."""
     monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
-    eager = ship_small_h(MaskedRunner, 2, 3, "2018", compile=False)
-    a = eager.run_epochs([1, 2], 6, 3)
-    for attempt in range(2):
-        aot = ship_small_h(MaskedRunner, 2, 3, "2018", compile="aot")
+    for attempt, seed in enumerate((5, 8)):
+        eager = ship_small_h(MaskedRunner, 2, 3, "2018", seed=seed, compile=False)
+        a = eager.run_epochs([1, 2], 6, 3)
+        aot = ship_small_h(MaskedRunner, 2, 3, "2018", seed=seed, compile="aot")
         with warnings.catch_warnings():
             warnings.simplefilter("error", RuntimeWarning)  # a fallback would make this test vacuous
             b = aot.run_epochs([1, 2], 6, 3)
@@ -188,9 +188,10 @@ def test_recipe_runs_on_the_masked_engine(tmp_path, capsys):
         run_recipe("ship_steering_small", ["--engine", "masked", "--setting", "REPS", "--out", str(tmp_path), *TINY])
 
 
-def test_ship_big_h_random_starts_are_the_same():
+def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):
     """Ship big H: episodes start at random states, drawn in the masked partial reset from the
-    env's per-run stream, as in the Runner's."""
+    env's per-run stream, as in the Runner's; the ahead-of-time compiled cycle plays the same
+    episodes (its export once failed on this graph: the reset branches' layouts differed)."""
     import ship_steering_big as big
 
     def make(cls: type, **kw: object) -> Runner:
@@ -204,3 +205,12 @@ def test_ship_big_h_random_starts_are_the_same():
     assert torch.equal(ref.env.rng.counter, masked.env.rng.counter)
     assert ref.env.rng.counter.tolist() == [2, 2]  # the full reset's draw and the partial one's
     torch.testing.assert_close(ref.env.state, masked.env.state)
+    monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
+    aot = make(MaskedRunner, compile="aot")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # not the torch.compile fallback
+        c = aot.learn(3)
+    assert torch.equal(b.steps, c.steps) and aot.total_cycles == masked.total_cycles
+    torch.testing.assert_close(b.J, c.J, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(aot.env.state, masked.env.state, rtol=1e-4, atol=1e-4)
+    assert aot._aot.compiled == 1

@@ -125,6 +125,14 @@ def test_merged_seed_shards_equal_one_batched_process(tmp_path):
     assert json.loads((merged / "summary.json").read_text())["runs"] == 3
     with pytest.raises(ValueError, match="expected seed 6, found 4"):  # seeds 4, 5 twice
         run_recipe("merge_runs", [a, one, "--out", str(tmp_path / "bad")])
+    # --workers 2 runs those two shards as processes and merges them itself
+    run_recipe("ship_steering_small", [*base, "--runs", "3", "--seed", "4", "--workers", "2", "--out",
+                                       str(tmp_path / "workers")])
+    shards, merged_w = sorted((d for d in (tmp_path / "workers").iterdir()), key=lambda d: d.name.startswith("ship"))
+    assert shards.name.startswith("shards_") and "_merged_" in merged_w.name
+    assert sorted(d.name for d in shards.iterdir()) == ["seed4", "seed6"]
+    assert read_metrics(merged_w) == got
+    assert [s["runs"] for s in json.loads((merged_w / "config.json").read_text())["shards"]] == [2, 1]
     # a shard from before --async-epochs existed (or with another K) still merges; a shard
     # with another option that changes numbers does not
     config_b = Path(b) / "config.json"

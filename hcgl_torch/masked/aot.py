@@ -22,6 +22,7 @@ program, so a later process that exports the same graph loads it instead of comp
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import warnings
 from collections.abc import Callable, Hashable
@@ -31,11 +32,15 @@ import torch
 from torch import Tensor
 from torch.utils._pytree import tree_flatten, tree_flatten_with_path, tree_unflatten
 
-#: AOTInductor returned the outputs that a concatenation's inputs were computed into (views
-#: of the concatenated buffer) with the strides of a contiguous tensor: wrong numbers, e.g.
-#: PGPE's ``mu`` and ``sigma`` feeding ``cat([mu, sigma])``. A pointwise cat computes its
-#: inputs into buffers of their own.
-INDUCTOR_CONFIGS = {"force_pointwise_cat": True}
+#: ``force_pointwise_cat``: AOTInductor returned the outputs that a concatenation's inputs
+#: were computed into (views of the concatenated buffer) with the strides of a contiguous
+#: tensor: wrong numbers, e.g. PGPE's ``mu`` and ``sigma`` feeding ``cat([mu, sigma])``. A
+#: pointwise cat computes its inputs into buffers of their own.
+#: ``cpp.simdlen = 0``: scalar kernels. The cycle's loops run over per-run dims of E and
+#: d (10 and 4 for ship small H), shorter than one AVX-512 vector; the vectorised kernels
+#: spend their time in masked tails and mask conversions, and were 1.5x slower than scalar
+#: ones (``benchmarks/masked_aot.py --simd``; AVX2 was no better than AVX-512).
+INDUCTOR_CONFIGS = {"force_pointwise_cat": True, "cpp.simdlen": 0}
 
 
 def default_cache_dir() -> Path:
@@ -55,15 +60,18 @@ class AOTCycle:
         ``fallback`` for the rest of the process.
     :param fallback: what runs when ahead-of-time compiling fails (e.g. ``torch.compile`` of
         ``fn``, or ``fn`` itself).
+    :param inductor_configs: inductor options of the packages (``None``: :data:`INDUCTOR_CONFIGS`).
     """
 
     def __init__(self, fn: Callable[[dict], Tensor], cache_dir: Path | None = None,
-                 reraise: tuple[type[BaseException], ...] = (), fallback: Callable | None = None) -> None:
+                 reraise: tuple[type[BaseException], ...] = (), fallback: Callable | None = None,
+                 inductor_configs: dict | None = None) -> None:
         self.fn, self.reraise = fn, reraise
+        self.inductor_configs = dict(INDUCTOR_CONFIGS if inductor_configs is None else inductor_configs)
         self.fallback = fallback if fallback is not None else fn
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self._loaded: dict[Hashable, tuple[Callable, tuple]] = {}  # package, its input strides
-        self._bound: tuple | None = None  # (S, key, nested dicts, leaf slots, their strides, package)
+        self._bound: tuple | None = None  # (S, key, nested dicts, leaf slots, strides, package, restrided)
         self.failed = False
         #: packages compiled / loaded from disk in this process (for benchmarks and tests)
         self.compiled, self.loaded_from_disk = 0, 0
@@ -82,10 +90,15 @@ class AOTCycle:
             bound = self._bind(S, key)
             if bound is None:
                 return self.fallback(S)
-        _, _, _, slots, strides, run = bound
-        outs = run(*[d[k] for d, k in slots])
-        for (d, k), v, want in zip(slots, outs[1:], strides):
-            d[k] = self._with_strides(v, want)
+        _, _, _, slots, strides, run, fix = bound
+        outs = run([d[k] for d, k in slots])  # the C++ entry point; it empties its list
+        if fix is None:  # the first call of this binding: which outputs come in other strides
+            fix = [i for i, (v, want) in enumerate(zip(outs[1:], strides)) if v.stride() != want]
+            self._bound = (*bound[:6], fix)
+        for i in fix:
+            outs[i + 1] = self._with_strides(outs[i + 1], strides[i])
+        for (d, k), v in zip(slots, outs[1:]):
+            d[k] = v
         return outs[0]
 
     def _with_strides(self, x: Tensor, strides: tuple[int, ...]) -> Tensor:
@@ -97,6 +110,9 @@ class AOTCycle:
         return torch.empty_strided(x.shape, strides, dtype=x.dtype).copy_(x)
 
     def _bind(self, S: dict, key: Hashable) -> tuple | None:
+        for d, k, v in tensor_leaves(S):  # the package takes and returns dense tensors (see _build)
+            if not v.is_contiguous():
+                d[k] = v.contiguous()
         leaves, spec = tree_flatten(S)
         full_key = (key, str(spec), tuple((x.shape, x.dtype) for x in leaves))
         entry = self._loaded.get(full_key)
@@ -124,7 +140,8 @@ class AOTCycle:
         slots = [(d, k) for d, k, _ in found]
         for (d, k), want in zip(slots, strides):  # e.g. buffers the host re-made on a phase move
             d[k] = self._with_strides(d[k], want)
-        self._bound = (S, key, _nested(S), slots, strides, run)
+        # an output's strides are fixed by the package: checked on the binding's first call
+        self._bound = (S, key, _nested(S), slots, strides, run, None)
         return self._bound
 
     def _verify(self, run: Callable, leaves: list[Tensor], spec) -> str:  # noqa: ANN001
@@ -133,7 +150,7 @@ class AOTCycle:
         against miscompiles, once per package and process."""
         ref = tree_unflatten([x.clone() for x in leaves], spec)
         flags = self.fn(ref)
-        outs = run(*[x.clone() for x in leaves])
+        outs = run([x.clone() for x in leaves])
         expected, _ = tree_flatten(ref)
         paths = [".".join(str(getattr(k, "key", k)) for k in path) for path, _ in tree_flatten_with_path(ref)[0]]
         bad = [] if torch.equal(outs[0], flags) else ["flags"]
@@ -155,31 +172,42 @@ class AOTCycle:
                 out, out_spec = tree_flatten(state)
                 if out_spec != spec:
                     raise RuntimeError("the masked cycle changed the structure of its state")
-                return (flags, *out)
+                # AOTInductor returned an output that is a permuted view of another buffer (a
+                # block's copy of the env state's observation) with a dense tensor's strides:
+                # wrong numbers. Dense outputs have buffers of their own.
+                return (flags, *(x.contiguous() for x in out))
 
         # the cycle rebinds state entries and never writes into its inputs; clones keep the
         # caller's tensors out of the trace either way
         program = torch.export.export(Cycle(), tuple(x.clone() for x in leaves), strict=False)
-        path = self.cache_dir / f"cycle-{_program_hash(program)}.pt2"
+        path = self.cache_dir / f"cycle-{_program_hash(program, self.inductor_configs)}.pt2"
         if not path.exists():
             self.cache_dir.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(f".{os.getpid()}.tmp.pt2")
             torch._inductor.aoti_compile_and_package(program, package_path=str(tmp),
-                                                     inductor_configs=dict(INDUCTOR_CONFIGS))  # it adds keys
+                                                     inductor_configs=dict(self.inductor_configs))  # it adds keys
             os.replace(tmp, path)  # atomic: a concurrent process never loads a partial file
             self.compiled += 1
         else:
             self.loaded_from_disk += 1
-        return torch._inductor.aoti_load_package(str(path))
+        # the package's C++ entry point on a flat list, without the pytree (de)serialisation
+        # of AOTICompiledModel.__call__ on every call
+        pkg_log = logging.getLogger("torch.export.pt2_archive._package")
+        level = pkg_log.level
+        pkg_log.setLevel(logging.ERROR)  # it warns that a scalar package's ISA is not this CPU's
+        try:
+            return torch._inductor.aoti_load_package(str(path)).loader.boxed_run
+        finally:
+            pkg_log.setLevel(level)
 
 
-def _program_hash(program: torch.export.ExportedProgram) -> str:
+def _program_hash(program: torch.export.ExportedProgram, inductor_configs: dict) -> str:
     """A hash of everything that defines the compiled package: the graph's code, its
     signature, the input shapes / dtypes / strides, the lifted constants' values, the torch
     version and the CPU instruction set inductor compiles for."""
     h = hashlib.sha256()
     h.update(torch.__version__.encode())
-    h.update(repr(sorted(INDUCTOR_CONFIGS.items())).encode())
+    h.update(repr(sorted(inductor_configs.items())).encode())
     h.update(str(torch.backends.cpu.get_cpu_capability()).encode())
     code = program.graph_module.print_readable(print_output=False)  # its comments name trace counters
     h.update("\n".join(line for line in code.splitlines() if not line.lstrip().startswith("#")).encode())

@@ -305,7 +305,8 @@ class MaskedRunner(Runner):
         if not self.skip_idle_resets:
             part = self._reset_part(part, reset, distinct=False)
         elif torch.compiler.is_compiling():
-            part = torch.cond(reset.any(), self._reset_part, _copy_of, (part, reset))
+            # dense operands and outputs: AOTInductor's cond mixed up a permuted view's layout
+            part = torch.cond(reset.any(), self._reset_part, _copy_of, (_dense(part), reset))
         elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
             part = self._reset_part(part, reset, distinct=False)
         S.update(part)
@@ -360,10 +361,16 @@ class MaskedRunner(Runner):
         if distinct:
             seen = list(inputs)
             for d, k, v in tensor_leaves(part):
-                if any(v is u for u in seen):
+                v = d[k] = v.contiguous()  # the other branch clones its dense operands
+                if any(v is w for w in seen):
                     v = d[k] = v.clone()
                 seen.append(v)
         return part
+
+
+def _dense(d: dict) -> dict:
+    """A nested dict of tensors with its non-contiguous tensors replaced by contiguous copies."""
+    return {k: _dense(v) if isinstance(v, dict) else v.contiguous() for k, v in d.items()}
 
 
 def _copy_of(d: dict, reset: Tensor | None = None, clone: bool = True) -> dict:

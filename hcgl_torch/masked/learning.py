@@ -38,6 +38,7 @@ class MaskedLearning:
         b = self.block
         state["agent"] = self.agent.enter()
         state["rng"] = b._rng.counter.clone()
+        state["seeds"] = b._rng.seeds.clone()  # an input of the compiled cycle, not a constant in it
         for k in COUNTERS:
             state[k] = getattr(b, k).clone()
         state["nan"] = torch.zeros((), dtype=torch.bool)
@@ -49,6 +50,7 @@ class MaskedLearning:
         self.agent.exit(state.pop("agent"))
         b._rng.counter = state.pop("rng")
         b._rng._keys = None  # its key cache belonged to the old counters
+        state.pop("seeds")
         for k in COUNTERS:
             getattr(b, k).copy_(state.pop(k))
         state.pop("nan")
@@ -64,7 +66,7 @@ class MaskedLearning:
 
         obs = flat_cat([frame.read(k) for k in b.inputs], batch)
         st = state["agent"]
-        rng = CounterRNG(b._rng.seeds, b._rng.salt, state["rng"])
+        rng = CounterRNG(state["seeds"], b._rng.salt, state["rng"])
         active, first, last = cycle.active, cycle.first, cycle.last
         need_start = state["need_start"]
         held = state["held_for"] + cycle.live.to(torch.int64) if b._tracks_steps else None
