@@ -1,14 +1,14 @@
-"""The masked cycle compiled ahead of time (AOTInductor) against torch.compile, or against a
-vectorised AOT package, on ship small H (or ship big H).
+"""The masked cycle compiled ahead of time (AOTInductor) against torch.compile, or against an
+AOT package with scalar kernels, on ship small H (or ship big H).
 
-    python benchmarks/masked_aot.py [--against dynamo|simd] [--graph small|big] [--batch 100 10]
+    python benchmarks/masked_aot.py [--against dynamo|scalar] [--graph small|big] [--batch 100 10]
                                     [--block 50] [--episodes 20] [--threads 1]
 
 One MaskedRunner plays ``learn(episodes)`` twice (the first untimed: it compiles both
 backends, minutes on a cold cache) with its cycle function switching between the two
 backends every ``--block`` cycles, so that both see the same states and the same drift of
-this VM's speed. ``--against dynamo``: ``torch.compile``; ``--against simd``: an AOT package
-with inductor's vectorised kernels (its default ISA) instead of the engine's scalar ones.
+this VM's speed. ``--against dynamo``: ``torch.compile``; ``--against scalar``: an AOT package
+with scalar kernels (``SCALAR_CONFIGS``) instead of inductor's vectorised ones.
 Both compute the same cycle: their J must agree (to rounding). Prints µs per cycle
 (median, p10, mean) of each backend, the ratio, and how often an AOT output had to be
 copied into the strides its package expects.
@@ -34,12 +34,12 @@ import ship_steering_small as small  # noqa: E402
 from envs import ShipSteering  # noqa: E402
 from hcgl_torch.compiling import maybe_compile  # noqa: E402
 from hcgl_torch.masked import MaskedRunner  # noqa: E402
-from hcgl_torch.masked.aot import INDUCTOR_CONFIGS, AOTCycle  # noqa: E402
+from hcgl_torch.masked.aot import SCALAR_CONFIGS, AOTCycle  # noqa: E402
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--against", choices=["dynamo", "simd"], default="dynamo")
+    p.add_argument("--against", choices=["dynamo", "scalar"], default="dynamo")
     p.add_argument("--graph", choices=["small", "big"], default="small", help="ship small H or ship big H")
     p.add_argument("--batch", type=int, nargs=2, default=[100, 10], metavar=("RUNS", "ENVS"))
     p.add_argument("--block", type=int, default=50, help="cycles per backend before switching")
@@ -56,9 +56,8 @@ def main() -> None:
     if args.against == "dynamo":
         other_name, other = "torch.compile", maybe_compile(runner._masked_cycle, True)
     else:
-        vectorised = AOTCycle(runner._masked_cycle, inductor_configs={
-            k: v for k, v in INDUCTOR_CONFIGS.items() if k != "cpp.simdlen"})
-        other_name, other = "vectorised aot", lambda S: vectorised(S, runner._call_variant)
+        scalar = AOTCycle(runner._masked_cycle, inductor_configs=SCALAR_CONFIGS)
+        other_name, other = "scalar aot", lambda S: scalar(S, runner._call_variant)
     times: dict[str, list[float]] = {other_name: [], "aot": []}
     n = [0]
 

@@ -36,11 +36,12 @@ from torch.utils._pytree import tree_flatten, tree_flatten_with_path, tree_unfla
 #: were computed into (views of the concatenated buffer) with the strides of a contiguous
 #: tensor: wrong numbers, e.g. PGPE's ``mu`` and ``sigma`` feeding ``cat([mu, sigma])``. A
 #: pointwise cat computes its inputs into buffers of their own.
-#: ``cpp.simdlen = 0``: scalar kernels. The cycle's loops run over per-run dims of E and
-#: d (10 and 4 for ship small H), shorter than one AVX-512 vector; the vectorised kernels
-#: spend their time in masked tails and mask conversions, and were 1.5x slower than scalar
-#: ones (``benchmarks/masked_aot.py --simd``; AVX2 was no better than AVX-512).
-INDUCTOR_CONFIGS = {"force_pointwise_cat": True, "cpp.simdlen": 0}
+#: Scalar kernels (``"cpp.simdlen": 0``) were 1.5x faster per cycle on ship small H, but two
+#: 100-run recipes with them ended with 7 unconverged runs each against 3 (J -60.5 +- 0.6
+#: against -60.1 +- 0.3; ``docs/masked_engine.md``), unexplained: not the default.
+INDUCTOR_CONFIGS = {"force_pointwise_cat": True}
+#: the scalar variant, for benchmarks (``benchmarks/masked_aot.py --against scalar``)
+SCALAR_CONFIGS = {**INDUCTOR_CONFIGS, "cpp.simdlen": 0}
 
 
 def default_cache_dir() -> Path:
@@ -194,7 +195,7 @@ class AOTCycle:
         # of AOTICompiledModel.__call__ on every call
         pkg_log = logging.getLogger("torch.export.pt2_archive._package")
         level = pkg_log.level
-        pkg_log.setLevel(logging.ERROR)  # it warns that a scalar package's ISA is not this CPU's
+        pkg_log.setLevel(logging.ERROR)  # it warns when a package's ISA is not this CPU's (scalar)
         try:
             return torch._inductor.aoti_load_package(str(path)).loader.boxed_run
         finally:

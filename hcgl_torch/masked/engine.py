@@ -71,6 +71,7 @@ class MaskedRunner(Runner):
     #: skip the partial reset and the reset pass on cycles where no element starts an episode
     #: (``torch.cond`` when compiled)
     skip_idle_resets: bool = True
+    _dense_cond: bool = False  # set while tracing the torch.cond of the reset part
 
     def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
                  log_dir=None, log_per_run: bool = False, rounds: bool = False,  # noqa: ANN001
@@ -305,8 +306,11 @@ class MaskedRunner(Runner):
         if not self.skip_idle_resets:
             part = self._reset_part(part, reset, distinct=False)
         elif torch.compiler.is_compiling():
-            # dense operands and outputs: AOTInductor's cond mixed up a permuted view's layout
-            part = torch.cond(reset.any(), self._reset_part, _copy_of, (_dense(part), reset))
+            # torch.export (the AOT path): dense operands and outputs, AOTInductor's cond mixed
+            # up a permuted view's layout; dynamo refuses the operands that copy makes alias
+            self._dense_cond = not torch.compiler.is_dynamo_compiling()
+            operands = _dense(part) if self._dense_cond else part
+            part = torch.cond(reset.any(), self._reset_part, _copy_of, (operands, reset))
         elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
             part = self._reset_part(part, reset, distinct=False)
         S.update(part)
@@ -361,7 +365,8 @@ class MaskedRunner(Runner):
         if distinct:
             seen = list(inputs)
             for d, k, v in tensor_leaves(part):
-                v = d[k] = v.contiguous()  # the other branch clones its dense operands
+                if self._dense_cond:
+                    v = d[k] = v.contiguous()  # the other branch clones its dense operands
                 if any(v is w for w in seen):
                     v = d[k] = v.clone()
                 seen.append(v)
