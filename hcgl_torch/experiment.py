@@ -124,8 +124,8 @@ class Experiment:
     own (:meth:`~hcgl_torch.runner.Runner.run_epochs`) between checkpoints, which are then
     written every K epochs (and each epoch's wall clock is the K epochs' share).
     ``config.options["engine"] = "masked"`` runs the learn / evaluate calls on the masked
-    engine (:class:`~hcgl_torch.masked.MaskedRunner`; not with rounds, nor with async epochs and a
-    ``before_epoch`` hook).
+    engine (:class:`~hcgl_torch.masked.MaskedRunner`; not with async epochs and a ``before_epoch``
+    hook).
     """
 
     def __init__(self, config: ExperimentConfig, env, graph: ControlGraph,
@@ -154,10 +154,9 @@ class Experiment:
             if self.async_epochs and before_epoch is not None:
                 raise ValueError("the masked engine runs async epochs without before_epoch hooks (use the runner "
                                  "engine, or no async_epochs)")
-            if config.options.get("rounds", False) and env.batch_size.numel() > config.runs:
-                raise ValueError("the masked engine does not support learning rounds (rounds=True with E > 1)")
             backend = config.options.get("masked_compile", "aot") if config.options.get("compile", True) else False
-            runner_cls, runner_kw = MaskedRunner, {"compile": backend}
+            runner_kw["compile"] = backend
+            runner_cls = MaskedRunner
         else:
             runner_cls = Runner
         if run_dir is None:

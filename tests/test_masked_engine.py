@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from envs import ShipSteering
+from envs import SegwayLinearMotion, ShipSteering
 from hcgl_torch.agents import REPS, GaussianDiagonalDistribution
 from hcgl_torch.agents.policies import DeterministicPolicy
 from hcgl_torch.blocks import LearningBlock
@@ -21,6 +22,7 @@ RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 if str(RECIPES) not in sys.path:
     sys.path.insert(0, str(RECIPES))
 
+import segway  # noqa: E402
 import ship_steering_small as small  # noqa: E402
 
 
@@ -89,8 +91,12 @@ def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch):
     """The ahead-of-time compiled cycle (AOTInductor) plays the same episodes as the eager
     one, parameters to float rounding, over runs at their own pace (phase moves replace the
     agents' state dicts between cycles); a second runner with other seeds loads the package
-    from the disk cache instead of compiling it (the seeds are inputs, not constants)."""
+    from the disk cache instead of compiling it (the seeds are inputs, not constants). Loading
+    a package leaves no extracted ``aotinductor_*`` folder in ``$TMPDIR``."""
     monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmp))
     for attempt, seed in enumerate((5, 8)):
         eager = ship_small_h(MaskedRunner, 2, 3, "2018", seed=seed, compile=False)
         a = eager.run_epochs([1, 2], 6, 3)
@@ -106,6 +112,7 @@ def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch):
             torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
         assert (aot._aot.compiled, aot._aot.loaded_from_disk) == ((1, 0) if attempt == 0 else (0, 1))
     assert len(list(tmp_path.glob("cycle-*.pt2"))) == 1
+    assert os.environ["TMPDIR"] == str(tmp) and not list(tmp.glob("aotinductor_*"))
 
 
 def test_after_a_masked_call_the_runner_continues_identically():
@@ -124,6 +131,40 @@ def test_after_a_masked_call_the_runner_continues_identically():
     torch.testing.assert_close(learned(ref)[3], learned(mixed)[3], rtol=1e-4, atol=1e-6)
 
 
+def segway_h_rwr(cls: type, **kw: object) -> Runner:
+    """Segway H_RWR_RWR (both levels RWR) at 2 runs x 3 envs, the high level unfrozen, fits
+    every 4 (high) and 3 (low) episodes; ``rounds`` as the recipe."""
+    env = SegwayLinearMotion(batch_size=[2, 3], seed=0)
+    graph = segway.hierarchical_graph(env, 2, "H_RWR_RWR")
+    graph.block("high").episodes_per_fit, graph.block("low").episodes_per_fit = 4, 3
+    graph.block("high").set_frozen(False)
+    return cls(env, graph, seed=5, **kw)
+
+
+@pytest.mark.parametrize("rounds", [True, False])
+def test_masked_rwr_equals_runner(rounds):
+    """RWR on the masked engine (its closed-form fit every cycle, applied where due), with
+    and without learning rounds, in step and with runs at their own pace: the Runner's
+    episodes, cycles, random streams and fits, parameters to float rounding."""
+    ref, masked = segway_h_rwr(Runner, rounds=rounds), segway_h_rwr(MaskedRunner, compile=False, rounds=rounds)
+    a = [ref.learn(8), ref.evaluate(2, log=False), *ref.run_epochs([1, 2], 6, 3)]
+    b = [masked.learn(8), masked.evaluate(2, log=False), *masked.run_epochs([1, 2], 6, 3)]
+    assert len(a) == len(b) == 4
+    for sa, sb in zip(a, b):
+        assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)
+        assert torch.equal(sa.busy_cycles, sb.busy_cycles)
+        torch.testing.assert_close(sa.J, sb.J, rtol=1e-6, atol=1e-6)
+    assert ref.total_cycles == masked.total_cycles and torch.equal(ref.run_cycles, masked.run_cycles)
+    assert torch.equal(ref.env.rng.counter, masked.env.rng.counter)
+    for name in ("high", "low"):
+        x, y = ref.graph.block(name), masked.graph.block(name)
+        assert torch.equal(x.n_fits, y.n_fits) and x.n_fits.min() >= 2
+        assert torch.equal(x._rng.counter, y._rng.counter)
+        torch.testing.assert_close(x.agent.distribution.mu, y.agent.distribution.mu, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(x.agent.distribution.sigma, y.agent.distribution.sigma, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(ref.graph.block("low").agent.distribution.sigma, torch.full((2, 3), 2.0))  # it learned
+
+
 def test_unsupported_graphs_and_calls_are_refused():
     env = ShipSteering(small=True, batch_size=[2, 2], seed=0)
     policy = DeterministicPolicy(small.ship_tiles())
@@ -135,8 +176,6 @@ def test_unsupported_graphs_and_calls_are_refused():
     runner = ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
     with pytest.raises(NotImplementedError, match="before_epoch"):
         runner.run_epochs([0, 1], 2, 1, before_epoch=lambda epoch, graph, runs: None)
-    with pytest.raises(NotImplementedError, match="rounds"):
-        ship_small_h(MaskedRunner, 2, 2, "2018", rounds=True)
 
 
 def scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
@@ -184,6 +223,8 @@ def test_recipe_runs_on_the_masked_engine(tmp_path, capsys):
     run_recipe("ship_steering_small", ["--engine", "masked", "--async-epochs", "2", "--out", str(tmp_path / "async"),
                                        *TINY])
     assert (only_run_dir(tmp_path / "async") / "DONE").exists()
+    run_recipe("segway", ["--engine", "masked", "--out", str(tmp_path / "segway"), *TINY])  # RWR, rounds
+    assert (only_run_dir(tmp_path / "segway") / "DONE").exists()
     with pytest.raises(NotImplementedError, match="REPS"):
         run_recipe("ship_steering_small", ["--engine", "masked", "--setting", "REPS", "--out", str(tmp_path), *TINY])
 

@@ -1,4 +1,4 @@
-"""Masked agents: the store / act / fit of GPOMDP and PGPE without host syncs or growth.
+"""Masked agents: the store / act / fit of GPOMDP, PGPE and RWR without host syncs or growth.
 
 The masked engine (:mod:`hcgl_torch.masked.engine`) keeps every tensor an agent updates in
 its own state dict ``st`` and calls these functions on the whole ``[R, E]`` batch every
@@ -10,7 +10,7 @@ cycle, with masks where the event-driven agents gather rows (``nonzero``) or ski
   longest possible segment (the block's horizon, at most the env's), and the 2018
   estimator's per-segment records are ``[R, N + 1, d]`` slots (``N``: the most segments a
   batch can hold; slot ``N`` takes the writes of elements that did not end a segment).
-* PGPE's sample buffer is ``[R, N + 1, ...]`` the same way.
+* The black-box agents' (PGPE's, RWR's) sample buffer is ``[R, N + 1, ...]`` the same way.
 * A fit is computed for every run and applied where the run is due (``torch.where``).
 
 A run's numbers are those of the event-driven agent up to float rounding (sums over more,
@@ -25,9 +25,10 @@ from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.black_box import BlackBoxAgent, grow_slots
-from hcgl_torch.agents.distributions import gaussian_grad_log_prob
+from hcgl_torch.agents.distributions import gaussian_grad_log_prob, weighted_mle
 from hcgl_torch.agents.gpomdp import GPOMDP
 from hcgl_torch.agents.pgpe import PGPE
+from hcgl_torch.agents.rwr import RWR
 from hcgl_torch.rng import RunRNG
 
 
@@ -195,13 +196,22 @@ class MaskedGPOMDP(MaskedAgent):
         st["_segments"] = st["_segments"].masked_fill(runs, 0)
 
 
-class MaskedPGPE(MaskedAgent):
-    """:class:`~hcgl_torch.agents.pgpe.PGPE`, masked (the black-box sample buffer)."""
+class MaskedBlackBox(MaskedAgent):
+    """The black-box agents' sample buffer, masked: one ``theta`` per element drawn at its
+    episode start, the discounted return summed per element, ``(theta, J)`` (and PGPE's
+    sampling parameters, ``records_origin``) written to slot ``_count`` of the run's buffer
+    at the episode's end. Subclasses give the fit."""
 
-    _keys = ("theta", "_ret", "_disc", "_steps", "_origin", "_count")
+    def _origin(self) -> bool:
+        return self.agent.records_origin
+
+    @property
+    def _keys(self) -> tuple[str, ...]:  # type: ignore[override]
+        return ("theta", "_ret", "_disc", "_steps", "_count") + (("_origin",) if self._origin() else ())
 
     def _padded(self) -> dict[str, int]:
-        return {k: self.slots + 1 for k in ("_buf_theta", "_buf_j", "_buf_origin")}
+        keys = ("_buf_theta", "_buf_j") + (("_buf_origin",) if self._origin() else ())
+        return {k: self.slots + 1 for k in keys}
 
     def _params(self) -> dict[str, Tensor]:
         return {"mu": self.agent.distribution.mu, "sigma": self.agent.distribution.sigma}
@@ -218,8 +228,9 @@ class MaskedPGPE(MaskedAgent):
         else:
             new = a.distribution.sample(rng, self.envs, mask.any(1), mu=mu, sigma=sigma)
         st["theta"] = torch.where(m, new.to(st["theta"].dtype), st["theta"])
-        flat = torch.cat([mu, sigma], -1).unsqueeze(1)
-        st["_origin"] = torch.where(m, flat.to(st["_origin"].dtype), st["_origin"])
+        if self._origin():
+            flat = torch.cat([mu, sigma], -1).unsqueeze(1)
+            st["_origin"] = torch.where(m, flat.to(st["_origin"].dtype), st["_origin"])
         self._restart(st, mask)
 
     def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
@@ -239,15 +250,37 @@ class MaskedPGPE(MaskedAgent):
         st["_buf_theta"] = st["_buf_theta"].scatter(
             1, slot.unsqueeze(-1).expand_as(st["theta"]), st["theta"].to(st["_buf_theta"].dtype))
         st["_buf_j"] = st["_buf_j"].scatter(1, slot, st["_ret"])
-        st["_buf_origin"] = st["_buf_origin"].scatter(1, slot.unsqueeze(-1).expand_as(st["_origin"]), st["_origin"])
+        if self._origin():
+            st["_buf_origin"] = st["_buf_origin"].scatter(1, slot.unsqueeze(-1).expand_as(st["_origin"]),
+                                                          st["_origin"])
         st["_count"] = st["_count"] + end.sum(1)
         self._restart(st, end)
+
+    def _batch(self, st: dict, run_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """The runs that fit (``run_mask`` and a non-empty batch) ``[R]`` and their valid
+        slots ``[R, N + 1]``."""
+        n = st["_count"]
+        do = run_mask & (n > 0)
+        return do, torch.arange(self.slots + 1).unsqueeze(0) < n.unsqueeze(1)
+
+    def clear(self, st: dict, runs: Tensor) -> None:
+        st["_count"] = st["_count"].masked_fill(runs, 0)
+        self._restart(st, runs.unsqueeze(1).expand_as(st["_steps"]))
+
+    @staticmethod
+    def _restart(st: dict, mask: Tensor) -> None:
+        st["_ret"] = st["_ret"].masked_fill(mask, 0.0)
+        st["_disc"] = st["_disc"].masked_fill(mask, 1.0)
+        st["_steps"] = st["_steps"].masked_fill(mask, 0)
+
+
+class MaskedPGPE(MaskedBlackBox):
+    """:class:`~hcgl_torch.agents.pgpe.PGPE`, masked."""
 
     def fit(self, st: dict, run_mask: Tensor) -> None:
         a, d = self.agent, self.agent.distribution.dim
         n = st["_count"]
-        do = run_mask & (n > 0)
-        valid = torch.arange(self.slots + 1).unsqueeze(0) < n.unsqueeze(1)  # [R, N + 1]
+        do, valid = self._batch(st, run_mask)
         omega = torch.cat([st["mu"], st["sigma"]], -1).to(torch.float64)
         origin = torch.where(valid.unsqueeze(-1), st["_buf_origin"].to(torch.float64), omega.unsqueeze(1))
         theta = st["_buf_theta"].to(torch.float64)
@@ -265,15 +298,27 @@ class MaskedPGPE(MaskedAgent):
         st["sigma"] = torch.where(due, sigma + step[:, d:], sigma).to(st["sigma"].dtype).contiguous()
         st["_count"] = st["_count"].masked_fill(run_mask, 0)
 
-    def clear(self, st: dict, runs: Tensor) -> None:
-        st["_count"] = st["_count"].masked_fill(runs, 0)
-        self._restart(st, runs.unsqueeze(1).expand_as(st["_steps"]))
 
-    @staticmethod
-    def _restart(st: dict, mask: Tensor) -> None:
-        st["_ret"] = st["_ret"].masked_fill(mask, 0.0)
-        st["_disc"] = st["_disc"].masked_fill(mask, 1.0)
-        st["_steps"] = st["_steps"].masked_fill(mask, 0)
+class MaskedRWR(MaskedBlackBox):
+    """:class:`~hcgl_torch.agents.rwr.RWR`, masked: weights ``exp(beta (J - max J))`` on the
+    valid slots (zero elsewhere), then the weighted MLE with
+    :meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`'s guards."""
+
+    def fit(self, st: dict, run_mask: Tensor) -> None:
+        do, valid = self._batch(st, run_mask)
+        valid = valid & do.unsqueeze(1)
+        j = st["_buf_j"].to(torch.float64)
+        j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).amax(1)
+        j_max = torch.where(do, j_max, torch.zeros_like(j_max))
+        w = torch.where(valid, torch.exp(self.agent.beta * (j - j_max.unsqueeze(1))), torch.zeros_like(j))
+        mu, sigma, z = weighted_mle(st["_buf_theta"].to(torch.float64), w)
+        old_mu, old_sigma = st["mu"], st["sigma"]
+        ok = ((w.sum(-1) > 0) & do).unsqueeze(-1)
+        sigma = torch.where((z > 0).unsqueeze(-1) & torch.isfinite(sigma), sigma, old_sigma.to(torch.float64))
+        mu = torch.where(torch.isfinite(mu), mu, old_mu.to(torch.float64))
+        st["mu"] = torch.where(ok, mu.to(old_mu.dtype), old_mu).contiguous()
+        st["sigma"] = torch.where(ok, sigma.to(old_sigma.dtype), old_sigma).contiguous()
+        st["_count"] = st["_count"].masked_fill(run_mask, 0)
 
 
 def masked_agent(agent: Agent, envs: int, steps: int, segments: int) -> MaskedAgent:
@@ -282,6 +327,8 @@ def masked_agent(agent: Agent, envs: int, steps: int, segments: int) -> MaskedAg
         return MaskedGPOMDP(agent, envs, steps, segments)
     if isinstance(agent, PGPE):
         return MaskedPGPE(agent, envs, steps, segments)
+    if isinstance(agent, RWR):
+        return MaskedRWR(agent, envs, steps, segments)
     kind = "black-box " if isinstance(agent, BlackBoxAgent) else ""
     raise NotImplementedError(f"the masked engine has no masked version of the {kind}agent "
-                              f"{type(agent).__name__} (GPOMDP and PGPE only)")
+                              f"{type(agent).__name__} (GPOMDP, PGPE and RWR only)")

@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import tempfile
 import warnings
 from collections.abc import Callable, Hashable
 from pathlib import Path
@@ -193,13 +194,26 @@ class AOTCycle:
             self.loaded_from_disk += 1
         # the package's C++ entry point on a flat list, without the pytree (de)serialisation
         # of AOTICompiledModel.__call__ on every call
-        pkg_log = logging.getLogger("torch.export.pt2_archive._package")
-        level = pkg_log.level
-        pkg_log.setLevel(logging.ERROR)  # it warns when a package's ISA is not this CPU's (scalar)
-        try:
+        return _load(path)
+
+
+def _load(path: Path) -> Callable:
+    """The C++ entry point of the package at ``path``. The loader extracts the package's
+    shared library into a new ``$TMPDIR/aotinductor_*`` folder (~4 MB) and never deletes
+    it; here that folder is made in a temporary one, deleted once the library is loaded."""
+    pkg_log = logging.getLogger("torch.export.pt2_archive._package")
+    level, tmp_env = pkg_log.level, os.environ.get("TMPDIR")
+    pkg_log.setLevel(logging.ERROR)  # it warns when a package's ISA is not this CPU's (scalar)
+    try:
+        with tempfile.TemporaryDirectory(prefix="hcgl_aot_") as folder:
+            os.environ["TMPDIR"] = folder
             return torch._inductor.aoti_load_package(str(path)).loader.boxed_run
-        finally:
-            pkg_log.setLevel(level)
+    finally:
+        pkg_log.setLevel(level)
+        if tmp_env is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = tmp_env
 
 
 def _program_hash(program: torch.export.ExportedProgram, inductor_configs: dict) -> str:

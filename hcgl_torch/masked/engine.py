@@ -21,12 +21,13 @@ machines' would; compare runs within one engine.
 
 What it supports (refused with a clear error otherwise): envs with a pure step
 (``BatchedEnv._pure_transition``: ShipSteering, Segway); function and dynamical blocks and
-reward accumulators; learning blocks with GPOMDP or PGPE agents (episode- or step-count fit
+reward accumulators; learning blocks with GPOMDP, PGPE or RWR agents (episode- or step-count fit
 triggers, frozen runs); :meth:`learn`, :meth:`evaluate` and :meth:`run_epochs` (runs at their
 own pace: a run moves on to its next phase inside the cycle; without ``before_epoch``
 hooks). A call with a per-cycle callback (e.g. recording trajectories) runs on the Runner's
-event-driven path, with the same semantics. Not (yet): selectors, the other agents,
-``rounds``.
+event-driven path, with the same semantics. Learning rounds (``rounds=True``) follow the
+Runner's rule: a learning run's next round starts when none of its elements is in an
+episode. Not (yet): selectors, the other agents.
 """
 
 from __future__ import annotations
@@ -71,13 +72,10 @@ class MaskedRunner(Runner):
     #: skip the partial reset and the reset pass on cycles where no element starts an episode
     #: (``torch.cond`` when compiled)
     skip_idle_resets: bool = True
-    _dense_cond: bool = False  # set while tracing the torch.cond of the reset part
 
     def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
                  log_dir=None, log_per_run: bool = False, rounds: bool = False,  # noqa: ANN001
                  compile: bool | str = "aot", slack: int = 0) -> None:
-        if rounds:
-            raise NotImplementedError("MaskedRunner: rounds=True is not supported (use Runner)")
         self.check_supported(env, graph)
         super().__init__(env, graph, gamma, seed, log_dir, log_per_run, rounds)
         self.slack = int(slack)
@@ -95,7 +93,7 @@ class MaskedRunner(Runner):
     def _variant(self) -> tuple:
         """The Python-level facts an engine call can change and the cycle is specialised on
         (the ahead-of-time compiled cycle's key)."""
-        key: list = [self._multi_phase, self.skip_idle_resets, self.gamma, self.graph.check_finite,
+        key: list = [self._multi_phase, self.skip_idle_resets, self.rounds, self.gamma, self.graph.check_finite,
                      self.graph.learning if isinstance(self.graph.learning, bool) else "mask"]
         for b in self.graph.learning_blocks:
             frozen = tuple(b.frozen.tolist()) if isinstance(b.frozen, Tensor) else bool(b.frozen)
@@ -287,6 +285,10 @@ class MaskedRunner(Runner):
         run["counts"] = run["counts"] + ended.sum(1)
         left = (run["target"] - run["started"]).unsqueeze(1)
         start = ended & (torch.cumsum(ended, 1) <= left)
+        if self.rounds:  # a learning run's next round starts when none of its elements is in an episode
+            idle = ~(playing & ~ended).any(1, keepdim=True)
+            in_rounds = idle & (torch.arange(ended.shape[1]).unsqueeze(0) < left)
+            start = torch.where(run["learning"].reshape(ended.shape), in_rounds, start)
         run["started"] = run["started"] + start.sum(1)
         playing = (playing & ~ended) | start
         over = ~playing.any(1) & ~run["finished"]  # runs whose phase just ended
@@ -308,9 +310,10 @@ class MaskedRunner(Runner):
         elif torch.compiler.is_compiling():
             # torch.export (the AOT path): dense operands and outputs, AOTInductor's cond mixed
             # up a permuted view's layout; dynamo refuses the operands that copy makes alias
-            self._dense_cond = not torch.compiler.is_dynamo_compiling()
-            operands = _dense(part) if self._dense_cond else part
-            part = torch.cond(reset.any(), self._reset_part, _copy_of, (operands, reset))
+            if torch.compiler.is_dynamo_compiling():
+                part = torch.cond(reset.any(), self._reset_part, _copy_of, (part, reset))
+            else:
+                part = torch.cond(reset.any(), self._dense_reset_part, _copy_of, (_dense(part), reset))
         elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
             part = self._reset_part(part, reset, distinct=False)
         S.update(part)
@@ -349,10 +352,11 @@ class MaskedRunner(Runner):
             b._masked.agent.clear(st["agent"], moving)
         return new
 
-    def _reset_part(self, part: dict, reset: Tensor, distinct: bool = True) -> dict:
+    def _reset_part(self, part: dict, reset: Tensor, distinct: bool = True, dense: bool = False) -> dict:
         """The partial reset of the ``reset`` elements and the reset pass on them, as a pure
         function of ``part`` (graph state, env state, action): a branch of ``torch.cond``,
-        whose outputs must be new tensors, distinct from each other (``distinct``)."""
+        whose outputs must be new tensors, distinct from each other (``distinct``), and
+        contiguous where the other branch's are (``dense``)."""
         inputs = [v for _, _, v in tensor_leaves(part)] if distinct else []
         part = _copy_of(part, None, clone=False)
         es, out0 = self.env.pure_reset(part["env"], reset)
@@ -365,12 +369,16 @@ class MaskedRunner(Runner):
         if distinct:
             seen = list(inputs)
             for d, k, v in tensor_leaves(part):
-                if self._dense_cond:
+                if dense:
                     v = d[k] = v.contiguous()  # the other branch clones its dense operands
                 if any(v is w for w in seen):
                     v = d[k] = v.clone()
                 seen.append(v)
         return part
+
+    def _dense_reset_part(self, part: dict, reset: Tensor) -> dict:
+        """:meth:`_reset_part` with contiguous outputs: the torch.export path's branch."""
+        return self._reset_part(part, reset, dense=True)
 
 
 def _dense(d: dict) -> dict:
