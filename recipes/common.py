@@ -99,7 +99,7 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
                         "no run waits for the slowest; checkpoints every K epochs); 0: all runs in step")
     p.add_argument("--engine", choices=["runner", "masked"], default="runner",
                    help="runner: the event-driven Runner; masked: the whole cycle as one compiled, sync-free "
-                        "function (hcgl_torch.masked; GPOMDP/PGPE/RWR graphs)")
+                        "function (hcgl_torch.masked; GPOMDP/PGPE/RWR/REPS graphs)")
     p.add_argument("--masked-compile", choices=["aot", "dynamo"], default="aot",
                    help="--engine masked: compile the cycle ahead of time with AOTInductor (faster per cycle; "
                         "packages cached in ~/.cache/hcgl_torch/aot) or with torch.compile")

@@ -261,6 +261,10 @@ def test_reps_eta_matches_scipy_and_kl(eps: float) -> None:
     valid = torch.ones(6, 25, dtype=torch.bool)
     valid[5, 7:] = False  # ragged run
     eta = solve_eta(j, valid, eps)
+    # the masked engine's variant: every bracket expansion at once, no host sync, the same
+    # bracket (these eps need none; eps 1e-5 needs 2-3 expansions per run)
+    assert torch.equal(solve_eta(j, valid, eps, sync_free=True), eta)
+    assert torch.equal(solve_eta(j, valid, 1e-5, sync_free=True), solve_eta(j, valid, 1e-5))
     for r in range(6):
         jr = j[r][valid[r]].numpy()
         eta_sp = _scipy_eta(jr, eps)
@@ -277,6 +281,7 @@ def test_reps_eta_at_bound() -> None:
     j = torch.tensor([[-100.0] * 20, [0.0, -1.0] + [-100.0] * 18], dtype=F64)  # all equal / eps > log N
     eta = solve_eta(j, torch.ones_like(j, dtype=torch.bool), 4.0)
     assert eta.tolist() == [ETA_MIN, ETA_MIN]
+    assert solve_eta(j, torch.ones_like(j, dtype=torch.bool), 4.0, sync_free=True).tolist() == [ETA_MIN, ETA_MIN]
     assert _scipy_eta(j[0].numpy(), 4.0) == pytest.approx(ETA_MIN)
 
 

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from envs import SegwayLinearMotion, ShipSteering
-from hcgl_torch.agents import REPS, GaussianDiagonalDistribution
+from hcgl_torch.agents import GaussianDiagonalDistribution
+from hcgl_torch.agents.black_box import BlackBoxAgent
 from hcgl_torch.agents.policies import DeterministicPolicy
 from hcgl_torch.blocks import LearningBlock
 from hcgl_torch.graph import ControlGraph
@@ -131,22 +132,24 @@ def test_after_a_masked_call_the_runner_continues_identically():
     torch.testing.assert_close(learned(ref)[3], learned(mixed)[3], rtol=1e-4, atol=1e-6)
 
 
-def segway_h_rwr(cls: type, **kw: object) -> Runner:
-    """Segway H_RWR_RWR (both levels RWR) at 2 runs x 3 envs, the high level unfrozen, fits
-    every 4 (high) and 3 (low) episodes; ``rounds`` as the recipe."""
+def segway_h(cls: type, setting: str = "H_RWR_RWR", **kw: object) -> Runner:
+    """Segway H_RWR_RWR (both levels RWR) or H_REPS_RWR at 2 runs x 3 envs, the high level
+    unfrozen, fits every 4 (high) and 3 (low) episodes; ``rounds`` as the recipe."""
     env = SegwayLinearMotion(batch_size=[2, 3], seed=0)
-    graph = segway.hierarchical_graph(env, 2, "H_RWR_RWR")
+    graph = segway.hierarchical_graph(env, 2, setting)
     graph.block("high").episodes_per_fit, graph.block("low").episodes_per_fit = 4, 3
     graph.block("high").set_frozen(False)
     return cls(env, graph, seed=5, **kw)
 
 
-@pytest.mark.parametrize("rounds", [True, False])
-def test_masked_rwr_equals_runner(rounds):
-    """RWR on the masked engine (its closed-form fit every cycle, applied where due), with
-    and without learning rounds, in step and with runs at their own pace: the Runner's
-    episodes, cycles, random streams and fits, parameters to float rounding."""
-    ref, masked = segway_h_rwr(Runner, rounds=rounds), segway_h_rwr(MaskedRunner, compile=False, rounds=rounds)
+@pytest.mark.parametrize("setting,rounds", [("H_RWR_RWR", True), ("H_RWR_RWR", False), ("H_REPS_RWR", True)])
+def test_masked_black_box_equals_runner(setting, rounds):
+    """RWR and REPS on the masked engine (their fits computed for every run and applied where
+    due; REPS' dual solve without host syncs), with and without learning rounds, in step and
+    with runs at their own pace: the Runner's episodes, cycles, random streams and fits,
+    parameters to float rounding."""
+    ref = segway_h(Runner, setting, rounds=rounds)
+    masked = segway_h(MaskedRunner, setting, compile=False, rounds=rounds)
     a = [ref.learn(8), ref.evaluate(2, log=False), *ref.run_epochs([1, 2], 6, 3)]
     b = [masked.learn(8), masked.evaluate(2, log=False), *masked.run_epochs([1, 2], 6, 3)]
     assert len(a) == len(b) == 4
@@ -165,13 +168,20 @@ def test_masked_rwr_equals_runner(rounds):
     assert not torch.equal(ref.graph.block("low").agent.distribution.sigma, torch.full((2, 3), 2.0))  # it learned
 
 
+class CustomBlackBox(BlackBoxAgent):
+    """A black-box agent the masked engine has no masked version of."""
+
+    def _update(self, rows, theta, j, j_max, valid):  # noqa: ANN001, ANN202
+        return {}
+
+
 def test_unsupported_graphs_and_calls_are_refused():
     env = ShipSteering(small=True, batch_size=[2, 2], seed=0)
     policy = DeterministicPolicy(small.ship_tiles())
-    agent = REPS(policy, GaussianDiagonalDistribution(torch.zeros(policy.n_params), 0.4), eps=1.0, runs=2)
-    graph = ControlGraph([LearningBlock("reps", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
+    agent = CustomBlackBox(policy, GaussianDiagonalDistribution(torch.zeros(policy.n_params), 0.4), runs=2)
+    graph = ControlGraph([LearningBlock("custom", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
                          env=env)
-    with pytest.raises(NotImplementedError, match="REPS"):
+    with pytest.raises(NotImplementedError, match="black-box agent CustomBlackBox"):
         MaskedRunner(env, graph)
     runner = ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
     with pytest.raises(NotImplementedError, match="before_epoch"):
@@ -225,8 +235,9 @@ def test_recipe_runs_on_the_masked_engine(tmp_path, capsys):
     assert (only_run_dir(tmp_path / "async") / "DONE").exists()
     run_recipe("segway", ["--engine", "masked", "--out", str(tmp_path / "segway"), *TINY])  # RWR, rounds
     assert (only_run_dir(tmp_path / "segway") / "DONE").exists()
-    with pytest.raises(NotImplementedError, match="REPS"):
-        run_recipe("ship_steering_small", ["--engine", "masked", "--setting", "REPS", "--out", str(tmp_path), *TINY])
+    run_recipe("ship_steering_small", ["--engine", "masked", "--setting", "REPS", "--out", str(tmp_path / "reps"),
+                                       *TINY])
+    assert (only_run_dir(tmp_path / "reps") / "DONE").exists()
 
 
 def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):

@@ -23,6 +23,8 @@ from hcgl_torch.agents.policies import ParametricPolicy
 
 #: The lower bound of eta used by the original (``np.finfo(np.float32).eps``).
 ETA_MIN = 1.1920928955078125e-07
+#: the most times the bracket's upper end is multiplied by 8
+EXPANSIONS = 200
 
 
 def _centre(j: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
@@ -53,7 +55,7 @@ def reps_dual_grad(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
 
 
 def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, points: int = 255,
-              rounds: int = 8) -> Tensor:
+              rounds: int = 8, sync_free: bool = False) -> Tensor:
     """The minimiser ``eta* [R]`` (float64) of the REPS dual, batched over runs.
 
     The root of the increasing ``g'`` on ``log eta`` is bracketed, then the bracket is cut
@@ -67,6 +69,8 @@ def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, po
     :param eta_min: lower bound of ``eta``.
     :param points: interior points per round.
     :param rounds: bracket cuts.
+    :param sync_free: evaluate all the bracket's expansions at once instead of expanding until
+        every run's root is bracketed (no host sync, for a compiled graph; the same bracket).
     """
     j = j.to(torch.float64)
     has = valid.any(1)
@@ -80,11 +84,19 @@ def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, po
     lo = torch.full(j.shape[:1], math.log(eta_min), dtype=torch.float64, device=j.device)
     at_bound = grad(lo) >= 0
     hi = torch.log((-r.amin(1)).clamp_min(1.0))  # r spans [min, 0]
-    for _ in range(200):  # g' -> eps > 0 at infinity: expand until the root is bracketed
-        low_hi = grad(hi) < 0
-        if not bool(low_hi.any()):
-            break
-        hi = torch.where(low_hi, hi + math.log(8.0), hi)
+    if sync_free:  # hi, hi + log 8, ... summed in the loop's order; the first with g' >= 0
+        steps = torch.full((j.shape[0], EXPANSIONS), math.log(8.0), dtype=torch.float64, device=j.device)
+        cand = torch.cumsum(torch.cat([hi.unsqueeze(1), steps], 1), 1)  # [R, EXPANSIONS + 1]
+        ok = _grad_r(cand.exp(), r.unsqueeze(1), valid.unsqueeze(1), n.unsqueeze(1), eps) >= 0
+        last = torch.arange(EXPANSIONS + 1, device=j.device) == EXPANSIONS
+        ok = ok | last  # the loop stops after EXPANSIONS expansions either way
+        hi = cand.gather(1, ok.to(torch.int8).argmax(1, keepdim=True)).squeeze(1)
+    else:
+        for _ in range(EXPANSIONS):  # g' -> eps > 0 at infinity: expand until the root is bracketed
+            low_hi = grad(hi) < 0
+            if not bool(low_hi.any()):
+                break
+            hi = torch.where(low_hi, hi + math.log(8.0), hi)
     frac = torch.arange(1, points + 1, dtype=torch.float64, device=j.device) / (points + 1)
     rows = torch.arange(j.shape[0], device=j.device)
     r3, valid3, n2 = r.unsqueeze(1), valid.unsqueeze(1), n.unsqueeze(1)

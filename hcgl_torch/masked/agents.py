@@ -1,4 +1,4 @@
-"""Masked agents: the store / act / fit of GPOMDP, PGPE and RWR without host syncs or growth.
+"""Masked agents: the store / act / fit of GPOMDP, PGPE, RWR and REPS without host syncs or growth.
 
 The masked engine (:mod:`hcgl_torch.masked.engine`) keeps every tensor an agent updates in
 its own state dict ``st`` and calls these functions on the whole ``[R, E]`` batch every
@@ -28,6 +28,7 @@ from hcgl_torch.agents.black_box import BlackBoxAgent, grow_slots
 from hcgl_torch.agents.distributions import gaussian_grad_log_prob, weighted_mle
 from hcgl_torch.agents.gpomdp import GPOMDP
 from hcgl_torch.agents.pgpe import PGPE
+from hcgl_torch.agents.reps import REPS, solve_eta
 from hcgl_torch.agents.rwr import RWR
 from hcgl_torch.rng import RunRNG
 
@@ -263,6 +264,26 @@ class MaskedBlackBox(MaskedAgent):
         do = run_mask & (n > 0)
         return do, torch.arange(self.slots + 1).unsqueeze(0) < n.unsqueeze(1)
 
+    def _returns(self, st: dict, run_mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The fitting runs ``[R]``, their valid slots ``[R, N + 1]``, the returns (float64)
+        and each fitting run's best return (0 for the others)."""
+        do, valid = self._batch(st, run_mask)
+        valid = valid & do.unsqueeze(1)
+        j = st["_buf_j"].to(torch.float64)
+        j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).amax(1)
+        return do, valid, j, torch.where(do, j_max, torch.zeros_like(j_max))
+
+    @staticmethod
+    def _mle(st: dict, w: Tensor, do: Tensor) -> None:
+        """The weighted MLE of the fitting runs ``do`` with weights ``w [R, N + 1]``."""
+        mu, sigma, z = weighted_mle(st["_buf_theta"].to(torch.float64), w)
+        old_mu, old_sigma = st["mu"], st["sigma"]
+        ok = ((w.sum(-1) > 0) & do).unsqueeze(-1)
+        sigma = torch.where((z > 0).unsqueeze(-1) & torch.isfinite(sigma), sigma, old_sigma.to(torch.float64))
+        mu = torch.where(torch.isfinite(mu), mu, old_mu.to(torch.float64))
+        st["mu"] = torch.where(ok, mu.to(old_mu.dtype), old_mu).contiguous()
+        st["sigma"] = torch.where(ok, sigma.to(old_sigma.dtype), old_sigma).contiguous()
+
     def clear(self, st: dict, runs: Tensor) -> None:
         st["_count"] = st["_count"].masked_fill(runs, 0)
         self._restart(st, runs.unsqueeze(1).expand_as(st["_steps"]))
@@ -305,19 +326,34 @@ class MaskedRWR(MaskedBlackBox):
     :meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`'s guards."""
 
     def fit(self, st: dict, run_mask: Tensor) -> None:
-        do, valid = self._batch(st, run_mask)
-        valid = valid & do.unsqueeze(1)
-        j = st["_buf_j"].to(torch.float64)
-        j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).amax(1)
-        j_max = torch.where(do, j_max, torch.zeros_like(j_max))
+        do, valid, j, j_max = self._returns(st, run_mask)
         w = torch.where(valid, torch.exp(self.agent.beta * (j - j_max.unsqueeze(1))), torch.zeros_like(j))
-        mu, sigma, z = weighted_mle(st["_buf_theta"].to(torch.float64), w)
-        old_mu, old_sigma = st["mu"], st["sigma"]
-        ok = ((w.sum(-1) > 0) & do).unsqueeze(-1)
-        sigma = torch.where((z > 0).unsqueeze(-1) & torch.isfinite(sigma), sigma, old_sigma.to(torch.float64))
-        mu = torch.where(torch.isfinite(mu), mu, old_mu.to(torch.float64))
-        st["mu"] = torch.where(ok, mu.to(old_mu.dtype), old_mu).contiguous()
-        st["sigma"] = torch.where(ok, sigma.to(old_sigma.dtype), old_sigma).contiguous()
+        self._mle(st, w, do)
+        st["_count"] = st["_count"].masked_fill(run_mask, 0)
+
+
+class MaskedREPS(MaskedBlackBox):
+    """:class:`~hcgl_torch.agents.reps.REPS`, masked: the dual's minimiser ``eta*`` per run
+    (:func:`~hcgl_torch.agents.reps.solve_eta` without host syncs), computed only on cycles
+    where some run fits (``torch.cond`` when compiled), then the weighted MLE with weights
+    ``exp((J - max J) / eta*)``."""
+
+    def fit(self, st: dict, run_mask: Tensor) -> None:
+        do, valid, j, j_max = self._returns(st, run_mask)
+        eps = self.agent.eps
+
+        def solve(j: Tensor, valid: Tensor) -> Tensor:
+            return solve_eta(j, valid, eps, sync_free=True)
+
+        def idle(j: Tensor, valid: Tensor) -> Tensor:
+            return torch.ones(j.shape[0], dtype=j.dtype)
+
+        if torch.compiler.is_compiling():
+            eta = torch.cond(do.any(), solve, idle, (j, valid))
+        else:  # eagerly, a host branch
+            eta = solve(j, valid) if bool(do.any()) else idle(j, valid)
+        w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
+        self._mle(st, w, do)
         st["_count"] = st["_count"].masked_fill(run_mask, 0)
 
 
@@ -329,6 +365,8 @@ def masked_agent(agent: Agent, envs: int, steps: int, segments: int) -> MaskedAg
         return MaskedPGPE(agent, envs, steps, segments)
     if isinstance(agent, RWR):
         return MaskedRWR(agent, envs, steps, segments)
+    if isinstance(agent, REPS):
+        return MaskedREPS(agent, envs, steps, segments)
     kind = "black-box " if isinstance(agent, BlackBoxAgent) else ""
     raise NotImplementedError(f"the masked engine has no masked version of the {kind}agent "
-                              f"{type(agent).__name__} (GPOMDP, PGPE and RWR only)")
+                              f"{type(agent).__name__} (GPOMDP, PGPE, RWR and REPS only)")

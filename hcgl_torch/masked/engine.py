@@ -21,7 +21,7 @@ machines' would; compare runs within one engine.
 
 What it supports (refused with a clear error otherwise): envs with a pure step
 (``BatchedEnv._pure_transition``: ShipSteering, Segway); function and dynamical blocks and
-reward accumulators; learning blocks with GPOMDP, PGPE or RWR agents (episode- or step-count fit
+reward accumulators; learning blocks with GPOMDP, PGPE, RWR or REPS agents (episode- or step-count fit
 triggers, frozen runs); :meth:`learn`, :meth:`evaluate` and :meth:`run_epochs` (runs at their
 own pace: a run moves on to its next phase inside the cycle; without ``before_epoch``
 hooks). A call with a per-cycle callback (e.g. recording trajectories) runs on the Runner's
