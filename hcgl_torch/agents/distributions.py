@@ -46,6 +46,27 @@ def weighted_mle(theta: Tensor, weights: Tensor) -> tuple[Tensor, Tensor, Tensor
     return mu, var.sqrt(), z
 
 
+def guarded_mle(theta: Tensor, weights: Tensor, old_mu: Tensor, old_sigma: Tensor
+                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`weighted_mle` in float64 with the update's guards: where ``Z`` is not positive
+    (a single effective sample) or ``sigma`` not finite the old ``sigma`` stays, where ``mu``
+    is not finite the old ``mu``.
+
+    :param theta: samples ``[R, N, d]``.
+    :param weights: weights ``[R, N]`` (zero for empty slots).
+    :param old_mu: the current ``mu [R, d]``.
+    :param old_sigma: the current ``sigma [R, d]``.
+    :return: ``mu``, ``sigma`` (float64, ``[R, d]``), ``Z [R]`` and which runs have a positive
+        weight (``[R]``; the others should keep both parameters).
+    """
+    w = weights.to(torch.float64)
+    mu, sigma, z = weighted_mle(theta.to(torch.float64), w)
+    sigma_ok = (z > 0).unsqueeze(-1) & torch.isfinite(sigma)
+    sigma = torch.where(sigma_ok, sigma, old_sigma.to(torch.float64))
+    mu = torch.where(torch.isfinite(mu), mu, old_mu.to(torch.float64))
+    return mu, sigma, z, w.sum(-1) > 0
+
+
 class GaussianDiagonalDistribution(nn.Module):
     """``theta ~ N(mu, diag(sigma^2))`` per run; ``sigma`` is raw (it may cross zero).
 
@@ -144,15 +165,10 @@ class GaussianDiagonalDistribution(nn.Module):
         :param rows: update only these runs ``[k]``; ``theta`` and ``weights`` hold their rows.
         :return: ``Z [R]`` (``[k]``).
         """
-        w = weights.to(torch.float64)
-        mu, sigma, z = weighted_mle(theta.to(torch.float64), w)
-        ok = w.sum(-1) > 0
-        if run_mask is not None:
-            ok = ok & run_mask.to(ok.device)
         old_mu, old_sigma = (self.mu.data, self.sigma.data) if rows is None else (self.mu.data[rows],
                                                                                   self.sigma.data[rows])
-        sigma_ok = (z > 0).unsqueeze(-1) & torch.isfinite(sigma)
-        sigma = torch.where(sigma_ok, sigma, old_sigma.to(torch.float64))
-        mu = torch.where(torch.isfinite(mu), mu, old_mu.to(torch.float64))
+        mu, sigma, z, ok = guarded_mle(theta, weights, old_mu, old_sigma)
+        if run_mask is not None:
+            ok = ok & run_mask.to(ok.device)
         self._assign(mu, sigma, ok, rows)
         return z

@@ -25,7 +25,7 @@ from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.black_box import BlackBoxAgent, grow_slots
-from hcgl_torch.agents.distributions import gaussian_grad_log_prob, weighted_mle
+from hcgl_torch.agents.distributions import gaussian_grad_log_prob, guarded_mle
 from hcgl_torch.agents.gpomdp import GPOMDP
 from hcgl_torch.agents.pgpe import PGPE
 from hcgl_torch.agents.reps import REPS, solve_eta
@@ -203,15 +203,13 @@ class MaskedBlackBox(MaskedAgent):
     sampling parameters, ``records_origin``) written to slot ``_count`` of the run's buffer
     at the episode's end. Subclasses give the fit."""
 
-    def _origin(self) -> bool:
-        return self.agent.records_origin
-
-    @property
-    def _keys(self) -> tuple[str, ...]:  # type: ignore[override]
-        return ("theta", "_ret", "_disc", "_steps", "_count") + (("_origin",) if self._origin() else ())
+    def __init__(self, agent: Agent, envs: int, steps: int, segments: int) -> None:  # noqa: D107
+        super().__init__(agent, envs, steps, segments)
+        self.records_origin = bool(agent.records_origin)
+        self._keys = ("theta", "_ret", "_disc", "_steps", "_count") + (("_origin",) if self.records_origin else ())
 
     def _padded(self) -> dict[str, int]:
-        keys = ("_buf_theta", "_buf_j") + (("_buf_origin",) if self._origin() else ())
+        keys = ("_buf_theta", "_buf_j") + (("_buf_origin",) if self.records_origin else ())
         return {k: self.slots + 1 for k in keys}
 
     def _params(self) -> dict[str, Tensor]:
@@ -229,7 +227,7 @@ class MaskedBlackBox(MaskedAgent):
         else:
             new = a.distribution.sample(rng, self.envs, mask.any(1), mu=mu, sigma=sigma)
         st["theta"] = torch.where(m, new.to(st["theta"].dtype), st["theta"])
-        if self._origin():
+        if self.records_origin:
             flat = torch.cat([mu, sigma], -1).unsqueeze(1)
             st["_origin"] = torch.where(m, flat.to(st["_origin"].dtype), st["_origin"])
         self._restart(st, mask)
@@ -251,7 +249,7 @@ class MaskedBlackBox(MaskedAgent):
         st["_buf_theta"] = st["_buf_theta"].scatter(
             1, slot.unsqueeze(-1).expand_as(st["theta"]), st["theta"].to(st["_buf_theta"].dtype))
         st["_buf_j"] = st["_buf_j"].scatter(1, slot, st["_ret"])
-        if self._origin():
+        if self.records_origin:
             st["_buf_origin"] = st["_buf_origin"].scatter(1, slot.unsqueeze(-1).expand_as(st["_origin"]),
                                                           st["_origin"])
         st["_count"] = st["_count"] + end.sum(1)
@@ -275,12 +273,11 @@ class MaskedBlackBox(MaskedAgent):
 
     @staticmethod
     def _mle(st: dict, w: Tensor, do: Tensor) -> None:
-        """The weighted MLE of the fitting runs ``do`` with weights ``w [R, N + 1]``."""
-        mu, sigma, z = weighted_mle(st["_buf_theta"].to(torch.float64), w)
+        """The weighted MLE of the fitting runs ``do`` with weights ``w [R, N + 1]``
+        (:meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`'s rule)."""
         old_mu, old_sigma = st["mu"], st["sigma"]
-        ok = ((w.sum(-1) > 0) & do).unsqueeze(-1)
-        sigma = torch.where((z > 0).unsqueeze(-1) & torch.isfinite(sigma), sigma, old_sigma.to(torch.float64))
-        mu = torch.where(torch.isfinite(mu), mu, old_mu.to(torch.float64))
+        mu, sigma, _, ok = guarded_mle(st["_buf_theta"], w, old_mu, old_sigma)
+        ok = (ok & do).unsqueeze(-1)
         st["mu"] = torch.where(ok, mu.to(old_mu.dtype), old_mu).contiguous()
         st["sigma"] = torch.where(ok, sigma.to(old_sigma.dtype), old_sigma).contiguous()
 
@@ -346,7 +343,7 @@ class MaskedREPS(MaskedBlackBox):
             return solve_eta(j, valid, eps, sync_free=True)
 
         def idle(j: Tensor, valid: Tensor) -> Tensor:
-            return torch.ones(j.shape[0], dtype=j.dtype)
+            return torch.ones(j.shape[0], dtype=j.dtype, device=j.device)
 
         if torch.compiler.is_compiling():
             eta = torch.cond(do.any(), solve, idle, (j, valid))
