@@ -137,6 +137,25 @@ class RunRNG:
         z = torch.sqrt(-2.0 * torch.log(u[:, 0])) * torch.cos(2.0 * math.pi * u[:, 1])
         return z.to(dtype)
 
+    def normal_at(self, shape: tuple[int, int, int], rows: Tensor, cols: Tensor, active: Tensor | None = None,
+                  dtype: torch.dtype = torch.float32) -> Tensor:
+        """The rows ``[rows[k], cols[k], :]`` (``[k, shape[2]]``) of ``normal(shape, active)``,
+        computed without the others; the counters advance as that draw's would."""
+        runs, n, d = shape
+        if runs != self.runs:
+            raise ValueError(f"RunRNG: leading dim {runs} of {tuple(shape)} is not the run count {self.runs}")
+        key = self._key()
+        offset = cols.to(torch.int64).unsqueeze(-1) * d + torch.arange(d, dtype=torch.int64, device=cols.device)
+        offsets = torch.stack([offset, offset + n * d], 1)  # [k, 2, d]: the two uniforms' flat indices
+        b = _mix(key[rows].reshape(-1, 1, 1) ^ hash32(offsets + 0x632BE5AB))
+        if active is None:
+            self.counter = self.counter + 1
+        else:
+            self.counter = self.counter + active.to(torch.int64).reshape(-1)
+        u = (b.to(torch.float64) + 0.5) / 4294967296.0
+        z = torch.sqrt(-2.0 * torch.log(u[:, 0])) * torch.cos(2.0 * math.pi * u[:, 1])
+        return z.to(dtype)
+
     def integers(self, high: int | Tensor, shape: tuple[int, ...], active: Tensor | None = None) -> Tensor:
         """Integers uniform in [0, high) of ``shape`` (``high`` may broadcast)."""
         u = self.uniform(shape, active, dtype=torch.float64)

@@ -109,6 +109,24 @@ def test_tiles_non_uniform_matches_loop_reference() -> None:
     assert tiles(x.reshape(3, 100, 3)).shape == (3, 100, 750)
 
 
+@pytest.mark.parametrize("dims", [[1, 2], [2, 0]])
+def test_tiles_dims_make_no_tensor_in_the_trace(dims: list[int]) -> None:
+    # the masked engine's reset pass runs inside torch.cond, where AOTInductor could not lower
+    # a tensor made while tracing (x[..., list] makes one: flat ship RWR fell back to dynamo)
+    tiles = Tiles(1, [4, 3], [0.0, 0.0], [1.0, 1.0], dims=dims)
+    x = torch.rand(6, 3, generator=torch.Generator().manual_seed(1), dtype=F64)
+    plain = Tiles(1, [4, 3], [0.0, 0.0], [1.0, 1.0])
+    assert torch.equal(tiles(x), plain(x[:, dims]))
+
+    class Indices(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            return tiles.indices(x)
+
+    program = torch.export.export(Indices(), (x,), strict=False)
+    targets = {str(n.target) for n in program.graph.nodes}
+    assert not any("lift_fresh" in t for t in targets), targets
+
+
 # ---------------------------------------------------------------------------- policies
 def test_gaussian_policy_init_and_grad_log_prob() -> None:
     pol = DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[75.0, 75.0], std_init=[40.0, 40.0])
@@ -351,3 +369,25 @@ def test_run_rng_bits_follow_the_counter_formula_across_key_blocks() -> None:
             assert got[r].tolist() == want, (step, r)
             counters[r] += int(active[r])
     assert rng.counter.tolist() == counters
+
+
+@pytest.mark.parametrize("counter_rng", [False, True])
+def test_normal_at_is_the_draws_rows(counter_rng: bool) -> None:
+    """``normal_at`` gives rows ``[rows[k], cols[k]]`` of the full draw, bit for bit, and advances
+    the counters as it does (the masked black-box agents draw only the starting elements)."""
+    from hcgl_torch.rng import CounterRNG
+
+    def make() -> RunRNG:
+        rng = RunRNG(seeds_for_runs(5, 4), salt=3)
+        return CounterRNG(rng.seeds, 3, torch.tensor([0, 2, 5, 1])) if counter_rng else rng
+
+    full, part = make(), make()
+    gen = torch.Generator().manual_seed(2)
+    for step in range(70):  # past a key block of RunRNG's cache
+        active = torch.rand(4, generator=gen) < 0.6
+        rows, cols = torch.randint(0, 4, (5,), generator=gen), torch.randint(0, 3, (5,), generator=gen)
+        want = full.normal((4, 3, 7), active)[rows, cols]
+        assert torch.equal(part.normal_at((4, 3, 7), rows, cols, active), want), step
+        assert torch.equal(full.counter, part.counter)
+    with pytest.raises(ValueError, match="run count"):
+        part.normal_at((3, 3, 7), rows, cols)

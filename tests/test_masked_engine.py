@@ -266,3 +266,41 @@ def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):
     torch.testing.assert_close(b.J, c.J, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(aot.env.state, masked.env.state, rtol=1e-4, atol=1e-4)
     assert aot._aot.compiled == 1
+
+
+@pytest.mark.parametrize("starts", [3, 10])
+def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
+    """Where at most START_DRAWS elements start, only their parameters are drawn (their rows of
+    the full draw); otherwise all are: the same theta and counters either way, eagerly and as
+    an exported torch.cond."""
+    from hcgl_torch.masked.agents import masked_agent
+    from hcgl_torch.masked.black_box import START_DRAWS
+    from hcgl_torch.rng import CounterRNG
+    from tests.agent_toys import AGENTS
+
+    R, E = 3, 4
+    agent = AGENTS["rwr"](R)
+    masked = masked_agent(agent, E, 10, 5)
+    gen = torch.Generator().manual_seed(starts)
+    mask = torch.zeros(R * E, dtype=torch.bool)
+    mask[torch.randperm(R * E, generator=gen)[:starts]] = True
+    mask = mask.reshape(R, E)
+    theta = torch.randn(R, E, 2, generator=gen)
+    mu, sigma = torch.randn(R, 2, generator=gen), torch.rand(R, 2, generator=gen) + 0.1
+    seeds, counter = torch.tensor([4, 5, 6]), torch.tensor([0, 3, 1])
+    ref = CounterRNG(seeds, 7, counter)
+    want = torch.where(mask.unsqueeze(-1), agent.distribution.sample(ref, E, mask.any(1), mu=mu, sigma=sigma), theta)
+    assert (starts <= START_DRAWS) == (starts == 3)
+
+    def draw(theta, mu, sigma, mask, seeds, counter):  # noqa: ANN001, ANN202
+        return masked._draw(theta, mu, sigma, mask, CounterRNG(seeds, 7, counter))
+
+    class Draw(torch.nn.Module):
+        def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            return draw(*args)
+
+    args = (theta, mu, sigma, mask, seeds, counter)
+    exported = torch.export.export(Draw(), args, strict=False).module()
+    assert any(n.target is torch.ops.higher_order.cond for n in exported.graph.nodes)
+    for got, got_counter in (draw(*args), exported(*args)):
+        assert torch.equal(got, want) and torch.equal(got_counter, ref.counter)

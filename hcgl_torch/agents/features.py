@@ -129,7 +129,12 @@ class Tiles(FeatureMap):
             "n": torch.tensor(self.n_tiles, dtype=torch.float64),
             "mult": torch.from_numpy(mult),
             "offset": torch.arange(self.n_tilings, dtype=torch.int64) * self.tiles_per_tiling,
+            "dims": torch.tensor(self.dims, dtype=torch.int64),
         }
+        # a slice where it can be one: indexing with a list makes a tensor inside the trace,
+        # which AOTInductor could not lower inside a torch.cond branch (the masked reset pass)
+        d0 = self.dims[0]
+        self._dim_slice = slice(d0, d0 + n_dims) if self.dims == list(range(d0, d0 + n_dims)) else None
 
     def _on(self, device: torch.device) -> dict[str, Tensor]:
         if self._consts["n"].device != device:
@@ -139,7 +144,8 @@ class Tiles(FeatureMap):
     def indices(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Tile index per tiling ``[..., n_tilings]`` (int64) and whether the point is inside."""
         c = self._on(x.device)
-        xs = x[..., self.dims].to(torch.float64).unsqueeze(-2)  # [..., 1, D]
+        xs = x[..., self._dim_slice] if self._dim_slice is not None else x.index_select(-1, c["dims"])
+        xs = xs.to(torch.float64).unsqueeze(-2)  # [..., 1, D]
         inside = ((xs >= c["x_min"]) & (xs < c["x_max"])).all(-1)
         comp = torch.floor(c["n"] * (xs - c["x_min"]) / (c["x_max"] - c["x_min"]))
         comp = torch.minimum(comp.clamp_min(0), c["n"] - 1).to(torch.int64)

@@ -10,8 +10,11 @@ cycle, with masks where the event-driven agents gather rows (``nonzero``) or ski
   longest possible segment (the block's horizon, at most the env's), and the 2018
   estimator's per-segment records are ``[R, N + 1, d]`` slots (``N``: the most segments a
   batch can hold; slot ``N`` takes the writes of elements that did not end a segment).
-* The black-box agents' (PGPE's, RWR's) sample buffer is ``[R, N + 1, ...]`` the same way.
-* A fit is computed for every run and applied where the run is due (``torch.where``).
+* The black-box agents' (PGPE's, RWR's, REPS') sample buffer is ``[R, N + 1, ...]`` the
+  same way (:mod:`hcgl_torch.masked.black_box`).
+* A fit is computed on cycles where some run is due (``torch.cond`` when compiled, a host
+  branch eagerly: :func:`run_if`), for every run, and applied where the run is due
+  (``torch.where``).
 
 A run's numbers are those of the event-driven agent up to float rounding (sums over more,
 zero-padded slots reduce in another order). A buffer that would overflow sets
@@ -20,15 +23,16 @@ zero-padded slots reduce in another order). A buffer that would overflow sets
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.black_box import BlackBoxAgent, grow_slots
-from hcgl_torch.agents.distributions import gaussian_grad_log_prob, guarded_mle
 from hcgl_torch.agents.gpomdp import GPOMDP
 from hcgl_torch.agents.pgpe import PGPE
-from hcgl_torch.agents.reps import REPS, solve_eta
+from hcgl_torch.agents.reps import REPS
 from hcgl_torch.agents.rwr import RWR
 from hcgl_torch.rng import RunRNG
 
@@ -38,6 +42,18 @@ def _fit_to(buf: Tensor, slots: int) -> Tensor:
     dropped tail must be unused)."""
     have = buf.shape[1]
     return grow_slots(buf, slots - have) if have < slots else buf[:, :slots].clone()
+
+
+def run_if(pred: Tensor, then: Callable, otherwise: Callable, operands: tuple) -> object:
+    """``then(*operands)`` if ``pred`` (a bool tensor) holds, else ``otherwise(*operands)``:
+    ``torch.cond`` under ``torch.export`` (both branches return new tensors of the same
+    layout), a host branch eagerly. Under ``torch.compile`` always ``then``, which must equal
+    ``otherwise`` where ``pred`` is false: dynamo's cond gave fits that differ from eager ones."""
+    if torch.compiler.is_dynamo_compiling():  # torch.compile: its cond played other fits (torch 2.13)
+        return then(*operands)
+    if torch.compiler.is_compiling():
+        return torch.cond(pred, then, otherwise, operands)
+    return then(*operands) if bool(pred) else otherwise(*operands)
 
 
 class MaskedAgent:
@@ -67,6 +83,35 @@ class MaskedAgent:
         """The learned parameters (``nn.Parameter`` s of the agent), by state key."""
         raise NotImplementedError
 
+    def buffers(self) -> tuple[str, ...]:
+        """The state entries that only :meth:`store` and :meth:`fit` read or write (not
+        :meth:`start` or :meth:`act`): the engine keeps them out of its reset pass."""
+        return ()
+
+    #: the state entries a fit's update writes (small: the learned parameters)
+    _fit_writes: tuple[str, ...] = ()
+
+    def fit(self, st: dict, run_mask: Tensor) -> None:
+        """Fit the runs in ``run_mask [R]``. The update (:meth:`_update`) is computed only on
+        cycles where some run is due; then :meth:`_after_fit` drops the due runs' batches."""
+        def unchanged(st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+            return {k: st[k].clone() for k in self._fit_writes}
+
+        def update(st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+            return {k: v.contiguous() for k, v in self._update(st, run_mask).items()}
+
+        st.update(run_if(run_mask.any(), update, unchanged, (st, run_mask)))
+        self._after_fit(st, run_mask)
+
+    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        """The new values of :attr:`_fit_writes` (the due runs updated, the others unchanged),
+        a pure function of ``st``."""
+        raise NotImplementedError
+
+    def _after_fit(self, st: dict, run_mask: Tensor) -> None:
+        """Drop the batches of the runs that fitted."""
+        raise NotImplementedError
+
     def enter(self) -> dict[str, Tensor]:
         """The agent's statistics and parameters as the engine's state dict."""
         a = self.agent
@@ -88,6 +133,7 @@ class MaskedGPOMDP(MaskedAgent):
     """:class:`~hcgl_torch.agents.gpomdp.GPOMDP`, masked (both estimators)."""
 
     _keys = ("_g", "_t", "_disc", "_s", "_segments", "_used", "_p")
+    _fit_writes = ("W", "std")
 
     def _padded(self) -> dict[str, int]:
         a = self.agent
@@ -98,6 +144,9 @@ class MaskedGPOMDP(MaskedAgent):
 
     def _params(self) -> dict[str, Tensor]:
         return {"W": self.agent.policy.weights, "std": self.agent.policy.std}
+
+    def buffers(self) -> tuple[str, ...]:
+        return tuple(k for k in ("_a", "_b", "_c", "_p", "_used") if k in self._padded() or k in self._keys)
 
     def exit(self, st: dict[str, Tensor]) -> None:
         super().exit(st)
@@ -136,7 +185,7 @@ class MaskedGPOMDP(MaskedAgent):
         st["_g"] = G
         self._close(st, mask & tr["last"].reshape(R, E))
 
-    def fit(self, st: dict, run_mask: Tensor) -> None:
+    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         a = self.agent
         segments = st["_segments"]
         do = run_mask & (segments > 0)
@@ -159,8 +208,10 @@ class MaskedGPOMDP(MaskedAgent):
         # result: AOTInductor returned such slices as wrong views (the same numbers)
         step = a.step(grad)
         w = W.reshape(self.runs, -1)
-        st["W"] = torch.where(due, w + step[:, :n_w], w).reshape(W.shape).to(W.dtype).contiguous()
-        st["std"] = torch.where(due, std + step[:, n_w:], std).to(std.dtype).contiguous()
+        return {"W": torch.where(due, w + step[:, :n_w], w).reshape(W.shape).to(W.dtype),
+                "std": torch.where(due, std + step[:, n_w:], std).to(std.dtype)}
+
+    def _after_fit(self, st: dict, run_mask: Tensor) -> None:
         self._reset_runs(st, run_mask)
 
     def clear(self, st: dict, runs: Tensor) -> None:
@@ -197,165 +248,10 @@ class MaskedGPOMDP(MaskedAgent):
         st["_segments"] = st["_segments"].masked_fill(runs, 0)
 
 
-class MaskedBlackBox(MaskedAgent):
-    """The black-box agents' sample buffer, masked: one ``theta`` per element drawn at its
-    episode start, the discounted return summed per element, ``(theta, J)`` (and PGPE's
-    sampling parameters, ``records_origin``) written to slot ``_count`` of the run's buffer
-    at the episode's end. Subclasses give the fit."""
-
-    def __init__(self, agent: Agent, envs: int, steps: int, segments: int) -> None:  # noqa: D107
-        super().__init__(agent, envs, steps, segments)
-        self.records_origin = bool(agent.records_origin)
-        self._keys = ("theta", "_ret", "_disc", "_steps", "_count") + (("_origin",) if self.records_origin else ())
-
-    def _padded(self) -> dict[str, int]:
-        keys = ("_buf_theta", "_buf_j") + (("_buf_origin",) if self.records_origin else ())
-        return {k: self.slots + 1 for k in keys}
-
-    def _params(self) -> dict[str, Tensor]:
-        return {"mu": self.agent.distribution.mu, "sigma": self.agent.distribution.sigma}
-
-    def exit(self, st: dict[str, Tensor]) -> None:
-        super().exit(st)
-        self.agent._capacity = self.slots + 1
-
-    def start(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> None:
-        a, m = self.agent, mask.unsqueeze(-1)
-        mu, sigma = st["mu"], st["sigma"]
-        if a.deterministic:
-            new = mu.unsqueeze(1).expand_as(st["theta"])
-        else:
-            new = a.distribution.sample(rng, self.envs, mask.any(1), mu=mu, sigma=sigma)
-        st["theta"] = torch.where(m, new.to(st["theta"].dtype), st["theta"])
-        if self.records_origin:
-            flat = torch.cat([mu, sigma], -1).unsqueeze(1)
-            st["_origin"] = torch.where(m, flat.to(st["_origin"].dtype), st["_origin"])
-        self._restart(st, mask)
-
-    def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
-        return self.agent.policy.act_with(st["theta"], obs)
-
-    def store(self, st: dict, tr: dict, mask: Tensor) -> None:
-        a, R, E = self.agent, self.runs, self.envs
-        r = tr["reward"].reshape(R, E).to(torch.float64)
-        st["_ret"] = torch.where(mask, st["_ret"] + st["_disc"] * r, st["_ret"])
-        if a.gamma != 1.0:
-            st["_disc"] = torch.where(mask, st["_disc"] * a.gamma, st["_disc"])
-        st["_steps"] = st["_steps"] + mask.to(torch.int64)
-        end = mask & tr["last"].reshape(R, E)
-        pos = st["_count"].unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
-        st["overflow"] = st["overflow"] | (end & (pos >= self.slots)).any()
-        slot = torch.where(end, pos.clamp(max=self.slots - 1), self.slots)  # slot N: discarded
-        st["_buf_theta"] = st["_buf_theta"].scatter(
-            1, slot.unsqueeze(-1).expand_as(st["theta"]), st["theta"].to(st["_buf_theta"].dtype))
-        st["_buf_j"] = st["_buf_j"].scatter(1, slot, st["_ret"])
-        if self.records_origin:
-            st["_buf_origin"] = st["_buf_origin"].scatter(1, slot.unsqueeze(-1).expand_as(st["_origin"]),
-                                                          st["_origin"])
-        st["_count"] = st["_count"] + end.sum(1)
-        self._restart(st, end)
-
-    def _batch(self, st: dict, run_mask: Tensor) -> tuple[Tensor, Tensor]:
-        """The runs that fit (``run_mask`` and a non-empty batch) ``[R]`` and their valid
-        slots ``[R, N + 1]``."""
-        n = st["_count"]
-        do = run_mask & (n > 0)
-        return do, torch.arange(self.slots + 1).unsqueeze(0) < n.unsqueeze(1)
-
-    def _returns(self, st: dict, run_mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """The fitting runs ``[R]``, their valid slots ``[R, N + 1]``, the returns (float64)
-        and each fitting run's best return (0 for the others)."""
-        do, valid = self._batch(st, run_mask)
-        valid = valid & do.unsqueeze(1)
-        j = st["_buf_j"].to(torch.float64)
-        j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).amax(1)
-        return do, valid, j, torch.where(do, j_max, torch.zeros_like(j_max))
-
-    @staticmethod
-    def _mle(st: dict, w: Tensor, do: Tensor) -> None:
-        """The weighted MLE of the fitting runs ``do`` with weights ``w [R, N + 1]``
-        (:meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`'s rule)."""
-        old_mu, old_sigma = st["mu"], st["sigma"]
-        mu, sigma, _, ok = guarded_mle(st["_buf_theta"], w, old_mu, old_sigma)
-        ok = (ok & do).unsqueeze(-1)
-        st["mu"] = torch.where(ok, mu.to(old_mu.dtype), old_mu).contiguous()
-        st["sigma"] = torch.where(ok, sigma.to(old_sigma.dtype), old_sigma).contiguous()
-
-    def clear(self, st: dict, runs: Tensor) -> None:
-        st["_count"] = st["_count"].masked_fill(runs, 0)
-        self._restart(st, runs.unsqueeze(1).expand_as(st["_steps"]))
-
-    @staticmethod
-    def _restart(st: dict, mask: Tensor) -> None:
-        st["_ret"] = st["_ret"].masked_fill(mask, 0.0)
-        st["_disc"] = st["_disc"].masked_fill(mask, 1.0)
-        st["_steps"] = st["_steps"].masked_fill(mask, 0)
-
-
-class MaskedPGPE(MaskedBlackBox):
-    """:class:`~hcgl_torch.agents.pgpe.PGPE`, masked."""
-
-    def fit(self, st: dict, run_mask: Tensor) -> None:
-        a, d = self.agent, self.agent.distribution.dim
-        n = st["_count"]
-        do, valid = self._batch(st, run_mask)
-        omega = torch.cat([st["mu"], st["sigma"]], -1).to(torch.float64)
-        origin = torch.where(valid.unsqueeze(-1), st["_buf_origin"].to(torch.float64), omega.unsqueeze(1))
-        theta = st["_buf_theta"].to(torch.float64)
-        g = gaussian_grad_log_prob(theta, origin[..., :d], origin[..., d:])
-        count = n.clamp(min=1).to(torch.float64).unsqueeze(-1)
-        jj = torch.where(valid, st["_buf_j"], 0.0).unsqueeze(-1)
-        g2 = torch.where(valid.unsqueeze(-1), g * g, 0.0)
-        baseline = ((jj * g2).sum(1) / count) / (g2.sum(1) / count)
-        baseline = torch.where(torch.isfinite(baseline), baseline, torch.zeros_like(baseline))
-        grad = torch.where(valid.unsqueeze(-1), g * (jj - baseline.unsqueeze(1)), 0.0).sum(1) / count
-        grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
-        step, due = a.step(grad), do.unsqueeze(-1)  # per parameter: see MaskedGPOMDP.fit
-        mu, sigma = omega[:, :d], omega[:, d:]
-        st["mu"] = torch.where(due, mu + step[:, :d], mu).to(st["mu"].dtype).contiguous()
-        st["sigma"] = torch.where(due, sigma + step[:, d:], sigma).to(st["sigma"].dtype).contiguous()
-        st["_count"] = st["_count"].masked_fill(run_mask, 0)
-
-
-class MaskedRWR(MaskedBlackBox):
-    """:class:`~hcgl_torch.agents.rwr.RWR`, masked: weights ``exp(beta (J - max J))`` on the
-    valid slots (zero elsewhere), then the weighted MLE with
-    :meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`'s guards."""
-
-    def fit(self, st: dict, run_mask: Tensor) -> None:
-        do, valid, j, j_max = self._returns(st, run_mask)
-        w = torch.where(valid, torch.exp(self.agent.beta * (j - j_max.unsqueeze(1))), torch.zeros_like(j))
-        self._mle(st, w, do)
-        st["_count"] = st["_count"].masked_fill(run_mask, 0)
-
-
-class MaskedREPS(MaskedBlackBox):
-    """:class:`~hcgl_torch.agents.reps.REPS`, masked: the dual's minimiser ``eta*`` per run
-    (:func:`~hcgl_torch.agents.reps.solve_eta` without host syncs), computed only on cycles
-    where some run fits (``torch.cond`` when compiled), then the weighted MLE with weights
-    ``exp((J - max J) / eta*)``."""
-
-    def fit(self, st: dict, run_mask: Tensor) -> None:
-        do, valid, j, j_max = self._returns(st, run_mask)
-        eps = self.agent.eps
-
-        def solve(j: Tensor, valid: Tensor) -> Tensor:
-            return solve_eta(j, valid, eps, sync_free=True)
-
-        def idle(j: Tensor, valid: Tensor) -> Tensor:
-            return torch.ones(j.shape[0], dtype=j.dtype, device=j.device)
-
-        if torch.compiler.is_compiling():
-            eta = torch.cond(do.any(), solve, idle, (j, valid))
-        else:  # eagerly, a host branch
-            eta = solve(j, valid) if bool(do.any()) else idle(j, valid)
-        w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
-        self._mle(st, w, do)
-        st["_count"] = st["_count"].masked_fill(run_mask, 0)
-
-
 def masked_agent(agent: Agent, envs: int, steps: int, segments: int) -> MaskedAgent:
     """The masked protocol of ``agent``, or a ``NotImplementedError`` naming what is missing."""
+    from hcgl_torch.masked.black_box import MaskedPGPE, MaskedREPS, MaskedRWR  # they build on MaskedAgent
+
     if isinstance(agent, GPOMDP):
         return MaskedGPOMDP(agent, envs, steps, segments)
     if isinstance(agent, PGPE):

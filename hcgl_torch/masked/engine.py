@@ -304,7 +304,10 @@ class MaskedRunner(Runner):
         run["length"] = length.masked_fill(fresh, 0)
         # the elements that start an episode: partial reset, then the reset pass on them; on
         # cycles where none does (most of them while episodes are long) both are skipped
-        part = {"graph": S["graph"], "env": es, "action": frame[graph.action_key]}
+        # the agents' fit buffers stay out: the reset pass neither reads nor writes them, and
+        # both torch.cond branches would copy them every cycle
+        graph_state, buffers = self._without_buffers(S["graph"])
+        part = {"graph": graph_state, "env": es, "action": frame[graph.action_key]}
         if not self.skip_idle_resets:
             part = self._reset_part(part, reset, distinct=False)
         elif torch.compiler.is_compiling():
@@ -316,12 +319,28 @@ class MaskedRunner(Runner):
                 part = torch.cond(reset.any(), self._dense_reset_part, _copy_of, (_dense(part), reset))
         elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
             part = self._reset_part(part, reset, distinct=False)
+        for name, (order, held) in buffers.items():  # in their places: the state's structure is fixed
+            st = part["graph"]["blocks"][name]
+            st["agent"] = {k: held[k] if k in held else st["agent"][k] for k in order}
         S.update(part)
         broken = no.any()
         for b in graph.learning_blocks:
             st = S["graph"]["blocks"][b.name]
             broken = broken | st["nan"] | st["agent"]["overflow"]
         return torch.stack([~playing.any(), bad, broken, over.any()])
+
+    def _without_buffers(self, graph_state: dict) -> tuple[dict, dict[str, tuple[list, dict[str, Tensor]]]]:
+        """``graph_state`` without the learning blocks' agent buffers
+        (:meth:`~hcgl_torch.masked.agents.MaskedAgent.buffers`; new dicts on their path, the
+        others shared) and, by block name, the agent state's key order and those buffers."""
+        out = dict(graph_state)
+        blocks = out["blocks"] = dict(out["blocks"])
+        held: dict[str, tuple[list, dict[str, Tensor]]] = {}
+        for b in self.graph.learning_blocks:
+            st = blocks[b.name] = dict(blocks[b.name])
+            agent = st["agent"] = dict(st["agent"])
+            held[b.name] = (list(agent), {k: agent.pop(k) for k in b._masked.agent.buffers() if k in agent})
+        return out, held
 
     @staticmethod
     def _end_phase(run: dict, over: Tensor) -> None:

@@ -1,0 +1,198 @@
+"""The black-box agents (PGPE, RWR, REPS) in the masked engine: one sample buffer, three fits.
+
+See :mod:`hcgl_torch.masked.agents` for the layout rules; the formulas are the agents' own
+(:mod:`hcgl_torch.agents.pgpe`, :mod:`hcgl_torch.agents.rwr`, :mod:`hcgl_torch.agents.reps`).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from hcgl_torch.agents.base import Agent
+from hcgl_torch.agents.distributions import gaussian_grad_log_prob, guarded_mle
+from hcgl_torch.agents.reps import solve_eta
+from hcgl_torch.masked.agents import MaskedAgent, run_if
+from hcgl_torch.rng import CounterRNG, RunRNG
+
+#: a black-box agent draws the parameters of only the elements that start an episode when at
+#: most this many do in a cycle (most cycles); otherwise it draws every element's
+START_DRAWS = 8
+
+
+class MaskedBlackBox(MaskedAgent):
+    """The black-box agents' sample buffer, masked: one ``theta`` per element drawn at its
+    episode start, the discounted return summed per element, ``(theta, J)`` (and PGPE's
+    sampling parameters, ``records_origin``) written to slot ``_count`` of the run's buffer
+    at the episode's end. Subclasses give the fit."""
+
+    def __init__(self, agent: Agent, envs: int, steps: int, segments: int) -> None:  # noqa: D107
+        super().__init__(agent, envs, steps, segments)
+        self.records_origin = bool(agent.records_origin)
+        self._keys = ("theta", "_ret", "_disc", "_steps", "_count") + (("_origin",) if self.records_origin else ())
+
+    _fit_writes = ("mu", "sigma")
+
+    def _padded(self) -> dict[str, int]:
+        keys = ("_buf_theta", "_buf_j") + (("_buf_origin",) if self.records_origin else ())
+        return {k: self.slots + 1 for k in keys}
+
+    def _params(self) -> dict[str, Tensor]:
+        return {"mu": self.agent.distribution.mu, "sigma": self.agent.distribution.sigma}
+
+    def buffers(self) -> tuple[str, ...]:
+        return tuple(self._padded())
+
+    def exit(self, st: dict[str, Tensor]) -> None:
+        super().exit(st)
+        self.agent._capacity = self.slots + 1
+
+    def start(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> None:
+        a, m = self.agent, mask.unsqueeze(-1)
+        mu, sigma = st["mu"], st["sigma"]
+        if a.deterministic:
+            st["theta"] = torch.where(m, mu.unsqueeze(1).expand_as(st["theta"]).to(st["theta"].dtype), st["theta"])
+        else:
+            st["theta"], rng.counter = self._draw(st["theta"], mu, sigma, mask, rng)
+        if self.records_origin:
+            flat = torch.cat([mu, sigma], -1).unsqueeze(1)
+            st["_origin"] = torch.where(m, flat.to(st["_origin"].dtype), st["_origin"])
+        self._restart(st, mask)
+
+    def _draw(self, theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, rng: CounterRNG) -> tuple[Tensor, Tensor]:
+        """``theta [R, E, d]`` with the ``mask`` elements' parameters drawn anew, and the
+        stream's counters. Where at most :data:`START_DRAWS` elements start, only their rows of
+        the draw are computed (:meth:`~hcgl_torch.rng.RunRNG.normal_at`: the same numbers)."""
+        dist, salt = self.agent.distribution, rng.salt
+        R, E = mask.shape
+        n, k = R * E, min(START_DRAWS, R * E)
+
+        def every(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor,
+                  counter: Tensor) -> tuple[Tensor, Tensor]:
+            r = CounterRNG(seeds, salt, counter)
+            new = dist.sample(r, E, mask.any(1), mu=mu, sigma=sigma)
+            return torch.where(mask.unsqueeze(-1), new.to(theta.dtype), theta), r.counter
+
+        def few(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor,
+                counter: Tensor) -> tuple[Tensor, Tensor]:
+            r = CounterRNG(seeds, salt, counter)
+            pick = torch.nonzero_static(mask.reshape(-1), size=k, fill_value=n).squeeze(1)  # n: no element
+            rows, cols = (pick // E).clamp(max=R - 1), pick % E
+            z = r.normal_at((R, E, dist.dim), rows, cols, mask.any(1), dtype=mu.dtype)
+            new = (mu[rows] + sigma[rows] * z).to(theta.dtype)
+            flat = torch.cat([theta.reshape(n, -1), theta.new_zeros(1, theta.shape[-1])]).index_copy(0, pick, new)
+            return flat[:n].reshape(theta.shape), r.counter
+
+        operands = (theta, mu, sigma, mask, rng.seeds, rng.counter)
+        if torch.compiler.is_dynamo_compiling():  # see run_if
+            return every(*operands)
+        return run_if(mask.sum() <= k, few, every, operands)
+
+    def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
+        return self.agent.policy.act_with(st["theta"], obs)
+
+    def store(self, st: dict, tr: dict, mask: Tensor) -> None:
+        a, R, E = self.agent, self.runs, self.envs
+        r = tr["reward"].reshape(R, E).to(torch.float64)
+        st["_ret"] = torch.where(mask, st["_ret"] + st["_disc"] * r, st["_ret"])
+        if a.gamma != 1.0:
+            st["_disc"] = torch.where(mask, st["_disc"] * a.gamma, st["_disc"])
+        st["_steps"] = st["_steps"] + mask.to(torch.int64)
+        end = mask & tr["last"].reshape(R, E)
+        pos = st["_count"].unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
+        st["overflow"] = st["overflow"] | (end & (pos >= self.slots)).any()
+        slot = torch.where(end, pos.clamp(max=self.slots - 1), self.slots)  # slot N: discarded
+        st["_buf_theta"] = st["_buf_theta"].scatter(
+            1, slot.unsqueeze(-1).expand_as(st["theta"]), st["theta"].to(st["_buf_theta"].dtype))
+        st["_buf_j"] = st["_buf_j"].scatter(1, slot, st["_ret"])
+        if self.records_origin:
+            st["_buf_origin"] = st["_buf_origin"].scatter(1, slot.unsqueeze(-1).expand_as(st["_origin"]),
+                                                          st["_origin"])
+        st["_count"] = st["_count"] + end.sum(1)
+        self._restart(st, end)
+
+    def _batch(self, st: dict, run_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """The runs that fit (``run_mask`` and a non-empty batch) ``[R]`` and their valid
+        slots ``[R, N + 1]``."""
+        n = st["_count"]
+        do = run_mask & (n > 0)
+        return do, torch.arange(self.slots + 1).unsqueeze(0) < n.unsqueeze(1)
+
+    def _returns(self, st: dict, run_mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The fitting runs ``[R]``, their valid slots ``[R, N + 1]``, the returns (float64)
+        and each fitting run's best return (0 for the others)."""
+        do, valid = self._batch(st, run_mask)
+        valid = valid & do.unsqueeze(1)
+        j = st["_buf_j"].to(torch.float64)
+        j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).amax(1)
+        return do, valid, j, torch.where(do, j_max, torch.zeros_like(j_max))
+
+    @staticmethod
+    def _mle(st: dict, w: Tensor, do: Tensor) -> dict[str, Tensor]:
+        """The weighted MLE of the fitting runs ``do`` with weights ``w [R, N + 1]``
+        (:meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`'s rule)."""
+        old_mu, old_sigma = st["mu"], st["sigma"]
+        mu, sigma, _, ok = guarded_mle(st["_buf_theta"], w, old_mu, old_sigma)
+        ok = (ok & do).unsqueeze(-1)
+        return {"mu": torch.where(ok, mu.to(old_mu.dtype), old_mu),
+                "sigma": torch.where(ok, sigma.to(old_sigma.dtype), old_sigma)}
+
+    def _after_fit(self, st: dict, run_mask: Tensor) -> None:
+        st["_count"] = st["_count"].masked_fill(run_mask, 0)
+
+    def clear(self, st: dict, runs: Tensor) -> None:
+        st["_count"] = st["_count"].masked_fill(runs, 0)
+        self._restart(st, runs.unsqueeze(1).expand_as(st["_steps"]))
+
+    @staticmethod
+    def _restart(st: dict, mask: Tensor) -> None:
+        st["_ret"] = st["_ret"].masked_fill(mask, 0.0)
+        st["_disc"] = st["_disc"].masked_fill(mask, 1.0)
+        st["_steps"] = st["_steps"].masked_fill(mask, 0)
+
+
+class MaskedPGPE(MaskedBlackBox):
+    """:class:`~hcgl_torch.agents.pgpe.PGPE`, masked."""
+
+    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        a, d = self.agent, self.agent.distribution.dim
+        n = st["_count"]
+        do, valid = self._batch(st, run_mask)
+        omega = torch.cat([st["mu"], st["sigma"]], -1).to(torch.float64)
+        origin = torch.where(valid.unsqueeze(-1), st["_buf_origin"].to(torch.float64), omega.unsqueeze(1))
+        theta = st["_buf_theta"].to(torch.float64)
+        g = gaussian_grad_log_prob(theta, origin[..., :d], origin[..., d:])
+        count = n.clamp(min=1).to(torch.float64).unsqueeze(-1)
+        jj = torch.where(valid, st["_buf_j"], 0.0).unsqueeze(-1)
+        g2 = torch.where(valid.unsqueeze(-1), g * g, 0.0)
+        baseline = ((jj * g2).sum(1) / count) / (g2.sum(1) / count)
+        baseline = torch.where(torch.isfinite(baseline), baseline, torch.zeros_like(baseline))
+        grad = torch.where(valid.unsqueeze(-1), g * (jj - baseline.unsqueeze(1)), 0.0).sum(1) / count
+        grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
+        step, due = a.step(grad), do.unsqueeze(-1)  # per parameter: see MaskedGPOMDP.fit
+        mu, sigma = omega[:, :d], omega[:, d:]
+        return {"mu": torch.where(due, mu + step[:, :d], mu).to(st["mu"].dtype),
+                "sigma": torch.where(due, sigma + step[:, d:], sigma).to(st["sigma"].dtype)}
+
+
+class MaskedRWR(MaskedBlackBox):
+    """:class:`~hcgl_torch.agents.rwr.RWR`, masked: weights ``exp(beta (J - max J))`` on the
+    valid slots (zero elsewhere), then the weighted MLE with
+    :meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`'s guards."""
+
+    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        do, valid, j, j_max = self._returns(st, run_mask)
+        w = torch.where(valid, torch.exp(self.agent.beta * (j - j_max.unsqueeze(1))), torch.zeros_like(j))
+        return self._mle(st, w, do)
+
+
+class MaskedREPS(MaskedBlackBox):
+    """:class:`~hcgl_torch.agents.reps.REPS`, masked: the dual's minimiser ``eta*`` per run
+    (:func:`~hcgl_torch.agents.reps.solve_eta` without host syncs), then the weighted MLE
+    with weights ``exp((J - max J) / eta*)``."""
+
+    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        do, valid, j, j_max = self._returns(st, run_mask)
+        eta = solve_eta(j, valid, self.agent.eps, sync_free=True)
+        w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
+        return self._mle(st, w, do)
