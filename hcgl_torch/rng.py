@@ -40,6 +40,16 @@ def _mix(x: Tensor) -> Tensor:
     return x.bitwise_xor_(x >> 16)
 
 
+def _unit(bits: Tensor) -> Tensor:
+    """32-bit integers (int64) as float64 uniforms in (0, 1)."""
+    return (bits.to(torch.float64) + 0.5) / 4294967296.0
+
+
+def _box_muller(u: Tensor) -> Tensor:
+    """Standard normals from uniform pairs ``u [k, 2, ...]`` (float64)."""
+    return torch.sqrt(-2.0 * torch.log(u[:, 0])) * torch.cos(2.0 * math.pi * u[:, 1])
+
+
 def seeds_for_runs(seed: int, runs: int) -> Tensor:
     """The per-run seeds used by a process started with ``seed`` and ``runs`` runs:
     run r gets ``seed + r``, so run r of a batched process equals a one-run process
@@ -101,11 +111,15 @@ class RunRNG:
             idx = torch.arange(per_run, dtype=torch.int64, device=self.seeds.device)
             idx_hash = self._idx_cache.setdefault(per_run, hash32(idx[None, :] + 0x632BE5AB))
         out = _mix(self._key()[:, None] ^ idx_hash)
+        self._advance(active)
+        return out.reshape(shape)
+
+    def _advance(self, active: Tensor | None) -> None:
+        """One draw's counter step: every run's, or the ``active`` runs'."""
         if active is None:
             self.counter = self.counter + 1
         else:
             self.counter = self.counter + active.to(torch.int64).reshape(-1)
-        return out.reshape(shape)
 
     def _key(self) -> Tensor:
         """Each run's key for its current counter: ``hash32(seed * c ^ hash32(counter + salt * c'))``.
@@ -125,8 +139,7 @@ class RunRNG:
         self, shape: tuple[int, ...], active: Tensor | None = None, dtype: torch.dtype = torch.float32
     ) -> Tensor:
         """Uniform in (0, 1) of ``shape``."""
-        b = self.bits(shape, active)
-        return ((b.to(torch.float64) + 0.5) / 4294967296.0).to(dtype)
+        return _unit(self.bits(shape, active)).to(dtype)
 
     def normal(
         self, shape: tuple[int, ...], active: Tensor | None = None, dtype: torch.dtype = torch.float32
@@ -134,8 +147,7 @@ class RunRNG:
         """Standard normal of ``shape`` (Box-Muller on two uniform draws of one counter step)."""
         shape = tuple(shape)
         u = self.uniform((shape[0], 2, *shape[1:]), active, dtype=torch.float64)
-        z = torch.sqrt(-2.0 * torch.log(u[:, 0])) * torch.cos(2.0 * math.pi * u[:, 1])
-        return z.to(dtype)
+        return _box_muller(u).to(dtype)
 
     def normal_at(self, shape: tuple[int, int, int], rows: Tensor, cols: Tensor, active: Tensor | None = None,
                   dtype: torch.dtype = torch.float32) -> Tensor:
@@ -148,13 +160,8 @@ class RunRNG:
         offset = cols.to(torch.int64).unsqueeze(-1) * d + torch.arange(d, dtype=torch.int64, device=cols.device)
         offsets = torch.stack([offset, offset + n * d], 1)  # [k, 2, d]: the two uniforms' flat indices
         b = _mix(key[rows].reshape(-1, 1, 1) ^ hash32(offsets + 0x632BE5AB))
-        if active is None:
-            self.counter = self.counter + 1
-        else:
-            self.counter = self.counter + active.to(torch.int64).reshape(-1)
-        u = (b.to(torch.float64) + 0.5) / 4294967296.0
-        z = torch.sqrt(-2.0 * torch.log(u[:, 0])) * torch.cos(2.0 * math.pi * u[:, 1])
-        return z.to(dtype)
+        self._advance(active)
+        return _box_muller(_unit(b)).to(dtype)
 
     def integers(self, high: int | Tensor, shape: tuple[int, ...], active: Tensor | None = None) -> Tensor:
         """Integers uniform in [0, high) of ``shape`` (``high`` may broadcast)."""

@@ -146,7 +146,7 @@ class MaskedGPOMDP(MaskedAgent):
         return {"W": self.agent.policy.weights, "std": self.agent.policy.std}
 
     def buffers(self) -> tuple[str, ...]:
-        return tuple(k for k in ("_a", "_b", "_c", "_p", "_used") if k in self._padded() or k in self._keys)
+        return (*(k for k in ("_a", "_b", "_c") if k in self._padded()), "_p", "_used")
 
     def exit(self, st: dict[str, Tensor]) -> None:
         super().exit(st)

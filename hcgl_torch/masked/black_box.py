@@ -83,10 +83,8 @@ class MaskedBlackBox(MaskedAgent):
             flat = torch.cat([theta.reshape(n, -1), theta.new_zeros(1, theta.shape[-1])]).index_copy(0, pick, new)
             return flat[:n].reshape(theta.shape), r.counter
 
-        operands = (theta, mu, sigma, mask, rng.seeds, rng.counter)
-        if torch.compiler.is_dynamo_compiling():  # see run_if
-            return every(*operands)
-        return run_if(mask.sum() <= k, few, every, operands)
+        # ``every`` is right for any mask (run_if takes it under torch.compile)
+        return run_if(mask.sum() > k, every, few, (theta, mu, sigma, mask, rng.seeds, rng.counter))
 
     def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
         return self.agent.policy.act_with(st["theta"], obs)
