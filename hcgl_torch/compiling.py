@@ -1,11 +1,44 @@
-"""``torch.compile`` with an eager fallback, shared by the env steps and the graph pass."""
+"""``torch.compile`` with an eager fallback, shared by the env steps and the graph pass; and
+the allocator setting the masked engine's compiled cycles need."""
 
 from __future__ import annotations
 
+import ctypes
+import sys
 import warnings
 from collections.abc import Callable
 
 import torch
+
+#: glibc ``mallopt`` parameters (``malloc.h``) and the values :func:`keep_freed_memory` sets
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD = 32 << 20  # glibc's largest on 64-bit
+TRIM_THRESHOLD = 256 << 20
+_kept = False
+
+
+def keep_freed_memory() -> bool:
+    """Make glibc's ``malloc`` serve blocks up to 32 MiB from its heap and keep up to 256 MiB
+    of freed memory there (once per process; ``False`` where there is no glibc).
+
+    A compiled masked cycle returns every state tensor anew each cycle. Blocks above malloc's
+    mmap threshold (128 KiB until it adapts) were mapped and unmapped every cycle and their
+    pages faulted in again, which was half the time of a flat ship-small cycle
+    (``benchmarks/masked_flat.py``). Setting the thresholds explicitly also turns off glibc's
+    own adaptation of them. The cost: freed memory up to the trim threshold stays with the
+    process."""
+    global _kept
+    if _kept:
+        return True
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        _kept = bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(libc.mallopt(M_TRIM_THRESHOLD,
+                                                                                            TRIM_THRESHOLD))
+    except (OSError, AttributeError):  # musl, or no libc.so.6
+        return False
+    return _kept
 
 
 def maybe_compile(fn: Callable, enabled: bool, reraise: tuple[type[BaseException], ...] = ()) -> Callable:

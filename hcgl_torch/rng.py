@@ -186,8 +186,19 @@ class CounterRNG(RunRNG):
     """
 
     def __init__(self, seeds: Tensor, salt: int, counter: Tensor) -> None:  # noqa: D107
-        self.seeds, self.salt, self.counter = seeds, int(salt) & _MASK32, counter
+        self._held = {"counter": counter}
+        self.seeds, self.salt = seeds, int(salt) & _MASK32
         self._idx_cache = {}
+
+    # held in a dict: dynamo (torch 2.13) drops an attribute store on an object made inside
+    # the traced code once a torch.cond came before it in the frame; a dict store it keeps
+    @property
+    def counter(self) -> Tensor:  # noqa: D102
+        return self._held["counter"]
+
+    @counter.setter
+    def counter(self, value: Tensor) -> None:
+        self._held["counter"] = value
 
     def _key(self) -> Tensor:
         return hash32((self.seeds * 0x61C88647) ^ hash32(self.counter + self.salt * 0x27D4EB2F))

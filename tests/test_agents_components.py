@@ -371,6 +371,25 @@ def test_run_rng_bits_follow_the_counter_formula_across_key_blocks() -> None:
     assert rng.counter.tolist() == counters
 
 
+def test_counter_rng_advances_after_a_cond_in_compiled_code() -> None:
+    """A CounterRNG made inside compiled code still advances when a torch.cond came before the
+    draw (dynamo in torch 2.13 drops a plain attribute store there; the masked engine's draws
+    follow the fit's and the start's conds)."""
+    from hcgl_torch.rng import CounterRNG
+
+    def draw(seeds: torch.Tensor, counter: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rng = CounterRNG(seeds, 3, counter)
+        x = torch.cond(active.any(), lambda c: c + 1, lambda c: c - 1, (counter,))
+        z = rng.normal((4, 2), active)
+        return z + x.unsqueeze(1), rng.counter
+
+    args = (seeds_for_runs(5, 4), torch.tensor([0, 2, 5, 1]), torch.tensor([True, False, True, True]))
+    want = draw(*args)
+    got = torch.compile(draw, backend="eager", fullgraph=True)(*args)
+    assert want[1].tolist() == [1, 2, 6, 2]
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+
+
 @pytest.mark.parametrize("counter_rng", [False, True])
 def test_normal_at_is_the_draws_rows(counter_rng: bool) -> None:
     """``normal_at`` gives rows ``[rows[k], cols[k]]`` of the full draw, bit for bit, and advances

@@ -268,11 +268,11 @@ def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):
     assert aot._aot.compiled == 1
 
 
-@pytest.mark.parametrize("starts", [3, 10])
+@pytest.mark.parametrize("starts", [0, 3, 10])
 def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
-    """Where at most START_DRAWS elements start, only their parameters are drawn (their rows of
-    the full draw); otherwise all are: the same theta and counters either way, eagerly and as
-    an exported torch.cond."""
+    """Where no element starts nothing is drawn; where at most START_DRAWS do, only their
+    parameters are (their rows of the full draw); otherwise all are: the same theta and
+    counters either way, eagerly and as exported conds, also inside another cond's branch."""
     from hcgl_torch.masked.agents import masked_agent
     from hcgl_torch.masked.black_box import START_DRAWS
     from hcgl_torch.rng import CounterRNG
@@ -290,7 +290,7 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
     seeds, counter = torch.tensor([4, 5, 6]), torch.tensor([0, 3, 1])
     ref = CounterRNG(seeds, 7, counter)
     want = torch.where(mask.unsqueeze(-1), agent.distribution.sample(ref, E, mask.any(1), mu=mu, sigma=sigma), theta)
-    assert (starts <= START_DRAWS) == (starts == 3)
+    assert (0 < starts <= START_DRAWS) == (starts == 3)
 
     def draw(theta, mu, sigma, mask, seeds, counter):  # noqa: ANN001, ANN202
         return masked._draw(theta, mu, sigma, mask, CounterRNG(seeds, 7, counter))
@@ -299,8 +299,47 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
         def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             return draw(*args)
 
+    class InResetPass(torch.nn.Module):  # the engine's reset pass: the draw inside a cond's branch
+        def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            return torch.cond(args[3].any(), draw, lambda *a: (a[0].clone(), a[5].clone()), args)
+
+    def conds(graph_module: torch.nn.Module) -> int:
+        return sum(n.target is torch.ops.higher_order.cond for m in graph_module.modules()
+                   if isinstance(m, torch.fx.GraphModule) for n in m.graph.nodes)
+
     args = (theta, mu, sigma, mask, seeds, counter)
     exported = torch.export.export(Draw(), args, strict=False).module()
-    assert any(n.target is torch.ops.higher_order.cond for n in exported.graph.nodes)
-    for got, got_counter in (draw(*args), exported(*args)):
+    nested = torch.export.export(InResetPass(), args, strict=False).module()
+    assert conds(exported) == 2  # any start?, then at most START_DRAWS?
+    assert conds(nested) == 3  # not the full draw: export traces a branch with dynamo
+    for got, got_counter in (draw(*args), exported(*args), nested(*args)):
         assert torch.equal(got, want) and torch.equal(got_counter, ref.counter)
+
+
+@pytest.mark.parametrize("fitting", [0, 2, 7])
+def test_reps_solves_the_dual_of_the_fitting_runs(fitting):
+    """Masked REPS' eta* of the fitting runs is the batched solve's, whether their rows are
+    gathered (at most FIT_ROWS fit) or all runs are solved; the other runs get 1. Eagerly and
+    as an exported torch.cond."""
+    from hcgl_torch.agents.reps import solve_eta
+    from hcgl_torch.masked.agents import masked_agent
+    from hcgl_torch.masked.black_box import FIT_ROWS
+    from tests.agent_toys import AGENTS
+
+    R, N = 9, 6
+    masked = masked_agent(AGENTS["reps"](R), 2, 10, N)
+    gen = torch.Generator().manual_seed(fitting)
+    j = -100 * torch.rand(R, N, generator=gen, dtype=torch.float64)
+    valid = torch.rand(R, N, generator=gen) < 0.8
+    do = torch.zeros(R, dtype=torch.bool)
+    do[torch.randperm(R, generator=gen)[:fitting]] = True
+    assert (0 < fitting <= FIT_ROWS) == (fitting == 2)
+    want = torch.where(do, solve_eta(j, valid, masked.agent.eps, sync_free=True), 1.0)
+
+    class Eta(torch.nn.Module):
+        def forward(self, j: torch.Tensor, valid: torch.Tensor, do: torch.Tensor) -> torch.Tensor:
+            return masked._eta(j, valid, do)
+
+    exported = torch.export.export(Eta(), (j, valid, do), strict=False).module()
+    for got in (masked._eta(j, valid, do), exported(j, valid, do)):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=0)

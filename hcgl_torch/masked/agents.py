@@ -46,11 +46,8 @@ def _fit_to(buf: Tensor, slots: int) -> Tensor:
 
 def run_if(pred: Tensor, then: Callable, otherwise: Callable, operands: tuple) -> object:
     """``then(*operands)`` if ``pred`` (a bool tensor) holds, else ``otherwise(*operands)``:
-    ``torch.cond`` under ``torch.export`` (both branches return new tensors of the same
-    layout), a host branch eagerly. Under ``torch.compile`` always ``then``, which must equal
-    ``otherwise`` where ``pred`` is false: dynamo's cond gave fits that differ from eager ones."""
-    if torch.compiler.is_dynamo_compiling():  # torch.compile: its cond played other fits (torch 2.13)
-        return then(*operands)
+    ``torch.cond`` when compiled (``torch.export`` and ``torch.compile``; both branches return
+    new tensors of the same layout), a host branch eagerly."""
     if torch.compiler.is_compiling():
         return torch.cond(pred, then, otherwise, operands)
     return then(*operands) if bool(pred) else otherwise(*operands)

@@ -18,6 +18,8 @@ from hcgl_torch.rng import CounterRNG, RunRNG
 #: a black-box agent draws the parameters of only the elements that start an episode when at
 #: most this many do in a cycle (most cycles); otherwise it draws every element's
 START_DRAWS = 8
+#: REPS solves its dual for the fitting runs' rows alone when at most this many fit in a cycle
+FIT_ROWS = 4
 
 
 class MaskedBlackBox(MaskedAgent):
@@ -61,30 +63,35 @@ class MaskedBlackBox(MaskedAgent):
 
     def _draw(self, theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, rng: CounterRNG) -> tuple[Tensor, Tensor]:
         """``theta [R, E, d]`` with the ``mask`` elements' parameters drawn anew, and the
-        stream's counters. Where at most :data:`START_DRAWS` elements start, only their rows of
-        the draw are computed (:meth:`~hcgl_torch.rng.RunRNG.normal_at`: the same numbers)."""
+        stream's counters. Where none starts, nothing is drawn; where at most :data:`START_DRAWS`
+        do, only their rows of the draw are computed (:meth:`~hcgl_torch.rng.RunRNG.normal_at`:
+        the same numbers)."""
         dist, salt = self.agent.distribution, rng.salt
-        R, E = mask.shape
+        R, E = self.runs, self.envs  # not mask.shape: export passes those to a nested cond as ints it cannot name
         n, k = R * E, min(START_DRAWS, R * E)
 
-        def every(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor,
-                  counter: Tensor) -> tuple[Tensor, Tensor]:
-            r = CounterRNG(seeds, salt, counter)
-            new = dist.sample(r, E, mask.any(1), mu=mu, sigma=sigma)
-            return torch.where(mask.unsqueeze(-1), new.to(theta.dtype), theta), r.counter
+        def every(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor) -> Tensor:
+            new = dist.sample(CounterRNG(seeds, salt, counter), E, mask.any(1), mu=mu, sigma=sigma)
+            return torch.where(mask.unsqueeze(-1), new.to(theta.dtype), theta)
 
-        def few(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor,
-                counter: Tensor) -> tuple[Tensor, Tensor]:
-            r = CounterRNG(seeds, salt, counter)
+        def few(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor) -> Tensor:
             pick = torch.nonzero_static(mask.reshape(-1), size=k, fill_value=n).squeeze(1)  # n: no element
             rows, cols = (pick // E).clamp(max=R - 1), pick % E
-            z = r.normal_at((R, E, dist.dim), rows, cols, mask.any(1), dtype=mu.dtype)
+            z = CounterRNG(seeds, salt, counter).normal_at((R, E, dist.dim), rows, cols, mask.any(1), dtype=mu.dtype)
             new = (mu[rows] + sigma[rows] * z).to(theta.dtype)
             flat = torch.cat([theta.reshape(n, -1), theta.new_zeros(1, theta.shape[-1])]).index_copy(0, pick, new)
-            return flat[:n].reshape(theta.shape), r.counter
+            return flat[:n].reshape(theta.shape)
 
-        # ``every`` is right for any mask (run_if takes it under torch.compile)
-        return run_if(mask.sum() > k, every, few, (theta, mu, sigma, mask, rng.seeds, rng.counter))
+        def some(*operands: Tensor) -> Tensor:
+            return run_if(operands[3].sum() > k, every, few, operands)
+
+        def none(theta: Tensor, *_: Tensor) -> Tensor:
+            return theta.clone()
+
+        # most graph passes start no element (the flat graphs' main pass never does): no draw.
+        # Both draws advance the counters one step per drawing run, so that is done here
+        theta = run_if(mask.any(), some, none, (theta, mu, sigma, mask, rng.seeds, rng.counter))
+        return theta, rng.counter + mask.any(1).to(torch.int64)
 
     def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
         return self.agent.policy.act_with(st["theta"], obs)
@@ -191,6 +198,24 @@ class MaskedREPS(MaskedBlackBox):
 
     def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         do, valid, j, j_max = self._returns(st, run_mask)
-        eta = solve_eta(j, valid, self.agent.eps, sync_free=True)
+        eta = self._eta(j, valid, do)
         w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
         return self._mle(st, w, do)
+
+    def _eta(self, j: Tensor, valid: Tensor, do: Tensor) -> Tensor:
+        """``eta* [R]`` of the fitting runs ``do`` (1 elsewhere). Where at most
+        :data:`FIT_ROWS` runs fit (most fit cycles), the dual is solved for their rows only:
+        it costs ``[R, 255, N]`` exponentials per bracket cut."""
+        eps, R = self.agent.eps, self.runs
+        k = min(FIT_ROWS, R)
+
+        def every(j: Tensor, valid: Tensor, do: Tensor) -> Tensor:
+            return torch.where(do, solve_eta(j, valid, eps, sync_free=True), 1.0)
+
+        def few(j: Tensor, valid: Tensor, do: Tensor) -> Tensor:
+            pick = torch.nonzero_static(do, size=k, fill_value=R).squeeze(1)  # R: no run
+            rows = pick.clamp(max=R - 1)
+            eta = solve_eta(j[rows], valid[rows] & (pick < R).unsqueeze(1), eps, sync_free=True)
+            return eta.new_ones(R + 1).index_copy(0, pick, eta)[:R]
+
+        return run_if(do.sum() > k, every, few, (j, valid, do))

@@ -39,7 +39,7 @@ from torch import Tensor
 
 from hcgl_torch.blocks.base import GraphError
 from hcgl_torch.blocks.learning import LearningBlock
-from hcgl_torch.compiling import maybe_compile
+from hcgl_torch.compiling import keep_freed_memory, maybe_compile
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import Frame, key_str
 from hcgl_torch.masked.agents import masked_agent
@@ -83,6 +83,8 @@ class MaskedRunner(Runner):
         if compile not in (True, False, "dynamo", "aot"):
             raise ValueError(f"MaskedRunner: compile must be True, False, 'dynamo' or 'aot', got {compile!r}")
         self.compile = compile if isinstance(compile, str) else ("dynamo" if compile else False)
+        if self.compile:
+            keep_freed_memory()  # the compiled cycle's outputs are new tensors every cycle
         self._cycle_fn: Callable = maybe_compile(self._masked_cycle, bool(self.compile), reraise=(GraphError,))
         self._aot: AOTCycle | None = None
         self._call_variant: tuple = ()  # _variant() of the current call (fixed within a call)
