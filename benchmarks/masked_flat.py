@@ -1,13 +1,15 @@
 """A flat ship-small black-box recipe's masked cycle (AOT), by how many elements start an episode.
 
     python benchmarks/masked_flat.py [--setting RWR|REPS|PGPE] [--batch 50 5] [--epochs 4] [--episodes 200]
+                                     [--default-malloc]
 
 One MaskedRunner (the recipe's flat graph, one thread) plays ``run_epochs`` over the first
 ``--epochs`` epochs (untimed: it compiles the packages and brings the runs to the episode
 lengths of training), then ``learn(episodes)`` with every cycle timed. Prints the cycles
 and the median µs per cycle grouped by the number of elements that started an episode in
 it: 0 (no reset pass), 1..8 (the black-box draw of the starting elements only,
-``START_DRAWS``) and more (the full draw).
+``START_DRAWS``) and more (the full draw). ``--default-malloc`` leaves glibc's malloc as it
+is instead of :func:`~hcgl_torch.compiling.keep_freed_memory` (run it in a fresh process).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
-from hcgl_torch.masked import MaskedRunner  # noqa: E402
+from hcgl_torch.masked import MaskedRunner, engine  # noqa: E402
 from hcgl_torch.masked.black_box import START_DRAWS  # noqa: E402
 
 
@@ -38,7 +40,10 @@ def main() -> None:
     p.add_argument("--batch", type=int, nargs=2, default=[50, 5], metavar=("RUNS", "ENVS"))
     p.add_argument("--epochs", type=int, default=4, help="untimed epochs first")
     p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--default-malloc", action="store_true", help="without keep_freed_memory")
     args = p.parse_args()
+    if args.default_malloc:
+        engine.keep_freed_memory = lambda: False
     torch.set_num_threads(1)
     R, E = args.batch
     env = ShipSteering(small=True, batch_size=[R, E], seed=50)
