@@ -293,7 +293,8 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
     assert (0 < starts <= START_DRAWS) == (starts == 3)
 
     def draw(theta, mu, sigma, mask, seeds, counter):  # noqa: ANN001, ANN202
-        return masked._draw(theta, mu, sigma, mask, CounterRNG(seeds, 7, counter))
+        rng = CounterRNG(seeds, 7, counter)
+        return masked._draw(theta, mu, sigma, mask, rng), rng.counter
 
     class Draw(torch.nn.Module):
         def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -55,15 +55,15 @@ class MaskedBlackBox(MaskedAgent):
         if a.deterministic:
             st["theta"] = torch.where(m, mu.unsqueeze(1).expand_as(st["theta"]).to(st["theta"].dtype), st["theta"])
         else:
-            st["theta"], rng.counter = self._draw(st["theta"], mu, sigma, mask, rng)
+            st["theta"] = self._draw(st["theta"], mu, sigma, mask, rng)
         if self.records_origin:
             flat = torch.cat([mu, sigma], -1).unsqueeze(1)
             st["_origin"] = torch.where(m, flat.to(st["_origin"].dtype), st["_origin"])
         self._restart(st, mask)
 
-    def _draw(self, theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, rng: CounterRNG) -> tuple[Tensor, Tensor]:
-        """``theta [R, E, d]`` with the ``mask`` elements' parameters drawn anew, and the
-        stream's counters. Where none starts, nothing is drawn; where at most :data:`START_DRAWS`
+    def _draw(self, theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, rng: CounterRNG) -> Tensor:
+        """``theta [R, E, d]`` with the ``mask`` elements' parameters drawn anew (``rng``
+        advances as that draw's would). Where none starts, nothing is drawn; where at most :data:`START_DRAWS`
         do, only their rows of the draw are computed (:meth:`~hcgl_torch.rng.RunRNG.normal_at`:
         the same numbers)."""
         dist, salt = self.agent.distribution, rng.salt
@@ -91,7 +91,8 @@ class MaskedBlackBox(MaskedAgent):
         # most graph passes start no element (the flat graphs' main pass never does): no draw.
         # Both draws advance the counters one step per drawing run, so that is done here
         theta = run_if(mask.any(), some, none, (theta, mu, sigma, mask, rng.seeds, rng.counter))
-        return theta, rng.counter + mask.any(1).to(torch.int64)
+        rng._advance(mask.any(1))
+        return theta
 
     def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
         return self.agent.policy.act_with(st["theta"], obs)
