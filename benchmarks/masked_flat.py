@@ -1,6 +1,6 @@
-"""A flat ship-small black-box recipe's masked cycle (AOT), by how many elements start an episode.
+"""A flat ship-small recipe's masked cycle (AOT), by how many elements start an episode.
 
-    python benchmarks/masked_flat.py [--setting RWR|REPS|PGPE] [--batch 50 5] [--epochs 4] [--episodes 200]
+    python benchmarks/masked_flat.py [--setting RWR|REPS|PGPE|GPOMDP] [--batch 50 5] [--epochs 4] [--episodes 200]
                                      [--default-malloc]
 
 One MaskedRunner (the recipe's flat graph, one thread) plays ``run_epochs`` over the first
@@ -8,7 +8,8 @@ One MaskedRunner (the recipe's flat graph, one thread) plays ``run_epochs`` over
 lengths of training), then ``learn(episodes)`` with every cycle timed. Prints the cycles
 and the median µs per cycle grouped by the number of elements that started an episode in
 it: 0 (no reset pass), 1..8 (the black-box draw of the starting elements only,
-``START_DRAWS``) and more (the full draw). ``--default-malloc`` leaves glibc's malloc as it
+``START_DRAWS``) and more (the full draw); the mean over all cycles includes the first one,
+which exports (and compiles or loads) ``learn``'s own variant. ``--default-malloc`` leaves glibc's malloc as it
 is instead of :func:`~hcgl_torch.compiling.keep_freed_memory` (run it in a fresh process).
 """
 
@@ -36,7 +37,7 @@ from hcgl_torch.masked.black_box import START_DRAWS  # noqa: E402
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--setting", choices=["RWR", "REPS", "PGPE"], default="RWR")
+    p.add_argument("--setting", choices=["RWR", "REPS", "PGPE", "GPOMDP"], default="RWR")
     p.add_argument("--batch", type=int, nargs=2, default=[50, 5], metavar=("RUNS", "ENVS"))
     p.add_argument("--epochs", type=int, default=4, help="untimed epochs first")
     p.add_argument("--episodes", type=int, default=200)

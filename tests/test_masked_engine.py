@@ -90,8 +90,8 @@ def test_masked_compiled_agrees_with_eager():
 
 def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch):
     """The ahead-of-time compiled cycle (AOTInductor) plays the same episodes as the eager
-    one, parameters to float rounding, over runs at their own pace (phase moves replace the
-    agents' state dicts between cycles); a second runner with other seeds loads the package
+    one, parameters to float rounding, over runs at their own pace, with the state it writes
+    in place; a second runner with other seeds loads the package
     from the disk cache instead of compiling it (the seeds are inputs, not constants). Loading
     a package leaves no extracted ``aotinductor_*`` folder in ``$TMPDIR``."""
     monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
@@ -112,6 +112,8 @@ def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch):
         for x, y in zip(learned(eager), learned(aot)):
             torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
         assert (aot._aot.compiled, aot._aot.loaded_from_disk) == ((1, 0) if attempt == 0 else (0, 1))
+        # written in place (GPOMDP's table, PGPE's buffers): not outputs of the package
+        assert {"_tab", "_buf_theta", "_buf_origin"} <= set(aot._aot.kept)
     assert len(list(tmp_path.glob("cycle-*.pt2"))) == 1
     assert os.environ["TMPDIR"] == str(tmp) and not list(tmp.glob("aotinductor_*"))
 
@@ -317,30 +319,80 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
         assert torch.equal(got, want) and torch.equal(got_counter, ref.counter)
 
 
+@pytest.mark.parametrize("name", ["pgpe", "rwr", "reps"])
 @pytest.mark.parametrize("fitting", [0, 2, 7])
-def test_reps_solves_the_dual_of_the_fitting_runs(fitting):
-    """Masked REPS' eta* of the fitting runs is the batched solve's, whether their rows are
-    gathered (at most FIT_ROWS fit) or all runs are solved; the other runs get 1. Eagerly and
-    as an exported torch.cond."""
-    from hcgl_torch.agents.reps import solve_eta
+def test_black_box_fit_of_the_fitting_runs_rows(name, fitting):
+    """A black-box fit computed on the fitting runs' rows alone (at most FIT_ROWS fit) or on
+    all runs gives every run's new mu and sigma as the all-rows update does (fitting runs
+    updated, the others unchanged), eagerly and as exported conds."""
     from hcgl_torch.masked.agents import masked_agent
     from hcgl_torch.masked.black_box import FIT_ROWS
     from tests.agent_toys import AGENTS
 
     R, N = 9, 6
-    masked = masked_agent(AGENTS["reps"](R), 2, 10, N)
+    masked = masked_agent(AGENTS[name](R), 2, 10, N)
+    d = masked.agent.distribution.dim
     gen = torch.Generator().manual_seed(fitting)
-    j = -100 * torch.rand(R, N, generator=gen, dtype=torch.float64)
-    valid = torch.rand(R, N, generator=gen) < 0.8
+    mu, sigma = torch.randn(R, d, generator=gen), torch.rand(R, d, generator=gen) + 0.2
+    st = {"mu": mu, "sigma": sigma, "_count": torch.randint(2, N + 1, (R,), generator=gen),
+          "_buf_theta": torch.randn(R * (N + 1), d, generator=gen),
+          "_buf_j": -100 * torch.rand(R * (N + 1), generator=gen, dtype=torch.float64)}
+    if masked.records_origin:
+        st["_buf_origin"] = (torch.cat([mu, sigma], -1).unsqueeze(1) + 0.1 * torch.rand(R, N + 1, 2 * d, generator=gen)
+                             ).reshape(R * (N + 1), -1)
     do = torch.zeros(R, dtype=torch.bool)
     do[torch.randperm(R, generator=gen)[:fitting]] = True
     assert (0 < fitting <= FIT_ROWS) == (fitting == 2)
-    want = torch.where(do, solve_eta(j, valid, masked.agent.eps, sync_free=True), 1.0)
+    want = masked._update_rows(st, do)
+    assert torch.equal(want["mu"][~do], mu[~do]) and (fitting == 0 or not torch.equal(want["mu"][do], mu[do]))
 
-    class Eta(torch.nn.Module):
-        def forward(self, j: torch.Tensor, valid: torch.Tensor, do: torch.Tensor) -> torch.Tensor:
-            return masked._eta(j, valid, do)
+    class Update(torch.nn.Module):
+        def forward(self, do: torch.Tensor, *values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            out = masked._update(dict(zip(st, values)), do)
+            return out["mu"], out["sigma"]
 
-    exported = torch.export.export(Eta(), (j, valid, do), strict=False).module()
-    for got in (masked._eta(j, valid, do), exported(j, valid, do)):
-        torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
+    exported = torch.export.export(Update(), (do, *st.values()), strict=False).module()
+    for got in (tuple(masked._update(st, do).values()), exported(do, *st.values())):
+        torch.testing.assert_close(got[0], want["mu"], rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(got[1], want["sigma"], rtol=1e-6, atol=1e-7)
+
+
+def flat_gpomdp(cls: type, estimator: str, R: int = 5, E: int = 2, **kw: object) -> Runner:
+    """The recipe's flat GPOMDP graph (horizon 5000, 200 tile features), fitting every 3
+    episodes."""
+    env = ShipSteering(small=True, batch_size=[R, E], seed=0)
+    args = small.make_parser().parse_args(["--setting", "GPOMDP", "--gpomdp-estimator", estimator])
+    graph = small.flat_graph(env, R, args)
+    graph.block("gpomdp").episodes_per_fit = 3
+    return cls(env, graph, seed=5, **kw)
+
+
+@pytest.mark.parametrize("estimator,fit_rows,short_steps", [("2018", 4, 256), ("2018", 1, 8), ("correct", 2, 8)])
+def test_masked_flat_gpomdp_equals_runner(monkeypatch, estimator, fit_rows, short_steps):
+    """Flat GPOMDP's per-step table ([R, 5000, 2 d + 1], written in place, batches dropped by
+    generation tags): the Runner's episodes and parameters, whether a fit reads the fitting
+    runs' rows or all, the first SHORT_STEPS step indices or all; the agent gets the
+    Runner's statistics back."""
+    from hcgl_torch.masked import gpomdp
+
+    monkeypatch.setattr(gpomdp, "FIT_ROWS", fit_rows)
+    monkeypatch.setattr(gpomdp, "SHORT_STEPS", short_steps)
+    ref, masked = flat_gpomdp(Runner, estimator), flat_gpomdp(MaskedRunner, estimator, compile=False)
+    a = [ref.learn(9), ref.evaluate(2, log=False), ref.learn(4)]
+    b = [masked.learn(9), masked.evaluate(2, log=False), masked.learn(4)]
+    for sa, sb in zip(a, b):
+        assert torch.equal(sa.steps, sb.steps)
+        torch.testing.assert_close(sa.J, sb.J, rtol=1e-5, atol=1e-5)
+    assert ref.total_cycles == masked.total_cycles
+    x, y = ref.graph.block("gpomdp"), masked.graph.block("gpomdp")
+    assert torch.equal(x.n_fits, y.n_fits) and x.n_fits.min() >= 3
+    if short_steps < 256:  # batches are longer: fits read the whole table
+        assert int(x.agent._used.max()) > short_steps
+    for name in ("weights", "std"):
+        torch.testing.assert_close(getattr(x.agent.policy, name), getattr(y.agent.policy, name), rtol=1e-4, atol=1e-6)
+    for name in ("_a", "_b") + (("_c",) if estimator == "correct" else ()):
+        want, got = getattr(x.agent, name), getattr(y.agent, name)  # as long as their batch (or longer)
+        n = min(want.shape[1], got.shape[1])
+        torch.testing.assert_close(got[:, :n], want[:, :n], rtol=1e-5, atol=1e-6)
+        assert not want[:, n:].any() and not got[:, n:].any() and n >= int(x.agent._used.max())
+    assert not torch.equal(x.agent.policy.weights, torch.zeros_like(x.agent.policy.weights))  # it learned

@@ -14,6 +14,11 @@ ahead-of-time compiled model. The engine's key holds the facts an engine call ca
 dtypes); other attributes of the blocks, agents or env changed after a runner's first call
 are not seen (make a new runner).
 
+State tensors the cycle leaves as they are, or writes into in place (``Tensor.index_put_``:
+GPOMDP's per-step tables, ``[R, horizon, d]``, far too large to copy every cycle), are not
+outputs of the package: it reads them, writes the in-place ones through their pointers, and
+the caller keeps its tensors.
+
 Packages are kept in memory per key and on disk (``cache_dir``) under a hash of the exported
 program, so a later process that exports the same graph loads it instead of compiling it
 (``HCGL_AOT_CACHE`` overrides the folder).
@@ -51,8 +56,8 @@ def default_cache_dir() -> Path:
 
 
 class AOTCycle:
-    """A function ``fn(S) -> flags`` that rebinds tensors in the nested dict ``S``, compiled
-    with AOTInductor per variant key.
+    """A function ``fn(S) -> flags`` that rebinds tensors in the nested dict ``S`` (or writes
+    into them in place), compiled with AOTInductor per variant key.
 
     :param fn: the cycle; it must be traceable by ``torch.export`` (non-strict) and keep the
         structure of ``S``.
@@ -72,13 +77,17 @@ class AOTCycle:
         self.inductor_configs = dict(INDUCTOR_CONFIGS if inductor_configs is None else inductor_configs)
         self.fallback = fallback if fallback is not None else fn
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-        self._loaded: dict[Hashable, tuple[Callable, tuple]] = {}  # package, its input strides
+        # package, its input strides, the leaves it returns (the others it keeps or writes in place)
+        self._loaded: dict[Hashable, tuple[Callable, tuple, tuple[int, ...]]] = {}
         self._bound: tuple | None = None  # (S, key, nested dicts, leaf slots, strides, package, restrided)
         self.failed = False
         #: packages compiled / loaded from disk in this process (for benchmarks and tests)
         self.compiled, self.loaded_from_disk = 0, 0
         #: outputs copied into the strides the package expects of its next inputs
         self.restrided = 0
+        #: the keys of the state entries the bound package does not return (unchanged, or
+        #: written in place), for tests and benchmarks
+        self.kept: list[object] = []
 
     def __call__(self, S: dict, key: Hashable) -> Tensor:
         """One cycle on ``S`` (rebinding its tensors); ``key``: the caller's variant facts.
@@ -92,14 +101,14 @@ class AOTCycle:
             bound = self._bind(S, key)
             if bound is None:
                 return self.fallback(S)
-        _, _, _, slots, strides, run, fix = bound
+        _, _, _, slots, out_slots, run, fix = bound
         outs = run([d[k] for d, k in slots])  # the C++ entry point; it empties its list
         if fix is None:  # the first call of this binding: which outputs come in other strides
-            fix = [i for i, (v, want) in enumerate(zip(outs[1:], strides)) if v.stride() != want]
+            fix = [i for i, (v, (_, _, want)) in enumerate(zip(outs[1:], out_slots)) if v.stride() != want]
             self._bound = (*bound[:6], fix)
         for i in fix:
-            outs[i + 1] = self._with_strides(outs[i + 1], strides[i])
-        for (d, k), v in zip(slots, outs[1:]):
+            outs[i + 1] = self._with_strides(outs[i + 1], out_slots[i][2])
+        for (d, k, _), v in zip(out_slots, outs[1:]):
             d[k] = v
         return outs[0]
 
@@ -128,14 +137,15 @@ class AOTCycle:
                               f"{str(err)[:300]}); using the fallback", RuntimeWarning, stacklevel=3)
                 self.failed = True
                 return None
-            bad = self._verify(run, leaves, spec)
+            run, returned = run
+            bad = self._verify(run, leaves, spec, returned)
             if bad:
                 warnings.warn(f"the AOTInductor-compiled masked cycle disagrees with the eager one on its first "
                               f"cycle ({bad}); using the fallback", RuntimeWarning, stacklevel=3)
                 self.failed = True
                 return None
-            entry = self._loaded[full_key] = (run, tuple(x.stride() for x in leaves))
-        run, strides = entry
+            entry = self._loaded[full_key] = (run, tuple(x.stride() for x in leaves), returned)
+        run, strides, returned = entry
         found = tensor_leaves(S)
         if len(found) != len(leaves) or any(v is not x for (_, _, v), x in zip(found, leaves)):
             raise RuntimeError("AOTCycle: the state's leaves are not in tree_flatten order")
@@ -143,20 +153,26 @@ class AOTCycle:
         for (d, k), want in zip(slots, strides):  # e.g. buffers the host re-made on a phase move
             d[k] = self._with_strides(d[k], want)
         # an output's strides are fixed by the package: checked on the binding's first call
-        self._bound = (S, key, _nested(S), slots, strides, run, None)
+        out_slots = [(*slots[i], strides[i]) for i in returned]
+        self.kept = [k for i, (_, k) in enumerate(slots) if i not in set(returned)]
+        self._bound = (S, key, _nested(S), slots, out_slots, run, None)
         return self._bound
 
-    def _verify(self, run: Callable, leaves: list[Tensor], spec) -> str:  # noqa: ANN001
+    def _verify(self, run: Callable, leaves: list[Tensor], spec, returned: tuple[int, ...]) -> str:  # noqa: ANN001
         """Play one cycle from ``leaves`` both with the package and eagerly (on copies) and
         name the state entries that differ beyond float rounding ("" if none): a check
         against miscompiles, once per package and process."""
         ref = tree_unflatten([x.clone() for x in leaves], spec)
         flags = self.fn(ref)
-        outs = run([x.clone() for x in leaves])
+        inputs = [x.clone() for x in leaves]
+        outs = run(list(inputs))
+        got_all = list(inputs)  # the leaves it does not return are its inputs, written in place
+        for i, v in zip(returned, outs[1:]):
+            got_all[i] = v
         expected, _ = tree_flatten(ref)
         paths = [".".join(str(getattr(k, "key", k)) for k in path) for path, _ in tree_flatten_with_path(ref)[0]]
         bad = [] if torch.equal(outs[0], flags) else ["flags"]
-        for path, got, want in zip(paths, outs[1:], expected):
+        for path, got, want in zip(paths, got_all, expected):
             same = got.shape == want.shape and got.dtype == want.dtype and (
                 torch.allclose(got, want, rtol=1e-4, atol=1e-5, equal_nan=True) if got.is_floating_point()
                 else torch.equal(got, want))
@@ -164,8 +180,9 @@ class AOTCycle:
                 bad.append(path)
         return ", ".join(bad[:5])
 
-    def _build(self, leaves: list[Tensor], spec) -> Callable:  # noqa: ANN001
-        fn = self.fn
+    def _build(self, leaves: list[Tensor], spec) -> tuple[Callable, tuple[int, ...]]:  # noqa: ANN001
+        """The package's entry point and the indices of the leaves it returns."""
+        fn, returned = self.fn, []
 
         class Cycle(torch.nn.Module):
             def forward(self, *flat: Tensor) -> tuple[Tensor, ...]:
@@ -174,13 +191,14 @@ class AOTCycle:
                 out, out_spec = tree_flatten(state)
                 if out_spec != spec:
                     raise RuntimeError("the masked cycle changed the structure of its state")
+                # a leaf still bound to its input tensor is unchanged or written in place
+                returned[:] = [i for i, (x, y) in enumerate(zip(out, flat)) if x is not y]
                 # AOTInductor returned an output that is a permuted view of another buffer (a
                 # block's copy of the env state's observation) with a dense tensor's strides:
                 # wrong numbers. Dense outputs have buffers of their own.
-                return (flags, *(x.contiguous() for x in out))
+                return (flags, *(out[i].contiguous() for i in returned))
 
-        # the cycle rebinds state entries and never writes into its inputs; clones keep the
-        # caller's tensors out of the trace either way
+        # clones keep the caller's tensors out of the trace (the in-place writes included)
         program = torch.export.export(Cycle(), tuple(x.clone() for x in leaves), strict=False)
         path = self.cache_dir / f"cycle-{_program_hash(program, self.inductor_configs)}.pt2"
         if not path.exists():
@@ -194,7 +212,7 @@ class AOTCycle:
             self.loaded_from_disk += 1
         # the package's C++ entry point on a flat list, without the pytree (de)serialisation
         # of AOTICompiledModel.__call__ on every call
-        return _load(path)
+        return _load(path), tuple(returned)
 
 
 def _load(path: Path) -> Callable:

@@ -12,14 +12,13 @@ from torch import Tensor
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.distributions import gaussian_grad_log_prob, guarded_mle
 from hcgl_torch.agents.reps import solve_eta
-from hcgl_torch.masked.agents import MaskedAgent, run_if
+from hcgl_torch.masked.agents import FIT_ROWS, MaskedAgent, pick_rows, put_rows, put_slots, run_if
 from hcgl_torch.rng import CounterRNG, RunRNG
 
 #: a black-box agent draws the parameters of only the elements that start an episode when at
 #: most this many do in a cycle (most cycles); otherwise it draws every element's
 START_DRAWS = 8
-#: REPS solves its dual for the fitting runs' rows alone when at most this many fit in a cycle
-FIT_ROWS = 4
+__all__ = ["FIT_ROWS", "START_DRAWS", "MaskedPGPE", "MaskedREPS", "MaskedRWR"]
 
 
 class MaskedBlackBox(MaskedAgent):
@@ -75,12 +74,10 @@ class MaskedBlackBox(MaskedAgent):
             return torch.where(mask.unsqueeze(-1), new.to(theta.dtype), theta)
 
         def few(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor) -> Tensor:
-            pick = torch.nonzero_static(mask.reshape(-1), size=k, fill_value=n).squeeze(1)  # n: no element
-            rows, cols = (pick // E).clamp(max=R - 1), pick % E
+            pick, element = pick_rows(mask.reshape(-1), k, n)
+            rows, cols = element // E, element % E
             z = CounterRNG(seeds, salt, counter).normal_at((R, E, dist.dim), rows, cols, mask.any(1), dtype=mu.dtype)
-            new = (mu[rows] + sigma[rows] * z).to(theta.dtype)
-            flat = torch.cat([theta.reshape(n, -1), theta.new_zeros(1, theta.shape[-1])]).index_copy(0, pick, new)
-            return flat[:n].reshape(theta.shape)
+            return put_rows(theta.reshape(n, -1), pick, mu[rows] + sigma[rows] * z).reshape(theta.shape)
 
         def some(*operands: Tensor) -> Tensor:
             return run_if(operands[3].sum() > k, every, few, operands)
@@ -108,14 +105,38 @@ class MaskedBlackBox(MaskedAgent):
         pos = st["_count"].unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
         st["overflow"] = st["overflow"] | (end & (pos >= self.slots)).any()
         slot = torch.where(end, pos.clamp(max=self.slots - 1), self.slots)  # slot N: discarded
-        st["_buf_theta"] = st["_buf_theta"].scatter(
-            1, slot.unsqueeze(-1).expand_as(st["theta"]), st["theta"].to(st["_buf_theta"].dtype))
-        st["_buf_j"] = st["_buf_j"].scatter(1, slot, st["_ret"])
+        # in place: only the main pass stores (the reset pass never touches the buffers)
+        put_slots(st["_buf_theta"], slot, end, st["theta"], in_place=True)
+        put_slots(st["_buf_j"], slot, end, st["_ret"], in_place=True)
         if self.records_origin:
-            st["_buf_origin"] = st["_buf_origin"].scatter(1, slot.unsqueeze(-1).expand_as(st["_origin"]),
-                                                          st["_origin"])
+            put_slots(st["_buf_origin"], slot, end, st["_origin"], in_place=True)
         st["_count"] = st["_count"] + end.sum(1)
         self._restart(st, end)
+
+    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        """:meth:`_update_rows` on the fitting runs' rows alone where at most
+        :data:`~hcgl_torch.masked.agents.FIT_ROWS` fit (most fit cycles once runs go at their
+        own pace: PGPE's float64 gradient over ``[R, N + 1, d]`` cost ~7 ms for 50 runs),
+        on all rows otherwise."""
+        R, k = self.runs, min(FIT_ROWS, self.runs)
+        reads = {key: st[key] for key in ("mu", "sigma", "_count", *self._padded())}
+
+        def every(reads: dict, run_mask: Tensor) -> dict[str, Tensor]:
+            return self._update_rows(reads, run_mask)
+
+        def few(reads: dict, run_mask: Tensor) -> dict[str, Tensor]:
+            pick, rows = pick_rows(run_mask, k, R)
+            sub = {key: (self.slots_of(v).index_select(0, rows).reshape(-1, *v.shape[1:]) if key in self._padded()
+                         else v.index_select(0, rows)) for key, v in reads.items()}
+            out = self._update_rows(sub, run_mask.index_select(0, rows) & (pick < R))
+            return {key: put_rows(reads[key], pick, v) for key, v in out.items()}
+
+        return run_if(run_mask.sum() > k, every, few, (reads, run_mask))
+
+    def _update_rows(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        """The new ``mu`` and ``sigma`` of the runs (rows) in ``st``: the fitting ones
+        (``run_mask``) updated, the others unchanged."""
+        raise NotImplementedError
 
     def _batch(self, st: dict, run_mask: Tensor) -> tuple[Tensor, Tensor]:
         """The runs that fit (``run_mask`` and a non-empty batch) ``[R]`` and their valid
@@ -129,16 +150,15 @@ class MaskedBlackBox(MaskedAgent):
         and each fitting run's best return (0 for the others)."""
         do, valid = self._batch(st, run_mask)
         valid = valid & do.unsqueeze(1)
-        j = st["_buf_j"].to(torch.float64)
+        j = self.slots_of(st["_buf_j"]).to(torch.float64)
         j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).amax(1)
         return do, valid, j, torch.where(do, j_max, torch.zeros_like(j_max))
 
-    @staticmethod
-    def _mle(st: dict, w: Tensor, do: Tensor) -> dict[str, Tensor]:
+    def _mle(self, st: dict, w: Tensor, do: Tensor) -> dict[str, Tensor]:
         """The weighted MLE of the fitting runs ``do`` with weights ``w [R, N + 1]``
         (:meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`'s rule)."""
         old_mu, old_sigma = st["mu"], st["sigma"]
-        mu, sigma, _, ok = guarded_mle(st["_buf_theta"], w, old_mu, old_sigma)
+        mu, sigma, _, ok = guarded_mle(self.slots_of(st["_buf_theta"]), w, old_mu, old_sigma)
         ok = (ok & do).unsqueeze(-1)
         return {"mu": torch.where(ok, mu.to(old_mu.dtype), old_mu),
                 "sigma": torch.where(ok, sigma.to(old_sigma.dtype), old_sigma)}
@@ -160,22 +180,23 @@ class MaskedBlackBox(MaskedAgent):
 class MaskedPGPE(MaskedBlackBox):
     """:class:`~hcgl_torch.agents.pgpe.PGPE`, masked."""
 
-    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+    def _update_rows(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         a, d = self.agent, self.agent.distribution.dim
         n = st["_count"]
         do, valid = self._batch(st, run_mask)
         omega = torch.cat([st["mu"], st["sigma"]], -1).to(torch.float64)
-        origin = torch.where(valid.unsqueeze(-1), st["_buf_origin"].to(torch.float64), omega.unsqueeze(1))
-        theta = st["_buf_theta"].to(torch.float64)
+        origin = torch.where(valid.unsqueeze(-1), self.slots_of(st["_buf_origin"]).to(torch.float64),
+                             omega.unsqueeze(1))
+        theta = self.slots_of(st["_buf_theta"]).to(torch.float64)
         g = gaussian_grad_log_prob(theta, origin[..., :d], origin[..., d:])
         count = n.clamp(min=1).to(torch.float64).unsqueeze(-1)
-        jj = torch.where(valid, st["_buf_j"], 0.0).unsqueeze(-1)
+        jj = torch.where(valid, self.slots_of(st["_buf_j"]), 0.0).unsqueeze(-1)
         g2 = torch.where(valid.unsqueeze(-1), g * g, 0.0)
         baseline = ((jj * g2).sum(1) / count) / (g2.sum(1) / count)
         baseline = torch.where(torch.isfinite(baseline), baseline, torch.zeros_like(baseline))
         grad = torch.where(valid.unsqueeze(-1), g * (jj - baseline.unsqueeze(1)), 0.0).sum(1) / count
         grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
-        step, due = a.step(grad), do.unsqueeze(-1)  # per parameter: see MaskedGPOMDP.fit
+        step, due = a.step(grad), do.unsqueeze(-1)  # per parameter: see MaskedGPOMDP._update
         mu, sigma = omega[:, :d], omega[:, d:]
         return {"mu": torch.where(due, mu + step[:, :d], mu).to(st["mu"].dtype),
                 "sigma": torch.where(due, sigma + step[:, d:], sigma).to(st["sigma"].dtype)}
@@ -186,7 +207,7 @@ class MaskedRWR(MaskedBlackBox):
     valid slots (zero elsewhere), then the weighted MLE with
     :meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`'s guards."""
 
-    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+    def _update_rows(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         do, valid, j, j_max = self._returns(st, run_mask)
         w = torch.where(valid, torch.exp(self.agent.beta * (j - j_max.unsqueeze(1))), torch.zeros_like(j))
         return self._mle(st, w, do)
@@ -197,26 +218,14 @@ class MaskedREPS(MaskedBlackBox):
     (:func:`~hcgl_torch.agents.reps.solve_eta` without host syncs), then the weighted MLE
     with weights ``exp((J - max J) / eta*)``."""
 
-    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+    def _update_rows(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         do, valid, j, j_max = self._returns(st, run_mask)
         eta = self._eta(j, valid, do)
         w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
         return self._mle(st, w, do)
 
     def _eta(self, j: Tensor, valid: Tensor, do: Tensor) -> Tensor:
-        """``eta* [R]`` of the fitting runs ``do`` (1 elsewhere). Where at most
-        :data:`FIT_ROWS` runs fit (most fit cycles), the dual is solved for their rows only:
-        it costs ``[R, 255, N]`` exponentials per bracket cut."""
-        eps, R = self.agent.eps, self.runs
-        k = min(FIT_ROWS, R)
-
-        def every(j: Tensor, valid: Tensor, do: Tensor) -> Tensor:
-            return torch.where(do, solve_eta(j, valid, eps, sync_free=True), 1.0)
-
-        def few(j: Tensor, valid: Tensor, do: Tensor) -> Tensor:
-            pick = torch.nonzero_static(do, size=k, fill_value=R).squeeze(1)  # R: no run
-            rows = pick.clamp(max=R - 1)
-            eta = solve_eta(j[rows], valid[rows] & (pick < R).unsqueeze(1), eps, sync_free=True)
-            return eta.new_ones(R + 1).index_copy(0, pick, eta)[:R]
-
-        return run_if(do.sum() > k, every, few, (j, valid, do))
+        """``eta* [n]`` of the fitting runs ``do`` (1 elsewhere); ``_update`` passes only the
+        fitting runs' rows where at most FIT_ROWS fit (``[n, 255, N]`` exponentials per
+        bracket cut)."""
+        return torch.where(do, solve_eta(j, valid, self.agent.eps, sync_free=True), 1.0)

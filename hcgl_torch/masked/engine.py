@@ -132,7 +132,8 @@ class MaskedRunner(Runner):
         cycle moves the runs whose phase ended on (their sums saved and zeroed, the next
         phase's episodes started, the fit counters and partial batches dropped, before the
         reset pass); on the host, after that cycle, their sums are filed, ``on_end`` called
-        (with the blocks and agents holding the engine's state) and their logged returns
+        (it sees the blocks' counters and the agents' parameters, not their fit statistics:
+        :meth:`~hcgl_torch.masked.learning.MaskedLearning.lend`) and their logged returns
         zeroed. ``on_start`` is only called for phase 0 (:meth:`run_epochs` refuses hooks)."""
         if callback is not None:  # a callback sees every cycle's data: the event-driven path has it
             return super()._run_phases(phases, callback, on_start, on_end)
@@ -198,7 +199,8 @@ class MaskedRunner(Runner):
     def _moved_on(self, S: dict, masked: list[MaskedLearning], phase: Tensor, out: dict, n_of: Tensor,
                   learning_of: Tensor, on_end, ended_before: int) -> tuple[Tensor, int]:  # noqa: ANN001
         """The host's part of the runs that moved on to their next phase in the last cycle
-        (``S["run"]["moved"]``): file their sums, call ``on_end``, zero their logged returns,
+        (``S["run"]["moved"]``): file their sums, call ``on_end`` (with the blocks' counters
+        and the agents' parameters lent to them), zero their logged returns,
         set their next phase's episodes and learning flag. Returns the phases and the episodes
         of the finished phases."""
         run = S["run"]
@@ -208,15 +210,15 @@ class MaskedRunner(Runner):
         for k in SUMS:
             out[k][done, rows] = run["done_" + k][rows].to(out[k].dtype)
         ended_before += int(run["done_counts"][rows].sum())
-        if on_end is not None:  # the blocks and agents hold the engine's state meanwhile
+        if on_end is not None:  # the blocks' counters and the agents' parameters are theirs meanwhile
             for m in masked:
-                m.exit(S["graph"]["blocks"][m.block.name])
+                m.lend(S["graph"]["blocks"][m.block.name])
             try:
                 for p in done.unique().tolist():
                     on_end(p, moved & (phase == p))
             finally:
                 for m in masked:
-                    m.enter(S["graph"]["blocks"][m.block.name])
+                    m.take_back(S["graph"]["blocks"][m.block.name])
         phase = phase + moved.to(torch.int64)
         moving = moved & (phase < len(out["counts"]))
         for m in masked:  # the rest of LearningBlock.reset_counters (the cycle did the fit counters)

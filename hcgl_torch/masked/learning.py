@@ -56,6 +56,25 @@ class MaskedLearning:
         state.pop("nan")
         b.__dict__.pop("_masked", None)
 
+    def lend(self, state: dict) -> None:
+        """Copy the fit counters and the agent's parameters into the block and agent (for a
+        host hook between cycles: what :func:`~hcgl_torch.run_logging.learn_snapshot`
+        reads); the agent's fit statistics stay in ``state`` (GPOMDP's per-step table alone
+        is ``[R, horizon, 2 d + 1]``, which :meth:`exit` and :meth:`enter` would convert)."""
+        b = self.block
+        for k in COUNTERS:
+            getattr(b, k).copy_(state[k])
+        for k, p in self.agent._params().items():
+            p.data.copy_(state["agent"][k])
+
+    def take_back(self, state: dict) -> None:
+        """Read what a hook may have changed since :meth:`lend` (the counters, the parameters)."""
+        b = self.block
+        for k in COUNTERS:
+            state[k] = getattr(b, k).clone()
+        for k, p in self.agent._params().items():
+            state["agent"][k] = p.detach().clone()
+
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
         b, ag = self.block, self.agent
         batch = frame.batch_size
