@@ -116,8 +116,8 @@ class MaskedBlackBox(MaskedAgent):
     def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         """:meth:`_update_rows` on the fitting runs' rows alone where at most
         :data:`~hcgl_torch.masked.agents.FIT_ROWS` fit (most fit cycles once runs go at their
-        own pace: PGPE's float64 gradient over ``[R, N + 1, d]`` cost ~7 ms for 50 runs),
-        on all rows otherwise."""
+        own pace), on all rows otherwise: a fit computes over ``[rows, N + 1, d]`` (PGPE's
+        gradient in float64)."""
         R, k = self.runs, min(FIT_ROWS, self.runs)
         reads = {key: st[key] for key in ("mu", "sigma", "_count", *self._padded())}
 
