@@ -129,7 +129,7 @@ class AOTCycle:
         entry = self._loaded.get(full_key)
         if entry is None:
             try:
-                run = self._build(leaves, spec)
+                run, returned = self._build(leaves, spec)
             except self.reraise:
                 raise
             except Exception as err:  # no compiler, an op AOTInductor cannot lower, ...
@@ -137,7 +137,6 @@ class AOTCycle:
                               f"{str(err)[:300]}); using the fallback", RuntimeWarning, stacklevel=3)
                 self.failed = True
                 return None
-            run, returned = run
             bad = self._verify(run, leaves, spec, returned)
             if bad:
                 warnings.warn(f"the AOTInductor-compiled masked cycle disagrees with the eager one on its first "
@@ -154,7 +153,8 @@ class AOTCycle:
             d[k] = self._with_strides(d[k], want)
         # an output's strides are fixed by the package: checked on the binding's first call
         out_slots = [(*slots[i], strides[i]) for i in returned]
-        self.kept = [k for i, (_, k) in enumerate(slots) if i not in set(returned)]
+        out = set(returned)
+        self.kept = [k for i, (_, k) in enumerate(slots) if i not in out]
         self._bound = (S, key, _nested(S), slots, out_slots, run, None)
         return self._bound
 

@@ -119,14 +119,15 @@ class MaskedBlackBox(MaskedAgent):
         own pace), on all rows otherwise: a fit computes over ``[rows, N + 1, d]`` (PGPE's
         gradient in float64)."""
         R, k = self.runs, min(FIT_ROWS, self.runs)
-        reads = {key: st[key] for key in ("mu", "sigma", "_count", *self._padded())}
+        slotted = self._padded()
+        reads = {key: st[key] for key in ("mu", "sigma", "_count", *slotted)}
 
         def every(reads: dict, run_mask: Tensor) -> dict[str, Tensor]:
             return self._update_rows(reads, run_mask)
 
         def few(reads: dict, run_mask: Tensor) -> dict[str, Tensor]:
             pick, rows = pick_rows(run_mask, k, R)
-            sub = {key: (self.slots_of(v).index_select(0, rows).reshape(-1, *v.shape[1:]) if key in self._padded()
+            sub = {key: (self.slots_of(v).index_select(0, rows).reshape(-1, *v.shape[1:]) if key in slotted
                          else v.index_select(0, rows)) for key, v in reads.items()}
             out = self._update_rows(sub, run_mask.index_select(0, rows) & (pick < R))
             return {key: put_rows(reads[key], pick, v) for key, v in out.items()}
@@ -220,12 +221,7 @@ class MaskedREPS(MaskedBlackBox):
 
     def _update_rows(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         do, valid, j, j_max = self._returns(st, run_mask)
-        eta = self._eta(j, valid, do)
+        # [rows, 255, N] exponentials per bracket cut: _update passes the fitting runs' rows alone
+        eta = torch.where(do, solve_eta(j, valid, self.agent.eps, sync_free=True), 1.0)
         w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
         return self._mle(st, w, do)
-
-    def _eta(self, j: Tensor, valid: Tensor, do: Tensor) -> Tensor:
-        """``eta* [n]`` of the fitting runs ``do`` (1 elsewhere); ``_update`` passes only the
-        fitting runs' rows where at most FIT_ROWS fit (``[n, 255, N]`` exponentials per
-        bracket cut)."""
-        return torch.where(do, solve_eta(j, valid, self.agent.eps, sync_free=True), 1.0)

@@ -96,10 +96,10 @@ class MaskedGPOMDP(MaskedAgent):
         G2 = G * G
         r2 = rho.reshape(-1, 1)
         columns = [r2 * G2, G2] + ([G] if "_c" in self.sums else [])
-        self._add(st, t.clamp(max=self.steps - 1), [torch.where(m, c, 0.0) for c in columns])
+        owner = torch.arange(R).repeat_interleave(E)  # each element's run
+        self._add(st, owner, t.clamp(max=self.steps - 1), [torch.where(m, c, 0.0) for c in columns])
         if "_c" in self.sums:
             # added element by element, in the event-driven agent's order (index_add_)
-            owner = torch.arange(R).repeat_interleave(E)
             st["_p"] = st["_p"].index_add(0, owner, torch.where(m, G * r2, 0.0))
         st["_s"] = torch.where(mask, st["_s"] + rho, st["_s"])
         st["_used"] = torch.maximum(st["_used"], torch.where(mask, t + 1, 0).amax(1))
@@ -108,11 +108,10 @@ class MaskedGPOMDP(MaskedAgent):
         st["_g"] = G
         self._close(st, mask & tr["last"].reshape(R, E))
 
-    def _add(self, st: dict, t: Tensor, columns: list[Tensor]) -> None:
+    def _add(self, st: dict, run: Tensor, t: Tensor, columns: list[Tensor]) -> None:
         """Add ``columns`` (``[R E, d]`` each: rho G^2, G^2 and G; zero for elements that
-        store nothing) to the rows ``(run, t [R, E])`` of ``_tab``, in place."""
-        R, E, d = self.runs, self.envs, self.d
-        tab, run = st["_tab"], torch.arange(R).repeat_interleave(E)
+        store nothing) to the rows ``(run [R E], t [R, E])`` of ``_tab``, in place."""
+        d, tab = self.d, st["_tab"]
         t = t.reshape(-1)
         tag = st["_gen"].index_select(0, run)
         row = tab[run, t]
