@@ -156,6 +156,10 @@ class Experiment:
                                  "engine, or no async_epochs)")
             backend = config.options.get("masked_compile", "aot") if config.options.get("compile", True) else False
             runner_kw["compile"] = backend
+            reset_pass = config.options.get("masked_reset_pass", "when-needed")
+            if reset_pass not in ("when-needed", "every-cycle"):
+                raise ValueError(f"masked_reset_pass must be 'when-needed' or 'every-cycle', got {reset_pass!r}")
+            runner_kw["skip_idle_resets"] = reset_pass == "when-needed"
             runner_cls = MaskedRunner
         else:
             runner_cls = Runner

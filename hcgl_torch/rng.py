@@ -33,6 +33,12 @@ def hash32(x: Tensor) -> Tensor:
     return _mix(x & _MASK32)
 
 
+def index_hash(n: int) -> Tensor:
+    """``hash32`` of the flat indices ``0 .. n - 1`` of a run's draw (int64 ``[n]``): what
+    every draw xors with the run's key before mixing."""
+    return hash32(torch.arange(n, dtype=torch.int64) + 0x632BE5AB)
+
+
 def _mix(x: Tensor) -> Tensor:
     """:func:`hash32` of values already below 2**32, in place on ``x`` (a fresh tensor)."""
     x.bitwise_xor_(x >> 16).mul_(_C1).bitwise_and_(_MASK32)
@@ -108,8 +114,7 @@ class RunRNG:
         per_run = math.prod(shape[1:])
         idx_hash = self._idx_cache.get(per_run)
         if idx_hash is None:
-            idx = torch.arange(per_run, dtype=torch.int64, device=self.seeds.device)
-            idx_hash = self._idx_cache.setdefault(per_run, hash32(idx[None, :] + 0x632BE5AB))
+            idx_hash = self._idx_cache.setdefault(per_run, index_hash(per_run).to(self.seeds.device)[None, :])
         out = _mix(self._key()[:, None] ^ idx_hash)
         self._advance(active)
         return out.reshape(shape)
@@ -150,18 +155,30 @@ class RunRNG:
         return _box_muller(u).to(dtype)
 
     def normal_at(self, shape: tuple[int, int, int], rows: Tensor, cols: Tensor, active: Tensor | None = None,
-                  dtype: torch.dtype = torch.float32) -> Tensor:
+                  dtype: torch.dtype = torch.float32, key: Tensor | None = None,
+                  index_hashes: Tensor | None = None) -> Tensor:
         """The rows ``[rows[k], cols[k], :]`` (``[k, shape[2]]``) of ``normal(shape, active)``,
-        computed without the others; the counters advance as that draw's would."""
+        computed without the others; the counters advance as that draw's would.
+
+        In compiled code, pass what does not depend on ``rows``: ``key``, this draw's
+        ``_key()`` ``[R]``, and ``index_hashes``, :meth:`row_index_hashes` of ``shape`` made
+        outside the traced code (a constant). Otherwise inductor inlines both hashes into
+        every number of the draw (4 hashes per number instead of 1: 5x slower)."""
         runs, n, d = shape
         if runs != self.runs:
             raise ValueError(f"RunRNG: leading dim {runs} of {tuple(shape)} is not the run count {self.runs}")
-        key = self._key()
-        offset = cols.to(torch.int64).unsqueeze(-1) * d + torch.arange(d, dtype=torch.int64, device=cols.device)
-        offsets = torch.stack([offset, offset + n * d], 1)  # [k, 2, d]: the two uniforms' flat indices
-        b = _mix(key[rows].reshape(-1, 1, 1) ^ hash32(offsets + 0x632BE5AB))
+        key = self._key() if key is None else key
+        table = self.row_index_hashes(shape) if index_hashes is None else index_hashes
+        b = _mix(key[rows].reshape(-1, 1, 1) ^ table[cols.to(torch.int64)])  # [k, 2, d]: the two uniforms
         self._advance(active)
         return _box_muller(_unit(b)).to(dtype)
+
+    @staticmethod
+    def row_index_hashes(shape: tuple[int, int, int]) -> Tensor:
+        """:func:`index_hash` of a ``normal(shape)`` draw's two uniforms, by element:
+        int64 ``[n, 2, d]`` for ``shape = (R, n, d)``."""
+        _, n, d = shape
+        return index_hash(2 * n * d).reshape(2, n, d).transpose(0, 1).contiguous()
 
     def integers(self, high: int | Tensor, shape: tuple[int, ...], active: Tensor | None = None) -> Tensor:
         """Integers uniform in [0, high) of ``shape`` (``high`` may broadcast)."""

@@ -71,10 +71,12 @@ class RecipeParser(argparse.ArgumentParser):
 
 
 def base_parser(description: str, settings: list[str], epochs: int, episodes: int, eval_episodes: int,
-                default_setting: str, envs: int | dict[str, int] = 1, rounds: bool = True) -> RecipeParser:
+                default_setting: str, envs: int | dict[str, int] = 1, rounds: bool = True,
+                masked_reset_pass: str = "when-needed") -> RecipeParser:
     """The CLI every recipe shares; defaults reproduce the paper (``envs``/``rounds``: the
     recipe's default E, one for all settings or per setting, and learning rounds; see
-    ``docs/results.md`` for why)."""
+    ``docs/results.md`` for why; ``masked_reset_pass``: the masked engine's default, by how
+    often the recipe's episodes start)."""
     p = RecipeParser(description=description, formatter_class=_HelpFormatter)
     p.add_argument("--setting", choices=settings, default=default_setting, help="which agent/graph to run")
     p.add_argument("--runs", type=int, default=100, help="independent runs R, batched in one process")
@@ -103,6 +105,10 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     p.add_argument("--masked-compile", choices=["aot", "dynamo"], default="aot",
                    help="--engine masked: compile the cycle ahead of time with AOTInductor (faster per cycle; "
                         "packages cached in ~/.cache/hcgl_torch/aot) or with torch.compile")
+    p.add_argument("--masked-reset-pass", choices=["when-needed", "every-cycle"], default=masked_reset_pass,
+                   help="--engine masked: the reset pass only on cycles where an element starts an episode "
+                        "(torch.cond: for long episodes) or on every cycle, masked (for episodes that start on "
+                        "most cycles: no cond, and the state is computed in place); the same numbers")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="torch.compile the env step (falls back to eager where compiling fails)")
@@ -185,7 +191,8 @@ def config_from_args(experiment: str, args: argparse.Namespace, **options) -> Ex
                             options={"evaluation": args.evaluation, "threads": args.threads,
                                      "compile": args.compile, "rounds": args.rounds,
                                      "async_epochs": args.async_epochs, "engine": args.engine,
-                                     "masked_compile": args.masked_compile, **options})
+                                     "masked_compile": args.masked_compile,
+                                     "masked_reset_pass": args.masked_reset_pass, **options})
 
 
 

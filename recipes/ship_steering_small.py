@@ -129,7 +129,8 @@ DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "GPOMDP": 5, "PGPE": 5, "REPS": 5, "RWR": 5
 def make_parser() -> argparse.ArgumentParser:
     """The recipe's command line; its defaults are the paper's settings."""
     parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=200, eval_episodes=50,
-                         default_setting="H_GPOMDP_PGPE", envs=DEFAULT_ENVS, rounds=False)
+                         default_setting="H_GPOMDP_PGPE", envs=DEFAULT_ENVS, rounds=False,
+                         masked_reset_pass="every-cycle")  # 250-500 elements, ~95-step episodes
     parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
                         help="GPOMDP gradient: the original's executed estimator or the correct one")
     parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",

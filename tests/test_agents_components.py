@@ -393,7 +393,8 @@ def test_counter_rng_advances_after_a_cond_in_compiled_code() -> None:
 @pytest.mark.parametrize("counter_rng", [False, True])
 def test_normal_at_is_the_draws_rows(counter_rng: bool) -> None:
     """``normal_at`` gives rows ``[rows[k], cols[k]]`` of the full draw, bit for bit, and advances
-    the counters as it does (the masked black-box agents draw only the starting elements)."""
+    the counters as it does (the masked black-box agents draw only the starting elements),
+    also from keys and index hashes computed by the caller."""
     from hcgl_torch.rng import CounterRNG
 
     def make() -> RunRNG:
@@ -406,7 +407,8 @@ def test_normal_at_is_the_draws_rows(counter_rng: bool) -> None:
         active = torch.rand(4, generator=gen) < 0.6
         rows, cols = torch.randint(0, 4, (5,), generator=gen), torch.randint(0, 3, (5,), generator=gen)
         want = full.normal((4, 3, 7), active)[rows, cols]
-        assert torch.equal(part.normal_at((4, 3, 7), rows, cols, active), want), step
+        given = {"key": part._key(), "index_hashes": RunRNG.row_index_hashes((4, 3, 7))} if step % 2 else {}
+        assert torch.equal(part.normal_at((4, 3, 7), rows, cols, active, **given), want), step
         assert torch.equal(full.counter, part.counter)
     with pytest.raises(ValueError, match="run count"):
         part.normal_at((3, 3, 7), rows, cols)

@@ -88,10 +88,11 @@ def test_masked_compiled_agrees_with_eager():
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
 
 
-def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch):
+@pytest.mark.parametrize("skip_idle_resets", [True, False])
+def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch, skip_idle_resets):
     """The ahead-of-time compiled cycle (AOTInductor) plays the same episodes as the eager
     one, parameters to float rounding, over runs at their own pace, with the state it writes
-    in place; a second runner with other seeds loads the package
+    in place (without the reset pass's cond: every entry it changes); a second runner with other seeds loads the package
     from the disk cache instead of compiling it (the seeds are inputs, not constants). Loading
     a package leaves no extracted ``aotinductor_*`` folder in ``$TMPDIR``."""
     monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
@@ -99,9 +100,9 @@ def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch):
     tmp.mkdir()
     monkeypatch.setenv("TMPDIR", str(tmp))
     for attempt, seed in enumerate((5, 8)):
-        eager = ship_small_h(MaskedRunner, 2, 3, "2018", seed=seed, compile=False)
+        eager = ship_small_h(MaskedRunner, 2, 3, "2018", seed=seed, compile=False, skip_idle_resets=skip_idle_resets)
         a = eager.run_epochs([1, 2], 6, 3)
-        aot = ship_small_h(MaskedRunner, 2, 3, "2018", seed=seed, compile="aot")
+        aot = ship_small_h(MaskedRunner, 2, 3, "2018", seed=seed, compile="aot", skip_idle_resets=skip_idle_resets)
         with warnings.catch_warnings():
             warnings.simplefilter("error", RuntimeWarning)  # a fallback would make this test vacuous
             b = aot.run_epochs([1, 2], 6, 3)
@@ -112,8 +113,11 @@ def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch):
         for x, y in zip(learned(eager), learned(aot)):
             torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
         assert (aot._aot.compiled, aot._aot.loaded_from_disk) == ((1, 0) if attempt == 0 else (0, 1))
-        # written in place (GPOMDP's table, PGPE's buffers): not outputs of the package
-        assert {"_tab", "_buf_theta", "_buf_origin"} <= set(aot._aot.kept)
+        # written in place (GPOMDP's table, PGPE's buffers; without the cond every entry the
+        # cycle changes, e.g. the episode returns): not outputs of the package
+        in_place = {"_tab", "_buf_theta", "_buf_origin_mu", "_buf_origin_sigma"}
+        assert in_place | (set() if skip_idle_resets else {"ret", "theta"}) <= set(aot._aot.kept)
+        assert ("ret" in aot._aot.kept) != skip_idle_resets
     assert len(list(tmp_path.glob("cycle-*.pt2"))) == 1
     assert os.environ["TMPDIR"] == str(tmp) and not list(tmp.glob("aotinductor_*"))
 
@@ -338,8 +342,8 @@ def test_black_box_fit_of_the_fitting_runs_rows(name, fitting):
           "_buf_theta": torch.randn(R * (N + 1), d, generator=gen),
           "_buf_j": -100 * torch.rand(R * (N + 1), generator=gen, dtype=torch.float64)}
     if masked.records_origin:
-        st["_buf_origin"] = (torch.cat([mu, sigma], -1).unsqueeze(1) + 0.1 * torch.rand(R, N + 1, 2 * d, generator=gen)
-                             ).reshape(R * (N + 1), -1)
+        for k, v in (("_buf_origin_mu", mu), ("_buf_origin_sigma", sigma)):
+            st[k] = (v.unsqueeze(1) + 0.1 * torch.rand(R, N + 1, d, generator=gen)).reshape(R * (N + 1), -1)
     do = torch.zeros(R, dtype=torch.bool)
     do[torch.randperm(R, generator=gen)[:fitting]] = True
     assert (0 < fitting <= FIT_ROWS) == (fitting == 2)

@@ -17,7 +17,12 @@ are not seen (make a new runner).
 State tensors the cycle leaves as they are, or writes into in place (``Tensor.index_put_``:
 GPOMDP's per-step tables, ``[R, horizon, d]``, far too large to copy every cycle), are not
 outputs of the package: it reads them, writes the in-place ones through their pointers, and
-the caller keeps its tensors.
+the caller keeps its tensors. With :attr:`AOTCycle.write_in_place` (the default) so is every
+other entry whose new value has its input's shape and dtype: the package computes it into
+the input's buffer (``Tensor.copy_`` at the end of the traced cycle). That saves the ~50
+output tensors a cycle would allocate, hand to Python and rebind. The caller's tensors are
+cloned once per binding (:meth:`AOTCycle._bind`), so no tensor outside ``S`` (an agent's
+parameter, the env's state) is written and no two entries share a buffer.
 
 Packages are kept in memory per key and on disk (``cache_dir``) under a hash of the exported
 program, so a later process that exports the same graph loads it instead of compiling it
@@ -89,6 +94,9 @@ class AOTCycle:
         #: written in place), for tests and benchmarks
         self.kept: list[object] = []
 
+    #: compute the cycle's new state entries into their inputs' buffers (module docstring)
+    write_in_place: bool = True
+
     def __call__(self, S: dict, key: Hashable) -> Tensor:
         """One cycle on ``S`` (rebinding its tensors); ``key``: the caller's variant facts.
         The leaf slots and the package are looked up again only when ``S``, one of its
@@ -125,11 +133,11 @@ class AOTCycle:
             if not v.is_contiguous():
                 d[k] = v.contiguous()
         leaves, spec = tree_flatten(S)
-        full_key = (key, str(spec), tuple((x.shape, x.dtype) for x in leaves))
+        full_key = (key, self.write_in_place, str(spec), tuple((x.shape, x.dtype) for x in leaves))
         entry = self._loaded.get(full_key)
         if entry is None:
             try:
-                run, returned = self._build(leaves, spec)
+                run, returned, written = self._build(leaves, spec)
             except self.reraise:
                 raise
             except Exception as err:  # no compiler, an op AOTInductor cannot lower, ...
@@ -143,14 +151,17 @@ class AOTCycle:
                               f"cycle ({bad}); using the fallback", RuntimeWarning, stacklevel=3)
                 self.failed = True
                 return None
-            entry = self._loaded[full_key] = (run, tuple(x.stride() for x in leaves), returned)
-        run, strides, returned = entry
+            entry = self._loaded[full_key] = (run, tuple(x.stride() for x in leaves), returned, written)
+        run, strides, returned, written = entry
         found = tensor_leaves(S)
         if len(found) != len(leaves) or any(v is not x for (_, _, v), x in zip(found, leaves)):
             raise RuntimeError("AOTCycle: the state's leaves are not in tree_flatten order")
         slots = [(d, k) for d, k, _ in found]
         for (d, k), want in zip(slots, strides):  # e.g. buffers the host re-made on a phase move
             d[k] = self._with_strides(d[k], want)
+        for i in written:  # S's own buffers: distinct, and no one else's tensor is written
+            d, k = slots[i]
+            d[k] = d[k].clone()
         # an output's strides are fixed by the package: checked on the binding's first call
         out_slots = [(*slots[i], strides[i]) for i in returned]
         out = set(returned)
@@ -180,9 +191,10 @@ class AOTCycle:
                 bad.append(path)
         return ", ".join(bad[:5])
 
-    def _build(self, leaves: list[Tensor], spec) -> tuple[Callable, tuple[int, ...]]:  # noqa: ANN001
-        """The package's entry point and the indices of the leaves it returns."""
-        fn, returned = self.fn, []
+    def _build(self, leaves: list[Tensor], spec) -> tuple[Callable, tuple[int, ...], tuple[int, ...]]:  # noqa: ANN001
+        """The package's entry point, the indices of the leaves it returns and of those it
+        computes into their inputs (:attr:`write_in_place`)."""
+        fn, returned, written, in_place = self.fn, [], [], self.write_in_place
 
         class Cycle(torch.nn.Module):
             def forward(self, *flat: Tensor) -> tuple[Tensor, ...]:
@@ -192,7 +204,12 @@ class AOTCycle:
                 if out_spec != spec:
                     raise RuntimeError("the masked cycle changed the structure of its state")
                 # a leaf still bound to its input tensor is unchanged or written in place
-                returned[:] = [i for i, (x, y) in enumerate(zip(out, flat)) if x is not y]
+                changed = [i for i, (x, y) in enumerate(zip(out, flat)) if x is not y]
+                written[:] = [i for i in changed if in_place and out[i].shape == flat[i].shape
+                              and out[i].dtype == flat[i].dtype]
+                for i in written:
+                    flat[i].copy_(out[i])
+                returned[:] = [i for i in changed if i not in written]
                 # AOTInductor returned an output that is a permuted view of another buffer (a
                 # block's copy of the env state's observation) with a dense tensor's strides:
                 # wrong numbers. Dense outputs have buffers of their own.
@@ -212,7 +229,7 @@ class AOTCycle:
             self.loaded_from_disk += 1
         # the package's C++ entry point on a flat list, without the pytree (de)serialisation
         # of AOTICompiledModel.__call__ on every call
-        return _load(path), tuple(returned)
+        return _load(path), tuple(returned), tuple(written)
 
 
 def _load(path: Path) -> Callable:

@@ -25,12 +25,20 @@ class MaskedBlackBox(MaskedAgent):
     """The black-box agents' sample buffer, masked: one ``theta`` per element drawn at its
     episode start, the discounted return summed per element, ``(theta, J)`` (and PGPE's
     sampling parameters, ``records_origin``) written to slot ``_count`` of the run's buffer
-    at the episode's end. Subclasses give the fit."""
+    at the episode's end. Subclasses give the fit.
+
+    The sampling parameters are kept as two entries, ``_origin_mu`` and ``_origin_sigma``
+    (and ``_buf_origin_mu`` / ``_buf_origin_sigma``), where the agent keeps their
+    concatenation (``_origin``, ``_buf_origin``): AOTInductor computed a ``where`` over a
+    concatenation as a scalar loop with a branch per number, every pass."""
 
     def __init__(self, agent: Agent, envs: int, steps: int, segments: int) -> None:  # noqa: D107
         super().__init__(agent, envs, steps, segments)
         self.records_origin = bool(agent.records_origin)
         self._keys = ("theta", "_ret", "_disc", "_steps", "_count") + (("_origin",) if self.records_origin else ())
+        self._split = ("_origin", "_buf_origin") if self.records_origin else ()
+        # a constant of the compiled cycle: the draw's index hashes (RunRNG.normal_at)
+        self._index_hashes = RunRNG.row_index_hashes((self.runs, envs, agent.distribution.dim))
 
     _fit_writes = ("mu", "sigma")
 
@@ -42,10 +50,18 @@ class MaskedBlackBox(MaskedAgent):
         return {"mu": self.agent.distribution.mu, "sigma": self.agent.distribution.sigma}
 
     def buffers(self) -> tuple[str, ...]:
-        return tuple(self._padded())
+        return ("_buf_theta", "_buf_j") + (("_buf_origin_mu", "_buf_origin_sigma") if self.records_origin else ())
+
+    def enter(self) -> dict[str, Tensor]:
+        st, d = super().enter(), self.agent.distribution.dim
+        for k in self._split:
+            both = st.pop(k)
+            st[k + "_mu"], st[k + "_sigma"] = both[..., :d].contiguous(), both[..., d:].contiguous()
+        return st
 
     def exit(self, st: dict[str, Tensor]) -> None:
-        super().exit(st)
+        joined = {k: torch.cat([st[k + "_mu"], st[k + "_sigma"]], -1) for k in self._split}
+        super().exit({**st, **joined})
         self.agent._capacity = self.slots + 1
 
     def start(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> None:
@@ -56,8 +72,8 @@ class MaskedBlackBox(MaskedAgent):
         else:
             st["theta"] = self._draw(st["theta"], mu, sigma, mask, rng)
         if self.records_origin:
-            flat = torch.cat([mu, sigma], -1).unsqueeze(1)
-            st["_origin"] = torch.where(m, flat.to(st["_origin"].dtype), st["_origin"])
+            for k, v in (("_origin_mu", mu), ("_origin_sigma", sigma)):
+                st[k] = torch.where(m, v.unsqueeze(1).to(st[k].dtype), st[k])
         self._restart(st, mask)
 
     def _draw(self, theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, rng: CounterRNG) -> Tensor:
@@ -69,14 +85,21 @@ class MaskedBlackBox(MaskedAgent):
         R, E = self.runs, self.envs  # not mask.shape: export passes those to a nested cond as ints it cannot name
         n, k = R * E, min(START_DRAWS, R * E)
 
-        def every(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor) -> Tensor:
-            new = dist.sample(CounterRNG(seeds, salt, counter), E, mask.any(1), mu=mu, sigma=sigma)
+        def every(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor,
+                  key: Tensor) -> Tensor:
+            # dist.sample's numbers: every row of the draw, by normal_at (one hash per number)
+            element = torch.arange(n)
+            z = CounterRNG(seeds, salt, counter).normal_at((R, E, dist.dim), element // E, element % E, mask.any(1),
+                                                          dtype=mu.dtype, key=key, index_hashes=self._index_hashes)
+            new = mu.unsqueeze(1) + sigma.unsqueeze(1) * z.reshape(R, E, -1)
             return torch.where(mask.unsqueeze(-1), new.to(theta.dtype), theta)
 
-        def few(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor) -> Tensor:
+        def few(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor,
+                key: Tensor) -> Tensor:
             pick, element = pick_rows(mask.reshape(-1), k, n)
             rows, cols = element // E, element % E
-            z = CounterRNG(seeds, salt, counter).normal_at((R, E, dist.dim), rows, cols, mask.any(1), dtype=mu.dtype)
+            z = CounterRNG(seeds, salt, counter).normal_at((R, E, dist.dim), rows, cols, mask.any(1), dtype=mu.dtype,
+                                                          key=key, index_hashes=self._index_hashes)
             return put_rows(theta.reshape(n, -1), pick, mu[rows] + sigma[rows] * z).reshape(theta.shape)
 
         def some(*operands: Tensor) -> Tensor:
@@ -86,8 +109,9 @@ class MaskedBlackBox(MaskedAgent):
             return theta.clone()
 
         # most graph passes start no element (the flat graphs' main pass never does): no draw.
-        # Both draws advance the counters one step per drawing run, so that is done here
-        theta = run_if(mask.any(), some, none, (theta, mu, sigma, mask, rng.seeds, rng.counter))
+        # Both draws advance the counters one step per drawing run, so that is done here. The
+        # keys are computed out here (a branch's operand is a buffer of its own; RunRNG.normal_at)
+        theta = run_if(mask.any(), some, none, (theta, mu, sigma, mask, rng.seeds, rng.counter, rng._key()))
         rng._advance(mask.any(1))
         return theta
 
@@ -109,7 +133,8 @@ class MaskedBlackBox(MaskedAgent):
         put_slots(st["_buf_theta"], slot, end, st["theta"], in_place=True)
         put_slots(st["_buf_j"], slot, end, st["_ret"], in_place=True)
         if self.records_origin:
-            put_slots(st["_buf_origin"], slot, end, st["_origin"], in_place=True)
+            put_slots(st["_buf_origin_mu"], slot, end, st["_origin_mu"], in_place=True)
+            put_slots(st["_buf_origin_sigma"], slot, end, st["_origin_sigma"], in_place=True)
         st["_count"] = st["_count"] + end.sum(1)
         self._restart(st, end)
 
@@ -119,7 +144,7 @@ class MaskedBlackBox(MaskedAgent):
         own pace), on all rows otherwise: a fit computes over ``[rows, N + 1, d]`` (PGPE's
         gradient in float64)."""
         R, k = self.runs, min(FIT_ROWS, self.runs)
-        slotted = self._padded()
+        slotted = self.buffers()
         reads = {key: st[key] for key in ("mu", "sigma", "_count", *slotted)}
 
         def every(reads: dict, run_mask: Tensor) -> dict[str, Tensor]:
@@ -185,11 +210,12 @@ class MaskedPGPE(MaskedBlackBox):
         a, d = self.agent, self.agent.distribution.dim
         n = st["_count"]
         do, valid = self._batch(st, run_mask)
-        omega = torch.cat([st["mu"], st["sigma"]], -1).to(torch.float64)
-        origin = torch.where(valid.unsqueeze(-1), self.slots_of(st["_buf_origin"]).to(torch.float64),
-                             omega.unsqueeze(1))
+        mu, sigma = st["mu"].to(torch.float64), st["sigma"].to(torch.float64)
+        origin_mu, origin_sigma = (torch.where(valid.unsqueeze(-1), self.slots_of(st[k]).to(torch.float64),
+                                               v.unsqueeze(1))
+                                   for k, v in (("_buf_origin_mu", mu), ("_buf_origin_sigma", sigma)))
         theta = self.slots_of(st["_buf_theta"]).to(torch.float64)
-        g = gaussian_grad_log_prob(theta, origin[..., :d], origin[..., d:])
+        g = gaussian_grad_log_prob(theta, origin_mu, origin_sigma)
         count = n.clamp(min=1).to(torch.float64).unsqueeze(-1)
         jj = torch.where(valid, self.slots_of(st["_buf_j"]), 0.0).unsqueeze(-1)
         g2 = torch.where(valid.unsqueeze(-1), g * g, 0.0)
@@ -198,7 +224,6 @@ class MaskedPGPE(MaskedBlackBox):
         grad = torch.where(valid.unsqueeze(-1), g * (jj - baseline.unsqueeze(1)), 0.0).sum(1) / count
         grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
         step, due = a.step(grad), do.unsqueeze(-1)  # per parameter: see MaskedGPOMDP._update
-        mu, sigma = omega[:, :d], omega[:, d:]
         return {"mu": torch.where(due, mu + step[:, :d], mu).to(st["mu"].dtype),
                 "sigma": torch.where(due, sigma + step[:, d:], sigma).to(st["sigma"].dtype)}
 

@@ -67,18 +67,28 @@ class MaskedRunner(Runner):
     slack:
         extra slots per run in the fit buffers beyond ``episodes_per_fit + E`` (a fit batch
         can end up to E sub-episodes past its trigger in one cycle).
+    skip_idle_resets:
+        run the partial reset and the reset pass only on cycles where some element starts an
+        episode (``torch.cond`` when compiled: worth it where most cycles start none, e.g.
+        Segway's 1500-step episodes), or on every cycle, masked (``False``: where most
+        cycles start some, e.g. ship small's 250-500 elements with ~95-step episodes; then
+        the ahead-of-time compiled cycle also computes its state into the input buffers,
+        :attr:`AOTCycle.write_in_place <hcgl_torch.masked.aot.AOTCycle.write_in_place>`,
+        which behind the cond would add a copy per entry). The same numbers either way.
     """
 
-    #: skip the partial reset and the reset pass on cycles where no element starts an episode
-    #: (``torch.cond`` when compiled)
-    skip_idle_resets: bool = True
+    #: the ahead-of-time compiled cycle computes its state into the input buffers
+    #: (:attr:`AOTCycle.write_in_place <hcgl_torch.masked.aot.AOTCycle.write_in_place>`);
+    #: ``None``: where the reset pass is not behind a cond (``skip_idle_resets=False``)
+    write_in_place: bool | None = None
 
     def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
                  log_dir=None, log_per_run: bool = False, rounds: bool = False,  # noqa: ANN001
-                 compile: bool | str = "aot", slack: int = 0) -> None:
+                 compile: bool | str = "aot", slack: int = 0, skip_idle_resets: bool = True) -> None:
         self.check_supported(env, graph)
         super().__init__(env, graph, gamma, seed, log_dir, log_per_run, rounds)
         self.slack = int(slack)
+        self.skip_idle_resets = bool(skip_idle_resets)
         self._multi_phase = False  # set per call: runs move on to later phases inside the cycle
         if compile not in (True, False, "dynamo", "aot"):
             raise ValueError(f"MaskedRunner: compile must be True, False, 'dynamo' or 'aot', got {compile!r}")
@@ -166,6 +176,9 @@ class MaskedRunner(Runner):
         # read them.
         self._multi_phase = P > 1
         self._call_variant = self._variant()
+        if self._aot is not None:
+            in_place = self.write_in_place
+            self._aot.write_in_place = not self.skip_idle_resets if in_place is None else bool(in_place)
         run["learning"] = torch.full(batch, phases[0].learning)
         run["next_learning"] = learning_of[phase + 1]
         S = {"graph": self.state, "env": env.pure_state(), "action": td.get(graph.action_key), "run": run}

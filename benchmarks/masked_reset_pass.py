@@ -1,0 +1,85 @@
+"""The masked cycle's reset pass behind ``torch.cond`` or on every cycle, state out of or in place.
+
+    python benchmarks/masked_reset_pass.py [--setting H|GPOMDP|PGPE|REPS|RWR] [--batch 50 5] [--repeats 8]
+
+One MaskedRunner (the ship-small recipe's graph, one thread, AOT) plays ``run_epochs`` over
+epochs 0-2 (untimed: it compiles or loads the packages and brings the runs to training's
+episode lengths), then alternates ``learn(20)`` calls between three configurations, each
+with its own package (compiled or loaded in an untimed ``learn(5)`` first):
+
+* ``when-needed``: the reset pass behind ``torch.cond``, run only on cycles where some
+  element starts an episode; the package returns the entries it changes (the default of
+  ``MaskedRunner``);
+* ``every-cycle, outputs``: the reset pass on every cycle, masked; entries returned;
+* ``every-cycle, in place``: the same, every entry computed into its input's buffer
+  (``AOTCycle.write_in_place``; the ship-small recipe's ``--masked-reset-pass every-cycle``).
+
+Prints the median µs per cycle of each over ``--repeats`` alternations. All three play the
+same numbers (the same J is printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT))
+
+import ship_steering_small as small  # noqa: E402
+
+from envs import ShipSteering  # noqa: E402
+from hcgl_torch.masked import MaskedRunner  # noqa: E402
+
+#: (name, skip_idle_resets, write_in_place)
+CONFIGS = [("when-needed", True, False), ("every-cycle, outputs", False, False), ("every-cycle, in place", False, True)]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--setting", choices=["H", "GPOMDP", "PGPE", "REPS", "RWR"], default="PGPE")
+    p.add_argument("--batch", type=int, nargs=2, default=None, metavar=("RUNS", "ENVS"),
+                   help="default: the recipe's E (10 for H, 5 for the flat settings), 50 runs")
+    p.add_argument("--repeats", type=int, default=8)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    R, E = args.batch or (50, 10 if args.setting == "H" else 5)
+    env = ShipSteering(small=True, batch_size=[R, E], seed=50)
+    if args.setting == "H":
+        graph = small.hierarchical_graph(env, R, small.make_parser().parse_args([]))
+    else:
+        graph = small.flat_graph(env, R, small.make_parser().parse_args(["--setting", args.setting]))
+    runner = MaskedRunner(env, graph, seed=50, compile="aot")
+    runner.run_epochs(list(range(3)), 200, 50)
+
+    def play(config: tuple[str, bool, bool], episodes: int) -> tuple[float, float]:
+        runner.skip_idle_resets, runner.write_in_place = config[1], config[2]
+        c0, t = runner.total_cycles, time.perf_counter()
+        stats = runner.learn(episodes)
+        return (time.perf_counter() - t) / max(runner.total_cycles - c0, 1) * 1e6, float(stats.J.mean())
+
+    times: dict[str, list[float]] = {c[0]: [] for c in CONFIGS}
+    for config in CONFIGS:
+        play(config, 5)
+    for _ in range(args.repeats):
+        for config in CONFIGS:
+            us, j = play(config, 20)
+            times[config[0]].append(us)
+    if runner._aot.failed:
+        raise SystemExit("the AOT compile failed: the numbers would be the fallback's")
+    base = statistics.median(times[CONFIGS[0][0]])
+    for name, v in times.items():
+        med = statistics.median(v)
+        print(f"{args.setting} {R}x{E} {name:22s}: median {med:7,.0f} µs per cycle ({base / med:.2f}x)  "
+              f"{[round(x) for x in v]}")
+    print(f"last J {j:.4f}")
+
+
+if __name__ == "__main__":
+    main()
