@@ -31,6 +31,7 @@ program, so a later process that exports the same graph loads it instead of comp
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
@@ -218,18 +219,38 @@ class AOTCycle:
         # clones keep the caller's tensors out of the trace (the in-place writes included)
         program = torch.export.export(Cycle(), tuple(x.clone() for x in leaves), strict=False)
         path = self.cache_dir / f"cycle-{_program_hash(program, self.inductor_configs)}.pt2"
-        if not path.exists():
-            self.cache_dir.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp.pt2")
-            torch._inductor.aoti_compile_and_package(program, package_path=str(tmp),
-                                                     inductor_configs=dict(self.inductor_configs))  # it adds keys
-            os.replace(tmp, path)  # atomic: a concurrent process never loads a partial file
-            self.compiled += 1
-        else:
-            self.loaded_from_disk += 1
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        with _exclusive(path.with_suffix(".lock")):  # the other shards wait, then load it
+            if not path.exists():
+                tmp = path.with_suffix(f".{os.getpid()}.tmp.pt2")
+                torch._inductor.aoti_compile_and_package(program, package_path=str(tmp),
+                                                         inductor_configs=dict(self.inductor_configs))  # it adds keys
+                os.replace(tmp, path)  # atomic: a process without the lock never loads a partial file
+                self.compiled += 1
+            else:
+                self.loaded_from_disk += 1
         # the package's C++ entry point on a flat list, without the pytree (de)serialisation
         # of AOTICompiledModel.__call__ on every call
         return _load(path), tuple(returned), tuple(written)
+
+
+@contextlib.contextmanager
+def _exclusive(lock: Path):  # noqa: ANN202
+    """Hold an exclusive ``flock`` on ``lock`` (created if missing) while inside; a no-op where
+    ``fcntl`` is missing. Two processes compiling the same program at once (the recipes'
+    ``--workers`` shards) share inductor's build folders: one of them once read an empty
+    metadata file there (``json parse error``) and fell back to ``torch.compile``."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    with open(lock, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _load(path: Path) -> Callable:
