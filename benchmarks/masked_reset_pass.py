@@ -14,8 +14,10 @@ with its own package (compiled or loaded in an untimed ``learn(5)`` first):
 * ``every-cycle, in place``: the same, every entry computed into its input's buffer
   (``AOTCycle.write_in_place``; the ship-small recipe's ``--masked-reset-pass every-cycle``).
 
-Prints the median µs per cycle of each over ``--repeats`` alternations. All three play the
-same numbers (the same J is printed).
+Prints the median µs per cycle of each over ``--repeats`` alternations, and the last call's
+mean J. The calls continue one another, so this benchmark does not compare the
+configurations' numbers; ``tests/test_masked_engine.py`` does (both reset-pass modes, eagerly
+against the Runner and compiled against the eager cycle).
 """
 
 from __future__ import annotations

@@ -51,11 +51,14 @@ def play(runner: Runner, frozen: bool) -> list:
                     runner.graph.block("high")._rng.counter.clone()]
 
 
-@pytest.mark.parametrize("estimator,frozen", [("2018", False), ("correct", True)])
-def test_masked_eager_equals_runner(estimator, frozen):
-    """Same episodes, cycles, fits, random streams and J/L as the Runner; the learned
-    parameters and statistics equal up to float rounding (zero-padded sums)."""
-    ref, masked = ship_small_h(Runner, 2, 3, estimator), ship_small_h(MaskedRunner, 2, 3, estimator, compile=False)
+@pytest.mark.parametrize("estimator,frozen,skip_idle_resets", [("2018", False, True), ("correct", True, True),
+                                                              ("2018", False, False)])
+def test_masked_eager_equals_runner(estimator, frozen, skip_idle_resets):
+    """Same episodes, cycles, fits, random streams and J/L as the Runner, with the reset pass
+    only where an element starts and on every cycle; the learned parameters and statistics
+    equal up to float rounding (zero-padded sums)."""
+    ref = ship_small_h(Runner, 2, 3, estimator)
+    masked = ship_small_h(MaskedRunner, 2, 3, estimator, compile=False, skip_idle_resets=skip_idle_resets)
     a, b = play(ref, frozen), play(masked, frozen)
     for sa, sb in zip(a[:3], b[:3]):
         assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)

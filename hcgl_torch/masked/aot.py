@@ -83,9 +83,10 @@ class AOTCycle:
         self.inductor_configs = dict(INDUCTOR_CONFIGS if inductor_configs is None else inductor_configs)
         self.fallback = fallback if fallback is not None else fn
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-        # package, its input strides, the leaves it returns (the others it keeps or writes in place)
-        self._loaded: dict[Hashable, tuple[Callable, tuple, tuple[int, ...]]] = {}
-        self._bound: tuple | None = None  # (S, key, nested dicts, leaf slots, strides, package, restrided)
+        # package, its input strides, the leaves it returns and those it computes into their inputs
+        self._loaded: dict[Hashable, tuple[Callable, tuple, tuple[int, ...], tuple[int, ...]]] = {}
+        # (S, key, nested dicts, leaf slots, output slots with strides, package, outputs to restride)
+        self._bound: tuple | None = None
         self.failed = False
         #: packages compiled / loaded from disk in this process (for benchmarks and tests)
         self.compiled, self.loaded_from_disk = 0, 0
