@@ -282,8 +282,7 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
     """Where no element starts nothing is drawn; where at most START_DRAWS do, only their
     parameters are (their rows of the full draw); otherwise all are: the same theta and
     counters either way, eagerly and as exported conds, also inside another cond's branch."""
-    from hcgl_torch.masked.agents import masked_agent
-    from hcgl_torch.masked.black_box import START_DRAWS
+    from hcgl_torch.masked.agents import START_DRAWS, masked_agent, normal_where
     from hcgl_torch.rng import CounterRNG
     from tests.agent_toys import AGENTS
 
@@ -303,7 +302,7 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
 
     def draw(theta, mu, sigma, mask, seeds, counter):  # noqa: ANN001, ANN202
         rng = CounterRNG(seeds, 7, counter)
-        return masked._draw(theta, mu, sigma, mask, rng), rng.counter
+        return normal_where(theta, mu.unsqueeze(1), sigma, mask, rng, (R, E, 2), masked._index_hashes), rng.counter
 
     class Draw(torch.nn.Module):
         def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -324,6 +323,40 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
     assert conds(nested) == 3  # not the full draw: export traces a branch with dynamo
     for got, got_counter in (draw(*args), exported(*args), nested(*args)):
         assert torch.equal(got, want) and torch.equal(got_counter, ref.counter)
+
+
+@pytest.mark.parametrize("emits", [0, 3, 10])
+def test_gpomdp_act_draws_the_emitting_elements_as_the_policy(emits):
+    """Masked GPOMDP's act computes the Gaussian noise of the emitting elements alone: their
+    actions and the counters are policy.sample's, eagerly and exported; the others get the mean."""
+    from hcgl_torch.masked.agents import masked_agent
+    from hcgl_torch.rng import CounterRNG
+    from tests.agent_toys import AGENTS
+
+    R, E = 3, 4
+    agent = AGENTS["gpomdp"](R)
+    masked = masked_agent(agent, E, 10, 5)
+    gen = torch.Generator().manual_seed(emits)
+    mask = torch.zeros(R * E, dtype=torch.bool)
+    mask[torch.randperm(R * E, generator=gen)[:emits]] = True
+    mask = mask.reshape(R, E)
+    obs = torch.randn(R, E, 1, generator=gen)
+    W, std = torch.randn(R, 1, 1, generator=gen), torch.rand(R, 1, generator=gen) + 0.1
+    seeds, counter = torch.tensor([4, 5, 6]), torch.tensor([0, 3, 1])
+    ref = CounterRNG(seeds, 7, counter)
+    full = agent.policy.sample(obs, ref, False, mask.any(1), weights=W, std=std)
+    want = torch.where(mask.unsqueeze(-1), full, agent.policy.mean(obs, W))
+
+    class Act(torch.nn.Module):
+        def forward(self, obs, mask, W, std, seeds, counter):  # noqa: ANN001, ANN201
+            rng = CounterRNG(seeds, 7, counter)
+            return masked.act({"W": W, "std": std}, obs, mask, rng), rng.counter
+
+    args = (obs, mask, W, std, seeds, counter)
+    exported = torch.export.export(Act(), args, strict=False).module()
+    for got, got_counter in (Act()(*args), exported(*args)):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+        assert torch.equal(got_counter, ref.counter)
 
 
 @pytest.mark.parametrize("name", ["pgpe", "rwr", "reps"])

@@ -37,9 +37,13 @@ from hcgl_torch.agents.gpomdp import GPOMDP
 from hcgl_torch.agents.pgpe import PGPE
 from hcgl_torch.agents.reps import REPS
 from hcgl_torch.agents.rwr import RWR
+from hcgl_torch.rng import CounterRNG, RunRNG
 
 #: a fit computes only the fitting runs' rows when at most this many runs fit in a cycle
 FIT_ROWS = 4
+#: a draw computes only the drawing elements' rows when at most this many draw in a cycle
+#: (:func:`normal_where`)
+START_DRAWS = 8
 
 
 def _fit_to(buf: Tensor, slots: int) -> Tensor:
@@ -70,6 +74,49 @@ def put_rows(base: Tensor, pick: Tensor, values: Tensor) -> Tensor:
     filler index ``n`` writes a dropped extra row."""
     n = base.shape[0]
     return torch.cat([base, base.new_zeros(1, *base.shape[1:])]).index_copy(0, pick, values.to(base.dtype))[:n]
+
+
+def normal_where(base: Tensor, loc: Tensor, scale: Tensor, mask: Tensor, rng: RunRNG, shape: tuple[int, int, int],
+                 index_hashes: Tensor) -> Tensor:
+    """``base [R, E, d]`` with the rows of the elements in ``mask [R, E]`` replaced by ``loc +
+    scale * z``, ``z`` those rows of ``rng.normal(shape, mask.any(1))``; ``rng`` advances as
+    that draw would. ``loc``: ``[R, E, d]`` or ``[R, 1, d]``; ``scale``: ``[R, d]``; z in
+    ``loc``'s dtype, the result in ``base``'s.
+
+    Where no element draws, nothing is computed; where at most :data:`START_DRAWS` do, only
+    their rows (:meth:`~hcgl_torch.rng.RunRNG.normal_at`, the same numbers). ``shape`` and
+    ``index_hashes`` (:meth:`~hcgl_torch.rng.RunRNG.row_index_hashes` of ``shape``, made once
+    outside the traced code) come from the caller: export passes a tensor's sizes to a nested
+    cond as ints it cannot name, and a table computed in the cycle is inlined into every number."""
+    R, E, d = shape
+    n, k, salt = R * E, min(START_DRAWS, R * E), rng.salt
+
+    def rows_of(element: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor, key: Tensor,
+                loc: Tensor, scale: Tensor) -> Tensor:
+        rows, cols = element // E, element % E
+        z = CounterRNG(seeds, salt, counter).normal_at(shape, rows, cols, mask.any(1), dtype=loc.dtype, key=key,
+                                                      index_hashes=index_hashes)
+        return loc[rows, cols if loc.shape[1] > 1 else torch.zeros_like(cols)] + scale[rows] * z
+
+    def every(base: Tensor, *operands: Tensor) -> Tensor:
+        new = rows_of(torch.arange(n), *operands).reshape(R, E, d)
+        return torch.where(operands[0].unsqueeze(-1), new.to(base.dtype), base)
+
+    def few(base: Tensor, *operands: Tensor) -> Tensor:
+        pick, element = pick_rows(operands[0].reshape(-1), k, n)
+        return put_rows(base.reshape(n, d), pick, rows_of(element, *operands)).reshape(base.shape)
+
+    def some(*operands: Tensor) -> Tensor:
+        return run_if(operands[1].sum() > k, every, few, operands)
+
+    def none(base: Tensor, *_: Tensor) -> Tensor:
+        return base.clone()
+
+    # Both draws advance the counters one step per drawing run, so that is done here. The
+    # key is computed out here: a branch's operand is a buffer of its own (RunRNG.normal_at)
+    out = run_if(mask.any(), some, none, (base, mask, rng.seeds, rng.counter, rng._key(), loc, scale))
+    rng._advance(mask.any(1))
+    return out
 
 
 def put_slots(buf: Tensor, slot: Tensor, write: Tensor, values: Tensor, in_place: bool = False) -> Tensor:

@@ -276,9 +276,10 @@ def _load(path: Path) -> Callable:
 def _program_hash(program: torch.export.ExportedProgram, inductor_configs: dict) -> str:
     """A hash of everything that defines the compiled package: the graph's code, its
     signature, the input shapes / dtypes / strides, the lifted constants' values, the torch
-    version and the CPU instruction set inductor compiles for."""
+    version, the CPU instruction set inductor compiles for and the thread count (inductor
+    writes it into the kernels' OpenMP loops: a 1-thread package runs on one thread)."""
     h = hashlib.sha256()
-    h.update(torch.__version__.encode())
+    h.update(f"{torch.__version__} threads={torch.get_num_threads()}".encode())
     h.update(repr(sorted(inductor_configs.items())).encode())
     h.update(str(torch.backends.cpu.get_cpu_capability()).encode())
     code = program.graph_module.print_readable(print_output=False)  # its comments name trace counters

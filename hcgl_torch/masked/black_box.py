@@ -12,12 +12,18 @@ from torch import Tensor
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.distributions import gaussian_grad_log_prob, guarded_mle
 from hcgl_torch.agents.reps import solve_eta
-from hcgl_torch.masked.agents import FIT_ROWS, MaskedAgent, pick_rows, put_rows, put_slots, run_if
+from hcgl_torch.masked.agents import (
+    FIT_ROWS,
+    START_DRAWS,
+    MaskedAgent,
+    normal_where,
+    pick_rows,
+    put_rows,
+    put_slots,
+    run_if,
+)
 from hcgl_torch.rng import CounterRNG, RunRNG
 
-#: a black-box agent draws the parameters of only the elements that start an episode when at
-#: most this many do in a cycle (most cycles); otherwise it draws every element's
-START_DRAWS = 8
 __all__ = ["FIT_ROWS", "START_DRAWS", "MaskedPGPE", "MaskedREPS", "MaskedRWR"]
 
 
@@ -70,50 +76,12 @@ class MaskedBlackBox(MaskedAgent):
         if a.deterministic:
             st["theta"] = torch.where(m, mu.unsqueeze(1).expand_as(st["theta"]).to(st["theta"].dtype), st["theta"])
         else:
-            st["theta"] = self._draw(st["theta"], mu, sigma, mask, rng)
+            st["theta"] = normal_where(st["theta"], mu.unsqueeze(1), sigma, mask, rng,
+                                       (self.runs, self.envs, self.agent.distribution.dim), self._index_hashes)
         if self.records_origin:
             for k, v in (("_origin_mu", mu), ("_origin_sigma", sigma)):
                 st[k] = torch.where(m, v.unsqueeze(1).to(st[k].dtype), st[k])
         self._restart(st, mask)
-
-    def _draw(self, theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, rng: CounterRNG) -> Tensor:
-        """``theta [R, E, d]`` with the ``mask`` elements' parameters drawn anew (``rng``
-        advances as that draw's would). Where none starts, nothing is drawn; where at most :data:`START_DRAWS`
-        do, only their rows of the draw are computed (:meth:`~hcgl_torch.rng.RunRNG.normal_at`:
-        the same numbers)."""
-        dist, salt = self.agent.distribution, rng.salt
-        R, E = self.runs, self.envs  # not mask.shape: export passes those to a nested cond as ints it cannot name
-        n, k = R * E, min(START_DRAWS, R * E)
-
-        def every(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor,
-                  key: Tensor) -> Tensor:
-            # dist.sample's numbers: every row of the draw, by normal_at (one hash per number)
-            element = torch.arange(n)
-            z = CounterRNG(seeds, salt, counter).normal_at((R, E, dist.dim), element // E, element % E, mask.any(1),
-                                                          dtype=mu.dtype, key=key, index_hashes=self._index_hashes)
-            new = mu.unsqueeze(1) + sigma.unsqueeze(1) * z.reshape(R, E, -1)
-            return torch.where(mask.unsqueeze(-1), new.to(theta.dtype), theta)
-
-        def few(theta: Tensor, mu: Tensor, sigma: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor,
-                key: Tensor) -> Tensor:
-            pick, element = pick_rows(mask.reshape(-1), k, n)
-            rows, cols = element // E, element % E
-            z = CounterRNG(seeds, salt, counter).normal_at((R, E, dist.dim), rows, cols, mask.any(1), dtype=mu.dtype,
-                                                          key=key, index_hashes=self._index_hashes)
-            return put_rows(theta.reshape(n, -1), pick, mu[rows] + sigma[rows] * z).reshape(theta.shape)
-
-        def some(*operands: Tensor) -> Tensor:
-            return run_if(operands[3].sum() > k, every, few, operands)
-
-        def none(theta: Tensor, *_: Tensor) -> Tensor:
-            return theta.clone()
-
-        # most graph passes start no element (the flat graphs' main pass never does): no draw.
-        # Both draws advance the counters one step per drawing run, so that is done here. The
-        # keys are computed out here (a branch's operand is a buffer of its own; RunRNG.normal_at)
-        theta = run_if(mask.any(), some, none, (theta, mu, sigma, mask, rng.seeds, rng.counter, rng._key()))
-        rng._advance(mask.any(1))
-        return theta
 
     def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
         return self.agent.policy.act_with(st["theta"], obs)

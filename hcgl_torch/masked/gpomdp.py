@@ -24,7 +24,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hcgl_torch.masked.agents import FIT_ROWS, MaskedAgent, pick_rows, put_rows, put_slots, run_if
+from hcgl_torch.agents.policies import DiagonalGaussianPolicy
+from hcgl_torch.masked.agents import FIT_ROWS, MaskedAgent, normal_where, pick_rows, put_rows, put_slots, run_if
 from hcgl_torch.rng import RunRNG
 
 #: a fit reads this many step indices of the table when no fitting run's batch is longer
@@ -41,6 +42,13 @@ class MaskedGPOMDP(MaskedAgent):
         super().__init__(agent, envs, steps, segments)
         self.d = agent.policy.n_params
         self.sums = ("_a", "_b", "_c") if agent.estimator == "correct" else ("_a", "_b")
+        # a Gaussian policy's noise is drawn for the emitting elements alone (act): constants
+        # of the compiled cycle, the draw's shape and index hashes (RunRNG.normal_at)
+        policy = agent.policy
+        self._noise_shape = None
+        if isinstance(policy, DiagonalGaussianPolicy) and type(policy).sample is DiagonalGaussianPolicy.sample:
+            self._noise_shape = (self.runs, self.envs, policy.action_dim)
+            self._index_hashes = RunRNG.row_index_hashes(self._noise_shape)
 
     def _padded(self) -> dict[str, int]:
         if self.agent.estimator == "2018":
@@ -80,8 +88,15 @@ class MaskedGPOMDP(MaskedAgent):
         self._close(st, mask & (st["_t"] > 0))  # an unfinished segment still counts
 
     def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
+        """The policy's actions of the ``mask`` elements (the others' rows are the engine's to
+        discard: for a Gaussian policy they are its mean, their noise is not drawn)."""
         a = self.agent
-        return a.policy.sample(obs, rng, a.deterministic, mask.any(1), weights=st["W"], std=st["std"])
+        if a.deterministic or self._noise_shape is None:
+            return a.policy.sample(obs, rng, a.deterministic, mask.any(1), weights=st["W"], std=st["std"])
+        mu = a.policy.mean(obs, st["W"])
+        # ship small H's high level emits on a few of its 500 elements per cycle; the float64
+        # Box-Muller of every element's noise was ~10% of the cycle's time
+        return normal_where(mu, mu, st["std"], mask, rng, self._noise_shape, self._index_hashes)
 
     def store(self, st: dict, tr: dict, mask: Tensor) -> None:
         a, R, E = self.agent, self.runs, self.envs
