@@ -41,18 +41,15 @@ from hcgl_torch.blocks.base import GraphError
 from hcgl_torch.blocks.learning import LearningBlock
 from hcgl_torch.compiling import keep_freed_memory, maybe_compile
 from hcgl_torch.graph import ControlGraph
-from hcgl_torch.keys import Frame, key_str
+from hcgl_torch.keys import key_str
 from hcgl_torch.masked.agents import masked_agent
-from hcgl_torch.masked.aot import AOTCycle, tensor_leaves
+from hcgl_torch.masked.aot import AOTCycle
+from hcgl_torch.masked.cycle import SUMS, MaskedCycle
 from hcgl_torch.masked.learning import MaskedLearning
 from hcgl_torch.runner import EpisodeStats, Phase, Runner
 
-#: a run's sums over its current phase, and their dtypes
-SUMS = {"counts": torch.int64, "sum_j": torch.float64, "sum_l": torch.float64, "steps": torch.int64,
-        "busy": torch.int64}
 
-
-class MaskedRunner(Runner):
+class MaskedRunner(MaskedCycle, Runner):
     """A :class:`~hcgl_torch.runner.Runner` whose learn / evaluate calls run masked.
 
     Parameters are the Runner's, plus:
@@ -271,159 +268,3 @@ class MaskedRunner(Runner):
         if bad_action:
             writer = graph._writer[graph.action_key].name
             raise GraphError(f"block '{writer}' wrote a non-finite (NaN/inf) action to '{key_str(graph.action_key)}'")
-
-    # ------------------------------------------------------------------ the cycle
-    def _masked_cycle(self, S: dict) -> Tensor:
-        """One control cycle of every element (updates ``S`` in place): step the env with the
-        current action, the graph pass, the episode bookkeeping, the partial reset of the
-        elements that start an episode and the reset pass on them. Returns the flags
-        ``[all runs done, non-finite action, agent problem]``."""
-        env, graph, batch, R = self.env, self.graph, self._batch, self.runs
-        run = S["run"]
-        es, out = env.pure_step(S["env"], S["action"])
-        frame = Frame(batch)
-        for k, v in out.items():
-            frame[(k,)] = v
-        playing = run["playing"]
-        live = playing.reshape(batch)
-        done = out["done"].reshape(batch)
-        no = torch.zeros(batch, dtype=torch.bool)
-        graph._pass_body(frame, S["graph"], no, done, live, False, False, False, masked=True,
-                         learning=run["learning"] if self._multi_phase else None)
-        bad = ~torch.isfinite(frame[graph.action_key]).all() if graph.check_finite else no.any()
-        # episode bookkeeping (the Runner's, as masks)
-        ret = run["ret"] + run["disc"] * out["reward"].reshape(batch).to(torch.float64)
-        length = run["length"] + 1
-        run["busy"] = run["busy"] + playing.any(1)
-        run["steps"] = run["steps"] + playing.sum(1)
-        ended = done.reshape(R, -1) & playing
-        run["sum_j"] = run["sum_j"] + torch.where(ended, ret.reshape(R, -1), 0.0).sum(1)
-        run["sum_l"] = run["sum_l"] + torch.where(ended, length.reshape(R, -1), 0).sum(1)
-        run["counts"] = run["counts"] + ended.sum(1)
-        left = (run["target"] - run["started"]).unsqueeze(1)
-        start = ended & (torch.cumsum(ended, 1) <= left)
-        if self.rounds:  # a learning run's next round starts when none of its elements is in an episode
-            idle = ~(playing & ~ended).any(1, keepdim=True)
-            in_rounds = idle & (torch.arange(ended.shape[1]).unsqueeze(0) < left)
-            start = torch.where(run["learning"].reshape(ended.shape), in_rounds, start)
-        run["started"] = run["started"] + start.sum(1)
-        playing = (playing & ~ended) | start
-        over = ~playing.any(1) & ~run["finished"]  # runs whose phase just ended
-        self._end_phase(run, over)
-        if self._multi_phase:  # their next phase starts in this cycle's reset pass
-            new = self._move_on(S, over)
-            start, playing = start | new, playing | new
-        run["playing"] = playing
-        reset = start.reshape(batch)
-        fresh = done | reset
-        run["ret"] = ret.masked_fill(fresh, 0.0)
-        run["disc"] = (run["disc"] * self.gamma).masked_fill(fresh, 1.0)
-        run["length"] = length.masked_fill(fresh, 0)
-        # the elements that start an episode: partial reset, then the reset pass on them; on
-        # cycles where none does (most of them while episodes are long) both are skipped
-        # the agents' fit buffers stay out: the reset pass neither reads nor writes them, and
-        # both torch.cond branches would copy them every cycle
-        graph_state, buffers = self._without_buffers(S["graph"])
-        part = {"graph": graph_state, "env": es, "action": frame[graph.action_key]}
-        if not self.skip_idle_resets:
-            part = self._reset_part(part, reset, distinct=False)
-        elif torch.compiler.is_compiling():
-            # torch.export (the AOT path): dense operands and outputs, AOTInductor's cond mixed
-            # up a permuted view's layout; dynamo refuses the operands that copy makes alias
-            if torch.compiler.is_dynamo_compiling():
-                part = torch.cond(reset.any(), self._reset_part, _copy_of, (part, reset))
-            else:
-                part = torch.cond(reset.any(), self._dense_reset_part, _copy_of, (_dense(part), reset))
-        elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
-            part = self._reset_part(part, reset, distinct=False)
-        for name, (order, held) in buffers.items():  # in their places: the state's structure is fixed
-            st = part["graph"]["blocks"][name]
-            st["agent"] = {k: held[k] if k in held else st["agent"][k] for k in order}
-        S.update(part)
-        broken = no.any()
-        for b in graph.learning_blocks:
-            st = S["graph"]["blocks"][b.name]
-            broken = broken | st["nan"] | st["agent"]["overflow"]
-        return torch.stack([~playing.any(), bad, broken, over.any()])
-
-    def _without_buffers(self, graph_state: dict) -> tuple[dict, dict[str, tuple[list, dict[str, Tensor]]]]:
-        """``graph_state`` without the learning blocks' agent buffers
-        (:meth:`~hcgl_torch.masked.agents.MaskedAgent.buffers`; new dicts on their path, the
-        others shared) and, by block name, the agent state's key order and those buffers."""
-        out = dict(graph_state)
-        blocks = out["blocks"] = dict(out["blocks"])
-        held: dict[str, tuple[list, dict[str, Tensor]]] = {}
-        for b in self.graph.learning_blocks:
-            st = blocks[b.name] = dict(blocks[b.name])
-            agent = st["agent"] = dict(st["agent"])
-            held[b.name] = (list(agent), {k: agent.pop(k) for k in b._masked.agent.buffers() if k in agent})
-        return out, held
-
-    @staticmethod
-    def _end_phase(run: dict, over: Tensor) -> None:
-        """The runs in ``over [R]`` finished their phase: save their sums (``done_*``), zero
-        them, flag them (``moved``) and mark those without a next phase ``finished``."""
-        for k in SUMS:
-            run["done_" + k] = run[k]
-            run[k] = run[k].masked_fill(over, 0)
-        run["finished"] = run["finished"] | (over & (run["next_target"] == 0))
-        run["moved"] = over
-
-    def _move_on(self, S: dict, over: Tensor) -> Tensor:
-        """The runs in ``over [R]`` that have a next phase start its episodes (the elements
-        returned, ``[R, E]``) and drop their fit counters and partial batches (the Runner's
-        ``_next_phase``)."""
-        run = S["run"]
-        nxt = run["next_target"]
-        moving = over & (nxt > 0)
-        new = moving.unsqueeze(1) & (torch.arange(run["playing"].shape[1]).unsqueeze(0) < nxt.unsqueeze(1))
-        run["target"] = torch.where(moving, nxt, run["target"])
-        run["started"] = torch.where(over, new.sum(1), run["started"])
-        learning = run["learning"].reshape(new.shape)
-        run["learning"] = torch.where(moving.unsqueeze(1), run["next_learning"].unsqueeze(1),
-                                      learning).reshape(run["learning"].shape)
-        for b in self.graph.learning_blocks:
-            st = S["graph"]["blocks"][b.name]
-            st["since_fit"] = st["since_fit"].masked_fill(moving, 0)
-            b._masked.agent.clear(st["agent"], moving)
-        return new
-
-    def _reset_part(self, part: dict, reset: Tensor, distinct: bool = True, dense: bool = False) -> dict:
-        """The partial reset of the ``reset`` elements and the reset pass on them, as a pure
-        function of ``part`` (graph state, env state, action): a branch of ``torch.cond``,
-        whose outputs must be new tensors, distinct from each other (``distinct``), and
-        contiguous where the other branch's are (``dense``)."""
-        inputs = [v for _, _, v in tensor_leaves(part)] if distinct else []
-        part = _copy_of(part, None, clone=False)
-        es, out0 = self.env.pure_reset(part["env"], reset)
-        frame0 = Frame(self._batch)
-        for k, v in out0.items():
-            frame0[(k,)] = v
-        no = torch.zeros_like(reset)
-        self.graph._pass_body(frame0, part["graph"], reset, no, reset, True, False, True, masked=True)
-        part["env"], part["action"] = es, frame0[self.graph.action_key]
-        if distinct:
-            seen = list(inputs)
-            for d, k, v in tensor_leaves(part):
-                if dense:
-                    v = d[k] = v.contiguous()  # the other branch clones its dense operands
-                if any(v is w for w in seen):
-                    v = d[k] = v.clone()
-                seen.append(v)
-        return part
-
-    def _dense_reset_part(self, part: dict, reset: Tensor) -> dict:
-        """:meth:`_reset_part` with contiguous outputs: the torch.export path's branch."""
-        return self._reset_part(part, reset, dense=True)
-
-
-def _dense(d: dict) -> dict:
-    """A nested dict of tensors with its non-contiguous tensors replaced by contiguous copies."""
-    return {k: _dense(v) if isinstance(v, dict) else v.contiguous() for k, v in d.items()}
-
-
-def _copy_of(d: dict, reset: Tensor | None = None, clone: bool = True) -> dict:
-    """A copy of a nested dict of tensors: new dicts, and new tensors if ``clone`` (a branch of
-    ``torch.cond`` may not return its inputs)."""
-    return {k: _copy_of(v, None, clone) if isinstance(v, dict) else (v.clone() if clone else v)
-            for k, v in d.items()}
