@@ -8,7 +8,10 @@
     toolkit's envs; the fair baseline of (b)-(d));
 (b) the same env through a graph of trivial function blocks with an alarm-gated hold;
 (c) the hierarchical ship-small H_GPOMDP_PGPE graph with learning (``Runner.learn``);
-(d) Segway H_RWR_RWR with learning.
+(d) Segway H_RWR_RWR with learning;
+(c') with ``--masked``: (c) on the masked engine (``MaskedRunner``, compiled ahead of time, the
+    reset pass on every cycle as the ship-small recipe runs it; a package per batch size, compiled
+    in the warm-up the first time).
 B = R x E with R = B runs of one env each. Median of ``--repeats``.
 """
 
@@ -86,7 +89,7 @@ def engine_only(b: int, cycles: int):
     return run
 
 
-def learning_graph(kind: str, b: int):
+def learning_graph(kind: str, b: int, masked: bool = False):
     if kind == "ship":
         env = ShipSteering(small=True, batch_size=[b, 1], compile_step=COMPILE)
         args = SimpleNamespace(gpomdp_estimator="2018", accumulator_mode="episode", setting="H_GPOMDP_PGPE")
@@ -94,7 +97,12 @@ def learning_graph(kind: str, b: int):
     else:
         env = SegwayLinearMotion(batch_size=[b, 1], compile_step=COMPILE)
         graph = segway_recipe.hierarchical_graph(env, b, "H_RWR_RWR")
-    runner = Runner(env, graph)
+    if masked:
+        from hcgl_torch.masked import MaskedRunner
+
+        runner = MaskedRunner(env, graph, compile="aot", skip_idle_resets=False)
+    else:
+        runner = Runner(env, graph)
 
     def run() -> int:
         return int(runner.learn(1).steps.sum())
@@ -110,6 +118,7 @@ def main() -> None:
     p.add_argument("--cycles", type=int, default=200, help="cycles per repeat for (a)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the env steps and (b)'s graph pass (warm-up compiles)")
+    p.add_argument("--masked", action="store_true", help="also (c'): (c) on the masked engine, compiled ahead of time")
     args = p.parse_args()
     global COMPILE
     COMPILE = args.compile
@@ -118,6 +127,9 @@ def main() -> None:
           f"env step {'compiled' if args.compile else 'eager'}")
     names = ["(a) TorchRL", "(a') fast", "(b) engine", "(c) ship H", "(d) segway H"]
     ratios = ["(b)/(a')", "(c)/(a')", "(c)/(a)"]
+    if args.masked:
+        names.append("(c') masked")
+        ratios.append("(c')/(a)")
     header = f"{'B':>6} " + " ".join(f"{n:>12}" for n in names) + " " + " ".join(f"{n:>8}" for n in ratios)
     print(header)
     for b in args.batches:
@@ -126,8 +138,11 @@ def main() -> None:
         e = median_rate(engine_only(b, args.cycles), args.repeats)
         c = median_rate(learning_graph("ship", b), args.repeats)
         d = median_rate(learning_graph("segway", b), args.repeats)
-        print(f"{b:>6} {a:>12,.0f} {f:>12,.0f} {e:>12,.0f} {c:>12,.0f} {d:>12,.0f} {e / f:>8.3f} {c / f:>8.3f} "
-              f"{c / a:>8.3f}", flush=True)
+        m = median_rate(learning_graph("ship", b, masked=True), args.repeats) if args.masked else None
+        row = f"{b:>6} {a:>12,.0f} {f:>12,.0f} {e:>12,.0f} {c:>12,.0f} {d:>12,.0f}"
+        row += f" {m:>12,.0f}" if m is not None else ""
+        row += f" {e / f:>8.3f} {c / f:>8.3f} {c / a:>8.3f}" + (f" {m / a:>8.3f}" if m is not None else "")
+        print(row, flush=True)
 
 
 if __name__ == "__main__":
