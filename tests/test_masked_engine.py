@@ -277,22 +277,29 @@ def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):
     assert aot._aot.compiled == 1
 
 
+def masked_toy(name: str, n: int, R: int = 3, E: int = 4) -> tuple:
+    """A toy agent (``tests.agent_toys.AGENTS[name]``), its masked protocol for E elements, a
+    generator seeded with ``n`` and a ``[R, E]`` mask of ``n`` random elements."""
+    from hcgl_torch.masked.agents import masked_agent
+    from tests.agent_toys import AGENTS
+
+    agent = AGENTS[name](R)
+    gen = torch.Generator().manual_seed(n)
+    mask = torch.zeros(R * E, dtype=torch.bool)
+    mask[torch.randperm(R * E, generator=gen)[:n]] = True
+    return agent, masked_agent(agent, E, 10, 5), gen, mask.reshape(R, E)
+
+
 @pytest.mark.parametrize("starts", [0, 3, 10])
 def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
     """Where no element starts nothing is drawn; where at most START_DRAWS do, only their
     parameters are (their rows of the full draw); otherwise all are: the same theta and
     counters either way, eagerly and as exported conds, also inside another cond's branch."""
-    from hcgl_torch.masked.agents import START_DRAWS, masked_agent, normal_where
+    from hcgl_torch.masked.agents import START_DRAWS, normal_where
     from hcgl_torch.rng import CounterRNG
-    from tests.agent_toys import AGENTS
 
     R, E = 3, 4
-    agent = AGENTS["rwr"](R)
-    masked = masked_agent(agent, E, 10, 5)
-    gen = torch.Generator().manual_seed(starts)
-    mask = torch.zeros(R * E, dtype=torch.bool)
-    mask[torch.randperm(R * E, generator=gen)[:starts]] = True
-    mask = mask.reshape(R, E)
+    agent, masked, gen, mask = masked_toy("rwr", starts, R, E)
     theta = torch.randn(R, E, 2, generator=gen)
     mu, sigma = torch.randn(R, 2, generator=gen), torch.rand(R, 2, generator=gen) + 0.1
     seeds, counter = torch.tensor([4, 5, 6]), torch.tensor([0, 3, 1])
@@ -329,17 +336,10 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
 def test_gpomdp_act_draws_the_emitting_elements_as_the_policy(emits):
     """Masked GPOMDP's act computes the Gaussian noise of the emitting elements alone: their
     actions and the counters are policy.sample's, eagerly and exported; the others get the mean."""
-    from hcgl_torch.masked.agents import masked_agent
     from hcgl_torch.rng import CounterRNG
-    from tests.agent_toys import AGENTS
 
     R, E = 3, 4
-    agent = AGENTS["gpomdp"](R)
-    masked = masked_agent(agent, E, 10, 5)
-    gen = torch.Generator().manual_seed(emits)
-    mask = torch.zeros(R * E, dtype=torch.bool)
-    mask[torch.randperm(R * E, generator=gen)[:emits]] = True
-    mask = mask.reshape(R, E)
+    agent, masked, gen, mask = masked_toy("gpomdp", emits, R, E)
     obs = torch.randn(R, E, 1, generator=gen)
     W, std = torch.randn(R, 1, 1, generator=gen), torch.rand(R, 1, generator=gen) + 0.1
     seeds, counter = torch.tensor([4, 5, 6]), torch.tensor([0, 3, 1])
