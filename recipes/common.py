@@ -111,7 +111,8 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
                         "most cycles: no cond, and the state is computed in place); the same numbers")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
-                   help="torch.compile the env step (falls back to eager where compiling fails)")
+                   help="torch.compile the env step with --engine runner, and the masked cycle with --engine "
+                        "masked (falls back to eager where compiling fails)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--workers", type=int, default=1,
                    help="processes sharing the runs (contiguous seeds, --threads split between them), merged "
@@ -195,6 +196,13 @@ def config_from_args(experiment: str, args: argparse.Namespace, **options) -> Ex
                                      "masked_reset_pass": args.masked_reset_pass, **options})
 
 
+
+
+def compile_env_step(args: argparse.Namespace) -> bool:
+    """``--compile`` for the Runner engine only. The masked engine steps the env inside its
+    compiled cycle; the env's own step then only records the trajectories (one episode per
+    element, on the Runner's path), which compiling it would slow down by ~5 s."""
+    return bool(args.compile) and args.engine == "runner"
 
 
 def record_first_episodes(runner, select) -> list[torch.Tensor]:

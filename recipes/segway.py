@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 
 import torch
-from common import base_parser, config_from_args, record_first_episodes, run_in_workers, wrap_angle
+from common import base_parser, compile_env_step, config_from_args, record_first_episodes, run_in_workers, wrap_angle
 
 from envs import SegwayLinearMotion
 from envs.render import render_segway_trajectories
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
 
     env = SegwayLinearMotion(batch_size=[args.runs, args.envs], seed=args.seed,
-                          compile_step=args.compile)
+                          compile_step=compile_env_step(args))
     hierarchical = args.setting.startswith("H_")
     graph = (hierarchical_graph if hierarchical else flat_graph)(env, args.runs, args.setting)
 

@@ -16,7 +16,7 @@ import math
 
 import ship_steering_small as small_field
 import torch
-from common import base_parser, config_from_args, run_in_workers, wrap_angle
+from common import base_parser, compile_env_step, config_from_args, run_in_workers, wrap_angle
 from ship_steering_small import draw_trajectories
 
 from envs import ShipSteering
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
 
     env = ShipSteering(small=False, batch_size=[args.runs, args.envs], seed=args.seed,
-                          compile_step=args.compile)
+                          compile_step=compile_env_step(args))
     schedule = None
     if args.setting == "ghavamzadeh":
         graph = ghavamzadeh_graph(env, args.runs, args)

@@ -13,7 +13,14 @@ import argparse
 import math
 
 import torch
-from common import base_parser, config_from_args, heading_and_distance, record_first_episodes, run_in_workers
+from common import (
+    base_parser,
+    compile_env_step,
+    config_from_args,
+    heading_and_distance,
+    record_first_episodes,
+    run_in_workers,
+)
 
 from envs import ShipSteering
 from envs.render import render_ship_trajectories
@@ -156,7 +163,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
 
     env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=args.seed,
-                          compile_step=args.compile)
+                          compile_step=compile_env_step(args))
     build = hierarchical_graph if args.setting == "H_GPOMDP_PGPE" else flat_graph
     graph = build(env, args.runs, args)
     config = config_from_args("ship_small", args, gpomdp_estimator=args.gpomdp_estimator,

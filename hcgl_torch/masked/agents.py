@@ -37,6 +37,7 @@ from hcgl_torch.agents.gpomdp import GPOMDP
 from hcgl_torch.agents.pgpe import PGPE
 from hcgl_torch.agents.reps import REPS
 from hcgl_torch.agents.rwr import RWR
+from hcgl_torch.masked.traced_cond import traced_cond
 from hcgl_torch.rng import CounterRNG, RunRNG
 
 #: a fit computes only the fitting runs' rows when at most this many runs fit in a cycle
@@ -55,10 +56,13 @@ def _fit_to(buf: Tensor, slots: int) -> Tensor:
 
 def run_if(pred: Tensor, then: Callable, otherwise: Callable, operands: tuple) -> object:
     """``then(*operands)`` if ``pred`` (a bool tensor) holds, else ``otherwise(*operands)``:
-    ``torch.cond`` when compiled (``torch.export`` and ``torch.compile``; both branches return
-    new tensors of the same layout), a host branch eagerly."""
-    if torch.compiler.is_compiling():
+    ``torch.cond`` under ``torch.compile``, :func:`~hcgl_torch.masked.traced_cond.traced_cond`
+    under ``torch.export`` (both branches return new tensors of the same layout), a host
+    branch eagerly."""
+    if torch.compiler.is_dynamo_compiling():
         return torch.cond(pred, then, otherwise, operands)
+    if torch.compiler.is_compiling():
+        return traced_cond(pred, then, otherwise, operands)
     return then(*operands) if bool(pred) else otherwise(*operands)
 
 

@@ -44,6 +44,8 @@ import torch
 from torch import Tensor
 from torch.utils._pytree import tree_flatten, tree_flatten_with_path, tree_unflatten
 
+from hcgl_torch.masked.aot_build import compile_package, no_stack_traces
+
 #: ``force_pointwise_cat``: AOTInductor returned the outputs that a concatenation's inputs
 #: were computed into (views of the concatenated buffer) with the strides of a contiguous
 #: tensor: wrong numbers, e.g. PGPE's ``mu`` and ``sigma`` feeding ``cat([mu, sigma])``. A
@@ -218,14 +220,14 @@ class AOTCycle:
                 return (flags, *(out[i].contiguous() for i in returned))
 
         # clones keep the caller's tensors out of the trace (the in-place writes included)
-        program = torch.export.export(Cycle(), tuple(x.clone() for x in leaves), strict=False)
+        with no_stack_traces():
+            program = torch.export.export(Cycle(), tuple(x.clone() for x in leaves), strict=False)
         path = self.cache_dir / f"cycle-{_program_hash(program, self.inductor_configs)}.pt2"
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         with _exclusive(path.with_suffix(".lock")):  # the other shards wait, then load it
             if not path.exists():
                 tmp = path.with_suffix(f".{os.getpid()}.tmp.pt2")
-                torch._inductor.aoti_compile_and_package(program, package_path=str(tmp),
-                                                         inductor_configs=dict(self.inductor_configs))  # it adds keys
+                compile_package(program, tmp, self.inductor_configs)
                 os.replace(tmp, path)  # atomic: a process without the lock never loads a partial file
                 self.compiled += 1
             else:

@@ -16,6 +16,7 @@ from torch import Tensor
 
 from hcgl_torch.keys import Frame
 from hcgl_torch.masked.aot import tensor_leaves
+from hcgl_torch.masked.traced_cond import traced_cond
 
 #: a run's sums over its current phase, and their dtypes
 SUMS = {"counts": torch.int64, "sum_j": torch.float64, "sum_l": torch.float64, "steps": torch.int64,
@@ -87,7 +88,7 @@ class MaskedCycle:
             if torch.compiler.is_dynamo_compiling():
                 part = torch.cond(reset.any(), self._reset_part, _copy_of, (part, reset))
             else:
-                part = torch.cond(reset.any(), self._dense_reset_part, _copy_of, (_dense(part), reset))
+                part = traced_cond(reset.any(), self._dense_reset_part, _copy_of, (_dense(part), reset))
         elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
             part = self._reset_part(part, reset, distinct=False)
         for name, (order, held) in buffers.items():  # in their places: the state's structure is fixed

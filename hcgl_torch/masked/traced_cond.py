@@ -1,0 +1,81 @@
+"""``torch.cond`` for ``torch.export``'s non-strict trace, without dynamo.
+
+Outside ``torch.compile``, ``torch.cond`` runs dynamo on its branches to check them and to
+lift the tensors they close over into operands; ``torch.export`` then traces the branches a
+second time. On ship small H that was ~3/4 of the 12-15 s export of the masked cycle
+(``docs/masked_engine.md``). :func:`traced_cond` traces each branch once, with the export's
+own tracer (``make_fx``), and lifts the tensors the branches close over (the agents'
+constant tables, e.g. :class:`~hcgl_torch.rng.RunRNG`'s index hashes) into operands itself:
+AOTInductor's functionalisation refuses a constant inside a branch graph.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+from torch.utils._pytree import tree_flatten, tree_unflatten
+
+
+def traced_cond(pred: Tensor, then: Callable, otherwise: Callable, operands: tuple) -> object:
+    """``torch.cond(pred, then, otherwise, operands)`` inside a ``torch.export`` (non-strict)
+    trace. ``operands`` may nest dicts / lists / tuples of tensors (one tensor may appear
+    several times); both branches must return the same structure of new tensors."""
+    from torch._higher_order_ops.cond import cond_op
+    from torch._higher_order_ops.utils import reenter_make_fx
+
+    flat, spec = tree_flatten(operands)
+    unique: list[Tensor] = []
+    where: list[int] = []
+    slot: dict[int, int] = {}
+    for x in flat:  # the HOP takes each tensor once (a graph has one placeholder per input)
+        where.append(slot.setdefault(id(x), len(unique)))
+        if where[-1] == len(unique):
+            unique.append(x)
+    out_specs = []
+
+    def flat_branch(fn: Callable) -> Callable:
+        def branch(*xs: Tensor) -> tuple[Tensor, ...]:
+            out, out_spec = tree_flatten(fn(*tree_unflatten([xs[i] for i in where], spec)))
+            out_specs.append(out_spec)
+            return tuple(out)
+        return branch
+
+    graphs = [reenter_make_fx(flat_branch(fn))(*unique) for fn in (then, otherwise)]
+    if out_specs[0] != out_specs[1]:
+        raise RuntimeError(f"traced_cond: the branches return different structures ({out_specs[0]} and "
+                           f"{out_specs[1]})")
+    lifted: list[Tensor] = []
+    for gm in graphs:
+        for node in gm.graph.nodes:
+            value = getattr(gm, node.target, None) if node.op == "get_attr" else None
+            if isinstance(value, Tensor) and all(value is not t for t in lifted):
+                lifted.append(value)
+    for gm in graphs:
+        _as_inputs(gm, lifted)
+    outs = cond_op(pred, graphs[0], graphs[1], (*unique, *lifted))
+    return tree_unflatten(list(outs), out_specs[0])
+
+
+def _as_inputs(gm: torch.fx.GraphModule, lifted: list[Tensor]) -> None:
+    """Turn ``gm``'s tensor attributes (``get_attr`` of one of ``lifted``) into inputs that
+    follow its own, one per entry of ``lifted`` in that order."""
+    graph = gm.graph
+    last = [n for n in graph.nodes if n.op == "placeholder"][-1]
+    inputs = []
+    for j in range(len(lifted)):
+        with graph.inserting_after(last):
+            last = graph.placeholder(f"lifted_{j}")
+        inputs.append(last)
+    for node in list(graph.nodes):
+        if node.op != "get_attr":
+            continue
+        value = getattr(gm, node.target, None)
+        if isinstance(value, Tensor):
+            j = next(i for i, t in enumerate(lifted) if t is value)
+            node.replace_all_uses_with(inputs[j])
+            graph.erase_node(node)
+            delattr(gm, node.target)
+    graph.lint()
+    gm.recompile()
