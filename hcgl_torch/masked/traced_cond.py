@@ -21,9 +21,14 @@ from torch.utils._pytree import tree_flatten, tree_unflatten
 def traced_cond(pred: Tensor, then: Callable, otherwise: Callable, operands: tuple) -> object:
     """``torch.cond(pred, then, otherwise, operands)`` inside a ``torch.export`` (non-strict)
     trace. ``operands`` may nest dicts / lists / tuples of tensors (one tensor may appear
-    several times); both branches must return the same structure of new tensors."""
+    several times); both branches must return the same structure of new tensors. Outside a
+    ``make_fx`` trace (e.g. under dynamo) it is ``torch.cond``."""
     from torch._higher_order_ops.cond import cond_op
     from torch._higher_order_ops.utils import reenter_make_fx
+    from torch.fx.experimental import proxy_tensor
+
+    if proxy_tensor._CURRENT_MAKE_FX_TRACER is None or torch.compiler.is_dynamo_compiling():
+        return torch.cond(pred, then, otherwise, operands)
 
     flat, spec = tree_flatten(operands)
     unique: list[Tensor] = []
