@@ -56,11 +56,9 @@ def _fit_to(buf: Tensor, slots: int) -> Tensor:
 
 def run_if(pred: Tensor, then: Callable, otherwise: Callable, operands: tuple) -> object:
     """``then(*operands)`` if ``pred`` (a bool tensor) holds, else ``otherwise(*operands)``:
-    ``torch.cond`` under ``torch.compile``, :func:`~hcgl_torch.masked.traced_cond.traced_cond`
-    under ``torch.export`` (both branches return new tensors of the same layout), a host
-    branch eagerly."""
-    if torch.compiler.is_dynamo_compiling():
-        return torch.cond(pred, then, otherwise, operands)
+    :func:`~hcgl_torch.masked.traced_cond.traced_cond` when compiled (``torch.export``; under
+    ``torch.compile`` it is ``torch.cond``; both branches return new tensors of the same
+    layout), a host branch eagerly."""
     if torch.compiler.is_compiling():
         return traced_cond(pred, then, otherwise, operands)
     return then(*operands) if bool(pred) else otherwise(*operands)

@@ -57,8 +57,9 @@ def traced_cond(pred: Tensor, then: Callable, otherwise: Callable, operands: tup
             value = getattr(gm, node.target, None) if node.op == "get_attr" else None
             if isinstance(value, Tensor) and all(value is not t for t in lifted):
                 lifted.append(value)
-    for gm in graphs:
-        _as_inputs(gm, lifted)
+    if lifted:
+        for gm in graphs:
+            _as_inputs(gm, lifted)
     outs = cond_op(pred, graphs[0], graphs[1], (*unique, *lifted))
     return tree_unflatten(list(outs), out_specs[0])
 
