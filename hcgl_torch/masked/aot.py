@@ -187,12 +187,7 @@ class AOTCycle:
         expected, _ = tree_flatten(ref)
         paths = [".".join(str(getattr(k, "key", k)) for k in path) for path, _ in tree_flatten_with_path(ref)[0]]
         bad = [] if torch.equal(outs[0], flags) else ["flags"]
-        for path, got, want in zip(paths, got_all, expected):
-            same = got.shape == want.shape and got.dtype == want.dtype and (
-                torch.allclose(got, want, rtol=1e-4, atol=1e-5, equal_nan=True) if got.is_floating_point()
-                else torch.equal(got, want))
-            if not same:
-                bad.append(path)
+        bad += [path for path, got, want in zip(paths, got_all, expected) if not agrees(got, want)]
         return ", ".join(bad[:5])
 
     def _build(self, leaves: list[Tensor], spec) -> tuple[Callable, tuple[int, ...], tuple[int, ...]]:  # noqa: ANN001
@@ -235,6 +230,26 @@ class AOTCycle:
         # the package's C++ entry point on a flat list, without the pytree (de)serialisation
         # of AOTICompiledModel.__call__ on every call
         return _load(path), tuple(returned), tuple(written)
+
+
+def agrees(got: Tensor, want: Tensor, chunk: int = 1 << 22) -> bool:
+    """Same shape and dtype, and equal (integers, bools) or ``allclose`` to float rounding
+    (``rtol=1e-4, atol=1e-5``, NaN equal to NaN), compared ``chunk`` elements at a time
+    along the first dimension: ``allclose`` on a whole tensor allocates several temporaries
+    of its size, ~2 GiB for flat GPOMDP's 0.4 GB per-step table at 50 runs (the process's
+    peak memory, in :meth:`AOTCycle._verify`)."""
+    if got.shape != want.shape or got.dtype != want.dtype:
+        return False
+    if got.dim() == 0 or got.numel() == 0:
+        return _agree_whole(got, want)
+    rows = max(1, chunk // max(1, got[0].numel()))
+    return all(_agree_whole(g, w) for g, w in zip(got.split(rows), want.split(rows)))
+
+
+def _agree_whole(got: Tensor, want: Tensor) -> bool:
+    if got.is_floating_point():
+        return torch.allclose(got, want, rtol=1e-4, atol=1e-5, equal_nan=True)
+    return torch.equal(got, want)
 
 
 @contextlib.contextmanager
