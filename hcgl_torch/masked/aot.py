@@ -54,8 +54,10 @@ from hcgl_torch.masked.aot_build import compile_package, no_stack_traces
 #: 100-run recipes with them ended with 7 unconverged runs each against 3 (J -60.5 +- 0.6
 #: against -60.1 +- 0.3; ``docs/masked_engine.md``), unexplained: not the default.
 #: ``cpp.enable_loop_tail_vec`` off: a vectorised loop's remainder runs the scalar kernel instead
-#: of a third, masked-vector variant of it; one package of ship small H then compiled in
-#: 70-76 s against 86-96 s, and its cycle took 0.90-0.93x the time (``docs/masked_engine.md``).
+#: of a third, masked-vector variant of it. Ship small H's package compiled in 79 s against
+#: 98.5 s and its cycle ran 1.08x faster (``benchmarks/masked_aot.py --against tail-vec
+#: --cold``); the flat settings' J did not change, H's moved within its noise
+#: (``docs/masked_engine.md``).
 INDUCTOR_CONFIGS = {"force_pointwise_cat": True, "cpp.enable_loop_tail_vec": False}
 #: the scalar variant, for benchmarks (``benchmarks/masked_aot.py --against scalar``)
 SCALAR_CONFIGS = {**INDUCTOR_CONFIGS, "cpp.simdlen": 0}
