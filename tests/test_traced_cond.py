@@ -5,17 +5,11 @@ import pytest
 import torch
 from torch._dynamo.utils import counters
 
+from hcgl_torch.masked.agents import run_if  # traced_cond under torch.export, a host branch eagerly
 from hcgl_torch.masked.aot_build import compile_package
-from hcgl_torch.masked.traced_cond import traced_cond
 
 #: a constant the branches close over (as an agent's table would be)
 TABLE = torch.tensor([1.0, 2.0, 3.0, 4.0])
-
-
-def run_if(pred, then, otherwise, operands):  # noqa: ANN001, ANN201
-    if torch.compiler.is_compiling():
-        return traced_cond(pred, then, otherwise, operands)
-    return then(*operands) if bool(pred) else otherwise(*operands)
 
 
 class Nested(torch.nn.Module):
