@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import subprocess
 import sys
@@ -44,30 +45,57 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 class RecipeParser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose ``--envs`` default may depend on ``--setting``, and whose
-    setting-specific switches are refused (not silently ignored) where they do not apply."""
+    """An ``ArgumentParser`` whose ``--envs`` default may depend on ``--setting``, whose
+    setting-specific switches are refused (not silently ignored) where they do not apply, and
+    whose ``--setting`` may name several settings (``A,B`` or ``all``; ``args.settings`` lists
+    them, :func:`run_in_workers` runs them)."""
 
     envs_by_setting: dict[str, int] | None = None
+    settings: list[str] = []
 
     def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
+        # no abbreviations: run_in_workers rewrites options by their full names
+        super().__init__(*args, allow_abbrev=False, **kwargs)
         self.scopes: dict[str, tuple[Callable[[argparse.Namespace], bool], str]] = {}
 
     def scope(self, dest: str, applies: Callable[[argparse.Namespace], bool], where: str) -> None:
         """Refuse a non-default value of option ``dest`` when ``applies(args)`` is False;
-        ``where`` names what it applies to, for the error message."""
+        ``where`` names what it applies to, for the error message. With several settings,
+        the value must apply to one of them, and only those get it."""
         self.scopes[dest] = (applies, where)
 
     def parse_args(self, args=None, namespace=None):  # type: ignore[override]
         ns = super().parse_args(args, namespace)
-        if ns.envs is None:
-            ns.envs = self.envs_by_setting[ns.setting]
+        names = self.settings if ns.setting == "all" else [s for s in ns.setting.split(",") if s]
+        unknown = [s for s in names if s not in self.settings]
+        if unknown or not names or len(set(names)) != len(names):
+            self.error(f"--setting {ns.setting}: expected one of {', '.join(self.settings)}, several of them "
+                       "separated by commas (each once), or all")
+        ns.settings = names
+        if len(names) == 1:
+            ns.setting = names[0]
+            if ns.envs is None:
+                ns.envs = self.envs_by_setting[ns.setting]
         for dest, (applies, where) in self.scopes.items():
             value = getattr(ns, dest)
-            if value != self.get_default(dest) and not applies(ns):
+            if value != self.get_default(dest) and not any(applies(self.for_setting(ns, s)) for s in names):
                 self.error(f"--{dest.replace('_', '-')} {value} applies only to {where}, "
                            f"so with --setting {ns.setting} it would have no effect")
         return ns
+
+    def for_setting(self, ns: argparse.Namespace, setting: str) -> argparse.Namespace:
+        """A copy of the parsed ``ns`` for one of its settings."""
+        return argparse.Namespace(**{**vars(ns), "setting": setting, "settings": [setting]})
+
+    def without_options_not_for(self, argv: list[str], ns: argparse.Namespace, setting: str) -> list[str]:
+        """``argv`` without the scoped switches set in ``ns`` that do not apply to ``setting``."""
+        one = self.for_setting(ns, setting)
+        for action in self._actions:
+            scoped = self.scopes.get(action.dest)
+            if scoped and getattr(ns, action.dest) != self.get_default(action.dest) and not scoped[0](one):
+                for name in action.option_strings:
+                    argv = _without_option(argv, name, takes_value=action.nargs != 0)
+        return argv
 
 
 def base_parser(description: str, settings: list[str], epochs: int, episodes: int, eval_episodes: int,
@@ -78,7 +106,10 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     ``docs/results.md`` for why; ``masked_reset_pass``: the masked engine's default, by how
     often the recipe's episodes start)."""
     p = RecipeParser(description=description, formatter_class=_HelpFormatter)
-    p.add_argument("--setting", choices=settings, default=default_setting, help="which agent/graph to run")
+    p.settings = list(settings)
+    p.add_argument("--setting", default=default_setting, metavar="SETTING",
+                   help=f"which agent/graph to run: {', '.join(settings)}; several separated by commas, or all "
+                        "(each its own experiment and run folder, their processes scheduled on --workers)")
     p.add_argument("--runs", type=int, default=100, help="independent runs R, batched in one process")
     envs_help = "parallel environments E per run (1: the original's sequential protocol)"
     if isinstance(envs, dict):
@@ -120,65 +151,113 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     return p
 
 
-def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None) -> Path | None:
-    """With ``--workers N > 1``: run ``script`` as N processes on contiguous shards of the runs
-    and seeds (``--runs``/``--seed``/``--out``/``--threads`` rewritten, each with its own log),
-    wait for them and merge their run folders (``recipes/merge_runs.py``). Returns the merged
-    folder, or ``None`` with one worker (the caller then runs the experiment itself).
+def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None,
+                   parser: RecipeParser) -> list[Path] | None:
+    """Run the experiment(s) of ``args`` as processes of ``script``, ``--workers`` N at a time,
+    when there are several settings or N > 1; returns their run folders, or ``None`` for one
+    setting and one worker (the caller then runs the experiment itself).
 
+    Each setting's runs and seeds are split into N contiguous shards, each a process of its
+    own (``--setting``/``--runs``/``--seed``/``--out``/``--threads`` rewritten, each with its
+    own log), and merged into one run folder once they are done (``recipes/merge_runs.py``).
     Run r's numbers depend only on its seed ``seed + r`` (``tests/test_runs.py``), so the
-    shards give the experiment of one process; the shard folders stay under ``<out>/shards_*``
-    (their TensorBoard logs included)."""
-    n = args.workers
-    if n <= 1:
+    shards give the experiment of one process. The shard folders stay under
+    ``<out>/shards_*`` (their TensorBoard logs included).
+
+    The processes start in the order "every setting's first shard, then every setting's
+    second shard, ...": with the masked engine's packages not yet compiled, a setting's first
+    shard compiles its package while the other workers run other settings instead of waiting
+    for it (``docs/performance.md``). A switch that applies to some of the settings only is
+    passed to those."""
+    n, settings = args.workers, args.settings
+    if n <= 1 and len(settings) == 1:
         return None
     if args.resume:
-        raise SystemExit("--workers with --resume: resume each shard folder on its own, then merge them "
-                         "with recipes/merge_runs.py")
+        raise SystemExit("--workers or several settings with --resume: resume each run or shard folder on its own, "
+                         "then merge shards with recipes/merge_runs.py")
     if n > args.runs:
         raise SystemExit(f"--workers {n} is more than --runs {args.runs}")
-    base = _without_option(list(sys.argv[1:] if argv is None else argv), "--workers")
+    base = list(sys.argv[1:] if argv is None else argv)
+    for name in ("--workers", "--setting"):
+        base = _without_option(base, name)
     root = Path(args.out) / time.strftime("shards_%Y%m%d-%H%M%S")
     sizes = [args.runs // n + (i < args.runs % n) for i in range(n)]
     threads = max(1, args.threads // n)
-    procs, seed = [], args.seed
-    for size in sizes:
-        out = root / f"seed{seed}"
-        out.mkdir(parents=True)
-        cmd = [sys.executable, str(script), *base, "--runs", str(size), "--seed", str(seed), "--out", str(out),
-               "--threads", str(threads), "--no-progress"]
-        log = (out / "log.txt").open("w")
-        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), out, log))
-        seed += size
-    print(f"{n} workers ({', '.join(map(str, sizes))} runs, {threads} thread(s) each); logs in {root}/seed*/log.txt",
-          flush=True)
-    try:
-        failed = [out for proc, out, _ in procs if proc.wait() != 0]
-    except BaseException:  # e.g. Ctrl-C: stop the shards too
-        for proc, _, _ in procs:
-            proc.terminate()
-        raise
-    finally:
-        for _, _, log in procs:
-            log.close()
-    if failed:
-        raise SystemExit("worker(s) failed, see " + ", ".join(str(f / "log.txt") for f in failed))
+    shards: dict[str, list[Path]] = {}
+    jobs = []  # (command, out, log), every setting's first shard first
+    for i, size in enumerate(sizes):
+        seed = args.seed + sum(sizes[:i])
+        for setting in settings:
+            own = parser.without_options_not_for(base, args, setting)
+            # one worker: each setting's run folder goes straight to --out
+            logs = (root / setting if len(settings) > 1 else root) / f"seed{seed}"
+            out = logs if n > 1 else Path(args.out)
+            logs.mkdir(parents=True, exist_ok=True)
+            out.mkdir(parents=True, exist_ok=True)
+            jobs.append(([sys.executable, str(script), *own, "--setting", setting, "--runs", str(size),
+                          "--seed", str(seed), "--out", str(out), "--threads", str(threads), "--no-progress"],
+                         out, logs / "log.txt"))
+            shards.setdefault(setting, []).append(logs / "log.txt")
+    print(f"{len(settings)} setting(s) x {n} shard(s) ({', '.join(map(str, sizes))} runs, {threads} thread(s) each) "
+          f"on {n} worker(s); logs in {root}/{'*/' if len(settings) > 1 else ''}seed*/log.txt", flush=True)
+    started = time.perf_counter()
+    done = _run_pool(jobs, n)
     from merge_runs import merge  # a sibling script; it imports this module
 
-    folders = [next(p for p in out.iterdir() if p.is_dir()) for _, out, _ in procs]
-    merged = merge(folders, Path(args.out))
-    print("wrote", merged, flush=True)
-    return merged
+    folders, failed = [], []
+    for setting in settings:
+        if not all(log in done for log in shards[setting]):
+            failed += [str(log) for log in shards[setting] if log not in done]
+            continue
+        found = [done[log] for log in shards[setting]]
+        folders.append(merge(found, Path(args.out)) if n > 1 else found[0])
+        print("wrote", folders[-1], flush=True)
+    if failed:
+        raise SystemExit("worker(s) failed, see " + ", ".join(failed))
+    if len(settings) > 1:
+        print(f"{len(settings)} settings in {time.perf_counter() - started:.0f} s", flush=True)
+        for setting, folder in zip(settings, folders):
+            summary = json.loads((folder / "summary.json").read_text())
+            print(f"  {setting:16s} final J {summary['J_mean'][-1]:9.2f} +- {summary['J_ci'][-1]:.2f}   "
+                  f"L {summary['L_mean'][-1]:7.1f}", flush=True)
+    return folders
 
 
-def _without_option(argv: list[str], name: str) -> list[str]:
-    """``argv`` without ``name VALUE`` / ``name=VALUE``."""
+def _run_pool(jobs: list[tuple[list[str], Path, Path]], workers: int) -> dict[Path, Path]:
+    """Run the jobs ``(command, out, log)`` in order, at most ``workers`` at a time; returns,
+    by log, the run folder each successful job wrote (the one new folder in its out)."""
+    pending, running, done = list(jobs), [], {}
+    try:
+        while pending or running:
+            while pending and len(running) < workers:
+                cmd, out, log_path = pending.pop(0)
+                before = {p for p in out.iterdir() if p.is_dir()}
+                log = log_path.open("w")
+                running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), out, log, before))
+            time.sleep(0.1)
+            for job in [j for j in running if j[0].poll() is not None]:
+                proc, out, log, before = job
+                running.remove(job)
+                log.close()
+                new = [p for p in out.iterdir() if p.is_dir() and p not in before]
+                if proc.returncode == 0 and len(new) == 1:
+                    done[Path(log.name)] = new[0]
+    except BaseException:  # e.g. Ctrl-C: stop the shards too
+        for proc, _, log, _ in running:
+            proc.terminate()
+            log.close()
+        raise
+    return done
+
+
+def _without_option(argv: list[str], name: str, takes_value: bool = True) -> list[str]:
+    """``argv`` without ``name VALUE`` / ``name=VALUE`` (``name`` alone if not ``takes_value``)."""
     out, skip = [], False
     for a in argv:
         if skip:
             skip = False
         elif a == name:
-            skip = True
+            skip = takes_value
         elif not a.startswith(name + "="):
             out.append(a)
     return out
@@ -194,8 +273,6 @@ def config_from_args(experiment: str, args: argparse.Namespace, **options) -> Ex
                                      "async_epochs": args.async_epochs, "engine": args.engine,
                                      "masked_compile": args.masked_compile,
                                      "masked_reset_pass": args.masked_reset_pass, **options})
-
-
 
 
 def compile_env_step(args: argparse.Namespace) -> bool:

@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="learning epochs during which the high level is masked (does not fit)")
     parser.scope("high_frozen_epochs", lambda a: a.setting.startswith("H_"), "the hierarchical settings (H_*)")
     args = parser.parse_args(argv)
-    if run_in_workers(__file__, args, argv):
+    if run_in_workers(__file__, args, argv, parser):
         return
     torch.set_num_threads(args.threads)
 

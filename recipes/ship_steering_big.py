@@ -174,8 +174,9 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = make_parser().parse_args(argv)
-    if run_in_workers(__file__, args, argv):
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    if run_in_workers(__file__, args, argv, parser):
         return
     torch.set_num_threads(args.threads)
 

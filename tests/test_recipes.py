@@ -222,3 +222,57 @@ def test_ghavamzadeh_accumulator_modes_give_identical_results():
         seen[mode], q[mode] = torch.stack(rewards), graph.block("high").agent.q.detach().clone()
     assert seen["episode"].shape[0] > 10 and seen["episode"].abs().sum() > 0
     assert torch.equal(seen["episode"], seen["option"]) and torch.equal(q["episode"], q["option"])
+
+
+def test_several_settings_run_as_one_pool_of_shards(tmp_path, capsys):
+    """``--setting GPOMDP,RWR --workers 2``: four shard processes, each setting merged into
+    the run folder one process gives; a switch reaches only the settings it applies to."""
+    base = ["--envs", "2", "--epochs", "1", "--episodes", "2", "--eval-episodes", "1", "--no-progress",
+            "--threads", "2", "--no-compile", "--runs", "3", "--seed", "4"]
+    run_recipe("ship_steering_small", [*base, "--setting", "RWR", "--threads", "1", "--out", str(tmp_path / "one")])
+    capsys.readouterr()
+    run_recipe("ship_steering_small", [*base, "--setting", "GPOMDP,RWR", "--gpomdp-estimator", "correct",
+                                       "--workers", "2", "--out", str(tmp_path / "pool")])
+    printed = capsys.readouterr().out
+    assert "2 setting(s) x 2 shard(s)" in printed and "GPOMDP" in printed and "final J" in printed
+    pool = tmp_path / "pool"
+    shards = only_run_dir_named(pool, "shards_")
+    assert sorted(p.relative_to(shards).as_posix() for p in shards.glob("*/seed*")) == [
+        "GPOMDP/seed4", "GPOMDP/seed6", "RWR/seed4", "RWR/seed6"]
+    rwr, gpomdp = (only_run_dir_named(pool, f"ship_small_{s}_merged") for s in ("RWR", "GPOMDP"))
+    assert read_metrics(rwr) == read_metrics(only_run_dir(tmp_path / "one"))
+    options = {name: json.loads((folder / "config.json").read_text())["options"]["gpomdp_estimator"]
+               for name, folder in [("GPOMDP", gpomdp), ("RWR", rwr)]}
+    assert options == {"GPOMDP": "correct", "RWR": "2018"}  # RWR's parser would have refused it
+
+
+def only_run_dir_named(out: Path, prefix: str) -> Path:
+    dirs = [d for d in out.iterdir() if d.is_dir() and d.name.startswith(prefix)]
+    assert len(dirs) == 1, dirs
+    return dirs[0]
+
+
+def test_setting_lists_and_all():
+    small = importlib.import_module("ship_steering_small").make_parser()
+    assert small.parse_args(["--setting", "all"]).settings == ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
+    args = small.parse_args(["--setting", "PGPE,H_GPOMDP_PGPE"])
+    assert args.settings == ["PGPE", "H_GPOMDP_PGPE"] and args.envs is None  # each setting's own default
+    assert small.parse_args(["--setting", "REPS"]).setting == "REPS"
+    assert small.parse_args(["--setting", "REPS,"]).envs == 5
+    # a switch that applies to one of them is kept for that one and dropped for the others
+    args = small.parse_args(["--setting", "all", "--accumulator-mode", "option"])
+    argv = ["--accumulator-mode", "option", "--runs", "3"]
+    assert small.without_options_not_for(argv, args, "H_GPOMDP_PGPE") == argv
+    assert small.without_options_not_for(argv, args, "RWR") == ["--runs", "3"]
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--setting", "PGPE,FOO"], "expected one of H_GPOMDP_PGPE"),
+    (["--setting", "PGPE,PGPE"], "each once"),
+    (["--setting", "PGPE,RWR", "--gpomdp-estimator", "correct"], "applies only to"),
+    (["--set", "PGPE"], "unrecognized arguments"),  # no abbreviations: the workers rewrite full names
+])
+def test_bad_setting_lists_are_refused(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module("ship_steering_small").make_parser().parse_args(argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err
