@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import atexit
+import importlib
 import json
 import math
-import subprocess
+import multiprocessing
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -184,7 +187,7 @@ def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None
     sizes = [args.runs // n + (i < args.runs % n) for i in range(n)]
     threads = max(1, args.threads // n)
     shards: dict[str, list[Path]] = {}
-    jobs = []  # (command, out, log), every setting's first shard first
+    jobs = []  # (argv, out, log), every setting's first shard first
     for i, size in enumerate(sizes):
         seed = args.seed + sum(sizes[:i])
         for setting in settings:
@@ -194,14 +197,13 @@ def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None
             out = logs if n > 1 else Path(args.out)
             logs.mkdir(parents=True, exist_ok=True)
             out.mkdir(parents=True, exist_ok=True)
-            jobs.append(([sys.executable, str(script), *own, "--setting", setting, "--runs", str(size),
-                          "--seed", str(seed), "--out", str(out), "--threads", str(threads), "--no-progress"],
-                         out, logs / "log.txt"))
+            jobs.append(([*own, "--setting", setting, "--runs", str(size), "--seed", str(seed), "--out", str(out),
+                          "--threads", str(threads), "--no-progress"], out, logs / "log.txt"))
             shards.setdefault(setting, []).append(logs / "log.txt")
     print(f"{len(settings)} setting(s) x {n} shard(s) ({', '.join(map(str, sizes))} runs, {threads} thread(s) each) "
           f"on {n} worker(s); logs in {root}/{'*/' if len(settings) > 1 else ''}seed*/log.txt", flush=True)
     started = time.perf_counter()
-    done = _run_pool(jobs, n)
+    done = _run_pool(Path(script).stem, jobs, n)
     from merge_runs import merge  # a sibling script; it imports this module
 
     folders, failed = [], []
@@ -223,31 +225,54 @@ def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None
     return folders
 
 
-def _run_pool(jobs: list[tuple[list[str], Path, Path]], workers: int) -> dict[Path, Path]:
-    """Run the jobs ``(command, out, log)`` in order, at most ``workers`` at a time; returns,
-    by log, the run folder each successful job wrote (the one new folder in its out)."""
+def _run_pool(recipe: str, jobs: list[tuple[list[str], Path, Path]], workers: int) -> dict[Path, Path]:
+    """Run ``recipe.main(argv)`` for the jobs ``(argv, out, log)`` in order, each in a process
+    of its own, at most ``workers`` at a time; returns, by log, the run folder each successful
+    job wrote (the one new folder in its out).
+
+    The processes are forks of a ``multiprocessing`` fork server that imported the recipe
+    once: a new Python process spends ~5-7 s importing torch, tensordict and the toolkit,
+    10 times for 5 settings x 2 shards (``docs/performance.md``). The server starts fresh
+    (it has run no torch op, so no thread pool is copied into the forks)."""
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([recipe])  # only where the server is not running yet
     pending, running, done = list(jobs), [], {}
     try:
         while pending or running:
             while pending and len(running) < workers:
-                cmd, out, log_path = pending.pop(0)
+                argv, out, log = pending.pop(0)
                 before = {p for p in out.iterdir() if p.is_dir()}
-                log = log_path.open("w")
-                running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), out, log, before))
+                proc = ctx.Process(target=_run_recipe, args=(recipe, argv, str(log)), name=f"{recipe} {log.parent}")
+                proc.start()
+                running.append((proc, out, log, before))
             time.sleep(0.1)
-            for job in [j for j in running if j[0].poll() is not None]:
+            for job in [j for j in running if not j[0].is_alive()]:
                 proc, out, log, before = job
                 running.remove(job)
-                log.close()
+                proc.join()
                 new = [p for p in out.iterdir() if p.is_dir() and p not in before]
-                if proc.returncode == 0 and len(new) == 1:
-                    done[Path(log.name)] = new[0]
+                if proc.exitcode == 0 and len(new) == 1:
+                    done[log] = new[0]
     except BaseException:  # e.g. Ctrl-C: stop the shards too
-        for proc, _, log, _ in running:
+        for proc, _, _, _ in running:
             proc.terminate()
-            log.close()
         raise
     return done
+
+
+def _run_recipe(recipe: str, argv: list[str], log: str) -> None:
+    """A pool process: ``recipe.main(argv)`` with stdout and stderr in ``log``, then the exit
+    handlers a finished Python process runs (a fork leaves through ``os._exit``)."""
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    try:
+        importlib.import_module(recipe).main(argv)
+    finally:
+        atexit._run_exitfuncs()
+        sys.stdout.flush()
+        sys.stderr.flush()
 
 
 def _without_option(argv: list[str], name: str, takes_value: bool = True) -> list[str]:
