@@ -230,12 +230,10 @@ def _run_pool(recipe: str, jobs: list[tuple[list[str], Path, Path]], workers: in
     of its own, at most ``workers`` at a time; returns, by log, the run folder each successful
     job wrote (the one new folder in its out).
 
-    The processes are forks of a ``multiprocessing`` fork server that imported the recipe
-    once: a new Python process spends ~5-7 s importing torch, tensordict and the toolkit,
-    10 times for 5 settings x 2 shards (``docs/performance.md``). The server starts fresh
-    (it has run no torch op, so no thread pool is copied into the forks)."""
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload([recipe])  # only where the server is not running yet
+    The processes are forks of a ``multiprocessing`` fork server (``pool_context``): a new
+    Python process spends ~4-7 s importing torch, tensordict and the toolkit, 10 times for 5
+    settings x 2 shards (``docs/performance.md``)."""
+    ctx = pool_context()
     pending, running, done = list(jobs), [], {}
     try:
         while pending or running:
@@ -258,6 +256,24 @@ def _run_pool(recipe: str, jobs: list[tuple[list[str], Path, Path]], workers: in
             proc.terminate()
         raise
     return done
+
+
+POOL_PRELOAD = ("hcgl_torch", "envs", "envs.render", "scipy.stats", "torch.utils.tensorboard",
+                "torch._inductor.compile_fx")
+"""What the pool's fork server imports once for all its forks: the toolkit and what a recipe
+run imports later (plots, confidence intervals, event files, the masked engine's compiler).
+Installed packages only: the server of Python 3.11 does not take its parent's ``sys.path``
+(it leaves ``sys_path`` unused), so it would not find a recipe module, and it skips a name it
+cannot import without a word (``tests/test_recipes.py`` checks that each one imports)."""
+
+
+def pool_context() -> multiprocessing.context.ForkServerContext:
+    """The ``multiprocessing`` context of recipe pools: forks of a fork server that imported
+    ``POOL_PRELOAD``. The server starts fresh (it has run no torch op, so no thread pool is
+    copied into the forks); the preload applies where the server is not running yet."""
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(list(POOL_PRELOAD))
+    return ctx
 
 
 def _run_recipe(recipe: str, argv: list[str], log: str) -> None:

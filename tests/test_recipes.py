@@ -246,6 +246,23 @@ def test_several_settings_run_as_one_pool_of_shards(tmp_path, capsys):
     assert options == {"GPOMDP": "correct", "RWR": "2018"}  # RWR's parser would have refused it
 
 
+def exit_zero_if_preloaded() -> None:
+    """A pool process's target: exit 0 where the fork server had imported what a recipe run
+    imports only later (this module and ``common`` do not import them)."""
+    raise SystemExit(0 if {"scipy.stats", "torch._inductor.compile_fx", "envs.render"} <= set(sys.modules) else 1)
+
+
+def test_pool_processes_find_the_preload_imported():
+    """The fork server takes none of its parent's ``sys.path`` (Python 3.11) and skips a name it
+    cannot import; a fork that had to import the toolkit itself would cost ~4 s more."""
+    common = importlib.import_module("common")
+    assert {"scipy.stats", "torch._inductor.compile_fx", "envs.render"} <= set(common.POOL_PRELOAD)
+    proc = common.pool_context().Process(target=exit_zero_if_preloaded)
+    proc.start()
+    proc.join(120)
+    assert proc.exitcode == 0
+
+
 def only_run_dir_named(out: Path, prefix: str) -> Path:
     dirs = [d for d in out.iterdir() if d.is_dir() and d.name.startswith(prefix)]
     assert len(dirs) == 1, dirs
