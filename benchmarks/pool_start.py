@@ -1,11 +1,11 @@
 """What starting one process of a recipe pool costs (``recipes/common.py``, ``_run_pool``):
 a new Python process that imports the recipe, against a fork of the pool's fork server
-(``pool_context``: it imported ``POOL_PRELOAD`` once), which then imports the rest of it.
+(``pool_context``: it imported the recipe and ``POOL_PRELOAD`` once).
 
     python benchmarks/pool_start.py [--recipe ship_steering_small] [--repeats 5]
 
 Each repeat starts one process of each kind, alternated, and waits for it; the process
-imports the recipe (a fork finds the preload imported) and exits. The fork server's own start (one
+imports the recipe (a fork finds it imported) and exits. The fork server's own start (one
 import) is timed apart. Prints seconds per process (median, min) and the ratio.
 """
 
@@ -33,8 +33,8 @@ def main() -> None:
     p.add_argument("--recipe", default="ship_steering_small")
     p.add_argument("--repeats", type=int, default=5)
     args = p.parse_args()
-    ctx = pool_context()
     t = time.perf_counter()
+    ctx = pool_context(args.recipe)
     first = ctx.Process(target=_import, args=(args.recipe,))
     first.start()
     first.join()

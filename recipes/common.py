@@ -8,6 +8,7 @@ import importlib
 import json
 import math
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import sys
 import time
@@ -233,7 +234,7 @@ def _run_pool(recipe: str, jobs: list[tuple[list[str], Path, Path]], workers: in
     The processes are forks of a ``multiprocessing`` fork server (``pool_context``): a new
     Python process spends ~4-7 s importing torch, tensordict and the toolkit, 10 times for 5
     settings x 2 shards (``docs/performance.md``)."""
-    ctx = pool_context()
+    ctx = pool_context(recipe)
     pending, running, done = list(jobs), [], {}
     try:
         while pending or running:
@@ -260,19 +261,32 @@ def _run_pool(recipe: str, jobs: list[tuple[list[str], Path, Path]], workers: in
 
 POOL_PRELOAD = ("hcgl_torch", "envs", "envs.render", "scipy.stats", "torch.utils.tensorboard",
                 "torch._inductor.compile_fx")
-"""What the pool's fork server imports once for all its forks: the toolkit and what a recipe
-run imports later (plots, confidence intervals, event files, the masked engine's compiler).
-Installed packages only: the server of Python 3.11 does not take its parent's ``sys.path``
-(it leaves ``sys_path`` unused), so it would not find a recipe module, and it skips a name it
-cannot import without a word (``tests/test_recipes.py`` checks that each one imports)."""
+"""What the pool's fork server imports once for all its forks, besides the recipe: the toolkit
+and what a recipe run imports later (plots, confidence intervals, event files, the masked
+engine's compiler)."""
 
 
-def pool_context() -> multiprocessing.context.ForkServerContext:
+def pool_context(recipe: str) -> multiprocessing.context.ForkServerContext:
     """The ``multiprocessing`` context of recipe pools: forks of a fork server that imported
-    ``POOL_PRELOAD``. The server starts fresh (it has run no torch op, so no thread pool is
-    copied into the forks); the preload applies where the server is not running yet."""
+    ``recipe`` and ``POOL_PRELOAD`` from this checkout. The server starts fresh (it has run no
+    torch op, so no thread pool is copied into the forks); where it is running already, it
+    keeps what it imported.
+
+    The server gets the recipes folder and the repository on ``PYTHONPATH``: Python 3.11's
+    server leaves its parent's ``sys.path`` unused, and skips a module it cannot import
+    without a word, so the forks would import the recipe themselves (~4 s each), or the
+    toolkit of another checkout than the parent's."""
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(list(POOL_PRELOAD))
+    ctx.set_forkserver_preload([recipe, *POOL_PRELOAD])
+    before = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT / "recipes"), str(ROOT), *filter(None, [before])])
+    try:
+        multiprocessing.forkserver.ensure_running()
+    finally:
+        if before is None:
+            del os.environ["PYTHONPATH"]
+        else:
+            os.environ["PYTHONPATH"] = before
     return ctx
 
 

@@ -247,17 +247,18 @@ def test_several_settings_run_as_one_pool_of_shards(tmp_path, capsys):
 
 
 def exit_zero_if_preloaded() -> None:
-    """A pool process's target: exit 0 where the fork server had imported what a recipe run
-    imports only later (this module and ``common`` do not import them)."""
-    raise SystemExit(0 if {"scipy.stats", "torch._inductor.compile_fx", "envs.render"} <= set(sys.modules) else 1)
+    """A pool process's target: exit 0 where the fork server had imported the recipe, from
+    this checkout, and what a recipe run imports only later (this module and ``common`` do
+    not import them)."""
+    later = {"ship_steering_small", "scipy.stats", "torch._inductor.compile_fx", "envs.render"}
+    here = Path(sys.modules["hcgl_torch"].__file__).is_relative_to(RECIPES.parent)
+    raise SystemExit(0 if later <= set(sys.modules) and here else 1)
 
 
-def test_pool_processes_find_the_preload_imported():
+def test_pool_processes_find_the_recipe_imported():
     """The fork server takes none of its parent's ``sys.path`` (Python 3.11) and skips a name it
-    cannot import; a fork that had to import the toolkit itself would cost ~4 s more."""
-    common = importlib.import_module("common")
-    assert {"scipy.stats", "torch._inductor.compile_fx", "envs.render"} <= set(common.POOL_PRELOAD)
-    proc = common.pool_context().Process(target=exit_zero_if_preloaded)
+    cannot import; a fork that had to import the recipe itself would cost ~4 s more."""
+    proc = importlib.import_module("common").pool_context("ship_steering_small").Process(target=exit_zero_if_preloaded)
     proc.start()
     proc.join(120)
     assert proc.exitcode == 0
