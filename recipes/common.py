@@ -241,7 +241,8 @@ def _run_pool(recipe: str, jobs: list[tuple[list[str], Path, Path]], workers: in
             while pending and len(running) < workers:
                 argv, out, log = pending.pop(0)
                 before = {p for p in out.iterdir() if p.is_dir()}
-                proc = ctx.Process(target=_run_recipe, args=(recipe, argv, str(log)), name=f"{recipe} {log.parent}")
+                proc = ctx.Process(target=_run_recipe, args=(recipe, argv, str(log), os.environ.get("PYTHONPATH")),
+                                   name=f"{recipe} {log.parent}")
                 proc.start()
                 running.append((proc, out, log, before))
             time.sleep(0.1)
@@ -290,9 +291,15 @@ def pool_context(recipe: str) -> multiprocessing.context.ForkServerContext:
     return ctx
 
 
-def _run_recipe(recipe: str, argv: list[str], log: str) -> None:
+def _run_recipe(recipe: str, argv: list[str], log: str, pythonpath: str | None) -> None:
     """A pool process: ``recipe.main(argv)`` with stdout and stderr in ``log``, then the exit
-    handlers a finished Python process runs (a fork leaves through ``os._exit``)."""
+    handlers a finished Python process runs (a fork leaves through ``os._exit``). Its
+    ``PYTHONPATH`` is the parent's ``pythonpath`` again (the server's had the recipes folder),
+    for the processes it starts, e.g. inductor's compile workers."""
+    if pythonpath is None:
+        os.environ.pop("PYTHONPATH", None)
+    else:
+        os.environ["PYTHONPATH"] = pythonpath
     fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
