@@ -2,9 +2,10 @@
 
     python benchmarks/gpomdp_fit.py [--runs 20] [--envs 50] [--long 2000] [--short 100]
 
-The low levels of the Ghavamzadeh graph keep per-step statistics ``[R, T, d]`` (d = 750
-tile weights), with T the longest sub-episode any run has had since the arrays were last
-freed, which during learning with E > 1 is never. Runs fit at different cycles, one at a
+The low levels of the Ghavamzadeh graph keep per-step statistics of d = 751 numbers per run
+and step index of its batch (``StepSums``; before, one ``[R, T, d]`` array with T the longest
+sub-episode any run had had since it was last freed, which during learning with E > 1 was
+never). Runs fit at different cycles, one at a
 time. This fills run 0 with one ``--long`` segment still in flight and every other run with
 ``--envs`` closed ``--short`` segments, then times ``fit`` of run 1 alone (median of
 ``--repeats``; the statistics are restored before each repeat).
@@ -59,7 +60,7 @@ def main() -> None:
     fit_mask[1] = True
     ms = median_fit_ms(agent, fit_mask, args.repeats)
     print(f"torch {torch.__version__}, {args.threads} thread(s); R x E = {args.runs} x {args.envs}, d = "
-          f"{agent.policy.n_params}, arrays T = {agent._a.shape[1]}, fitting run's segments T = {args.short}")
+          f"{agent.policy.n_params}, per-step rows {agent.sums.rows_in_use}, fitting run's segments T = {args.short}")
     print(f"one run's fit: {ms:.2f} ms (median of {args.repeats})")
 
 

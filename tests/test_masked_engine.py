@@ -430,9 +430,11 @@ def test_masked_flat_gpomdp_equals_runner(monkeypatch, estimator, fit_rows, shor
         assert int(x.agent._used.max()) > short_steps
     for name in ("weights", "std"):
         torch.testing.assert_close(getattr(x.agent.policy, name), getattr(y.agent.policy, name), rtol=1e-4, atol=1e-6)
-    for name in ("_a", "_b") + (("_c",) if estimator == "correct" else ()):
-        want, got = getattr(x.agent, name), getattr(y.agent, name)  # as long as their batch (or longer)
-        n = min(want.shape[1], got.shape[1])
-        torch.testing.assert_close(got[:, :n], want[:, :n], rtol=1e-5, atol=1e-6)
-        assert not want[:, n:].any() and not got[:, n:].any() and n >= int(x.agent._used.max())
+    assert torch.equal(x.agent._used, y.agent._used)
+    runs, n = torch.arange(x.agent.runs), int(x.agent._used.max())
+    # rows for the steps each run's batch reached (a segment carried over a fit reached only its later ones)
+    assert 0 < y.agent.sums.rows_in_use <= x.agent.sums.rows_in_use <= int(x.agent._used.sum())
+    for want, got in zip(x.agent.sums.dense(runs, n + 5), y.agent.sums.dense(runs, n + 5), strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+        assert not want[:, n:].any()
     assert not torch.equal(x.agent.policy.weights, torch.zeros_like(x.agent.policy.weights))  # it learned

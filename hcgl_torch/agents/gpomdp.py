@@ -7,9 +7,10 @@ the segment start): ``rho_it = gamma^t r_it``, ``G_it = sum_{k<=t} grad log pi(a
 ``estimator="correct"``: ``grad = (1/N) sum_i sum_t G_it (rho_it - b_t)``, accumulated online
 per run and step index as ``A_t = sum_i rho_it G_it^2``, ``B_t = sum_i G_it^2``,
 ``C_t = sum_i G_it`` and ``P = sum_it G_it rho_it``, so that
-``grad = (P - sum_t (A_t / B_t) C_t) / N``. Memory: ``3 R T_max d`` numbers plus one such
-temporary at the fit (``T_max``: the longest segment of the batch, grown lazily by doubling up
-to 1024 steps, then in steps of 1024), never ``R N T d``.
+``grad = (P - sum_t (A_t / B_t) C_t) / N``. Memory: ``3 d`` numbers per (run, step index)
+that the run's current batch reached (:class:`~hcgl_torch.agents.step_sums.StepSums`: ``3 d
+sum_r T_r``, ``T_r`` the longest segment of run r's batch), plus ``3 n T d`` at a fit of n runs,
+never ``R N T d``.
 
 ``estimator="2018"``: the estimator the original executed (a missing array copy made every
 stored partial score alias the final one): ``grad = (1/N) sum_i G_{i,T_i} sum_t (rho_it - b_t)``;
@@ -37,6 +38,7 @@ from torch import Tensor
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.black_box import as_mask, grow_slots, transition_reward
 from hcgl_torch.agents.policies import DiagonalGaussianPolicy
+from hcgl_torch.agents.step_sums import StepSums
 from hcgl_torch.agents.steps import StepRule, as_step
 from hcgl_torch.rng import RunRNG
 
@@ -107,9 +109,7 @@ class GPOMDP(Agent):
         self._segments = torch.zeros(R, dtype=torch.int64, device=dev)
         # per run: step indices < _used hold data in A, B, C (what a fit reads and resets)
         self._used = torch.zeros(R, dtype=torch.int64, device=dev)
-        self._a = torch.zeros(R, 0, d, dtype=dt, device=dev)
-        self._b = torch.zeros(R, 0, d, dtype=dt, device=dev)
-        self._c = torch.zeros(R, 0, d, dtype=dt, device=dev) if self.estimator == "correct" else None
+        self.sums = StepSums(R, d, 3 if self.estimator == "correct" else 2, dt, dev)  # A, B (, C)
         self._p = torch.zeros(R, d, dtype=dt, device=dev)
         self._cap = 0  # 2018: per-segment buffers
         self._seg_g = torch.zeros(R, 0, d, dtype=dt, device=dev)
@@ -144,12 +144,10 @@ class GPOMDP(Agent):
         t = self._t.view(-1).index_select(0, rows)
         disc = self._disc.view(-1).index_select(0, rows)
         rho = disc * r
-        self._grow(int(t.max()) + 1)
         g2 = g**2
-        self._a.index_put_((run, t), rho.unsqueeze(-1) * g2, accumulate=True)
-        self._b.index_put_((run, t), g2, accumulate=True)
-        if self._c is not None:
-            self._c.index_put_((run, t), g, accumulate=True)
+        correct = self.estimator == "correct"
+        self.sums.add(run, t, [rho.unsqueeze(-1) * g2, g2] + ([g] if correct else []))
+        if correct:
             self._p.index_add_(0, run, g * rho.unsqueeze(-1))
         self._s.view(-1).index_add_(0, rows, rho)
         self._used.scatter_reduce_(0, run, t + 1, reduce="amax")
@@ -183,17 +181,16 @@ class GPOMDP(Agent):
         segments = self._segments.index_select(0, runs)
         n = segments.to(self.dtype).unsqueeze(-1)
         p = self._p.index_select(0, runs)
-        if self._a.shape[1] == 0 or runs.numel() == 0:
+        if runs.numel() == 0:
             return torch.zeros_like(p)
-        # the arrays are as long as the longest segment seen; these runs' data may be shorter
         used = int(self._used.index_select(0, runs).max())
         if used == 0:
             return torch.zeros_like(p)
-        a, b = self._a[:, :used], self._b[:, :used]
-        base = a.index_select(0, runs) / b.index_select(0, runs)  # [n, T, d]
+        a, b, *c = self.sums.dense(runs, used)  # [n, T, d] each
+        base = a.div_(b)
         base.masked_fill_(~torch.isfinite(base), 0.0)
-        if self._c is not None:
-            return (p - base.mul_(self._c[:, :used].index_select(0, runs)).sum(1)) / n
+        if c:
+            return (p - base.mul_(c[0]).sum(1)) / n
         seg_g, seg_t = self._seg_g.index_select(0, runs), self._seg_t.index_select(0, runs)
         valid = torch.arange(self._cap, device=n.device).unsqueeze(0) < segments.unsqueeze(1)
         cum = base.cumsum_(1)  # cum[t] = sum_{k<=t} b_k
@@ -206,23 +203,12 @@ class GPOMDP(Agent):
         return self.policy.get_flat().norm(dim=-1)
 
     # ------------------------------------------------------------------ helpers
-    def _grow(self, length: int) -> None:
-        """Grow the per-step accumulators to at least ``length`` step indices (doubling)."""
-        have = self._a.shape[1]
-        if length <= have:
-            return
-        new = max(length, min(2 * have, have + 1024), 16)
-        self._a = grow_slots(self._a, new - have)
-        self._b = grow_slots(self._b, new - have)
-        if self._c is not None:
-            self._c = grow_slots(self._c, new - have)
-
     def _close(self, end: Tensor) -> None:
         """End the segments of the elements in ``end [R, E]`` and restart their statistics."""
         r_idx, e_idx = end.nonzero(as_tuple=True)
         if r_idx.numel() == 0:
             return
-        if self._c is None:  # 2018: keep (G_T, sum rho, T) per segment
+        if self.estimator == "2018":  # keep (G_T, sum rho, T) per segment
             k = end.sum(1)
             need = int((self._segments + k).max())
             if need > self._cap:
@@ -245,15 +231,7 @@ class GPOMDP(Agent):
 
     def _reset_runs(self, run_mask: Tensor, rows: Tensor) -> None:
         """Clear the batch statistics of the runs in ``run_mask`` (``rows``: their indices)."""
-        used = int(self._used.index_select(0, rows).max()) if rows.numel() else 0
-        for buf in (self._a, self._b, self._c):
-            if buf is not None:
-                buf[:, :used].index_fill_(0, rows, 0.0)
+        self.sums.drop(rows)
         self._p.index_fill_(0, rows, 0.0)
         self._used.index_fill_(0, rows, 0)
         self._segments = torch.where(run_mask, torch.zeros_like(self._segments), self._segments)
-        if not bool((self._t > 0).any()) and not bool((self._segments > 0).any()):
-            self._a, self._b = self._a[:, :0], self._b[:, :0]  # free the per-step arrays
-            self._used.zero_()
-            if self._c is not None:
-                self._c = self._c[:, :0]

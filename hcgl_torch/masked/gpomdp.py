@@ -64,10 +64,10 @@ class MaskedGPOMDP(MaskedAgent):
     def enter(self) -> dict[str, Tensor]:
         st = super().enter()
         a, d = self.agent, self.d
-        tab = a._a.new_zeros(self.runs, self.steps, len(self.sums) * d + 1)  # all tags 0: generation 0
-        for i, k in enumerate(self.sums):
-            have = getattr(a, k)[:, :self.steps]
-            tab[:, :have.shape[1], i * d:(i + 1) * d] = have
+        tab = a._p.new_zeros(self.runs, self.steps, len(self.sums) * d + 1)  # all tags 0: generation 0
+        used = min(int(a._used.max()), self.steps)
+        for i, have in enumerate(a.sums.dense(torch.arange(self.runs), used)):
+            tab[:, :used, i * d:(i + 1) * d] = have
         st["_tab"], st["_gen"] = tab, torch.zeros(self.runs, dtype=tab.dtype)
         st["_g"] = st["_g"].reshape(self.runs * self.envs, d)  # see store
         return st
@@ -76,11 +76,10 @@ class MaskedGPOMDP(MaskedAgent):
         super().exit(st)
         a, d = self.agent, self.d
         a._g = st["_g"].reshape(self.runs, self.envs, d)
-        # the event-driven agent's sums are as long as its batches' longest segment (it grows them)
+        # the event-driven agent keeps each run's sums up to its batch's longest segment
         tab = st["_tab"][:, :int(st["_used"].max())]
         live = (tab[..., -1] == st["_gen"].unsqueeze(1)).unsqueeze(-1)
-        for i, k in enumerate(self.sums):
-            setattr(a, k, torch.where(live, tab[..., i * d:(i + 1) * d], 0.0))
+        a.sums.load([torch.where(live, tab[..., i * d:(i + 1) * d], 0.0) for i in range(len(self.sums))], a._used)
         if a.estimator == "2018":
             a._cap = self.slots + 1
 

@@ -1,0 +1,99 @@
+"""StepSums (GPOMDP's per-run, per-step sums as pool rows) and GPOMDP's memory with one long
+segment in flight."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from hcgl_torch.agents import GPOMDP, AdaptiveStep, DiagonalGaussianPolicy, Tiles
+from hcgl_torch.agents.step_sums import StepSums
+from hcgl_torch.rng import RunRNG
+
+F64 = torch.float64
+
+
+def random_adds(sums: StepSums, dense: list[torch.Tensor], n: int, T: int, gen: torch.Generator) -> None:
+    """The same adds into ``sums`` and into the dense reference ``[R, T, d]`` arrays."""
+    R = dense[0].shape[0]
+    run = torch.randint(R, (n,), generator=gen)
+    t = torch.randint(T, (n,), generator=gen)
+    values = [torch.randn(n, sums.d, generator=gen, dtype=F64) for _ in dense]
+    sums.add(run, t, values)
+    for x, v in zip(dense, values):
+        x.index_put_((run, t), v, accumulate=True)
+
+
+def test_step_sums_equal_dense_arrays_bitwise_and_reuse_rows() -> None:
+    R, d, T = 4, 3, 9
+    gen = torch.Generator().manual_seed(0)
+    sums = StepSums(R, d, 2, F64, torch.device("cpu"))
+    dense = [torch.zeros(R, T, d, dtype=F64) for _ in range(2)]
+    for _ in range(5):  # repeated pairs within one add and across adds
+        random_adds(sums, dense, 12, T, gen)
+    runs = torch.arange(R)
+    for got, want in zip(sums.dense(runs, T + 2), dense, strict=True):
+        assert torch.equal(got[:, :T], want) and not got[:, T:].any()
+    touched = int((dense[1] != 0).any(-1).sum())
+    assert sums.rows_in_use == touched  # one row per (run, step) reached, not R x T
+    capacity = sums.capacity
+    sums.drop(torch.tensor([1, 3]))
+    for x in dense:
+        x[[1, 3]] = 0.0
+    assert sums.rows_in_use == int((dense[1] != 0).any(-1).sum())
+    random_adds(sums, dense, 12, T, gen)  # handed-back rows are reused, zeroed
+    assert sums.capacity == capacity
+    for got, want in zip(sums.dense(torch.tensor([3, 0]), T), dense):
+        assert torch.equal(got, want[[3, 0]])
+    sums.drop(runs)
+    assert sums.rows_in_use == 0 and sums.capacity == 1  # everything freed
+
+
+def test_step_sums_load_round_trip() -> None:
+    R, d, T = 3, 2, 6
+    gen = torch.Generator().manual_seed(1)
+    used = torch.tensor([4, 0, 6])
+    arrays = [torch.randn(R, T, d, generator=gen, dtype=F64) for _ in range(3)]
+    live = (torch.arange(T) < used.unsqueeze(1)).unsqueeze(-1)
+    arrays = [torch.where(live, x, 0.0) for x in arrays]
+    sums = StepSums(R, d, 3, F64, torch.device("cpu"))
+    arrays[0][2, 1] = arrays[1][2, 1] = arrays[2][2, 1] = 0.0  # a zero row reads the same without a row
+    sums.load(arrays, used)
+    assert sums.rows_in_use == 9
+    for got, want in zip(sums.dense(torch.arange(R), T), arrays, strict=True):
+        assert torch.equal(got, want)
+
+
+def long_and_short(runs: int = 6, envs: int = 4, long: int = 300, short: int = 10) -> GPOMDP:
+    """Run 0 holds one ``long`` segment in flight; every other run stores ``envs`` closed
+    ``short`` segments (the shape of ship big Ghavamzadeh's low levels)."""
+    tiles = Tiles(2, [3, 3, 4], [0.0, 0.0, -torch.pi], [150.0, 150.0, torch.pi])
+    agent = GPOMDP(DiagonalGaussianPolicy(tiles, std_init=3e-2, action_dim=1), AdaptiveStep(1e-2), runs=runs,
+                   gamma=0.99, dtype=F64)
+    agent.setup(3, 1, envs, RunRNG(torch.arange(runs)))
+    gen = torch.Generator().manual_seed(0)
+    for t in range(long):
+        mask = torch.zeros(runs, envs, dtype=torch.bool)
+        mask[0, 0] = True
+        mask[1:] = t < short
+        last = torch.zeros(runs, envs, dtype=torch.bool)
+        last[1:] = t == short - 1
+        obs = torch.rand(runs, envs, 3, generator=gen) * torch.tensor([150.0, 150.0, 6.0]) - 3.0
+        agent.store(TensorDict(observation=obs, action=torch.randn(runs, envs, 1, generator=gen) * 0.03,
+                               reward=-torch.rand(runs, envs, generator=gen), last=last,
+                               batch_size=[runs, envs]), mask)
+    return agent
+
+
+def test_gpomdp_keeps_each_runs_steps_only_and_frees_them_at_its_fit() -> None:
+    agent = long_and_short()
+    R, long, short = agent.runs, 300, 10
+    assert agent.sums.rows_in_use == long + (R - 1) * short  # a dense array held R x long rows
+    before = agent.policy.get_flat().clone()
+    agent.fit(torch.arange(R) > 0)
+    assert agent.sums.rows_in_use == long  # the short runs' rows handed back, the long one kept
+    after = agent.policy.get_flat()
+    assert after[0].equal(before[0]) and not after[1:].eq(before[1:]).all(-1).any()
+    agent.fit(torch.arange(R) == 0)  # the long segment, still in flight, counts in the next batch
+    assert agent.sums.rows_in_use == 0 and agent.sums.capacity == 1
+
