@@ -67,8 +67,8 @@ class StepSums:
         """The sums of ``runs [n]`` at step indices ``< length`` as ``[n, length, d]`` arrays
         (zero where a run has no row)."""
         have = min(length, self.rows.shape[1])
-        idx = self.rows.index_select(0, runs)[:, :have]
-        out = [pool[idx] for pool in self.pools]
+        idx = self.rows.index_select(0, runs)[:, :have].reshape(-1)
+        out = [pool.index_select(0, idx).view(runs.numel(), have, self.d) for pool in self.pools]
         if have < length:
             out = [torch.cat([x, x.new_zeros(x.shape[0], length - have, self.d)], 1) for x in out]
         return out
