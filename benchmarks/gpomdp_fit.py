@@ -5,10 +5,10 @@
 The low levels of the Ghavamzadeh graph keep per-step statistics of d = 751 numbers per run
 and step index of its batch (``StepSums``; before, one ``[R, T, d]`` array with T the longest
 sub-episode any run had had since it was last freed, which during learning with E > 1 was
-never). Runs fit at different cycles, one at a
-time. This fills run 0 with one ``--long`` segment still in flight and every other run with
-``--envs`` closed ``--short`` segments, then times ``fit`` of run 1 alone (median of
-``--repeats``; the statistics are restored before each repeat).
+never). Runs fit at different cycles, one at a time. This fills run 0 with one ``--long``
+segment still in flight and every other run with ``--envs`` closed ``--short`` segments,
+then times ``fit`` of run 1 alone (median of ``--repeats``; the statistics are restored
+before each repeat).
 """
 
 from __future__ import annotations

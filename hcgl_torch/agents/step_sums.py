@@ -18,6 +18,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from hcgl_torch.agents.black_box import grow_slots
+
 
 class StepSums:
     """``k`` sums of ``d`` numbers per (run, step index), stored as pool rows.
@@ -109,7 +111,7 @@ class StepSums:
         have = self.rows.shape[1]
         if length > have:
             new = max(length, 2 * have, 16)
-            self.rows = torch.cat([self.rows, self.rows.new_zeros(self.runs, new - have)], 1)
+            self.rows = grow_slots(self.rows, new - have)
 
     def _take(self, n: int) -> Tensor:
         """``n`` zero pool rows: handed-back ones first, then new ones (the pools grow by doubling)."""

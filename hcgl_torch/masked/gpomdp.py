@@ -41,7 +41,8 @@ class MaskedGPOMDP(MaskedAgent):
     def __init__(self, agent, envs: int, steps: int, segments: int) -> None:  # noqa: ANN001, D107
         super().__init__(agent, envs, steps, segments)
         self.d = agent.policy.n_params
-        self.sums = ("_a", "_b", "_c") if agent.estimator == "correct" else ("_a", "_b")
+        self.correct = agent.estimator == "correct"  # C_t too
+        self.k = 3 if self.correct else 2  # sums per step: A_t, B_t (, C_t)
         # a Gaussian policy's noise is drawn for the emitting elements alone (act): constants
         # of the compiled cycle, the draw's shape and index hashes (RunRNG.normal_at)
         policy = agent.policy
@@ -64,7 +65,7 @@ class MaskedGPOMDP(MaskedAgent):
     def enter(self) -> dict[str, Tensor]:
         st = super().enter()
         a, d = self.agent, self.d
-        tab = a._p.new_zeros(self.runs, self.steps, len(self.sums) * d + 1)  # all tags 0: generation 0
+        tab = a._p.new_zeros(self.runs, self.steps, self.k * d + 1)  # all tags 0: generation 0
         used = min(int(a._used.max()), self.steps)
         for i, have in enumerate(a.sums.dense(torch.arange(self.runs), used)):
             tab[:, :used, i * d:(i + 1) * d] = have
@@ -79,7 +80,7 @@ class MaskedGPOMDP(MaskedAgent):
         # the event-driven agent keeps each run's sums up to its batch's longest segment
         tab = st["_tab"][:, :int(st["_used"].max())]
         live = (tab[..., -1] == st["_gen"].unsqueeze(1)).unsqueeze(-1)
-        a.sums.load([torch.where(live, tab[..., i * d:(i + 1) * d], 0.0) for i in range(len(self.sums))], a._used)
+        a.sums.load([torch.where(live, tab[..., i * d:(i + 1) * d], 0.0) for i in range(self.k)], a._used)
         if a.estimator == "2018":
             a._cap = self.slots + 1
 
@@ -109,10 +110,10 @@ class MaskedGPOMDP(MaskedAgent):
         st["overflow"] = st["overflow"] | (mask & (t >= self.steps)).any()
         G2 = G * G
         r2 = rho.reshape(-1, 1)
-        columns = [r2 * G2, G2] + ([G] if "_c" in self.sums else [])
+        columns = [r2 * G2, G2] + ([G] if self.correct else [])
         owner = torch.arange(R).repeat_interleave(E)  # each element's run
         self._add(st, owner, t.clamp(max=self.steps - 1), [torch.where(m, c, 0.0) for c in columns])
-        if "_c" in self.sums:
+        if self.correct:
             # added element by element, in the event-driven agent's order (index_add_)
             st["_p"] = st["_p"].index_add(0, owner, torch.where(m, G * r2, 0.0))
         st["_s"] = torch.where(mask, st["_s"] + rho, st["_s"])
@@ -185,7 +186,7 @@ class MaskedGPOMDP(MaskedAgent):
         base = torch.where(live & torch.isfinite(base), base, 0.0)  # stale rows: 0 / 0
         segments = st["_segments"].index_select(0, rows)
         n = segments.clamp(min=1).to(base.dtype).unsqueeze(-1)
-        if "_c" in self.sums:
+        if self.correct:
             return (st["_p"].index_select(0, rows) - (base * tab[..., 2 * d:3 * d]).sum(1)) / n
         seg_g = self.slots_of(st["_seg_g"]).index_select(0, rows)
         valid = torch.arange(seg_g.shape[1]).unsqueeze(0) < segments.unsqueeze(1)
