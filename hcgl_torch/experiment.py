@@ -47,6 +47,13 @@ class ExperimentConfig:
     seed: int = 0
     out: str = "runs"
     options: dict = field(default_factory=dict)
+    args: dict = field(default_factory=dict)  # the recipe's parsed command line (what --resume reads back)
+
+
+# options that cannot change a run's numbers: a resumed run may use other values
+NEUTRAL_OPTIONS = {"threads"}
+# with the Runner engine, compiling only the env step computes the same numbers (tests/test_cli.py)
+NEUTRAL_WITH_RUNNER = {"compile", "masked_compile", "masked_reset_pass"}
 
 
 def t_interval(values: torch.Tensor, confidence: float = 0.95) -> tuple[float, float]:
@@ -119,6 +126,9 @@ class Experiment:
         resume into this folder (its ``checkpoint.pt``) instead of making a new one.
     progress:
         show a progress bar.
+    j_range:
+        the possible range ``(low, high)`` of J (``None``: unbounded), which the plots' CI
+        bands are clipped to; L's is ``[0, env.horizon]``.
 
     With ``config.options["async_epochs"] = K > 0`` each run goes through K epochs on its
     own (:meth:`~hcgl_torch.runner.Runner.run_epochs`) between checkpoints, which are then
@@ -132,8 +142,9 @@ class Experiment:
                  before_epoch: Callable[[int, ControlGraph], None] | None = None,
                  trajectories: Callable[[Runner, Path], None] | None = None,
                  learn_callback: Callable | None = None, run_dir: str | Path | None = None,
-                 progress: bool = True) -> None:
+                 progress: bool = True, j_range: tuple[float | None, float | None] = (None, None)) -> None:
         self.config, self.env, self.graph = config, env, graph
+        self.j_range = list(j_range)
         self.before_epoch, self.trajectories, self.progress = before_epoch, trajectories, progress
         self.learn_callback = learn_callback
         # options are checked before a run folder is made, so a rejected config leaves none behind
@@ -183,14 +194,15 @@ class Experiment:
         if self.resumed:
             start = self._load_checkpoint()
         else:
-            self._write_config()
             self.graph.render(self.dir / "graph")
+        self._write_config()  # on resume too: the folder's config.json then says how many epochs it has
         bar = None
         summary = None
-        if self.progress:
+        if self.progress:  # counts the learning epochs (epoch 0, the evaluation before learning, is not one)
             from tqdm import tqdm
 
-            bar = tqdm(total=cfg.epochs + 1, initial=start, desc=f"{cfg.experiment}/{cfg.setting}", unit="epoch")
+            bar = tqdm(total=cfg.epochs, initial=max(0, start - 1), desc=f"{cfg.experiment}/{cfg.setting}",
+                       unit="epoch")
         epoch = start
         while epoch <= cfg.epochs:
             t0 = time.perf_counter()
@@ -219,7 +231,7 @@ class Experiment:
             if bar is not None:
                 rate = (self.runner.total_steps - steps0) / max(dt, 1e-9)
                 bar.set_postfix(J=f"{stats.J.mean():.2f}", L=f"{stats.L.mean():.0f}", steps_s=f"{rate:,.0f}")
-                bar.update(len(epochs))
+                bar.update(len([e for e in epochs if e > 0]))
         if bar is not None:
             bar.close()
         if summary is None:  # resumed after the last epoch: nothing ran, write once
@@ -264,11 +276,22 @@ class Experiment:
 
     # ------------------------------------------------------------------ outputs
     def _write_config(self) -> None:
-        data = asdict(self.config)
-        data.update(versions=package_versions(), git_commit=git_commit(), started=datetime.now().isoformat(),
-                    batch_size=list(self.env.batch_size),
-                    blocks=[f"{b.name}: {b.describe()}" for b in self.graph.all_blocks])
-        (self.dir / "config.json").write_text(json.dumps(data, indent=2, default=str))
+        """``config.json``; a resumed run keeps the saved one, with its epochs (and command line's)
+        brought up to this run's and the resume recorded."""
+        path = self.dir / "config.json"
+        if self.resumed and path.exists():
+            data = json.loads(path.read_text())
+            data["epochs"] = self.config.epochs
+            if "args" in data:
+                data["args"]["epochs"] = self.config.epochs
+            data.setdefault("resumed", []).append({"at": datetime.now().isoformat(), "git_commit": git_commit(),
+                                                   "epochs": self.config.epochs})
+        else:
+            data = asdict(self.config)
+            data.update(versions=package_versions(), git_commit=git_commit(), started=datetime.now().isoformat(),
+                        batch_size=list(self.env.batch_size),
+                        blocks=[f"{b.name}: {b.describe()}" for b in self.graph.all_blocks])
+        path.write_text(json.dumps(data, indent=2, default=str))
 
     def _write_results(self) -> dict:
         write_metrics(self.dir, self.metrics)
@@ -282,6 +305,7 @@ class Experiment:
         # the cycles of the slowest run counting only those in which it had a live element:
         # what a runner letting every run go through its phases on its own would need
         summary["slowest_run_cycles"] = int(self.runner.run_cycles.max())
+        summary["J_range"], summary["L_range"] = self.j_range, [0, getattr(type(self.env), "horizon", None)]
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
         plot_curves({self.config.setting: summary}, self.dir)
         return summary
@@ -302,7 +326,9 @@ class Experiment:
         tmp.replace(self.dir / "checkpoint.pt")
 
     def _check_same_config(self) -> None:
-        """A resumed run must continue the same experiment (only ``epochs`` and ``out`` may change)."""
+        """A resumed run must continue the same experiment: only ``epochs``, ``out``, the
+        command line as typed and the options that change no number
+        (:data:`NEUTRAL_OPTIONS`) may differ; the error names the keys that do."""
         path = self.dir / "config.json"
         if not path.exists():
             return
@@ -311,13 +337,18 @@ class Experiment:
         for config in (saved, current):  # folders from before these switches: in step, on the Runner
             config.get("options", {}).setdefault("async_epochs", 0)
             config.get("options", {}).setdefault("engine", "runner")
-        differ = [k for k, v in current.items() if k not in ("epochs", "out") and k in saved and saved[k] != v]
+        differ = [(k, saved[k], v) for k, v in current.items()
+                  if k not in ("epochs", "out", "args", "options") and k in saved and saved[k] != v]
+        old, new = saved.get("options", {}), current["options"]
+        neutral = NEUTRAL_OPTIONS | (NEUTRAL_WITH_RUNNER if new.get("engine") == "runner" else set())
+        differ += [(f"options.{k}", old.get(k), new.get(k)) for k in sorted(set(old) | set(new))
+                   if k not in neutral and old.get(k) != new.get(k)]
         if differ:
-            detail = ", ".join(f"{k}: saved {saved[k]!r}, now {current[k]!r}" for k in differ)
+            detail = ", ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in differ)
             raise ValueError(f"--resume {self.dir}: the configuration differs from the saved one ({detail})")
 
     def _load_checkpoint(self) -> int:
-        ckpt = torch.load(self.dir / "checkpoint.pt", weights_only=False)
+        ckpt = load_checkpoint(self.dir / "checkpoint.pt")
         self.graph.load_state_dict(ckpt["graph"])
         set_env_rng_state(self.env, ckpt["env_rng"])
         self.runner.epoch = ckpt["runner"]["epoch"]
@@ -328,6 +359,24 @@ class Experiment:
         self.metrics = [tuple(m) for m in ckpt["metrics"]]
         self.epoch_seconds = list(ckpt["epoch_seconds"])
         return int(ckpt["next_epoch"])
+
+
+class UnsafeCheckpointError(ValueError):
+    """A checkpoint that holds more than tensors, numbers, strings and containers."""
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """``torch.load`` of a run folder's checkpoint with ``weights_only=True``: tensors, numbers,
+    strings and containers only, so a folder received from someone else cannot run code on
+    resume. A checkpoint carrying any other pickled object is refused."""
+    import pickle
+
+    try:
+        return torch.load(path, weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise UnsafeCheckpointError(f"{path}: refused, it holds objects other than tensors, numbers, strings and "
+                                    f"containers, which loading would have to execute ({first})") from None
 
 
 def env_rng_state(env) -> dict | None:
@@ -371,26 +420,44 @@ def summarize(metrics: list[tuple[int, int, float, float]]) -> dict:
     return out
 
 
+METRIC_LABELS = {"J": "J (discounted return per evaluation episode)", "L": "L (episode length, steps)"}
+
+
 def plot_curves(summaries: dict[str, dict], folder: Path, prefix: str = "") -> list[Path]:
-    """J and L per epoch, mean with 95% CI band, one line per summary."""
+    """J and L per epoch, mean with 95% CI band, one line per summary; writes
+    ``folder/<prefix>J.png`` and ``<prefix>L.png``.
+
+    Epochs are integer ticks; a band is clipped to the metric's possible range where the
+    summary has one (``J_range`` / ``L_range``: ``[low, high]``, ``None`` for unbounded), as
+    the t-interval of a few runs may reach past it; the legend gives the number of runs."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
+    runs = {s.get("runs") for s in summaries.values()}
+    same_runs = len(runs) == 1
+    n_runs = next(iter(runs)) if same_runs else None
     paths = []
     for metric in ("J", "L"):
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
         for label, s in summaries.items():
             x = s["epochs"]
-            m = torch.tensor(s[f"{metric}_mean"])
-            c = torch.tensor(s[f"{metric}_ci"])
-            ax.plot(x, m, label=label)
-            ax.fill_between(x, m - c, m + c, alpha=0.25)
-        ax.set_xlabel("epoch")
-        ax.set_ylabel(metric)
+            m = torch.tensor(s[f"{metric}_mean"], dtype=torch.float64)
+            c = torch.tensor(s[f"{metric}_ci"], dtype=torch.float64)
+            low, high = (list(s.get(f"{metric}_range") or [None, None]) + [None, None])[:2]
+            lo = (m - c).clamp(min=low) if low is not None else m - c
+            hi = (m + c).clamp(max=high) if high is not None else m + c
+            line, = ax.plot(x, m, marker="o" if len(x) <= 12 else None, markersize=3,
+                            label=label if same_runs else f"{label} (n = {s.get('runs')} runs)")
+            ax.fill_between(x, lo, hi, alpha=0.25, color=line.get_color(), linewidth=0)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_xlabel("epoch (0: before learning)")
+        ax.set_ylabel(METRIC_LABELS[metric])
         ax.grid(alpha=0.3)
-        ax.legend()
+        title = "mean ± 95% CI" + (f", n = {n_runs} runs" if same_runs else "")
+        ax.legend(title=title, fontsize=8, title_fontsize=8)
         fig.tight_layout()
         path = Path(folder) / f"{prefix}{metric}.png"
         fig.savefig(path, dpi=120)

@@ -1,4 +1,5 @@
-"""What the recipes share: the command line and the ship-steering error block."""
+"""What the recipes share besides the command line (``cli``): running the experiment and
+printing its results, the worker pool, and the ship-steering error block."""
 
 from __future__ import annotations
 
@@ -12,17 +13,19 @@ import multiprocessing.forkserver
 import os
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from cli import (  # noqa: F401  (the parser part, re-exported for the recipes; it makes the repository importable)
+    ROOT,
+    RecipeParser,
+    base_parser,
+    print_results,
+    saved_args,
+)
+from cli import without_option as _without_option
 
-# recipes run as scripts from anywhere: make the repository importable
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from hcgl_torch.experiment import ExperimentConfig  # noqa: E402
+from hcgl_torch.experiment import ExperimentConfig
 
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:
@@ -39,120 +42,6 @@ def heading_and_distance(setpoint: torch.Tensor, observation: torch.Tensor) -> d
     dy = setpoint[..., 1:2] - observation[..., 1:2]
     dtheta = wrap_angle(torch.atan2(dy, dx) - observation[..., 2:3])
     return {"dtheta": dtheta, "distance": torch.sqrt(dx * dx + dy * dy)}
-
-
-class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows defaults, except ``None`` (an option whose default is spelled out in its help)."""
-
-    def _get_help_string(self, action: argparse.Action) -> str | None:
-        return action.help if action.default is None else super()._get_help_string(action)
-
-
-class RecipeParser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose ``--envs`` default may depend on ``--setting``, whose
-    setting-specific switches are refused (not silently ignored) where they do not apply, and
-    whose ``--setting`` may name several settings (``A,B`` or ``all``; ``args.settings`` lists
-    them, :func:`run_in_workers` runs them)."""
-
-    envs_by_setting: dict[str, int] | None = None
-    settings: list[str] = []
-
-    def __init__(self, *args, **kwargs) -> None:
-        # no abbreviations: run_in_workers rewrites options by their full names
-        super().__init__(*args, allow_abbrev=False, **kwargs)
-        self.scopes: dict[str, tuple[Callable[[argparse.Namespace], bool], str]] = {}
-
-    def scope(self, dest: str, applies: Callable[[argparse.Namespace], bool], where: str) -> None:
-        """Refuse a non-default value of option ``dest`` when ``applies(args)`` is False;
-        ``where`` names what it applies to, for the error message. With several settings,
-        the value must apply to one of them, and only those get it."""
-        self.scopes[dest] = (applies, where)
-
-    def parse_args(self, args=None, namespace=None):  # type: ignore[override]
-        ns = super().parse_args(args, namespace)
-        names = self.settings if ns.setting == "all" else [s for s in ns.setting.split(",") if s]
-        unknown = [s for s in names if s not in self.settings]
-        if unknown or not names or len(set(names)) != len(names):
-            self.error(f"--setting {ns.setting}: expected one of {', '.join(self.settings)}, several of them "
-                       "separated by commas (each once), or all")
-        ns.settings = names
-        if len(names) == 1:
-            ns.setting = names[0]
-            if ns.envs is None:
-                ns.envs = self.envs_by_setting[ns.setting]
-        for dest, (applies, where) in self.scopes.items():
-            value = getattr(ns, dest)
-            if value != self.get_default(dest) and not any(applies(self.for_setting(ns, s)) for s in names):
-                self.error(f"--{dest.replace('_', '-')} {value} applies only to {where}, "
-                           f"so with --setting {ns.setting} it would have no effect")
-        return ns
-
-    def for_setting(self, ns: argparse.Namespace, setting: str) -> argparse.Namespace:
-        """A copy of the parsed ``ns`` for one of its settings."""
-        return argparse.Namespace(**{**vars(ns), "setting": setting, "settings": [setting]})
-
-    def without_options_not_for(self, argv: list[str], ns: argparse.Namespace, setting: str) -> list[str]:
-        """``argv`` without the scoped switches set in ``ns`` that do not apply to ``setting``."""
-        one = self.for_setting(ns, setting)
-        for action in self._actions:
-            scoped = self.scopes.get(action.dest)
-            if scoped and getattr(ns, action.dest) != self.get_default(action.dest) and not scoped[0](one):
-                for name in action.option_strings:
-                    argv = _without_option(argv, name, takes_value=action.nargs != 0)
-        return argv
-
-
-def base_parser(description: str, settings: list[str], epochs: int, episodes: int, eval_episodes: int,
-                default_setting: str, envs: int | dict[str, int] = 1, rounds: bool = True,
-                masked_reset_pass: str = "when-needed") -> RecipeParser:
-    """The CLI every recipe shares; defaults reproduce the paper (``envs``/``rounds``: the
-    recipe's default E, one for all settings or per setting, and learning rounds; see
-    ``docs/results.md`` for why; ``masked_reset_pass``: the masked engine's default, by how
-    often the recipe's episodes start)."""
-    p = RecipeParser(description=description, formatter_class=_HelpFormatter)
-    p.settings = list(settings)
-    p.add_argument("--setting", default=default_setting, metavar="SETTING",
-                   help=f"which agent/graph to run: {', '.join(settings)}; several separated by commas, or all "
-                        "(each its own experiment and run folder, their processes scheduled on --workers)")
-    p.add_argument("--runs", type=int, default=100, help="independent runs R, batched in one process")
-    envs_help = "parallel environments E per run (1: the original's sequential protocol)"
-    if isinstance(envs, dict):
-        p.envs_by_setting = dict(envs)
-        envs_help += "; default per setting: " + ", ".join(f"{k} {v}" for k, v in envs.items())
-        envs = None
-    p.add_argument("--envs", type=int, default=envs, help=envs_help)
-    p.add_argument("--rounds", action=argparse.BooleanOptionalAction, default=rounds,
-                   help="with E > 1: learn in synchronous rounds of one episode per element (see Runner)")
-    p.add_argument("--epochs", type=int, default=epochs)
-    p.add_argument("--episodes", type=int, default=episodes, help="learning episodes per epoch and run")
-    p.add_argument("--eval-episodes", type=int, default=eval_episodes, help="evaluation episodes per run")
-    p.add_argument("--seed", type=int, default=0, help="run r uses seed + r")
-    p.add_argument("--out", default=str(ROOT / "runs"), help="folder receiving the run folder")
-    p.add_argument("--resume", default=None, metavar="FOLDER", help="continue an interrupted run")
-    p.add_argument("--evaluation", choices=["stochastic", "deterministic"], default="stochastic",
-                   help="evaluation policy: the paper's (stochastic) or the mean")
-    p.add_argument("--async-epochs", type=int, default=0, metavar="K",
-                   help="let every run go through K epochs on its own between checkpoints (fewer cycles: "
-                        "no run waits for the slowest; checkpoints every K epochs); 0: all runs in step")
-    p.add_argument("--engine", choices=["runner", "masked"], default="runner",
-                   help="runner: the event-driven Runner; masked: the whole cycle as one compiled, sync-free "
-                        "function (hcgl_torch.masked; GPOMDP/PGPE/RWR/REPS graphs)")
-    p.add_argument("--masked-compile", choices=["aot", "dynamo"], default="aot",
-                   help="--engine masked: compile the cycle ahead of time with AOTInductor (faster per cycle; "
-                        "packages cached in ~/.cache/hcgl_torch/aot) or with torch.compile")
-    p.add_argument("--masked-reset-pass", choices=["when-needed", "every-cycle"], default=masked_reset_pass,
-                   help="--engine masked: the reset pass only on cycles where an element starts an episode "
-                        "(torch.cond: for long episodes) or on every cycle, masked (for episodes that start on "
-                        "most cycles: no cond, and the state is computed in place); the same numbers")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
-                   help="torch.compile the env step with --engine runner, and the masked cycle with --engine "
-                        "masked (falls back to eager where compiling fails)")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.add_argument("--workers", type=int, default=1,
-                   help="processes sharing the runs (contiguous seeds, --threads split between them), merged "
-                        "into one run folder as recipes/merge_runs.py does: how one experiment uses several cores")
-    return p
 
 
 def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None,
@@ -312,29 +201,34 @@ def _run_recipe(recipe: str, argv: list[str], log: str, pythonpath: str | None) 
         sys.stderr.flush()
 
 
-def _without_option(argv: list[str], name: str, takes_value: bool = True) -> list[str]:
-    """``argv`` without ``name VALUE`` / ``name=VALUE`` (``name`` alone if not ``takes_value``)."""
-    out, skip = [], False
-    for a in argv:
-        if skip:
-            skip = False
-        elif a == name:
-            skip = takes_value
-        elif not a.startswith(name + "="):
-            out.append(a)
-    return out
-
-
 def config_from_args(experiment: str, args: argparse.Namespace, **options) -> ExperimentConfig:
     """The ExperimentConfig of parsed arguments (recipe-specific switches in ``options``)."""
     return ExperimentConfig(experiment=experiment, setting=args.setting, runs=args.runs, envs=args.envs,
                             epochs=args.epochs, episodes=args.episodes, eval_episodes=args.eval_episodes,
-                            seed=args.seed, out=args.out,
+                            seed=args.seed, out=args.out, args=saved_args(args),
                             options={"evaluation": args.evaluation, "threads": args.threads,
                                      "compile": args.compile, "rounds": args.rounds,
                                      "async_epochs": args.async_epochs, "engine": args.engine,
                                      "masked_compile": args.masked_compile,
                                      "masked_reset_pass": args.masked_reset_pass, **options})
+
+
+def run_experiment(parser: RecipeParser, args: argparse.Namespace, config: ExperimentConfig, env, graph,
+                   **kwargs) -> Path:
+    """Run the recipe's :class:`~hcgl_torch.experiment.Experiment` (``kwargs``: its hooks), then
+    print the run folder, the final J and L and the TensorBoard command. What the experiment
+    refuses before it makes a folder (an engine that does not support the graph, a resumed
+    folder of another configuration) is the parser's one-line error."""
+    from hcgl_torch import GraphError
+    from hcgl_torch.experiment import Experiment
+
+    try:
+        experiment = Experiment(config, env, graph, run_dir=args.resume, progress=not args.no_progress, **kwargs)
+    except (ValueError, GraphError) as e:
+        parser.error(str(e))
+    experiment.run()
+    print_results([experiment.dir])
+    return experiment.dir
 
 
 def compile_env_step(args: argparse.Namespace) -> bool:

@@ -9,12 +9,45 @@ level is frozen for the first learning epochs. Flat settings: REPS and RWR on th
 policy u = |w1| wrap(alpha - w0 x) + |w2| alpha_dot + |w3| beta_dot.
 """
 
+# ruff: noqa: E402  (the command line is parsed before the slow imports, so --help answers at once)
 from __future__ import annotations
+
+import argparse
+
+from cli import base_parser, nonnegative_int
+
+SETTINGS = ["H_RWR_RWR", "H_REPS_RWR", "REPS", "RWR"]
+J_RANGE = (None, 0.0)  # every reward is <= 0 (a cost, -10000 where the segway falls)
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The recipe's command line; its defaults are the paper's settings."""
+    parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=100, eval_episodes=100, default_setting="H_RWR_RWR",
+                         envs=25, experiment="segway", script="recipes/segway.py")
+    parser.add_argument("--high-frozen-epochs", type=nonnegative_int, default=2,
+                        help="learning epochs during which the high level is masked (does not fit)")
+    parser.scope("high_frozen_epochs", lambda a: a.setting.startswith("H_"), "the hierarchical settings (H_*)")
+    parser.add_argument("--dtype", choices=["float32", "float64"], default=None,
+                        help="the env's and agents' float dtype (default: float32)")
+    return parser
+
+
+if __name__ == "__main__":
+    make_parser().parse_args()  # --help, bad options: answered here, before torch is imported
 
 import math
 
 import torch
-from common import base_parser, compile_env_step, config_from_args, record_first_episodes, run_in_workers, wrap_angle
+from common import (
+    compile_env_step,
+    config_from_args,
+    env_dtype,
+    print_results,
+    record_first_episodes,
+    run_experiment,
+    run_in_workers,
+    wrap_angle,
+)
 
 from envs import SegwayLinearMotion
 from envs.render import render_segway_trajectories
@@ -27,9 +60,6 @@ from hcgl_torch.agents import (
     FunctionPolicy,
     GaussianDiagonalDistribution,
 )
-from hcgl_torch.experiment import Experiment
-
-SETTINGS = ["H_RWR_RWR", "H_REPS_RWR", "REPS", "RWR"]
 
 
 def angle_error(observation: torch.Tensor, alpha_ref: torch.Tensor) -> torch.Tensor:
@@ -94,18 +124,16 @@ def draw_trajectories(runner, folder) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=100, eval_episodes=100, default_setting="H_RWR_RWR",
-                         envs=25)
-    parser.add_argument("--high-frozen-epochs", type=int, default=2,
-                        help="learning epochs during which the high level is masked (does not fit)")
-    parser.scope("high_frozen_epochs", lambda a: a.setting.startswith("H_"), "the hierarchical settings (H_*)")
+    parser = make_parser()
     args = parser.parse_args(argv)
-    if run_in_workers(__file__, args, argv, parser):
+    folders = run_in_workers(__file__, args, argv, parser)
+    if folders:
+        print_results(folders)
         return
     torch.set_num_threads(args.threads)
 
-    env = SegwayLinearMotion(batch_size=[args.runs, args.envs], seed=args.seed,
-                          compile_step=compile_env_step(args))
+    env = SegwayLinearMotion(batch_size=[args.runs, args.envs], seed=args.seed, dtype=env_dtype(args, ()),
+                             compile_step=compile_env_step(args))
     hierarchical = args.setting.startswith("H_")
     graph = (hierarchical_graph if hierarchical else flat_graph)(env, args.runs, args.setting)
 
@@ -115,8 +143,8 @@ def main(argv: list[str] | None = None) -> None:
             graph.block("high").set_frozen(epoch <= args.high_frozen_epochs, runs)
 
     config = config_from_args("segway", args, high_frozen_epochs=args.high_frozen_epochs)
-    Experiment(config, env, graph, before_epoch=unfreeze_high, trajectories=draw_trajectories,
-               run_dir=args.resume, progress=not args.no_progress).run()
+    run_experiment(parser, args, config, env, graph, before_epoch=unfreeze_high, trajectories=draw_trajectories,
+                   j_range=J_RANGE)
 
 
 if __name__ == "__main__":

@@ -9,22 +9,58 @@ option's local frame (a sample-and-hold latches the option's origin, a rototrans
 the state).
 """
 
+# ruff: noqa: E402  (the command line is parsed before the slow imports, so --help answers at once)
 from __future__ import annotations
 
 import argparse
+
+from cli import base_parser
+
+SETTINGS = ["H_GPOMDP_PGPE", "ghavamzadeh"]
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The recipe's command line; its defaults are the paper's settings."""
+    parser = base_parser(__doc__, SETTINGS, epochs=50, episodes=800, eval_episodes=50,
+                         default_setting="H_GPOMDP_PGPE", envs=50, rounds=False, experiment="ship_big",
+                         script="recipes/ship_steering_big.py")
+    parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
+                        help="GPOMDP gradient (H: the high level; ghavamzadeh: the low levels): "
+                             "the original's executed estimator or the correct one")
+    parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",
+                        help="high-level reward discount counted from the episode (original) or option start; "
+                             "ghavamzadeh's accumulator has gamma 1, so there both modes are the same")
+    parser.add_argument("--heading", choices=["original", "fixed"], default="original",
+                        help="ghavamzadeh low-level heading error: the original's stale convention or fixed")
+    parser.add_argument("--dtype", choices=["float32", "float64"], default=None,
+                        help="the env's and agents' float dtype (default per setting: float64 for ghavamzadeh, "
+                             "whose low levels read tiles, as the original; float32 for H_GPOMDP_PGPE)")
+    parser.scope("heading", lambda a: a.setting == "ghavamzadeh", "--setting ghavamzadeh")
+    return parser
+
+
+if __name__ == "__main__":
+    make_parser().parse_args()  # --help, bad options: answered here, before torch is imported
+
 import math
 
 import ship_steering_small as small_field
 import torch
-from common import base_parser, compile_env_step, config_from_args, run_in_workers, wrap_angle
-from ship_steering_small import draw_trajectories
+from common import (
+    compile_env_step,
+    config_from_args,
+    env_dtype,
+    print_results,
+    run_experiment,
+    run_in_workers,
+    wrap_angle,
+)
+from ship_steering_small import J_RANGE, draw_trajectories
 
 from envs import ShipSteering
 from hcgl_torch import ControlGraph, FunctionBlock, LearningBlock, RewardAccumulator, SampleHold, Selector
 from hcgl_torch.agents import GPOMDP, AdaptiveStep, DiagonalGaussianPolicy, QLambda, Tiles
-from hcgl_torch.experiment import Experiment
 
-SETTINGS = ["H_GPOMDP_PGPE", "ghavamzadeh"]
 LOW_ALARMS = [("straight", "alarm"), ("diagonal", "alarm")]
 
 
@@ -157,31 +193,17 @@ class EpsilonSchedule:
         self.q.epsilon = 0.1 / 1.01 ** torch.div(episodes, 50, rounding_mode="floor").double()
 
 
-def make_parser() -> argparse.ArgumentParser:
-    """The recipe's command line; its defaults are the paper's settings."""
-    parser = base_parser(__doc__, SETTINGS, epochs=50, episodes=800, eval_episodes=50,
-                         default_setting="H_GPOMDP_PGPE", envs=50, rounds=False)
-    parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
-                        help="GPOMDP gradient (H: the high level; ghavamzadeh: the low levels): "
-                             "the original's executed estimator or the correct one")
-    parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",
-                        help="high-level reward discount counted from the episode (original) or option start; "
-                             "ghavamzadeh's accumulator has gamma 1, so there both modes are the same")
-    parser.add_argument("--heading", choices=["original", "fixed"], default="original",
-                        help="ghavamzadeh low-level heading error: the original's stale convention or fixed")
-    parser.scope("heading", lambda a: a.setting == "ghavamzadeh", "--setting ghavamzadeh")
-    return parser
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = make_parser()
     args = parser.parse_args(argv)
-    if run_in_workers(__file__, args, argv, parser):
+    folders = run_in_workers(__file__, args, argv, parser)
+    if folders:
+        print_results(folders)
         return
     torch.set_num_threads(args.threads)
 
     env = ShipSteering(small=False, batch_size=[args.runs, args.envs], seed=args.seed,
-                          compile_step=compile_env_step(args))
+                       dtype=env_dtype(args, ("ghavamzadeh",)), compile_step=compile_env_step(args))
     schedule = None
     if args.setting == "ghavamzadeh":
         graph = ghavamzadeh_graph(env, args.runs, args)
@@ -190,9 +212,9 @@ def main(argv: list[str] | None = None) -> None:
         graph = hierarchical_graph(env, args.runs, args)
     config = config_from_args("ship_big", args, gpomdp_estimator=args.gpomdp_estimator,
                               accumulator_mode=args.accumulator_mode, heading=args.heading)
-    Experiment(config, env, graph, before_epoch=schedule.before_epoch if schedule else None,
-               learn_callback=schedule.on_cycle if schedule else None, trajectories=draw_trajectories,
-               run_dir=args.resume, progress=not args.no_progress).run()
+    run_experiment(parser, args, config, env, graph, before_epoch=schedule.before_epoch if schedule else None,
+                   learn_callback=schedule.on_cycle if schedule else None, trajectories=draw_trajectories,
+                   j_range=J_RANGE)
 
 
 if __name__ == "__main__":

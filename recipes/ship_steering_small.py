@@ -7,18 +7,69 @@ setpoint, held until the PGPE low level's sub-episode ends) and the flat GPOMDP,
 REPS and RWR baselines on a 5x5x8 tiling.
 """
 
+# ruff: noqa: E402  (the command line is parsed before the slow imports, so --help answers at once)
 from __future__ import annotations
 
 import argparse
+
+from cli import base_parser
+
+SETTINGS = ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
+# J's possible range: -1 per step, 0 at the gate, -100 on leaving the field, discounted by 0.99,
+# sum to at least -100 (-100 (1 - 0.99^t) - 100 0.99^t = -100 for a ship leaving at step t)
+J_RANGE = (-100.0, 0.0)
+# E per run that reproduces the paper (docs/results.md): at E = 25 the H low level's fits see
+# too many sub-episodes drawn under stale parameters (-60.9 against the published -59.8)
+DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "GPOMDP": 5, "PGPE": 5, "REPS": 5, "RWR": 5}
+# the tiled settings run in float64 as the original: in float32 the start heading pi/2, rounded
+# down, lies in another heading tile (docs/results.md, "Float64 for the tiled settings")
+FLOAT64_SETTINGS = ("GPOMDP", "PGPE", "REPS", "RWR")
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The recipe's command line; its defaults are the paper's settings."""
+    parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=200, eval_episodes=50,
+                         default_setting="H_GPOMDP_PGPE", envs=DEFAULT_ENVS, rounds=False,
+                         masked_reset_pass="every-cycle", experiment="ship_small",
+                         script="recipes/ship_steering_small.py")  # 250-500 elements, ~95-step episodes
+    parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
+                        help="GPOMDP gradient: the original's executed estimator or the correct one")
+    parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",
+                        help="high-level reward discount counted from the episode (original) or option start")
+    parser.add_argument("--low-agent", choices=["pgpe", "sb3-sac", "sb3-td3", "sb3-ppo", "torchrl-sac",
+                                                "torchrl-ppo"], default="pgpe",
+                        help="H setting: the low level's agent (the paper: pgpe)")
+    parser.add_argument("--high-agent", choices=["gpomdp", "sb3-td3", "sb3-sac", "torchrl-sac"], default="gpomdp",
+                        help="H setting: the high level's agent (the paper: gpomdp)")
+    parser.add_argument("--pgpe-step", type=float, default=1.5, metavar="EPS",
+                        help="--setting PGPE: the adaptive step size of its fits (the paper's 1.5)")
+    parser.add_argument("--dtype", choices=["float32", "float64"], default=None,
+                        help="the env's and agents' float dtype (default per setting: float64 for "
+                             f"{', '.join(FLOAT64_SETTINGS)}, float32 for H_GPOMDP_PGPE)")
+    hierarchical = "--setting H_GPOMDP_PGPE"
+    parser.scope("gpomdp_estimator", lambda a: a.setting == "GPOMDP" or
+                 (a.setting == "H_GPOMDP_PGPE" and a.high_agent == "gpomdp"),
+                 "a GPOMDP agent (--setting GPOMDP, or H_GPOMDP_PGPE with --high-agent gpomdp)")
+    for dest in ("accumulator_mode", "low_agent", "high_agent"):
+        parser.scope(dest, lambda a: a.setting == "H_GPOMDP_PGPE", hierarchical)
+    parser.scope("pgpe_step", lambda a: a.setting == "PGPE", "--setting PGPE")
+    return parser
+
+
+if __name__ == "__main__":
+    make_parser().parse_args()  # --help, bad options: answered here, before torch is imported
+
 import math
 
 import torch
 from common import (
-    base_parser,
     compile_env_step,
     config_from_args,
+    env_dtype,
     heading_and_distance,
+    print_results,
     record_first_episodes,
+    run_experiment,
     run_in_workers,
 )
 
@@ -38,9 +89,6 @@ from hcgl_torch.agents import (
     PolynomialBasis,
     Tiles,
 )
-from hcgl_torch.experiment import Experiment
-
-SETTINGS = ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
 
 
 def deep_agent(spec: str, runs: int, low, high, seed: int):
@@ -111,7 +159,7 @@ def flat_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
         policy = DeterministicPolicy(ship_tiles())
         dist = GaussianDiagonalDistribution(mu=torch.zeros(policy.n_params), sigma=0.4)
         if setting == "PGPE":
-            agent = PGPE(policy, dist, AdaptiveStep(1.5), runs=runs, gamma=0.99)
+            agent = PGPE(policy, dist, AdaptiveStep(getattr(args, "pgpe_step", 1.5)), runs=runs, gamma=0.99)
         elif setting == "REPS":
             agent = REPS(policy, dist, eps=1.0, runs=runs, gamma=0.99)
         else:
@@ -128,52 +176,25 @@ def draw_trajectories(runner, folder) -> None:
     render_ship_trajectories(paths[:10], folder / "trajectories.png", env=runner.env)
 
 
-# E per run that reproduces the paper (docs/results.md): at E = 25 the H low level's fits see
-# too many sub-episodes drawn under stale parameters (-60.9 against the published -59.8)
-DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "GPOMDP": 5, "PGPE": 5, "REPS": 5, "RWR": 5}
-
-
-def make_parser() -> argparse.ArgumentParser:
-    """The recipe's command line; its defaults are the paper's settings."""
-    parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=200, eval_episodes=50,
-                         default_setting="H_GPOMDP_PGPE", envs=DEFAULT_ENVS, rounds=False,
-                         masked_reset_pass="every-cycle")  # 250-500 elements, ~95-step episodes
-    parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
-                        help="GPOMDP gradient: the original's executed estimator or the correct one")
-    parser.add_argument("--accumulator-mode", choices=["episode", "option"], default="episode",
-                        help="high-level reward discount counted from the episode (original) or option start")
-    parser.add_argument("--low-agent", choices=["pgpe", "sb3-sac", "sb3-td3", "sb3-ppo", "torchrl-sac",
-                                                "torchrl-ppo"], default="pgpe",
-                        help="H setting: the low level's agent (the paper: pgpe)")
-    parser.add_argument("--high-agent", choices=["gpomdp", "sb3-td3", "sb3-sac", "torchrl-sac"], default="gpomdp",
-                        help="H setting: the high level's agent (the paper: gpomdp)")
-    hierarchical = "--setting H_GPOMDP_PGPE"
-    parser.scope("gpomdp_estimator", lambda a: a.setting == "GPOMDP" or
-                 (a.setting == "H_GPOMDP_PGPE" and a.high_agent == "gpomdp"),
-                 "a GPOMDP agent (--setting GPOMDP, or H_GPOMDP_PGPE with --high-agent gpomdp)")
-    for dest in ("accumulator_mode", "low_agent", "high_agent"):
-        parser.scope(dest, lambda a: a.setting == "H_GPOMDP_PGPE", hierarchical)
-    return parser
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = make_parser()
     args = parser.parse_args(argv)
-    if run_in_workers(__file__, args, argv, parser):
+    folders = run_in_workers(__file__, args, argv, parser)
+    if folders:
+        print_results(folders)
         return
     torch.set_num_threads(args.threads)
 
     env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=args.seed,
-                          compile_step=compile_env_step(args))
+                       dtype=env_dtype(args, FLOAT64_SETTINGS), compile_step=compile_env_step(args))
     build = hierarchical_graph if args.setting == "H_GPOMDP_PGPE" else flat_graph
     graph = build(env, args.runs, args)
     config = config_from_args("ship_small", args, gpomdp_estimator=args.gpomdp_estimator,
                               accumulator_mode=args.accumulator_mode, low_agent=args.low_agent,
-                              high_agent=args.high_agent)
+                              high_agent=args.high_agent, pgpe_step=args.pgpe_step)
     if args.low_agent != "pgpe" or args.high_agent != "gpomdp":
         config.setting += f"_{args.high_agent}_{args.low_agent}"
-    Experiment(config, env, graph, trajectories=draw_trajectories, run_dir=args.resume,
-               progress=not args.no_progress).run()
+    run_experiment(parser, args, config, env, graph, trajectories=draw_trajectories, j_range=J_RANGE)
 
 
 if __name__ == "__main__":

@@ -66,7 +66,7 @@ def test_new_folder_per_run(tmp_path):
     assert len([d for d in tmp_path.iterdir() if d.is_dir()]) == 2
 
 
-def test_resume_gives_identical_results(tmp_path):
+def test_resume_gives_identical_results(tmp_path, capsys):
     base = ["--setting", "H_GPOMDP_PGPE", "--runs", "2", "--envs", "3", "--episodes", "3", "--eval-episodes", "2",
             "--no-progress", "--threads", "1", "--no-compile"]
     full, part = tmp_path / "full", tmp_path / "part"
@@ -79,9 +79,10 @@ def test_resume_gives_identical_results(tmp_path):
     assert a == b
     assert len(a.strip().splitlines()) == 1 + 3 * 2
     files = sorted(folder.iterdir())
-    with pytest.raises(ValueError, match="envs: saved 3, now 2"):  # a resume must continue the same run
+    with pytest.raises(SystemExit) as exc:  # a resume must continue the same run
         run_recipe("ship_steering_small", [*base, "--envs", "2", "--epochs", "3", "--out", str(part),
                                            "--resume", str(folder)])
+    assert exc.value.code == 2 and "--envs (saved 3, given 2)" in capsys.readouterr().err
     assert sorted(folder.iterdir()) == files  # and a refused one writes nothing (no new TensorBoard file)
 
 
