@@ -58,9 +58,9 @@ def maybe_compile(fn: Callable, enabled: bool, reraise: tuple[type[BaseException
     compiled = torch.compile(fn, dynamic=False, fullgraph=True)
     impl = [compiled]
 
-    def call(*args: object) -> object:
+    def call(*args: object, **kwargs: object) -> object:
         try:
-            return impl[0](*args)
+            return impl[0](*args, **kwargs)
         except reraise:
             raise
         except Exception as err:
@@ -70,7 +70,7 @@ def maybe_compile(fn: Callable, enabled: bool, reraise: tuple[type[BaseException
             warnings.warn(f"torch.compile of {name} failed ({type(err).__name__}: {err}); running eagerly",
                           RuntimeWarning, stacklevel=2)
             impl[0] = fn
-            return fn(*args)
+            return fn(*args, **kwargs)
 
     call.__name__ = f"compiled_{getattr(fn, '__name__', 'fn')}"
     return call

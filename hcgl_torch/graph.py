@@ -240,7 +240,7 @@ class ControlGraph(TensorDictSequential):
         """An empty graph state (filled on the first pass, which must be an episode start)."""
         return {"blocks": {}, "prev_alarms": {}, "last_action": None}
 
-    def run_pass(self, frame: Frame, state: dict, first: Tensor, last: Tensor, live: Tensor,
+    def run_pass(self, frame: Frame, state: dict, first: Tensor, last: Tensor, live: Tensor, *,
                  any_first: bool = True, all_live: bool = False, reset_only: bool = False) -> None:
         """The fast path of :meth:`step`: ``frame`` holds the env interfaces, ``state`` is a
         dict from :meth:`new_state`. ``any_first=False`` promises ``first`` is all False,
@@ -249,10 +249,10 @@ class ControlGraph(TensorDictSequential):
         # the first pass creates the state (its structure changes), so it always runs eagerly
         compiled = self._compiled_body is not None and state["last_action"] is not None
         body = self._compiled_body if compiled else self._pass_body
-        body(frame, state, first, last, live, any_first, all_live, reset_only)
+        body(frame, state, first, last, live, any_first=any_first, all_live=all_live, reset_only=reset_only)
         self._check_action(frame[self.action_key], frame.batch_size)
 
-    def _pass_body(self, frame: Frame, state: dict, first: Tensor, last: Tensor, live: Tensor,
+    def _pass_body(self, frame: Frame, state: dict, first: Tensor, last: Tensor, live: Tensor, *,
                    any_first: bool, all_live: bool, reset_only: bool, masked: bool = False,
                    learning: Tensor | None = None) -> None:
         """:meth:`run_pass` without the action check (host syncs stay out of a compiled pass);
@@ -283,9 +283,10 @@ class ControlGraph(TensorDictSequential):
         if learning is None:
             learning = self.learning
         learning = learning if self.learning_blocks else False
-        p = Pass(frame, state["blocks"], prev, learning, any_first, all_live, reset_only, masked)
+        p = Pass(frame, state["blocks"], prev, learning, any_first=any_first, all_live=all_live, reset_only=reset_only,
+                 masked=masked)
         for block in self.blocks:
-            block.run(p, first, last, live, any_first, all_live)
+            block.run(p, first, last, live, any_first=any_first, all_live=all_live)
         for k in self.alarm_keys:
             value = frame[k].reshape(batch)
             prev[k] = value if all_live else torch.where(live, value, prev[k])

@@ -9,7 +9,7 @@ bind new tensors, so a shallow copy of a state dict is a snapshot.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 
 import torch
 from tensordict import TensorDictBase
@@ -48,6 +48,7 @@ class Pass:
     states: dict[str, dict]
     prev_alarms: dict[tuple[str, ...], Tensor]
     learning: bool | Tensor
+    _: KW_ONLY
     any_first: bool = True
     all_live: bool = False
     reset_only: bool = False
@@ -72,6 +73,7 @@ class Cycle:
     active: Tensor
     learning: bool | Tensor
     prev_alarms: dict = field(default_factory=dict)
+    _: KW_ONLY
     any_first: bool = True
     live: Tensor | None = None
     reset_only: bool = False
@@ -161,7 +163,7 @@ class Block(TensorDictModuleBase):
     def gated(self) -> bool:
         return bool(self.alarm_keys)
 
-    def run(self, p: Pass, first: Tensor, last: Tensor, live: Tensor, any_first: bool, all_live: bool) -> None:
+    def run(self, p: Pass, first: Tensor, last: Tensor, live: Tensor, *, any_first: bool, all_live: bool) -> None:
         """One evaluation with alarm gating and holds (the hold wrapper). Callers pass
         ``first`` already restricted to ``live`` (one op per pass, not one per block)."""
         if self.gated:
@@ -173,8 +175,8 @@ class Block(TensorDictModuleBase):
                 active = active & live
         else:
             active = live
-        cycle = Cycle(first, last, active, p.learning, p.prev_alarms, any_first, live, p.reset_only, all_live,
-                      p.masked)
+        cycle = Cycle(first, last, active, p.learning, p.prev_alarms, any_first=any_first, live=live,
+                      reset_only=p.reset_only, all_live=all_live, masked=p.masked)
         frame = p.frame
         if not (self.has_state or self.gated or self.masks_itself):
             self._compute_checked(frame, None, cycle)

@@ -54,9 +54,9 @@ class Selector(Block):
     def inner_blocks(self) -> list[Block]:
         return list(self.blocks)
 
-    def run(self, p: Pass, first: Tensor, last: Tensor, live: Tensor, any_first: bool, all_live: bool) -> None:
+    def run(self, p: Pass, first: Tensor, last: Tensor, live: Tensor, *, any_first: bool, all_live: bool) -> None:
         self._pass = p
-        super().run(p, first, last, live, any_first, all_live)
+        super().run(p, first, last, live, any_first=any_first, all_live=all_live)
 
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
         p = self._pass

@@ -43,8 +43,8 @@ class MaskedCycle:
         live = playing.reshape(batch)
         done = out["done"].reshape(batch)
         no = torch.zeros(batch, dtype=torch.bool)
-        graph._pass_body(frame, S["graph"], no, done, live, False, False, False, masked=True,
-                         learning=run["learning"] if self._multi_phase else None)
+        graph._pass_body(frame, S["graph"], no, done, live, any_first=False, all_live=False, reset_only=False,
+                         masked=True, learning=run["learning"] if self._multi_phase else None)
         bad = ~torch.isfinite(frame[graph.action_key]).all() if graph.check_finite else no.any()
         # episode bookkeeping (the Runner's, as masks)
         ret = run["ret"] + run["disc"] * out["reward"].reshape(batch).to(torch.float64)
@@ -155,7 +155,8 @@ class MaskedCycle:
         for k, v in out0.items():
             frame0[(k,)] = v
         no = torch.zeros_like(reset)
-        self.graph._pass_body(frame0, part["graph"], reset, no, reset, True, False, True, masked=True)
+        self.graph._pass_body(frame0, part["graph"], reset, no, reset, any_first=True, all_live=False, reset_only=True,
+                              masked=True)
         part["env"], part["action"] = es, frame0[self.graph.action_key]
         if distinct:
             seen = list(inputs)
