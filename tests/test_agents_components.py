@@ -21,11 +21,9 @@ from hcgl_torch.agents import (
     LearningRate,
     PolynomialBasis,
     Tiles,
-    reps_dual,
-    solve_eta,
-    weighted_mle,
 )
-from hcgl_torch.agents.reps import ETA_MIN
+from hcgl_torch.agents.distributions import weighted_mle
+from hcgl_torch.agents.reps import ETA_MIN, reps_dual, solve_eta
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 
 F64 = torch.float64

@@ -1,13 +1,17 @@
-"""Classical RL agents batched over runs (see :mod:`hcgl_torch.agents.base` for the protocol)."""
+"""Agents for learning blocks, batched over runs, by role.
 
-from hcgl_torch.agents.base import TRANSITION_KEYS, Agent
+Algorithms: :class:`GPOMDP`, :class:`PGPE`, :class:`REPS`, :class:`RWR`, :class:`QLambda`,
+and the deep-RL adapters :class:`SB3Agent` and :class:`TorchRLAgent`. What they are built
+from: policies, parameter distributions, features and step rules. Base classes for writing
+an agent: :class:`Agent` (the protocol, :mod:`hcgl_torch.agents.base`), :class:`BlackBoxAgent`
+and :class:`DeepAgent`. Helpers (dual functions, buffers, estimators) stay importable from
+their modules, e.g. ``hcgl_torch.agents.reps.solve_eta``.
+"""
+
+from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.black_box import BlackBoxAgent
-from hcgl_torch.agents.distributions import (
-    GaussianDiagonalDistribution,
-    gaussian_grad_log_prob,
-    weighted_mle,
-)
-from hcgl_torch.agents.features import FeatureMap, Features, Identity, PolynomialBasis, Tiles, as_features
+from hcgl_torch.agents.distributions import GaussianDiagonalDistribution
+from hcgl_torch.agents.features import FeatureMap, Features, Identity, PolynomialBasis, Tiles
 from hcgl_torch.agents.gpomdp import GPOMDP
 from hcgl_torch.agents.pgpe import PGPE
 from hcgl_torch.agents.policies import (
@@ -20,15 +24,13 @@ from hcgl_torch.agents.policies import (
     ParametricPolicy,
 )
 from hcgl_torch.agents.q_lambda import QLambda
-from hcgl_torch.agents.reps import REPS, reps_dual, reps_dual_grad, solve_eta
+from hcgl_torch.agents.reps import REPS
 from hcgl_torch.agents.rwr import RWR
 from hcgl_torch.agents.steps import AdaptiveStep, LearningRate, StepRule
 
-# Deep agents import SB3/TorchRL (about a second): loaded on first use.
+# The deep adapters import SB3/TorchRL (about a second): loaded on first use.
 _LAZY = {
     "SB3Agent": "hcgl_torch.agents.sb3",
-    "SemiMarkovReplayBuffer": "hcgl_torch.agents.sb3_buffers",
-    "semi_markov_gae": "hcgl_torch.agents.sb3_buffers",
     "TorchRLAgent": "hcgl_torch.agents.torchrl_agents",
     "DeepAgent": "hcgl_torch.agents.deep_common",
 }
@@ -43,39 +45,17 @@ def __getattr__(name: str):
 
 
 __all__ = [
-    "SB3Agent",
-    "TorchRLAgent",
-    "DeepAgent",
-    "SemiMarkovReplayBuffer",
-    "semi_markov_gae",
-    "TRANSITION_KEYS",
-    "Agent",
-    "BlackBoxAgent",
+    # algorithms
+    "GPOMDP", "PGPE", "REPS", "RWR", "QLambda", "SB3Agent", "TorchRLAgent",
+    # policies
+    "DeterministicControlPolicy", "DeterministicPolicy", "DiagonalGaussianPolicy", "EpsilonGreedy",
+    "FunctionPolicy", "LinearPolicy", "ParametricPolicy",
+    # parameter distributions
     "GaussianDiagonalDistribution",
-    "gaussian_grad_log_prob",
-    "weighted_mle",
-    "FeatureMap",
-    "Features",
-    "Identity",
-    "PolynomialBasis",
-    "Tiles",
-    "as_features",
-    "GPOMDP",
-    "PGPE",
-    "DeterministicControlPolicy",
-    "DeterministicPolicy",
-    "DiagonalGaussianPolicy",
-    "EpsilonGreedy",
-    "FunctionPolicy",
-    "LinearPolicy",
-    "ParametricPolicy",
-    "QLambda",
-    "REPS",
-    "reps_dual",
-    "reps_dual_grad",
-    "solve_eta",
-    "RWR",
-    "AdaptiveStep",
-    "LearningRate",
-    "StepRule",
+    # features
+    "FeatureMap", "Features", "Identity", "PolynomialBasis", "Tiles",
+    # step rules
+    "AdaptiveStep", "LearningRate", "StepRule",
+    # base classes for writing an agent
+    "Agent", "BlackBoxAgent", "DeepAgent",
 ]
