@@ -423,9 +423,12 @@ def summarize(metrics: list[tuple[int, int, float, float]]) -> dict:
 METRIC_LABELS = {"J": "J (discounted return per evaluation episode)", "L": "L (episode length, steps)"}
 
 
-def plot_curves(summaries: dict[str, dict], folder: Path, prefix: str = "") -> list[Path]:
+def plot_curves(summaries: dict[str, dict], folder: Path, prefix: str = "",
+                published: dict[str, dict] | None = None) -> list[Path]:
     """J and L per epoch, mean with 95% CI band, one line per summary; writes
-    ``folder/<prefix>J.png`` and ``<prefix>L.png``.
+    ``folder/<prefix>J.png`` and ``<prefix>L.png``. ``published``: by label, a published final
+    result (``{"J": mean, "J_ci": half-width, "L": mean}``) drawn at the last epoch in the
+    line's colour (a bar for J's interval, a diamond for the mean).
 
     Epochs are integer ticks; a band is clipped to the metric's possible range where the
     summary has one (``J_range`` / ``L_range``: ``[low, high]``, ``None`` for unbounded), as
@@ -452,11 +455,17 @@ def plot_curves(summaries: dict[str, dict], folder: Path, prefix: str = "") -> l
             line, = ax.plot(x, m, marker="o" if len(x) <= 12 else None, markersize=3,
                             label=label if same_runs else f"{label} (n = {s.get('runs')} runs)")
             ax.fill_between(x, lo, hi, alpha=0.25, color=line.get_color(), linewidth=0)
+            ref = (published or {}).get(label)
+            if ref and ref.get(metric) is not None:
+                ax.errorbar([x[-1]], [ref[metric]], yerr=[[ref.get(f"{metric}_ci") or 0.0]], fmt="D",
+                            color=line.get_color(), markerfacecolor="white", markersize=5, capsize=3)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("epoch (0: before learning)")
         ax.set_ylabel(METRIC_LABELS[metric])
         ax.grid(alpha=0.3)
         title = "mean ± 95% CI" + (f", n = {n_runs} runs" if same_runs else "")
+        if published:
+            title += "; ◇ published final"
         ax.legend(title=title, fontsize=8, title_fontsize=8)
         fig.tight_layout()
         path = Path(folder) / f"{prefix}{metric}.png"
