@@ -1,14 +1,17 @@
 """The masked engine (`MaskedRunner`) against the event-driven `Runner` on ship small H.
 
     python benchmarks/masked_engine.py [--batch 100 10] [--episodes 20] [--repeats 3] [--threads 1]
-                                       [--skip-every-cycle]
+                                       [--compile aot|dynamo] [--skip-every-cycle]
 
 Both drive the recipe's hierarchical graph (GPOMDP high level, PGPE low level, the paper's
 settings) on the same env batch with the same seed; each repeat runs one ``learn(episodes)``
 call of each, alternated in one process (this VM's speed drifts between minutes), after a
-warm-up call of each that also compiles the masked cycle. The masked engine runs twice:
-with the reset pass behind ``torch.cond`` (its default) and on every cycle
-(``skip_idle_resets = False``). Printed: µs per control cycle, and the ratio to the Runner.
+warm-up call of each that also compiles the masked cycle (``--compile aot``, the engine's
+default: one package per variant, compiled or loaded from the package cache; ``dynamo``:
+``torch.compile``). The masked engine runs twice: with the reset pass behind ``torch.cond``
+(``MaskedRunner``'s default) and on every cycle (``skip_idle_resets=False``, the ship-small
+recipe's ``--masked-reset-pass every-cycle``). Printed: µs per control cycle, and the ratio to
+the Runner.
 The engines play the same episodes (same cycle counts: checked).
 """
 
@@ -53,20 +56,22 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--estimator", default="2018", choices=["2018", "correct"])
     p.add_argument("--threads", type=int, default=1, help="torch threads (2: OpenMP kernels; only on a quiet machine)")
+    p.add_argument("--compile", choices=["aot", "dynamo"], default="aot", help="how the masked cycle is compiled")
     p.add_argument("--skip-every-cycle", action="store_true", help="leave out the reset-pass-every-cycle variant")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     R, E = args.batch
     engines = {"Runner": make(Runner, R, E, args.estimator)}
     if not args.skip_every_cycle:
-        every_cycle = make(MaskedRunner, R, E, args.estimator, compile=True)
-        every_cycle.skip_idle_resets = False  # the reset pass on every cycle, not behind torch.cond
-        engines["MaskedRunner, reset pass every cycle"] = every_cycle
-    engines["MaskedRunner"] = make(MaskedRunner, R, E, args.estimator, compile=True)
+        engines["MaskedRunner, reset pass every cycle"] = make(MaskedRunner, R, E, args.estimator,
+                                                               compile=args.compile, skip_idle_resets=False)
+    engines["MaskedRunner"] = make(MaskedRunner, R, E, args.estimator, compile=args.compile)
     for name, runner in engines.items():  # warm-up (and compile)
         t0 = time.perf_counter()
         runner.learn(args.episodes)
         print(f"warm-up {name}: {time.perf_counter() - t0:.0f} s", flush=True)
+        if getattr(runner, "_aot", None) is not None and runner._aot.failed:
+            raise SystemExit(f"{name}: the AOT compile failed: the numbers would be the fallback's")
     times: dict[str, list[float]] = {name: [] for name in engines}
     for rep in range(args.repeats):
         cycles = {}
