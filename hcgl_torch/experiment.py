@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torch
 
+from hcgl_torch.env_attrs import env_attribute
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.runner import Runner
 
@@ -305,7 +306,7 @@ class Experiment:
         # the cycles of the slowest run counting only those in which it had a live element:
         # what a runner letting every run go through its phases on its own would need
         summary["slowest_run_cycles"] = int(self.runner.run_cycles.max())
-        summary["J_range"], summary["L_range"] = self.j_range, [0, getattr(type(self.env), "horizon", None)]
+        summary["J_range"], summary["L_range"] = self.j_range, [0, env_attribute(self.env, "horizon")]
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
         plot_curves({self.config.setting: summary}, self.dir)
         return summary
@@ -381,13 +382,14 @@ def load_checkpoint(path: str | Path) -> dict:
 
 def env_rng_state(env) -> dict | None:
     """The env's per-run random stream state (``env.rng``), if it has one."""
-    rng = getattr(env, "rng", None)
+    rng = env_attribute(env, "rng")
     return rng.state_dict() if rng is not None else None
 
 
 def set_env_rng_state(env, state: dict | None) -> None:
-    if state is not None and getattr(env, "rng", None) is not None:
-        env.rng.load_state_dict(state)
+    rng = env_attribute(env, "rng")
+    if state is not None and rng is not None:
+        rng.load_state_dict(state)
 
 
 def write_metrics(folder: Path, metrics: list[tuple[int, int, float, float]]) -> None:

@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
+from hcgl_torch.env_attrs import env_attribute
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import LEARNING, LIVE, Frame
 from hcgl_torch.run_logging import learn_snapshot, log_eval, log_learn
@@ -106,7 +107,8 @@ class Runner:
             callable(getattr(type(env), "fast_reset", None))
         bs = env.batch_size
         self.runs = bs[0] if len(bs) >= 2 else 1
-        self.gamma = float(gamma if gamma is not None else getattr(env, "gamma", 1.0))
+        # read statically: TorchRL's batched envs answer a missing attribute with a RecursionError
+        self.gamma = float(gamma if gamma is not None else env_attribute(env, "gamma", 1.0))
         self.seed = int(seed)
         env.set_seed(self.seed)
         graph.seed(self.seed)

@@ -352,6 +352,18 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     return p
 
 
+def run_folder_error(folder: Path, needs: str) -> str | None:
+    """Why ``folder`` is not a run folder with ``config.json`` and ``needs``, or ``None``."""
+    if not folder.exists():
+        return f"{folder}: no such folder"
+    if not folder.is_dir():
+        return f"{folder}: not a folder"
+    missing = [n for n in ("config.json", needs) if not (folder / n).is_file()]
+    if missing:
+        return f"{folder}: not a run folder (it has no {' or '.join(missing)})"
+    return None
+
+
 # ---------------------------------------------------------------------- results
 def tensorboard_dirs(folder: Path) -> list[Path]:
     """The folders holding a run folder's TensorBoard events: itself, or a merged folder's shards."""

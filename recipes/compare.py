@@ -10,13 +10,17 @@ changed from the paper's values (e.g. ``ship_big H_GPOMDP_PGPE gpomdp_estimator=
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
-from common import ROOT  # noqa: F401  (makes the repository importable)
+from cli import cli_parser, run_folder_error
 
-from hcgl_torch.experiment import plot_curves
+EXAMPLES = """\
+examples:
+  # the paper's Fig. 2: ship small H against the flat REPS, written as fig2_J.png, fig2_L.png
+  python recipes/compare.py runs/ship_small_H_* runs/ship_small_REPS_* -o fig2.png
+  # the final results as a markdown table
+  python recipes/compare.py runs/segway_* --markdown"""
 
 QUIRKS = ("gpomdp_estimator", "accumulator_mode", "evaluation", "heading")  # the reference-quirk switches
 
@@ -41,15 +45,27 @@ def label_of(folder: Path, paper: dict[str, str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = cli_parser(__doc__, EXAMPLES, prog="compare.py")
     p.add_argument("folders", nargs="+", help="run folders (with summary.json)")
     p.add_argument("-o", "--output", default="compare.png", help="output name: writes NAME_J.png, NAME_L.png")
     p.add_argument("--markdown", action="store_true", help="print a markdown table of the final results")
+    p.add_argument("--label", action="append", default=None,
+                   help="a folder's label, once per folder in their order (default: its experiment, setting and "
+                        "changed reference quirks)")
     args = p.parse_args(argv)
+    for folder in args.folders:
+        problem = run_folder_error(Path(folder), "summary.json")
+        if problem:
+            p.error(problem)
+    if Path(args.output).is_dir():
+        p.error(f"-o {args.output}: a folder; give a file name (NAME.png writes NAME_J.png, NAME_L.png)")
+    from hcgl_torch.experiment import plot_curves
+    if args.label is not None and len(args.label) != len(args.folders):
+        p.error(f"--label given {len(args.label)} times for {len(args.folders)} folders")
     summaries, configs = {}, {}
     paper = paper_options()
-    for f in map(Path, args.folders):
-        label = label_of(f, paper)
+    for i, f in enumerate(map(Path, args.folders)):
+        label = label_of(f, paper) if args.label is None else args.label[i]
         while label in summaries:
             label += "'"
         summaries[label] = json.loads((f / "summary.json").read_text())

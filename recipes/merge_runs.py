@@ -16,16 +16,21 @@ sum) and ``J.png``/``L.png``; ``recipes/compare.py`` reads it like any run folde
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
-from common import ROOT  # noqa: F401  (makes the repository importable)
+from cli import ROOT, cli_parser, print_results, run_folder_error
 
-from hcgl_torch.experiment import new_run_dir, plot_curves, read_metrics, summarize, write_metrics
+EXAMPLES = """\
+examples:
+  # two shards of one experiment, then their merged folder under runs/
+  python recipes/ship_steering_big.py --setting ghavamzadeh --runs 10 --seed 0  --out runs/a
+  python recipes/ship_steering_big.py --setting ghavamzadeh --runs 10 --seed 10 --out runs/b
+  python recipes/merge_runs.py runs/a/ship_big_* runs/b/ship_big_* --out runs"""
 
 # keys that may differ between shards (or describe one process only)
-PER_SHARD = {"seed", "runs", "out", "started", "git_commit", "batch_size"}
+# (``args``: the shard's command line, its --seed, --runs, --out and --threads; ``resumed``: when)
+PER_SHARD = {"seed", "runs", "out", "started", "git_commit", "batch_size", "args", "resumed"}
 # options that only schedule the runs (when each moves on to its next phase, when checkpoints
 # are written) and change no number (tests/test_async_epochs.py): shards may differ in them,
 # or predate them
@@ -43,6 +48,8 @@ def config_differences(a: dict, b: dict) -> list[str]:
 
 
 def read_shard(folder: Path) -> tuple[dict, list[tuple[int, int, float, float]], dict]:
+    from hcgl_torch.experiment import read_metrics
+
     config = json.loads((folder / "config.json").read_text())
     metrics = read_metrics(folder)
     summary = json.loads((folder / "summary.json").read_text())
@@ -51,6 +58,8 @@ def read_shard(folder: Path) -> tuple[dict, list[tuple[int, int, float, float]],
 
 def merge(folders: list[Path], out: Path) -> Path:
     """Write the merged run folder under ``out``; returns it."""
+    from hcgl_torch.experiment import new_run_dir, plot_curves, summarize, write_metrics
+
     shards = sorted((read_shard(f) + (f,) for f in folders), key=lambda s: s[0]["seed"])
     first = shards[0][0]
     for config, _, _, folder in shards[1:]:
@@ -73,7 +82,7 @@ def merge(folders: list[Path], out: Path) -> Path:
         merged += [(e, offset + r, j, length) for e, r, j, length in metrics]
     merged.sort()
     runs = seed - first["seed"]
-    config = {k: v for k, v in first.items() if k not in ("out", "started", "git_commit")}
+    config = {k: v for k, v in first.items() if k not in ("out", "started", "git_commit", "args", "resumed")}
     config.update(runs=runs, seed=first["seed"], batch_size=[runs, *first["batch_size"][1:]],
                   shards=[{"folder": str(f), "seed": c["seed"], "runs": c["runs"], "git_commit": c.get("git_commit")}
                           for c, _, _, f in shards])
@@ -88,6 +97,9 @@ def merge(folders: list[Path], out: Path) -> Path:
     summary["cycles"] = max(s["cycles"] for s in sums)
     element_cycles = sum(s["cycles"] * c["runs"] * c["envs"] for (c, _, _, _), s in zip(shards, sums))
     summary["live_fraction"] = summary["env_steps"] / max(1, element_cycles)
+    for key in ("J_range", "L_range"):  # the metrics' possible ranges, which the plots clip to
+        if key in sums[0]:
+            summary[key] = sums[0][key]
     if all("slowest_run_cycles" in s for s in sums):
         summary["slowest_run_cycles"] = max(s["slowest_run_cycles"] for s in sums)
     (folder / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -96,11 +108,24 @@ def merge(folders: list[Path], out: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = cli_parser(__doc__, EXAMPLES, prog="merge_runs.py")
     p.add_argument("folders", nargs="+", type=Path, help="run folders of the shards")
     p.add_argument("--out", type=Path, default=ROOT / "runs", help="folder receiving the merged run folder")
     args = p.parse_args(argv)
-    print("wrote", merge(args.folders, args.out))
+    for folder in args.folders:
+        problem = run_folder_error(folder, "metrics.csv")
+        if problem:
+            p.error(problem)
+    if len(set(map(Path.resolve, args.folders))) != len(args.folders):
+        p.error("a shard folder is given twice")
+    blocking = next((q for q in [args.out, *args.out.parents] if q.exists()), None)
+    if blocking is not None and not blocking.is_dir():
+        p.error(f"--out {args.out}: {blocking} is a file, not a folder")
+    try:
+        folder = merge(args.folders, args.out)
+    except ValueError as e:  # shards that do not make one experiment
+        p.error(str(e))
+    print_results([folder])
 
 
 if __name__ == "__main__":

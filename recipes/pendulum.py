@@ -10,27 +10,65 @@ driven by :class:`~hcgl_torch.Runner` over ``envs.make_gym_env("Pendulum-v1")`` 
 evaluation return is printed; the target is better than -400 within 20k steps.
 """
 
+# ruff: noqa: E402  (the command line is parsed before the slow imports, so --help answers at once)
 from __future__ import annotations
 
-import argparse
-import math
 import sys
-import time
 from pathlib import Path
+
+if str(Path(__file__).resolve().parent) not in sys.path:  # loaded by path (tests): its sibling cli
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from cli import OneLineErrors, cli_parser, positive_int
+
+AGENTS = ["sb3-sac", "torchrl-sac"]
+
+EXAMPLES = """\
+examples:
+  # SB3 SAC for 20k env steps, then 10 evaluation episodes of the mean policy
+  python recipes/pendulum.py --agent sb3-sac
+  # TorchRL SAC, its losses in TensorBoard
+  python recipes/pendulum.py --agent torchrl-sac --log-dir runs/pendulum_torchrl
+  # a quick check
+  python recipes/pendulum.py --steps 2000 --eval-episodes 2"""
+
+
+def make_parser() -> OneLineErrors:
+    p = cli_parser(__doc__, EXAMPLES, prog="pendulum.py")
+    p.add_argument("--agent", choices=AGENTS, default="sb3-sac", help="the learning block's agent")
+    p.add_argument("--steps", type=positive_int, default=20_000, help="learning env steps (rounded up to episodes)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the env and the agent")
+    p.add_argument("--envs", type=positive_int, default=1, help="parallel Pendulum copies")
+    p.add_argument("--eval-episodes", type=positive_int, default=10, help="evaluation episodes of the mean policy")
+    p.add_argument("--log-dir", default=None,
+                   help="TensorBoard folder: the runner's J/L and the agent's losses (none by default)")
+    p.add_argument("--hidden", type=positive_int, nargs="+", default=[64, 64], help="hidden layer sizes of the MLPs")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
+    return p
+
+
+def check(parser: OneLineErrors, args) -> None:  # noqa: ANN001
+    """The combinations argparse cannot check, before any work."""
+    if args.log_dir is not None:
+        blocking = next((q for q in [Path(args.log_dir), *Path(args.log_dir).parents] if q.exists()), None)
+        if blocking is not None and not blocking.is_dir():
+            parser.error(f"--log-dir {args.log_dir}: {blocking} is a file, not a folder")
+
+
+if __name__ == "__main__":
+    _parser = make_parser()
+    check(_parser, _parser.parse_args())  # --help, bad options: answered here, before torch is imported
+
+import math
+import time
 
 import torch
 
-# recipes run as scripts from anywhere: make the repository importable
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from envs import make_gym_env
+from hcgl_torch import ControlGraph, LearningBlock, Runner
+from hcgl_torch.agents.sb3 import SB3Agent
+from hcgl_torch.agents.torchrl_agents import TorchRLAgent
 
-from envs import make_gym_env  # noqa: E402
-from hcgl_torch import ControlGraph, LearningBlock, Runner  # noqa: E402
-from hcgl_torch.agents.sb3 import SB3Agent  # noqa: E402
-from hcgl_torch.agents.torchrl_agents import TorchRLAgent  # noqa: E402
-
-AGENTS = ["sb3-sac", "torchrl-sac"]
 EPISODE_STEPS = 200  # Pendulum-v1's time limit
 BLOCK = "pendulum"
 
@@ -149,20 +187,11 @@ def run(
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
-    p.add_argument("--agent", choices=AGENTS, default="sb3-sac")
-    p.add_argument("--steps", type=int, default=20_000, help="learning env steps (rounded up to episodes)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--envs", type=int, default=1, help="parallel Pendulum copies")
-    p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--log-dir", default=None, help="TensorBoard folder (none by default)")
-    p.add_argument("--hidden", type=int, nargs="+", default=[64, 64], help="hidden layer sizes of the MLPs")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    args = p.parse_args(argv)
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    check(parser, args)
     torch.set_num_threads(args.threads)
-    return run(
+    result = run(
         args.agent,
         args.steps,
         args.seed,
@@ -171,6 +200,11 @@ def main(argv: list[str] | None = None) -> dict:
         log_dir=args.log_dir,
         hidden=tuple(args.hidden),
     )
+    if args.log_dir is not None:
+        from cli import results_lines
+
+        print(results_lines([args.log_dir])[-1])  # the TensorBoard command
+    return result
 
 
 if __name__ == "__main__":

@@ -108,7 +108,7 @@ def test_compare_labels_name_the_changed_reference_quirks(tmp_path, capsys):
                       "ship_small H_GPOMDP_PGPE accumulator_mode=option evaluation=deterministic"], labels
 
 
-def test_merged_seed_shards_equal_one_batched_process(tmp_path):
+def test_merged_seed_shards_equal_one_batched_process(tmp_path, capsys):
     base = ["--setting", "H_GPOMDP_PGPE", "--envs", "2", "--epochs", "1", "--episodes", "3", "--eval-episodes", "2",
             "--no-progress", "--threads", "1", "--no-compile"]
     for name, seed, runs in [("one", 4, 3), ("a", 4, 2), ("b", 6, 1)]:
@@ -124,8 +124,10 @@ def test_merged_seed_shards_equal_one_batched_process(tmp_path):
     config = json.loads((merged / "config.json").read_text())
     assert (config["runs"], config["seed"], len(config["shards"])) == (3, 4, 2)
     assert json.loads((merged / "summary.json").read_text())["runs"] == 3
-    with pytest.raises(ValueError, match="expected seed 6, found 4"):  # seeds 4, 5 twice
+    with pytest.raises(SystemExit) as exc:  # seeds 4, 5 twice
         run_recipe("merge_runs", [a, one, "--out", str(tmp_path / "bad")])
+    assert exc.value.code == 2 and "expected seed 6, found 4" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
     # --workers 2 runs those two shards as processes and merges them itself
     run_recipe("ship_steering_small", [*base, "--runs", "3", "--seed", "4", "--workers", "2", "--out",
                                        str(tmp_path / "workers")])
@@ -144,8 +146,9 @@ def test_merged_seed_shards_equal_one_batched_process(tmp_path):
     assert read_metrics(only_run_dir(tmp_path / "merged_old")) == got
     cfg["options"]["accumulator_mode"] = "option"
     config_b.write_text(json.dumps(cfg))
-    with pytest.raises(ValueError, match=r"in \['options.accumulator_mode'\]"):
+    with pytest.raises(SystemExit):
         run_recipe("merge_runs", [a, b, "--out", str(tmp_path / "bad_option")])
+    assert "in ['options.accumulator_mode']" in capsys.readouterr().err
 
 
 def test_ghavamzadeh_epsilon_schedule_counts_only_live_episode_ends():
