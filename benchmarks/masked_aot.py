@@ -10,7 +10,7 @@ backends every ``--block`` cycles, so that both see the same states and the same
 this VM's speed. ``--against dynamo``: ``torch.compile``; ``--against scalar``: an AOT package
 with scalar kernels (``SCALAR_CONFIGS``) instead of inductor's vectorised ones; ``--against
 tail-vec``: one whose vectorised loops end in masked-vector tails (``cpp.enable_loop_tail_vec``,
-the default before 2026-12-22) instead of the scalar kernel. ``--cold``: both AOT packages are
+inductor's default) instead of the scalar kernel. ``--cold``: both AOT packages are
 compiled into new temporary caches with inductor's caches off, and their compile seconds printed.
 Both compute the same cycle: their J must agree (to rounding). Prints µs per cycle
 (median, p10, mean) of each backend, the ratio, and how often an AOT output had to be

@@ -21,10 +21,11 @@ def keep_freed_memory() -> bool:
     """Make glibc's ``malloc`` serve blocks up to 32 MiB from its heap and keep up to 256 MiB
     of freed memory there (once per process; ``False`` where there is no glibc).
 
-    A compiled masked cycle returns every state tensor anew each cycle. Blocks above malloc's
-    mmap threshold (128 KiB until it adapts) were mapped and unmapped every cycle and their
-    pages faulted in again, which was half the time of a flat ship-small cycle
-    (``benchmarks/masked_flat.py``). Setting the thresholds explicitly also turns off glibc's
+    A compiled masked cycle allocates its temporaries (and, unless it writes its state in
+    place, its new state tensors) anew each cycle. Without this, blocks above malloc's mmap
+    threshold (128 KiB until it adapts) are mapped and unmapped every cycle and their pages
+    faulted in again: up to half the time of a flat ship-small cycle (``benchmarks/masked_flat.py
+    --default-malloc``). Setting the thresholds explicitly also turns off glibc's
     own adaptation of them. The cost: freed memory up to the trim threshold stays with the
     process."""
     global _kept

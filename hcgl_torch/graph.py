@@ -90,7 +90,7 @@ class ControlGraph(TensorDictSequential):
         Only for graphs whose blocks are all ``sync_free`` (function and dynamical blocks, the
         reward accumulator): a learning block or a selector asks the host which elements
         act, so its pass would split into many small graphs, which costs more than it saves.
-        A pass costs 1.3-1.7x less (``benchmarks/graph_overhead.py``, ``docs/performance.md``).
+        A pass costs 1.1-1.7x less (``benchmarks/graph_overhead.py``, ``docs/performance.md``).
     """
 
     def __init__(

@@ -50,14 +50,13 @@ from hcgl_torch.masked.aot_build import compile_package, no_stack_traces
 #: were computed into (views of the concatenated buffer) with the strides of a contiguous
 #: tensor: wrong numbers, e.g. PGPE's ``mu`` and ``sigma`` feeding ``cat([mu, sigma])``. A
 #: pointwise cat computes its inputs into buffers of their own.
-#: Scalar kernels (``"cpp.simdlen": 0``) were 1.5x faster per cycle on ship small H, but two
-#: 100-run recipes with them ended with 7 unconverged runs each against 3 (J -60.5 +- 0.6
-#: against -60.1 +- 0.3; ``docs/masked_engine.md``), unexplained: not the default.
+#: Scalar kernels (``"cpp.simdlen": 0``) are faster per cycle (the cycle's loops run over
+#: per-run dims shorter than a vector), but 100-run ship small H recipes with them ended with
+#: more unconverged runs, for a reason not found: not the default (``docs/masked_engine.md``,
+#: "Kernels").
 #: ``cpp.enable_loop_tail_vec`` off: a vectorised loop's remainder runs the scalar kernel instead
-#: of a third, masked-vector variant of it. Ship small H's package compiled in 79 s against
-#: 98.5 s and its cycle ran 1.08x faster (``benchmarks/masked_aot.py --against tail-vec
-#: --cold``); the flat settings' J did not change, H's moved within its noise
-#: (``docs/masked_engine.md``).
+#: of a third, masked-vector variant of it: less code to compile, and a faster cycle at these
+#: short dims (``benchmarks/masked_aot.py --against tail-vec --cold``).
 INDUCTOR_CONFIGS = {"force_pointwise_cat": True, "cpp.enable_loop_tail_vec": False}
 #: the scalar variant, for benchmarks (``benchmarks/masked_aot.py --against scalar``)
 SCALAR_CONFIGS = {**INDUCTOR_CONFIGS, "cpp.simdlen": 0}

@@ -3,12 +3,12 @@
 Two costs that do not change the package's code:
 
 * every traced node records its Python stack (``torch.fx.config.do_not_emit_stack_traces``
-  off), in every process's export and in the compile, only for error messages: the export of
-  ship small H's cycle with :func:`~hcgl_torch.masked.traced_cond.traced_cond` took 13.9 s
-  with them and 9.5 s without (``benchmarks/aot_export.py``);
-* AOTInductor compiles its C++ wrapper (``-O1``, 8-13 s on ship small H) and then its kernels
-  (``-O3``, 8-11 s) one after the other, each on one core. :func:`compile_package` compiles
-  the wrapper in a second process meanwhile and waits for it before the link.
+  off), in every process's export and in the compile, only for error messages; recording it
+  is about a third of the export's time;
+* AOTInductor compiles its C++ wrapper (``-O1``) and then its kernels (``-O3``) one after the
+  other, each with one compiler process on one core, ~10 s each on ship small H.
+  :func:`compile_package` compiles the wrapper in a thread meanwhile and waits for it before
+  the link.
 """
 
 from __future__ import annotations

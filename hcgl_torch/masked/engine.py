@@ -5,11 +5,14 @@
 cycle asks the host 5-8 times which elements act, fit, end or reset, and runs only those
 parts, as ~540 small eager ops. Here every event is a mask: one cycle (env step, graph
 pass, episode bookkeeping, masked partial reset, reset pass) touches every element with
-``torch.where`` / scatters into fixed-size buffers, has no host sync, and is traced by
-``torch.compile`` into one call. The host reads one small flag tensor per cycle (all runs
-done, a bad action, a full buffer, a run moved on to its next phase). The one branch left is data-dependent inside the
-compiled code: the partial reset and the reset pass run only on cycles where some element
-starts an episode (``torch.cond``; while episodes are long, most cycles have none).
+``torch.where`` / scatters into fixed-size buffers and has no host sync, so it compiles
+into one call (ahead of time with AOTInductor, :mod:`hcgl_torch.masked.aot`, or with
+``torch.compile``). The host reads one small flag tensor per cycle (all runs done, a bad
+action, a full buffer, a run moved on to its next phase). The branches left are
+data-dependent inside the compiled code (:func:`~hcgl_torch.masked.agents.run_if`): fits and
+draws run only where some run or element needs them, and with ``skip_idle_resets`` the
+partial reset and the reset pass only on cycles where some element starts an episode.
+``docs/masked_engine.md`` is the design document.
 
 What is the same as the Runner: the order within a cycle and within each learning block
 (store, fit the due runs, start sub-episodes, act), the episode rules (elements take their
@@ -56,7 +59,7 @@ class MaskedRunner(MaskedCycle, Runner):
 
     compile:
         ``"aot"``: compile the cycle ahead of time with AOTInductor (:mod:`hcgl_torch.masked.aot`;
-        one package per variant, kept on disk, ~2 min to compile each; block, agent and env
+        one package per variant, kept on disk, ~1-2 min to compile each; block, agent and env
         attributes other than the learning and frozen flags are fixed at a runner's first
         call); ``True`` / ``"dynamo"``: ``torch.compile`` (one graph per variant, guarded;
         slower per cycle); ``False``: the same masked cycle eagerly, which is slower than the
