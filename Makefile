@@ -17,12 +17,13 @@ $(STAMP): pyproject.toml constraints.txt
 .PHONY: install test test-all demo lint bench
 install: $(STAMP)
 
-# two pytest workers: the tests are single-threaded (tests/conftest.py pins torch to one thread)
+# two pytest workers: the tests are single-threaded (tests/conftest.py pins torch to one thread);
+# loadgroup keeps the tests of one xdist_group (the Ray tests: one Ray instance) on one worker
 test: $(STAMP)
-	$(PY) -m pytest -m "not slow" -n 2
+	$(PY) -m pytest -m "not slow" -n 2 --dist loadgroup
 
 test-all: $(STAMP)
-	$(PY) -m pytest -n 2
+	$(PY) -m pytest -n 2 --dist loadgroup
 
 demo: $(STAMP)
 	$(PY) recipes/ship_steering_small.py --setting H_GPOMDP_PGPE --runs 4 --envs 10 --epochs 3 --episodes 40 --eval-episodes 10

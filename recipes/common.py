@@ -11,6 +11,7 @@ import math
 import multiprocessing
 import multiprocessing.forkserver
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -47,8 +48,9 @@ def heading_and_distance(setpoint: torch.Tensor, observation: torch.Tensor) -> d
 def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None,
                    parser: RecipeParser) -> list[Path] | None:
     """Run the experiment(s) of ``args`` as processes of ``script``, ``--workers`` N at a time,
-    when there are several settings or N > 1; returns their run folders, or ``None`` for one
-    setting and one worker (the caller then runs the experiment itself).
+    when there are several settings or N > 1, or as Ray tasks with ``--backend ray``; returns
+    their run folders, or ``None`` for one setting and one worker on the local backend (the
+    caller then runs the experiment itself).
 
     Each setting's runs and seeds are split into N contiguous shards, each a process of its
     own (``--setting``/``--runs``/``--seed``/``--out``/``--threads`` rewritten, each with its
@@ -61,57 +63,108 @@ def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None
     second shard, ...": with the masked engine's packages not yet compiled, a setting's first
     shard compiles its package while the other workers run other settings instead of waiting
     for it (``docs/performance.md``). A switch that applies to some of the settings only is
-    passed to those."""
+    passed to those. With ``--backend ray`` the same processes are Ray tasks
+    (``recipes/ray_backend.py``), as many at a time as the cluster has CPUs for their threads."""
+    ray = getattr(args, "backend", "local") == "ray"
+    if getattr(args, "ray_address", None) and not ray:
+        parser.error(f"--ray-address {args.ray_address} applies only to --backend ray")
     n, settings = args.workers, args.settings
-    if n <= 1 and len(settings) == 1:
+    if n <= 1 and len(settings) == 1 and not ray:
         return None
     if args.resume:
-        raise SystemExit("--workers or several settings with --resume: resume each run or shard folder on its own, "
-                         "then merge shards with recipes/merge_runs.py")
+        raise SystemExit("--workers, several settings or --backend ray with --resume: resume each run or shard "
+                         "folder on its own, then merge shards with recipes/merge_runs.py")
     if n > args.runs:
         raise SystemExit(f"--workers {n} is more than --runs {args.runs}")
-    base = list(sys.argv[1:] if argv is None else argv)
-    for name in ("--workers", "--setting"):
-        base = _without_option(base, name)
     root = Path(args.out) / time.strftime("shards_%Y%m%d-%H%M%S")
-    sizes = [args.runs // n + (i < args.runs % n) for i in range(n)]
-    threads = max(1, args.threads // n)
-    shards: dict[str, list[Path]] = {}
-    jobs = []  # (argv, out, log), every setting's first shard first
-    for i, size in enumerate(sizes):
-        seed = args.seed + sum(sizes[:i])
-        for setting in settings:
-            own = parser.without_options_not_for(base, args, setting)
-            # one worker: each setting's run folder goes straight to --out
-            logs = (root / setting if len(settings) > 1 else root) / f"seed{seed}"
-            out = logs if n > 1 else Path(args.out)
-            logs.mkdir(parents=True, exist_ok=True)
-            out.mkdir(parents=True, exist_ok=True)
-            jobs.append(([*own, "--setting", setting, "--runs", str(size), "--seed", str(seed), "--out", str(out),
-                          "--threads", str(threads), "--no-progress"], out, logs / "log.txt"))
-            shards.setdefault(setting, []).append(logs / "log.txt")
-    print(f"{len(settings)} setting(s) x {n} shard(s) ({', '.join(map(str, sizes))} runs, {threads} thread(s) each) "
-          f"on {n} worker(s); logs in {root}/{'*/' if len(settings) > 1 else ''}seed*/log.txt", flush=True)
+    jobs, shards = shard_jobs(args, argv, parser, root, ray)
+    print(f"{len(settings)} setting(s) x {n} shard(s) ({', '.join(map(str, shard_sizes(args)))} runs, "
+          f"{shard_threads(args)} thread(s) each) on {'Ray' if ray else f'{n} worker(s)'}; logs in "
+          f"{root}/{'*/' if len(settings) > 1 else ''}seed*/log.txt", flush=True)
     started = time.perf_counter()
-    done = _run_pool(Path(script).stem, jobs, n)
-    from merge_runs import merge  # a sibling script; it imports this module
-
-    folders, failed = [], []
-    for setting in settings:
-        if not all(log in done for log in shards[setting]):
-            failed += [str(log) for log in shards[setting] if log not in done]
-            continue
-        found = [done[log] for log in shards[setting]]
-        folders.append(merge(found, Path(args.out)) if n > 1 else found[0])
-        print("wrote", folders[-1], flush=True)
-    if failed:
-        raise SystemExit("worker(s) failed, see " + ", ".join(failed))
+    done = run_jobs(Path(script).stem, jobs, args, [args.epochs + 1] * len(jobs))
+    folders = merge_shards(args, shards, done)
     if len(settings) > 1:
         print(f"{len(settings)} settings in {time.perf_counter() - started:.0f} s", flush=True)
         for setting, folder in zip(settings, folders):
             summary = json.loads((folder / "summary.json").read_text())
             print(f"  {setting:16s} final J {summary['J_mean'][-1]:9.2f} +- {summary['J_ci'][-1]:.2f}   "
                   f"L {summary['L_mean'][-1]:7.1f}", flush=True)
+    return folders
+
+
+def shard_sizes(args: argparse.Namespace) -> list[int]:
+    """The runs of each of the ``--workers`` contiguous seed shards."""
+    n = args.workers
+    return [args.runs // n + (i < args.runs % n) for i in range(n)]
+
+
+def shard_threads(args: argparse.Namespace) -> int:
+    """Each shard's torch threads: ``--threads`` split between the ``--workers``."""
+    return max(1, args.threads // args.workers)
+
+
+def shard_jobs(args: argparse.Namespace, argv: list[str] | None, parser: RecipeParser, root: Path,
+               own_folders: bool = False) -> tuple[list[tuple[list[str], Path, Path]], dict[str, list[Path]]]:
+    """The jobs ``(argv, out, log)`` of ``args``'s settings x seed shards, every setting's first
+    shard first, logs under ``root``, and each setting's logs. With one shard, its run folder
+    goes straight to ``--out``, unless ``own_folders`` (each job its own out, as Ray tasks that
+    run side by side need; :func:`merge_shards` moves it there)."""
+    n, settings = args.workers, args.settings
+    base = list(sys.argv[1:] if argv is None else argv)
+    for name in ("--workers", "--setting", "--backend", "--ray-address"):
+        base = _without_option(base, name)
+    sizes, threads = shard_sizes(args), shard_threads(args)
+    shards: dict[str, list[Path]] = {}
+    jobs = []
+    for i, size in enumerate(sizes):
+        seed = args.seed + sum(sizes[:i])
+        for setting in settings:
+            own = parser.without_options_not_for(base, args, setting)
+            logs = (root / setting if len(settings) > 1 else root) / f"seed{seed}"
+            out = logs if n > 1 or own_folders else Path(args.out)
+            logs.mkdir(parents=True, exist_ok=True)
+            out.mkdir(parents=True, exist_ok=True)
+            jobs.append(([*own, "--setting", setting, "--runs", str(size), "--seed", str(seed), "--out", str(out),
+                          "--threads", str(threads), "--no-progress"], out, logs / "log.txt"))
+            shards.setdefault(setting, []).append(logs / "log.txt")
+    return jobs, shards
+
+
+def run_jobs(recipe: str, jobs: list[tuple[list[str], Path, Path]], args: argparse.Namespace,
+             totals: list[int]) -> dict[Path, Path]:
+    """The jobs on ``args.backend`` (``totals``: each job's epochs, for Ray's progress bar);
+    returns, by log, the run folder of each successful job."""
+    if getattr(args, "backend", "local") == "ray":
+        from ray_backend import run_jobs as run_on_ray  # a sibling module; imports ray
+
+        return run_on_ray(recipe, jobs, totals, address=args.ray_address, progress=not args.no_progress)
+    return _run_pool(recipe, jobs, args.workers)
+
+
+def merge_shards(args: argparse.Namespace, shards: dict[str, list[Path]], done: dict[Path, Path],
+                 out: Path | None = None) -> list[Path]:
+    """Each setting's merged run folder under ``out`` (default ``--out``), from the shard folders
+    in ``done`` (by log); one shard's folder is moved there instead. Exits naming the logs of
+    failed shards."""
+    from merge_runs import merge  # a sibling script; it imports this module
+
+    out = Path(args.out) if out is None else out
+    folders, failed = [], []
+    for logs in shards.values():
+        if not all(log in done for log in logs):
+            failed += [str(log) for log in logs if log not in done]
+            continue
+        found = [done[log] for log in logs]
+        if len(found) > 1:
+            folders.append(merge(found, out))
+        elif found[0].parent.resolve() != out.resolve():
+            folders.append(Path(shutil.move(str(found[0]), str(out / found[0].name))))
+        else:
+            folders.append(found[0])
+        print("wrote", folders[-1], flush=True)
+    if failed:
+        raise SystemExit("worker(s) failed, see " + ", ".join(failed))
     return folders
 
 
@@ -224,7 +277,7 @@ def run_experiment(parser: RecipeParser, args: argparse.Namespace, config: Exper
 
     try:
         experiment = Experiment(config, env, graph, run_dir=args.resume, progress=not args.no_progress, **kwargs)
-    except (ValueError, GraphError) as e:
+    except (ValueError, NotImplementedError, GraphError) as e:
         parser.error(str(e))
     experiment.run()
     print_results([experiment.dir])
@@ -236,6 +289,17 @@ def compile_env_step(args: argparse.Namespace) -> bool:
     compiled cycle; the env's own step then only records the trajectories (one episode per
     element, on the Runner's path), which compiling it would slow down by ~5 s."""
     return bool(args.compile) and args.engine == "runner"
+
+
+def env_dtype(args: argparse.Namespace, float64_settings: tuple[str, ...]) -> torch.dtype:
+    """The env's (and so every agent's) dtype: ``--dtype``, else float64 for ``float64_settings``
+    (the tiled settings: in float32 the small ship's start heading, pi/2 rounded down, is in
+    another tile than the original's float64 one; docs/results.md) and float32 for the others.
+    A resumed folder saved before ``--dtype`` existed ran in float32. Sets ``args.dtype``, so
+    the run's configuration records it."""
+    if args.dtype is None:
+        args.dtype = "float32" if args.resume or args.setting not in float64_settings else "float64"
+    return getattr(torch, args.dtype)
 
 
 def record_first_episodes(runner, select) -> list[torch.Tensor]:
