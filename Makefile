@@ -31,5 +31,8 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 
+# the tables of docs/performance.md (benchmarks/README.md lists the others)
 bench: $(STAMP)
+	$(PY) benchmarks/throughput.py --repeats 3
 	$(PY) benchmarks/graph_overhead.py
+	$(PY) benchmarks/masked_six_blocks.py
