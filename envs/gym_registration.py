@@ -9,7 +9,10 @@ apart. Registered ids (on ``import envs``)::
     hcgl/SegwayLinearMotion-v0
 
 ``max_episode_steps`` is the task horizon (5000 / 1500); the envs also report
-``truncated`` themselves at the horizon.
+``truncated`` themselves at the horizon. Without ``import envs``,
+``gymnasium.make("envs:hcgl/ShipSteering-v0")`` imports this package first (gymnasium's
+``module:id`` form); a bare ``gymnasium.make("hcgl/ShipSteering-v0")`` then fails with
+``NamespaceNotFound``.
 """
 
 from __future__ import annotations

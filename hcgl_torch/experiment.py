@@ -53,8 +53,9 @@ class ExperimentConfig:
 
 # options that cannot change a run's numbers: a resumed run may use other values
 NEUTRAL_OPTIONS = {"threads"}
-# with the Runner engine, compiling only the env step computes the same numbers (tests/test_cli.py)
-NEUTRAL_WITH_RUNNER = {"compile", "masked_compile", "masked_reset_pass"}
+# the masked engine's options do nothing on the Runner engine (compiling the env step is compared:
+# it rounds float32 differently)
+NEUTRAL_WITH_RUNNER = {"masked_compile", "masked_reset_pass"}
 
 
 def t_interval(values: torch.Tensor, confidence: float = 0.95) -> tuple[float, float]:
@@ -181,8 +182,10 @@ class Experiment:
         else:
             self.dir = Path(run_dir)
             self.resumed = (self.dir / "checkpoint.pt").exists()
+        self._checkpoint = None
         if self.resumed:  # before the runner opens a TensorBoard file in the folder
             self._check_same_config()
+            self._checkpoint = load_checkpoint(self.dir / "checkpoint.pt")
         self.runner = runner_cls(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True, **runner_kw)
         self.metrics: list[tuple[int, int, float, float]] = []
         self.epoch_seconds: list[float] = []
@@ -349,7 +352,7 @@ class Experiment:
             raise ValueError(f"--resume {self.dir}: the configuration differs from the saved one ({detail})")
 
     def _load_checkpoint(self) -> int:
-        ckpt = load_checkpoint(self.dir / "checkpoint.pt")
+        ckpt, self._checkpoint = self._checkpoint, None
         self.graph.load_state_dict(ckpt["graph"])
         set_env_rng_state(self.env, ckpt["env_rng"])
         self.runner.epoch = ckpt["runner"]["epoch"]

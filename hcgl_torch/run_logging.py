@@ -36,6 +36,15 @@ def log_learn(writer, epoch: int, J: Tensor, L: Tensor, snapshot: dict) -> None:
     writer.add_scalar("learn/L", L.mean().item(), epoch)
 
 
+def log_fits(writer, epoch: int, graph: ControlGraph) -> None:  # noqa: ANN001
+    """``<block>/fit/<name>``: each learning block's fit diagnostics (a deep agent's losses and
+    entropy coefficient, a policy-gradient step's norm, ...), the mean over runs and fits since
+    the last call."""
+    for block in graph.learning_blocks:
+        for key, value in block.pop_fit_log().items():
+            writer.add_scalar(f"{block.name}/fit/{key}", value, epoch)
+
+
 def log_eval(writer, epoch: int, J: Tensor, L: Tensor, per_run: bool) -> None:  # noqa: ANN001
     """``J/mean``, ``L/mean`` and, with ``per_run``, ``J/run_007`` etc."""
     writer.add_scalar("J/mean", J.mean().item(), epoch)

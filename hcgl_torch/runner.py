@@ -13,7 +13,7 @@ from torch import Tensor
 from hcgl_torch.env_attrs import env_attribute
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import LEARNING, LIVE, Frame
-from hcgl_torch.run_logging import learn_snapshot, log_eval, log_learn
+from hcgl_torch.run_logging import learn_snapshot, log_eval, log_fits, log_learn
 
 DONE = ("done",)
 REWARD_KEY = ("reward",)
@@ -137,6 +137,7 @@ class Runner:
         stats = self._run_phases([Phase(True, n_episodes)], callback)[0]
         if self.writer is not None:
             log_learn(self.writer, self.epoch, stats.J, stats.L, learn_snapshot(self.graph))
+            log_fits(self.writer, self.epoch, self.graph)
         return stats
 
     def evaluate(self, n_episodes: int, callback: Callback | None = None, log: bool = True) -> EpisodeStats:
@@ -186,6 +187,7 @@ class Runner:
             if tags[p] is not None:
                 if self.writer is not None:
                     log_learn(self.writer, self.epoch, st.J, st.L, snapshots[p])
+                    log_fits(self.writer, self.epoch, self.graph)  # the first learning epoch gets the fits of all
             else:
                 self._log_eval(st)
                 evals.append(st)

@@ -23,9 +23,9 @@ if str(ROOT) not in sys.path:
 # options that cannot change a run's numbers: a resumed run may use other values (another
 # machine, another terminal); every other option must agree with the folder's saved one
 NEUTRAL = {"threads", "no_progress", "workers", "out", "resume", "epochs", "backend", "ray_address"}
-# with --engine runner, --compile only compiles the env step, which computes the same numbers
-# (tests/test_cli.py); the masked engine's compiled cycle may round differently
-NEUTRAL_WITH_RUNNER = {"compile", "masked_compile", "masked_reset_pass"}
+# the masked engine's options do nothing with --engine runner; --compile is compared: a compiled
+# env step rounds float32 differently (Segway's J differs in the 7th digit)
+NEUTRAL_WITH_RUNNER = {"masked_compile", "masked_reset_pass"}
 
 
 def positive_int(text: str) -> int:

@@ -111,9 +111,10 @@ def test_async_epochs_resume_and_checkpoint_every_k(tmp_path):
     torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
 
 
-def test_async_epochs_refuse_deterministic_evaluation(tmp_path):
-    with pytest.raises(ValueError, match="stochastic evaluation"):
+def test_async_epochs_refuse_deterministic_evaluation(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:  # the recipe's command line refuses it
         run_recipe(["--runs", "2", "--envs", "2", "--epochs", "1", "--episodes", "2", "--eval-episodes", "1",
                     "--no-progress", "--threads", "1", "--no-compile", "--async-epochs", "2",
                     "--evaluation", "deterministic", "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2 and "--async-epochs needs --evaluation stochastic" in capsys.readouterr().err
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())  # no empty run folder left

@@ -121,3 +121,12 @@ def test_agent_runs_must_match_the_batch_run_dim():
                                     episodes_per_fit=1)], env=env)
     with pytest.raises(GraphError, match=r"block 'l': its agent holds R=2 runs, but the batch \(4, 1\) has 4"):
         Runner(env, g).evaluate(1)
+
+
+def test_function_of_the_wrong_arity_names_its_block():
+    with pytest.raises(GraphError, match=r"block 'f2' passes its 2 in_keys \['a', 'b'\] to <lambda>\(x\)"):
+        FunctionBlock(lambda x: x, ["a", "b"], ["c"], name="f2")
+    with pytest.raises(GraphError, match=r"block 'lin' passes its 2 in_keys"):  # a module: its forward's arity
+        FunctionBlock(torch.nn.Linear(2, 2), ["a", "b"], ["c"], name="lin")
+    FunctionBlock(lambda *xs: xs[0], ["a", "b", "c"], ["d"], name="any")  # these take them
+    FunctionBlock(lambda a, b, scale=1.0: a * scale, ["a", "b"], ["d"], name="default")

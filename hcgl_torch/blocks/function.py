@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Mapping
 
 from tensordict import TensorDictBase
@@ -47,6 +48,7 @@ class FunctionBlock(Block):
             name = "fn_" + "_".join(key_str(k).replace(".", "_") for k in ([out_keys] if isinstance(
                 out_keys, str) else out_keys))
         super().__init__(name, in_keys, out_keys, alarm_keys)
+        _check_arity(self.name, fn, self.inputs)
         if isinstance(fn, nn.Module):
             self.fn = fn
         else:
@@ -81,3 +83,19 @@ class FunctionBlock(Block):
 
     def describe(self) -> str:
         return "function"
+
+
+def _check_arity(name: str, fn: Callable, inputs: list) -> None:
+    """A ``GraphError`` naming the block where ``fn`` cannot take one positional argument per
+    in_key (a function without a Python signature, e.g. ``torch.cos``, is not checked)."""
+    try:  # a module's own signature is forward's (its __call__ takes anything)
+        signature = inspect.signature(fn.forward if isinstance(fn, nn.Module) else fn)
+    except (TypeError, ValueError):
+        return
+    try:
+        signature.bind(*inputs)
+    except TypeError as e:
+        keys = [key_str(k) for k in inputs]
+        label = getattr(fn, "__name__", type(fn).__name__)
+        raise GraphError(f"block '{name}' passes its {len(keys)} in_keys {keys} to {label}{signature} "
+                         f"as positional arguments, which it does not accept ({e})") from None

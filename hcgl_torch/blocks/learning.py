@@ -100,6 +100,7 @@ class LearningBlock(Block):
         self.register_buffer("since_fit", torch.zeros(agent.runs, dtype=torch.int64))
         self.register_buffer("returns_sum", torch.zeros(agent.runs, dtype=torch.float64))
         self.register_buffer("returns_count", torch.zeros(agent.runs, dtype=torch.int64))
+        self._fit_log: dict[str, tuple[Tensor, Tensor]] = {}  # diagnostic -> (sum, count) per run, since popped
         self._bound = False
         self._runs = agent.runs  # plain int: the hot path skips the agent lookup of ``runs``
         self.seed(0)
@@ -162,6 +163,28 @@ class LearningBlock(Block):
         for buf in (self.since_fit, self.returns_sum, self.returns_count):
             buf.masked_fill_(runs, 0)
         self.agent.clear(runs)
+
+    def _record_fit(self, info: dict | None) -> None:
+        """Sum the diagnostics a fit returned (``[R]`` tensors, NaN for the runs it did not
+        update: losses, entropy coefficients, step sizes) for :meth:`pop_fit_log`."""
+        for key, value in (info or {}).items():
+            if not isinstance(value, Tensor) or value.shape != (self._runs,):
+                continue
+            value = value.detach().to(torch.float64)
+            seen = ~torch.isnan(value)
+            total, count = self._fit_log.get(key, (0.0, 0))
+            self._fit_log[key] = (total + torch.where(seen, value, 0.0), count + seen.to(torch.int64))
+
+    def pop_fit_log(self) -> dict[str, float]:
+        """The mean of each fit diagnostic over the runs and fits since the last call (what the
+        runner logs as ``<block>/fit/<name>``), then restart."""
+        out = {}
+        for key, (total, count) in self._fit_log.items():
+            n = int(count.sum())
+            if n:
+                out[key] = float(total.sum()) / n
+        self._fit_log = {}
+        return out
 
     def pop_returns(self, runs: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Mean sub-episode return (own gamma) per run since the last call, and the counts
@@ -327,12 +350,12 @@ class LearningBlock(Block):
             if isinstance(frozen, Tensor):  # per run: the frozen runs drop their batch
                 fit, drop = ready & ~frozen, ready & frozen
                 if bool(fit.any()):
-                    self.agent.fit(fit)
+                    self._record_fit(self.agent.fit(fit))
                     self.n_fits.add_(fit.to(torch.int64))
                 if bool(drop.any()):
                     self.agent.clear(drop)
             elif not frozen:
-                self.agent.fit(ready)
+                self._record_fit(self.agent.fit(ready))
                 self.n_fits.add_(ready.to(torch.int64))
             else:
                 self.agent.clear()
