@@ -58,6 +58,20 @@ def _env_keys(env) -> list[tuple[str, ...]]:
     return keys
 
 
+def _env_dtype(env) -> torch.dtype | None:
+    """The env's floating dtype: its ``dtype`` attribute (the batched HCGL envs), else that of
+    its first floating observation entry; ``None`` without an env or a floating observation."""
+    if env is None:
+        return None
+    dtype = getattr(env, "dtype", None)
+    if isinstance(dtype, torch.dtype) and dtype.is_floating_point:
+        return dtype
+    for spec in env.observation_spec.values(True, True):
+        if spec.dtype is not None and spec.dtype.is_floating_point:
+            return spec.dtype
+    return None
+
+
 class ControlGraph(TensorDictSequential):
     """A hierarchical controller as a graph of blocks wired by tensordict keys.
 
@@ -116,6 +130,10 @@ class ControlGraph(TensorDictSequential):
         self.alarm_keys = self._collect_alarm_keys(everything)
         self.check_finite = check_finite
         self.learning = False
+        dtype = _env_dtype(env)
+        if dtype is not None:  # every learner in the env's dtype, or a GraphError naming the block now
+            for b in self.learning_blocks:
+                b.adopt_dtype(dtype)
         self._action_spec = env.full_action_spec if env is not None else None
         self._env_batch_dims = len(env.batch_size) if env is not None else 0
         self._checked_action = False

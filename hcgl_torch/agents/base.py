@@ -49,6 +49,10 @@ class Agent(nn.Module, ABC):
     """
 
     transition_keys: tuple[str, ...] = TRANSITION_KEYS
+    #: the dtype of the agent's parameters, statistics and float actions
+    dtype: torch.dtype = torch.float32
+    #: the dtype a caller asked for (``None``: the environment's, see :meth:`adopt_dtype`)
+    dtype_given: torch.dtype | None = None
 
     def __init__(self, runs: int = 1, gamma: float = 1.0) -> None:
         super().__init__()
@@ -79,6 +83,26 @@ class Agent(nn.Module, ABC):
         if rng.runs != self.runs:
             raise ValueError(f"{type(self).__name__}: rng has {rng.runs} runs, agent has {self.runs}")
         self.obs_dim, self.action_dim, self.envs, self.rng = obs_dim, action_dim, envs, rng
+
+    def adopt_dtype(self, dtype: torch.dtype) -> None:
+        """Run in ``dtype``, the environment's (the control graph calls it when it is built).
+
+        An agent built without a dtype rebuilds its parameters from their init values in
+        ``dtype`` (:meth:`_rebuild`); one built with another dtype, or already set up, is
+        refused with a ``ValueError`` (the graph names the block)."""
+        if dtype == self.dtype:
+            return
+        name = type(self).__name__
+        if self.dtype_given is not None:
+            raise ValueError(f"{name} was built with dtype={self.dtype_given}, the environment runs in {dtype}")
+        if self.envs is not None:
+            raise ValueError(f"{name} is set up in {self.dtype} already, the environment runs in {dtype}")
+        self._rebuild(dtype)
+        self.dtype = dtype
+
+    def _rebuild(self, dtype: torch.dtype) -> None:
+        """(Re)allocate the parameters in ``dtype`` from their init values (see :meth:`adopt_dtype`)."""
+        raise ValueError(f"{type(self).__name__} runs in {self.dtype} only, the environment in {dtype}")
 
     # ------------------------------------------------------------------ protocol
     def start_episode(self, obs: Tensor, mask: Tensor) -> None:

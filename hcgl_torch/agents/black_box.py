@@ -48,7 +48,8 @@ class BlackBoxAgent(Agent):
         (default): in-flight sub-episodes finish and go to the next batch. With E > 1
         parallel elements and episode-count fits, cutting them would add the truncated
         returns of every other element to each batch as if they were whole episodes.
-    :param dtype: dtype of the parameters.
+    :param dtype: dtype of the parameters (default: the environment's, float32 until
+        the control graph sets it, :meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`).
     """
 
     transition_keys = ("reward", "last")  # a black-box learner needs only each episode's return
@@ -63,7 +64,7 @@ class BlackBoxAgent(Agent):
         runs: int = 1,
         gamma: float = 1.0,
         fit_partial: bool = False,
-        dtype: torch.dtype = torch.float32,
+        dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__(runs, gamma)
         if distribution.dim != policy.n_params:
@@ -71,6 +72,7 @@ class BlackBoxAgent(Agent):
                 f"{type(self).__name__}: distribution dim {distribution.dim} "
                 f"!= policy params {policy.n_params}"
             )
+        self.dtype_given, dtype = dtype, dtype or torch.float32
         policy.build(self.runs, dtype)
         distribution.build(self.runs, dtype)
         self.policy = policy
@@ -80,6 +82,10 @@ class BlackBoxAgent(Agent):
         self._capacity = 0
 
     # ------------------------------------------------------------------ set-up
+    def _rebuild(self, dtype: torch.dtype) -> None:
+        self.policy.build(self.runs, dtype)
+        self.distribution.build(self.runs, dtype)
+
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
         super().setup(obs_dim, action_dim, envs, rng)
         if action_dim != self.policy.action_dim:

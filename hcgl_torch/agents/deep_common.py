@@ -254,10 +254,14 @@ class DeepAgent(Agent):
             self.action_dim = int(self.low.size)
         self.device = torch.device(device)
         self.save_replay_buffer = bool(save_replay_buffer)
-        self.action_dtype = action_dtype
+        self.action_dtype = self.dtype = action_dtype
         self.models: list = []
         self._pending_state: dict | None = None
         self._since_fit: list[int] = []
+
+    def _rebuild(self, dtype: torch.dtype) -> None:
+        # the networks stay float32 (observations are cast in); the actions come out in dtype
+        self.action_dtype = dtype
 
     # ------------------------------------------------------------------ set-up
     @property

@@ -67,6 +67,13 @@ def guarded_mle(theta: Tensor, weights: Tensor, old_mu: Tensor, old_sigma: Tenso
     return mu, sigma, z, w.sum(-1) > 0
 
 
+def init_tensor(value) -> Tensor:  # noqa: ANN001
+    """An init value as a tensor: a tensor as given, anything else (floats, lists) in float64,
+    so that building the parameters in float64 keeps the given values exactly (in float32 the
+    rounding is that of a float32 tensor made from them)."""
+    return value if isinstance(value, Tensor) else torch.as_tensor(value, dtype=torch.float64)
+
+
 class GaussianDiagonalDistribution(nn.Module):
     """``theta ~ N(mu, diag(sigma^2))`` per run; ``sigma`` is raw (it may cross zero).
 
@@ -78,8 +85,8 @@ class GaussianDiagonalDistribution(nn.Module):
 
     def __init__(self, mu: Tensor | list[float], sigma: Tensor | list[float] | float) -> None:
         super().__init__()
-        self._mu_init = torch.as_tensor(mu)
-        self._sigma_init = torch.as_tensor(sigma)
+        self._mu_init = init_tensor(mu)
+        self._sigma_init = init_tensor(sigma)
         self.dim = int(self._mu_init.shape[-1]) if self._mu_init.dim() else 1
         self.runs = 0
         self.build(1)

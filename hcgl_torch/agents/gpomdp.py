@@ -54,7 +54,8 @@ class GPOMDP(Agent):
     :param gamma: the agent's discount.
     :param estimator: ``"correct"`` (default) or ``"2018"`` (the original's executed estimator).
     :param fit_partial: cut in-flight segments at a fit (see the module docstring).
-    :param dtype: dtype of the parameters and accumulators.
+    :param dtype: dtype of the parameters and accumulators (default: the environment's, float32 until
+        the control graph sets it, :meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`).
     """
 
     def __init__(
@@ -65,11 +66,12 @@ class GPOMDP(Agent):
         gamma: float = 1.0,
         estimator: str = "correct",
         fit_partial: bool = False,
-        dtype: torch.dtype = torch.float32,
+        dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__(runs, gamma)
         if estimator not in ESTIMATORS:
             raise ValueError(f"GPOMDP: estimator must be one of {ESTIMATORS}, got {estimator!r}")
+        self.dtype_given, dtype = dtype, dtype or torch.float32
         policy.build(self.runs, dtype)
         self.policy = policy
         self.step = as_step(step)
@@ -79,6 +81,9 @@ class GPOMDP(Agent):
         self._ready = False
 
     # ------------------------------------------------------------------ set-up
+    def _rebuild(self, dtype: torch.dtype) -> None:
+        self.policy.build(self.runs, dtype)
+
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
         super().setup(obs_dim, action_dim, envs, rng)
         if action_dim != self.policy.action_dim:

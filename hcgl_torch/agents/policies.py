@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from hcgl_torch.agents.distributions import init_tensor
 from hcgl_torch.agents.features import FeatureMap, as_features, linear_on_features
 from hcgl_torch.rng import RunRNG
 
@@ -88,7 +89,7 @@ class LinearPolicy(ParametricPolicy):
         self.features = as_features(features)
         self.action_dim = int(action_dim)
         self.n_features = self.features.n_features
-        self._weights_init = None if weights_init is None else torch.as_tensor(weights_init)
+        self._weights_init = None if weights_init is None else init_tensor(weights_init)
         self.runs = 0
         self.build(1)
 
@@ -181,7 +182,7 @@ class DiagonalGaussianPolicy(LinearPolicy):
         action_dim: int | None = None,
         weights_init: ArrayLike | None = None,
     ) -> None:
-        std0 = torch.as_tensor(std_init)
+        std0 = init_tensor(std_init)
         if action_dim is None:
             if mean_init is not None:
                 action_dim = torch.as_tensor(mean_init).shape[-1] if torch.as_tensor(mean_init).dim() else 1
@@ -194,7 +195,7 @@ class DiagonalGaussianPolicy(LinearPolicy):
                 raise ValueError("DiagonalGaussianPolicy: give mean_init or weights_init, not both")
             if feats.n_features != 1:
                 raise ValueError("DiagonalGaussianPolicy: mean_init needs a single (constant) feature")
-            m = torch.as_tensor(mean_init)
+            m = init_tensor(mean_init)
             weights_init = m.reshape(int(action_dim), 1) if m.dim() <= 1 else m.unsqueeze(-1)
         super().__init__(feats, int(action_dim), weights_init)
 

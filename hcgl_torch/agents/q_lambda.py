@@ -58,7 +58,8 @@ class QLambda(Agent):
     :param epsilon: exploration probability (float or ``[R]``); settable via ``agent.epsilon``.
     :param trace_rule: ``"reference"`` (default, the original) or ``"watkins"``.
     :param q_init: initial value of every Q entry.
-    :param dtype: dtype of Q, traces and returned actions.
+    :param dtype: dtype of Q, traces and returned actions (default: the environment's, float32 until
+        the control graph sets it, :meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`).
     """
 
     def __init__(
@@ -72,7 +73,7 @@ class QLambda(Agent):
         epsilon: float | Tensor = 0.1,
         trace_rule: str = "reference",
         q_init: float = 0.0,
-        dtype: torch.dtype = torch.float32,
+        dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__(runs, gamma)
         if trace_rule not in TRACE_RULES:
@@ -80,12 +81,10 @@ class QLambda(Agent):
         self.n_states, self.n_actions = int(n_states), int(n_actions)
         self.alpha, self.lambda_ = float(alpha), float(lambda_)
         self.trace_rule = trace_rule
-        self.dtype = dtype
+        self.dtype_given, self.dtype = dtype, dtype or torch.float32
         self.policy = EpsilonGreedy(epsilon)
-        self.q = nn.Parameter(
-            torch.full((self.runs, self.n_states, self.n_actions), float(q_init), dtype=dtype),
-            requires_grad=False,
-        )
+        self.q_init = float(q_init)
+        self._rebuild(self.dtype)
 
     @property
     def epsilon(self) -> float | Tensor:
@@ -97,6 +96,10 @@ class QLambda(Agent):
         self.policy.epsilon = value
 
     # ------------------------------------------------------------------ set-up
+    def _rebuild(self, dtype: torch.dtype) -> None:
+        q = torch.full((self.runs, self.n_states, self.n_actions), self.q_init, dtype=dtype)
+        self.q = nn.Parameter(q, requires_grad=False)
+
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
         super().setup(obs_dim, action_dim, envs, rng)
         if obs_dim != 1 or action_dim != 1:

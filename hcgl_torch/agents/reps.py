@@ -122,7 +122,8 @@ class REPS(BlackBoxAgent):
     :param runs: R, number of independent runs.
     :param gamma: the agent's discount for ``J``.
     :param fit_partial: see :class:`~hcgl_torch.agents.black_box.BlackBoxAgent`.
-    :param dtype: dtype of the parameters.
+    :param dtype: dtype of the parameters (default: the environment's, float32 until
+        the control graph sets it, :meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`).
     """
 
     def __init__(
@@ -133,7 +134,7 @@ class REPS(BlackBoxAgent):
         runs: int = 1,
         gamma: float = 1.0,
         fit_partial: bool = False,
-        dtype: torch.dtype = torch.float32,
+        dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
         self.eps = float(eps)

@@ -102,6 +102,7 @@ class LearningBlock(Block):
         self.register_buffer("returns_count", torch.zeros(agent.runs, dtype=torch.int64))
         self._fit_log: dict[str, tuple[Tensor, Tensor]] = {}  # diagnostic -> (sum, count) per run, since popped
         self._bound = False
+        self._dtype_set = False
         self._runs = agent.runs  # plain int: the hot path skips the agent lookup of ``runs``
         self.seed(0)
 
@@ -127,7 +128,19 @@ class LearningBlock(Block):
     def set_extra_state(self, state: dict) -> None:
         self._rng.load_state_dict(state["rng"])
 
+    def adopt_dtype(self, dtype: torch.dtype) -> None:
+        """Run the agent in ``dtype`` (the environment's; the control graph calls it when it is
+        built, else the first pass with the observation's); a ``GraphError`` naming the block
+        where the agent cannot (:meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`)."""
+        try:
+            self.agent.adopt_dtype(dtype)
+        except ValueError as e:
+            raise GraphError(f"block '{self.name}': {e}") from None
+        self._dtype_set = True
+
     def _bind(self, obs: Tensor) -> None:
+        if not self._dtype_set and obs.is_floating_point():
+            self.adopt_dtype(obs.dtype)
         obs_dim = obs.shape[-1]
         batch = tuple(obs.shape[:-1])
         runs_of_batch = batch[0] if len(batch) >= 2 else 1  # the envs' rule: a 0-/1-D batch is one run
