@@ -167,6 +167,13 @@ class SegwayLinearMotion(BatchedEnv):
         see :class:`~envs.base.BatchedEnv` (the dynamics run in ``dtype``).
     substeps:
         RK4 substeps per ``dt`` (default :data:`SUBSTEPS`).
+    first_angle_from_action:
+        the original's flat-Segway bug as an opt-in reference quirk (reference section 4.6):
+        its policy wrote ``wrap(alpha - w0 x)`` into the state array that ``reset()`` had
+        returned, which was the env's own, so the first step integrated from that angle
+        instead of the initial one. With True the action is ``[u, alpha0]`` (``[*batch, 2]``) and
+        the first step of every episode (step counter 0) integrates from ``alpha0`` in place of
+        the state's angle; later steps ignore ``alpha0``. Default False: ``[u]``.
 
     Keys: ``"observation"`` ``[*batch, 4]``, ``"action"`` ``[*batch, 1]`` (torque), ``"reward"``,
     ``"done"``, ``"terminated"``, ``"truncated"`` ``[*batch, 1]``. Horizon 1500, gamma 0.99.
@@ -188,30 +195,51 @@ class SegwayLinearMotion(BatchedEnv):
         substeps: int = SUBSTEPS,
         contiguous_obs: bool = False,
         compile_step: bool = False,
+        first_angle_from_action: bool = False,
     ) -> None:
         super().__init__(batch_size, device, dtype, seed, salt=0x5E6A, contiguous_obs=contiguous_obs,
                          compile_step=compile_step)
         self.substeps = int(substeps)
+        self.first_angle_from_action = bool(first_angle_from_action)
         self._transition = maybe_compile(segway_transition, self.compile_step)
         dev, b = self._tensor_device, self.batch_size
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*b, 4), dtype=dtype, device=dev), shape=b, device=dev
         )
-        self.action_spec = Composite(
-            action=Bounded(-MAX_U, MAX_U, shape=(*b, 1), dtype=dtype, device=dev), shape=b, device=dev
-        )
+        if self.first_angle_from_action:
+            low = torch.tensor([-MAX_U, -math.pi], dtype=dtype, device=dev).expand(*b, 2)
+            action = Bounded(low, -low, shape=(*b, 2), dtype=dtype, device=dev)
+        else:
+            action = Bounded(-MAX_U, MAX_U, shape=(*b, 1), dtype=dtype, device=dev)
+        self.action_spec = Composite(action=action, shape=b, device=dev)
         self._init = torch.tensor(INITIAL_STATE, dtype=dtype, device=dev)
         self._c = segway_consts(dtype, dev)
 
     def _initial_state(self, mask: Tensor | None, rng: RunRNG | None = None) -> Tensor:
         return self._init.reshape(4, *([1] * len(self._elem_shape))).expand(4, *self._elem_shape)
 
+    def _first_angle(self, buf: Tensor, t: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """With :attr:`first_angle_from_action`: the state with ``alpha0`` (``action[..., 1]``)
+        as the angle where the step counter is 0, and the torque ``action[..., :1]``."""
+        if not self.first_angle_from_action:
+            return buf, action
+        action = action.to(self.dtype)
+        alpha = torch.where(t == 0, action[..., 1:2], buf[1])
+        return torch.stack([buf[0], alpha, buf[2], buf[3]]), action[..., :1]
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One ``dt`` of every element; see the module docstring for the reward."""
-        u = tensordict.get("action").to(self.dtype).clamp(-MAX_U, MAX_U)
+        buf, u = self._first_angle(self._buf, self._t, tensordict.get("action"))
+        u = u.to(self.dtype).clamp(-MAX_U, MAX_U)
         alive0 = self._alive
-        buf, alive, reward = self._transition(self._buf, alive0, u, self._c, self.substeps)
+        buf, alive, reward = self._transition(buf, alive0, u, self._c, self.substeps)
         return self._commit(buf, alive, alive0, reward)
+
+    def pure_step(self, es: dict[str, Tensor], action: Tensor) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        if self.first_angle_from_action:
+            buf, action = self._first_angle(es["buf"], es["t"], action)
+            es = {**es, "buf": buf}
+        return super().pure_step(es, action)
 
     def _pure_transition(self, buf: Tensor, alive0: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         return segway_transition(buf, alive0, action.to(self.dtype).clamp(-MAX_U, MAX_U), self._c, self.substeps)

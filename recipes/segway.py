@@ -29,6 +29,11 @@ def make_parser() -> argparse.ArgumentParser:
     parser.scope("high_frozen_epochs", lambda a: a.setting.startswith("H_"), "the hierarchical settings (H_*)")
     parser.add_argument("--dtype", choices=["float32", "float64"], default=None,
                         help="the env's and agents' float dtype (default: float32)")
+    parser.add_argument("--state-write", choices=["fixed", "original"], default="fixed",
+                        help="flat settings: original reproduces the original's bug (reference section 4.6): its "
+                             "policy wrote wrap(alpha - w0 x) into the env's state at reset, so every episode "
+                             "started from the angle wrap(-pi/8 + w0)")
+    parser.scope("state_write", lambda a: not a.setting.startswith("H_"), "the flat settings (REPS, RWR)")
     return parser
 
 
@@ -105,9 +110,23 @@ def flat_policy(theta: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
     return u.unsqueeze(-1)
 
 
+def flat_policy_writing_state(theta: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    """:func:`flat_policy`'s ``u`` and the angle ``wrap(alpha - w0 x)`` the original's policy
+    wrote into the state (``[u, alpha0]``: the env built with ``first_angle_from_action``
+    starts each episode's first step from ``alpha0``)."""
+    x, alpha = obs[..., 0], obs[..., 1]
+    return torch.cat([flat_policy(theta, obs), wrap_angle(alpha - theta[..., 0] * x).unsqueeze(-1)], -1)
+
+
 def flat_graph(env: SegwayLinearMotion, runs: int, setting: str) -> ControlGraph:
+    """§4.6: one black-box learner of the 4 gains; with an env built with
+    ``first_angle_from_action`` (``--state-write original``) its policy also emits the angle
+    the original wrote into the env's state."""
     dist = GaussianDiagonalDistribution(mu=[0.0] * 4, sigma=2.0)
-    policy = FunctionPolicy(flat_policy, n_params=4, action_dim=1)
+    if env.first_angle_from_action:
+        policy = FunctionPolicy(flat_policy_writing_state, n_params=4, action_dim=2)
+    else:
+        policy = FunctionPolicy(flat_policy, n_params=4, action_dim=1)
     if setting == "REPS":
         agent = REPS(policy, dist, eps=5e-2, runs=runs, gamma=0.99)
     else:
@@ -133,7 +152,8 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
 
     env = SegwayLinearMotion(batch_size=[args.runs, args.envs], seed=args.seed, dtype=env_dtype(args, ()),
-                             compile_step=compile_env_step(args))
+                             compile_step=compile_env_step(args),
+                             first_angle_from_action=args.state_write == "original")
     hierarchical = args.setting.startswith("H_")
     graph = (hierarchical_graph if hierarchical else flat_graph)(env, args.runs, args.setting)
 
@@ -142,7 +162,8 @@ def main(argv: list[str] | None = None) -> None:
         if hierarchical:
             graph.block("high").set_frozen(epoch <= args.high_frozen_epochs, runs)
 
-    config = config_from_args("segway", args, high_frozen_epochs=args.high_frozen_epochs)
+    config = config_from_args("segway", args, high_frozen_epochs=args.high_frozen_epochs, dtype=args.dtype,
+                              state_write=args.state_write)
     run_experiment(parser, args, config, env, graph, before_epoch=unfreeze_high, trajectories=draw_trajectories,
                    j_range=J_RANGE)
 

@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> None:
         schedule = EpsilonSchedule(args.runs, args.episodes)
     else:
         graph = hierarchical_graph(env, args.runs, args)
-    config = config_from_args("ship_big", args, gpomdp_estimator=args.gpomdp_estimator,
+    config = config_from_args("ship_big", args, dtype=args.dtype, gpomdp_estimator=args.gpomdp_estimator,
                               accumulator_mode=args.accumulator_mode, heading=args.heading)
     run_experiment(parser, args, config, env, graph, before_epoch=schedule.before_epoch if schedule else None,
                    learn_callback=schedule.on_cycle if schedule else None, trajectories=draw_trajectories,

@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> None:
                        dtype=env_dtype(args, FLOAT64_SETTINGS), compile_step=compile_env_step(args))
     build = hierarchical_graph if args.setting == "H_GPOMDP_PGPE" else flat_graph
     graph = build(env, args.runs, args)
-    config = config_from_args("ship_small", args, gpomdp_estimator=args.gpomdp_estimator,
+    config = config_from_args("ship_small", args, dtype=args.dtype, gpomdp_estimator=args.gpomdp_estimator,
                               accumulator_mode=args.accumulator_mode, low_agent=args.low_agent,
                               high_agent=args.high_agent, pgpe_step=args.pgpe_step)
     if args.low_agent != "pgpe" or args.high_agent != "gpomdp":

@@ -318,3 +318,60 @@ def test_segway_equilibrium_fall_clip_reward() -> None:
     assert o1["reward"].item() == pytest.approx(
         -(10 * s[0] ** 2 + 3 * s[1] ** 2 + 0.1 * s[2] ** 2 + 0.1 * s[3] ** 2).item()
     )
+
+
+def test_segway_first_angle_from_action_reference_quirk() -> None:
+    """The original's flat-Segway bug (opt-in): the first step of an episode integrates from
+    the angle in ``action[..., 1]``, later steps from the state's own."""
+    env = SegwayLinearMotion(batch_size=[2], dtype=F64, first_angle_from_action=True)
+    assert env.full_action_spec["action"].shape == (2, 2)
+    env.reset()
+    # element 0 "writes" alpha0 = 0 with u = 0: exactly upright, it never moves; element 1
+    # writes the initial angle itself: the plain env's fall
+    a = torch.tensor([[0.0, 0.0], [0.0, -math.pi / 8]], dtype=F64)
+    plain = SegwayLinearMotion(dtype=F64)
+    plain.reset()
+    for _ in range(50):
+        out = env._step(TensorDict(action=a, batch_size=[2]))
+        ref = step(plain, 0.0)
+        assert torch.equal(out["observation"][0], torch.tensor([-1.0, 0.0, 0.0, 0.0], dtype=F64))
+        assert out["reward"][0].item() == -10.0
+        assert torch.equal(out["observation"][1], ref["observation"])
+        a = torch.tensor([[0.0, 1.0], [0.0, 1.0]], dtype=F64)  # ignored after the first step
+    # the first step's state: the torque u from the reset state, integrated from alpha0
+    env.reset()
+    out = env._step(TensorDict(action=torch.tensor([[2.0, 0.3], [2.0, 0.3]], dtype=F64), batch_size=[2]))
+    want = segway_integrate(*torch.tensor([-1.0, 0.3, 0.0, 0.0], dtype=F64), torch.tensor(2.0, dtype=F64))
+    assert torch.allclose(out["observation"][0], torch.stack(want), rtol=0, atol=1e-15)
+    # a partial reset starts the element's next episode from alpha0 again
+    env.fast_reset(torch.tensor([True, False]))
+    assert env.steps.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize("engine", ["runner", "masked"])
+def test_flat_segway_state_write_quirk_in_the_recipe_graph(engine: str) -> None:
+    """With ``w0 = pi/8`` and zero gains the original's policy wrote wrap(-pi/8 + pi/8) = 0 into
+    the state: the segway stands upright at x = -1 for the whole episode, J = -10 sum 0.99^t
+    over 1500 steps; without the quirk it falls from -pi/8."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "recipes"))
+    import segway
+
+    from hcgl_torch.masked import MaskedRunner
+    from hcgl_torch.runner import Runner
+
+    results = {}
+    for quirk in (True, False):
+        env = SegwayLinearMotion(batch_size=[2, 1], first_angle_from_action=quirk, dtype=F64)
+        graph = segway.flat_graph(env, 2, "RWR")
+        dist = graph.block("rwr").agent.distribution
+        dist.mu.data[:] = torch.tensor([math.pi / 8, 0.0, 0.0, 0.0], dtype=F64)
+        dist.sigma.data[:] = 0.0
+        runner = Runner(env, graph) if engine == "runner" else MaskedRunner(env, graph, compile=False)
+        results[quirk] = runner.evaluate(1, log=False)
+    upright = -10.0 * (1 - 0.99**1500) / (1 - 0.99)
+    assert results[True].L.tolist() == [1500.0, 1500.0]
+    assert results[True].J.tolist() == pytest.approx([upright, upright], rel=1e-12)
+    assert (results[False].L < 1500).all() and (results[False].J < -10000 * 0.99**200).all()
