@@ -194,6 +194,25 @@ def test_resume_folder_alone_reproduces_the_uninterrupted_run(tmp_path, monkeypa
     assert "--epochs 2" in refused("segway", ["--resume", str(folder), "--epochs", "2"], capsys)
 
 
+def test_resume_of_a_folder_without_saved_arguments_reads_its_fields(tmp_path, monkeypatch, capsys):
+    """Folders written before config.json kept the command line: the options come from its
+    fields and ``options`` (the setting without the deep agents' suffix)."""
+    argv = ["--setting", "RWR", "--seed", "5", "--out", str(tmp_path), *TINY[:4], "--epochs", "2", *TINY[6:]]
+    with monkeypatch.context() as m:
+        interrupt_after(m, 1)
+        with pytest.raises(Interrupted):
+            main("segway", argv)
+    (folder,) = run_dirs(tmp_path)
+    config = json.loads((folder / "config.json").read_text())
+    del config["args"]
+    (folder / "config.json").write_text(json.dumps(config))
+    parser = importlib.import_module("segway").make_parser()
+    args = parser.parse_args(["--resume", str(folder)])
+    assert (args.setting, args.seed, args.runs, args.envs, args.epochs, args.rounds) == ("RWR", 5, 2, 2, 2, True)
+    small = importlib.import_module("ship_steering_small").make_parser()
+    assert small.saved_options({"setting": "H_GPOMDP_PGPE_gpomdp_sb3-sac"})["setting"] == "H_GPOMDP_PGPE"
+
+
 def test_resume_with_workers_or_several_settings_is_refused(tmp_path, capsys):
     main("segway", ["--setting", "RWR", "--out", str(tmp_path), *TINY])
     (folder,) = run_dirs(tmp_path)
