@@ -214,8 +214,10 @@ def test_resume_of_a_folder_without_saved_arguments_reads_its_fields(tmp_path, m
 
 
 def test_resume_with_workers_or_several_settings_is_refused(tmp_path, capsys):
-    main("segway", ["--setting", "RWR", "--out", str(tmp_path), *TINY])
+    main("segway", ["--setting", "RWR", "--out", str(tmp_path), *[a for a in TINY if a != "--no-progress"]])
     (folder,) = run_dirs(tmp_path)
+    bar = capsys.readouterr().err
+    assert "1/1 [" in bar and "2/2 [" not in bar  # the epoch bar counts the learning epochs, not epoch 0
     assert "--workers" in refused("segway", ["--resume", str(folder), "--workers", "2"], capsys)
 
 
