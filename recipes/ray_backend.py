@@ -27,6 +27,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from pathlib import Path
 
 from common import ROOT
@@ -77,10 +78,10 @@ def run_jobs(recipe: str, jobs: list[tuple[list[str], Path, Path]], totals: list
     kill = _kill_request()
     refs: dict = {}
     try:
-        tracker = ray.remote(num_cpus=0)(_Progress).remote()
         # workers import the recipe and the toolkit from this checkout (at the same path on every node)
         env = {"PYTHONPATH": os.pathsep.join([str(ROOT / "recipes"), str(ROOT),
                                               *filter(None, [os.environ.get("PYTHONPATH")])])}
+        tracker = ray.remote(num_cpus=0)(_Progress).options(runtime_env={"env_vars": env}).remote()
         task = ray.remote(max_calls=1, max_retries=RETRIES)(_run_shard)
         for i, (argv, out, log) in enumerate(jobs):
             seed = int(_value(argv, "--seed", "0"))
@@ -164,6 +165,9 @@ def _run_shard(recipe: str, argv: list[str], out: str, log: str, kill_after: int
     except SystemExit as e:  # the parser's exit(0): a resumed shard that had finished its epochs
         if e.code not in (0, None):
             raise
+    except BaseException:  # in the shard's log, as a local worker's traceback
+        traceback.print_exc()
+        raise
     finally:
         sys.stdout.flush()
         sys.stderr.flush()

@@ -75,11 +75,14 @@ def test_ray_backend_gives_the_local_backends_folders(on_ray, tmp_path):
         assert (shards / seed / "log.txt").exists()
 
 
-def test_a_killed_worker_resumes_its_shard_from_the_checkpoint(on_ray, tmp_path, monkeypatch):
+def test_a_killed_worker_resumes_its_shard_from_the_checkpoint(on_ray, tmp_path, monkeypatch, capsys):
     """The shard with seeds 5-6 SIGKILLs its own Ray worker after the checkpoint before epoch
-    2, on its first attempt; Ray runs the task again, which resumes the folder."""
+    2, on its first attempt; Ray runs the task again, which resumes the folder. The driver's
+    one progress bar counts both shards' epochs to the end."""
     monkeypatch.setenv(ray_backend.KILL_ENV, "5:2")
-    run("ship_steering_small", [*TINY, "--backend", "ray", "--out", str(tmp_path)])
+    run("ship_steering_small", [*(a for a in TINY if a != "--no-progress"), "--backend", "ray", "--out", str(tmp_path)])
+    states = capsys.readouterr().err.split("\r")  # tqdm's states of the bar
+    assert any("2 shard(s) on Ray: 100%" in s and "6/6 " in s for s in states), states[-3:]
     merged = only(tmp_path, "ship_small_PGPE_merged")
     assert (merged / "metrics.csv").read_text() == (on_ray[0] / "metrics.csv").read_text()
     log = (only(tmp_path, "shards_") / "seed5" / "log.txt").read_text()
@@ -90,7 +93,7 @@ def test_a_killed_worker_resumes_its_shard_from_the_checkpoint(on_ray, tmp_path,
 
 def test_sweep_runs_every_grid_point_and_compares_them(ray_instance, tmp_path, capsys):
     rows = run("sweep", ["ship_steering_small", "--grid", "pgpe-step=0.5,3", "--out", str(tmp_path), "--no-progress",
-                         "--", *BASE, "--episodes", "20", "--threads", "1"])  # one PGPE fit per epoch
+                         "--", *BASE, "--episodes", "20", "--epochs", "1", "--threads", "1"])  # one PGPE fit
     sweep = only(tmp_path, "sweep_ship_steering_small")
     assert [(r["point"], r["setting"], r["runs"]) for r in rows] == [("pgpe-step=0.5", "PGPE", 4),
                                                                      ("pgpe-step=3", "PGPE", 4)]
@@ -106,7 +109,7 @@ def test_sweep_runs_every_grid_point_and_compares_them(ray_instance, tmp_path, c
         assert Path(r["folder"]).parent.parent == sweep  # one shard: its run folder moved to the point's folder
     assert (sweep / "compare_J.png").exists() and (sweep / "sweep.md").exists()
     printed = capsys.readouterr().out
-    assert "| pgpe-step=3 | PGPE | 4 | 2 |" in printed and "pgpe-step=0.5 " in printed
+    assert "| pgpe-step=3 | PGPE | 4 | 1 |" in printed and "pgpe-step=0.5 " in printed
 
 
 @pytest.mark.parametrize("grid,message", [
