@@ -93,7 +93,9 @@ def check_point(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Na
 
 
 def folder_name(label: str) -> str:
-    return "".join(c if c.isalnum() or c in "=.,-_" else "_" for c in label.replace(" ", "__")) or "point"
+    """A grid point's folder: its label, e.g. ``pgpe-step=0.5``, ``episodes_50`` for ``--episodes 50``."""
+    name = " ".join(word.lstrip("-") for word in label.split())
+    return "".join(c if c.isalnum() or c in "=.,-_" else "_" for c in name) or "point"
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

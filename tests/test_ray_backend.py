@@ -151,3 +151,17 @@ def test_the_readme_sweep_is_a_valid_grid():
         point = sweep.check_point(parser, [*recipe_argv, *options])
         assert (point.setting, point.runs) == ("PGPE", 100)
     assert parser.get_default("pgpe_step") == 1.5  # the paper's
+
+
+def test_a_folder_the_driver_does_not_see_is_written_from_the_task(tmp_path):
+    """Without shared storage: the task's run folder (all but its checkpoint) and log, handed
+    back, land under the same paths on the driver; a folder it sees is left as it is."""
+    folder, log = tmp_path / "node" / "shards" / "seed0" / "run", tmp_path / "node" / "shards" / "seed0" / "log.txt"
+    result = {"folder": str(folder), "files": {"config.json": b"{}", "sub/events": b"tb"}, "log": b"shard log"}
+    assert ray_backend._received(result, log) == folder
+    assert (folder / "config.json").read_bytes() == b"{}" and (folder / "sub" / "events").read_bytes() == b"tb"
+    assert log.read_bytes() == b"shard log"
+    (folder / "config.json").write_text('{"seen": 1}')
+    ray_backend._received(result, log)
+    assert (folder / "config.json").read_text() == '{"seen": 1}'
+    assert importlib.import_module("sweep").folder_name("--episodes 50 --pgpe-step 2") == "episodes_50_pgpe-step_2"
