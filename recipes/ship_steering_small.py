@@ -26,6 +26,17 @@ DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "GPOMDP": 5, "PGPE": 5, "REPS": 5, "RWR": 5
 FLOAT64_SETTINGS = ("GPOMDP", "PGPE", "REPS", "RWR")
 
 
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
 def make_parser() -> argparse.ArgumentParser:
     """The recipe's command line; its defaults are the paper's settings."""
     parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=200, eval_episodes=50,
@@ -41,7 +52,7 @@ def make_parser() -> argparse.ArgumentParser:
                         help="H setting: the low level's agent (the paper: pgpe)")
     parser.add_argument("--high-agent", choices=["gpomdp", "sb3-td3", "sb3-sac", "torchrl-sac"], default="gpomdp",
                         help="H setting: the high level's agent (the paper: gpomdp)")
-    parser.add_argument("--pgpe-step", type=float, default=1.5, metavar="EPS",
+    parser.add_argument("--pgpe-step", type=positive_float, default=1.5, metavar="EPS",
                         help="--setting PGPE: the adaptive step size of its fits (the paper's 1.5)")
     parser.add_argument("--dtype", choices=["float32", "float64"], default=None,
                         help="the env's and agents' float dtype (default per setting: float64 for "

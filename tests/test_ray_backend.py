@@ -115,6 +115,7 @@ def test_sweep_runs_every_grid_point_and_compares_them(ray_instance, tmp_path, c
 @pytest.mark.parametrize("grid,message", [
     (["--grid", "no-such-option=1,2"], "grid point no-such-option=1: unrecognized arguments: --no-such-option 1"),
     (["--grid", "pgpe-step=1,x"], "grid point pgpe-step=x: argument --pgpe-step"),
+    (["--grid", "pgpe-step=1,-1"], "grid point pgpe-step=-1: argument --pgpe-step: expected a positive number"),
     (["--grid", "pgpe-step="], "expected OPTION=VALUE1,VALUE2"),
 ])
 def test_sweep_refuses_a_bad_grid_before_anything_runs(grid, message, tmp_path, capsys):
