@@ -4,13 +4,15 @@ A recipe builds the env and the graph, then hands them to :class:`Experiment`, w
 the paper's protocol: evaluate before learning (epoch 0), then per epoch learn and
 evaluate. Every run writes a new folder with::
 
-    config.json      the full configuration, package versions, git commit
-    events.*         TensorBoard (per-run and mean J, L; block returns, norms)
+    config.json      the full configuration (the recipe's command line included), package
+                     versions, git commit
+    events.*         TensorBoard (per-run and mean J, L; block returns, norms, fit diagnostics)
     metrics.csv      epoch, run, J, L
-    summary.json     per epoch: mean and 95% t-interval of J and L over runs
-    J.png, L.png     mean with 95% CI bands
-    graph.dot (+ .svg/.png)   the control-graph diagram
-    checkpoint.pt    after every epoch (``--resume FOLDER`` continues from it)
+    summary.json     per epoch: mean and 95% t-interval of J and L over runs; their ranges
+    J.png, L.png     mean with 95% CI bands (clipped to the metric's range)
+    graph.dot, .svg, .png   the control-graph diagram
+    checkpoint.pt    after every epoch (``--resume FOLDER`` continues from it): tensors,
+                     numbers, strings and containers only, loaded with ``weights_only=True``
 """
 
 from __future__ import annotations

@@ -37,9 +37,9 @@ def log_learn(writer, epoch: int, J: Tensor, L: Tensor, snapshot: dict) -> None:
 
 
 def log_fits(writer, epoch: int, graph: ControlGraph) -> None:  # noqa: ANN001
-    """``<block>/fit/<name>``: each learning block's fit diagnostics (a deep agent's losses and
-    entropy coefficient, a policy-gradient step's norm, ...), the mean over runs and fits since
-    the last call."""
+    """``<block>/fit/<name>``: the fit diagnostics of each learning block with a deep agent
+    (SB3's or TorchRL's losses, entropy coefficient), the mean over runs and fits since the
+    last call."""
     for block in graph.learning_blocks:
         for key, value in block.pop_fit_log().items():
             writer.add_scalar(f"{block.name}/fit/{key}", value, epoch)

@@ -101,6 +101,10 @@ class LearningBlock(Block):
         self.register_buffer("returns_sum", torch.zeros(agent.runs, dtype=torch.float64))
         self.register_buffer("returns_count", torch.zeros(agent.runs, dtype=torch.int64))
         self._fit_log: dict[str, tuple[Tensor, Tensor]] = {}  # diagnostic -> (sum, count) per run, since popped
+        # only a deep agent's fit diagnostics are kept (losses, entropy coefficient): the masked
+        # engine's compiled fits of the other agents return none, and both engines log the same
+        # scalars for the graphs they share
+        self._logs_fits = _is_deep_agent(agent)
         self._bound = False
         self._dtype_set = False
         self._runs = agent.runs  # plain int: the hot path skips the agent lookup of ``runs``
@@ -178,9 +182,9 @@ class LearningBlock(Block):
         self.agent.clear(runs)
 
     def _record_fit(self, info: dict | None) -> None:
-        """Sum the diagnostics a fit returned (``[R]`` tensors, NaN for the runs it did not
-        update: losses, entropy coefficients, step sizes) for :meth:`pop_fit_log`."""
-        for key, value in (info or {}).items():
+        """Sum the diagnostics a deep agent's fit returned (``[R]`` tensors, NaN for the runs it
+        did not update: losses, entropy coefficient) for :meth:`pop_fit_log`."""
+        for key, value in (info or {}).items() if self._logs_fits else ():
             if not isinstance(value, Tensor) or value.shape != (self._runs,):
                 continue
             value = value.detach().to(torch.float64)
@@ -388,3 +392,10 @@ class LearningBlock(Block):
     def describe(self) -> str:
         frozen = bool(self.frozen.any()) if isinstance(self.frozen, Tensor) else self.frozen
         return f"{type(self.agent).__name__} H={self.horizon}" + (" (frozen)" if frozen else "")
+
+
+def _is_deep_agent(agent) -> bool:  # noqa: ANN001
+    """An SB3 or TorchRL agent (imported here: the deep agents' module imports gymnasium)."""
+    from hcgl_torch.agents.deep_common import DeepAgent
+
+    return isinstance(agent, DeepAgent)
