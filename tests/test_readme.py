@@ -21,7 +21,7 @@ def _shrink(code: str, replacements: dict[str, str]) -> str:
 
 
 def test_quickstart_and_agent_swap_run(tmp_path, monkeypatch):
-    quickstart, swap = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    quickstart, swap = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)[:2]  # the rest: test_docs.py
     quickstart = _shrink(quickstart, {"range(3)": "range(1)", "n_episodes=20": "n_episodes=2",
                                       "n_episodes=5": "n_episodes=2"})
     monkeypatch.chdir(tmp_path)  # the snippet writes under runs/, which need not exist yet
