@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import importlib
 import json
 import math
@@ -76,13 +77,14 @@ def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None
                          "folder on its own, then merge shards with recipes/merge_runs.py")
     if n > args.runs:
         raise SystemExit(f"--workers {n} is more than --runs {args.runs}")
-    root = Path(args.out) / time.strftime("shards_%Y%m%d-%H%M%S")
-    jobs, shards = shard_jobs(args, argv, parser, root, ray)
-    print(f"{len(settings)} setting(s) x {n} shard(s) ({', '.join(map(str, shard_sizes(args)))} runs, "
-          f"{shard_threads(args)} thread(s) each) on {'Ray' if ray else f'{n} worker(s)'}; logs in "
-          f"{root}/{'*/' if len(settings) > 1 else ''}seed*/log.txt", flush=True)
-    started = time.perf_counter()
-    done = run_jobs(Path(script).stem, jobs, args, [args.epochs + 1] * len(jobs))
+    with backend_session(args):  # a Ray cluster is reached before any folder is made
+        root = Path(args.out) / time.strftime("shards_%Y%m%d-%H%M%S")
+        jobs, shards = shard_jobs(args, argv, parser, root, ray)
+        print(f"{len(settings)} setting(s) x {n} shard(s) ({', '.join(map(str, shard_sizes(args)))} runs, "
+              f"{shard_threads(args)} thread(s) each) on {'Ray' if ray else f'{n} worker(s)'}; logs in "
+              f"{root}/{'*/' if len(settings) > 1 else ''}seed*/log.txt", flush=True)
+        started = time.perf_counter()
+        done = run_jobs(Path(script).stem, jobs, args, [args.epochs + 1] * len(jobs))
     folders = merge_shards(args, shards, done)
     if len(settings) > 1:
         print(f"{len(settings)} settings in {time.perf_counter() - started:.0f} s", flush=True)
@@ -129,6 +131,15 @@ def shard_jobs(args: argparse.Namespace, argv: list[str] | None, parser: RecipeP
                           "--threads", str(threads), "--no-progress"], out, logs / "log.txt"))
             shards.setdefault(setting, []).append(logs / "log.txt")
     return jobs, shards
+
+
+def backend_session(args: argparse.Namespace):
+    """A context: Ray connected for ``--backend ray`` (``ray_backend.session``), nothing for local."""
+    if getattr(args, "backend", "local") == "ray":
+        from ray_backend import session  # a sibling module; imports ray
+
+        return session(args.ray_address)
+    return contextlib.nullcontext()
 
 
 def run_jobs(recipe: str, jobs: list[tuple[list[str], Path, Path]], args: argparse.Namespace,

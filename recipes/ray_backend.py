@@ -20,10 +20,12 @@ the merge, the shard logs and TensorBoard events are where the local pool puts t
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import shutil
 import signal
+import socket
 import sys
 import threading
 import time
@@ -58,11 +60,46 @@ def connect(address: str | None, num_cpus: int | None = None) -> bool:
         import ray
     except ImportError:
         raise SystemExit("--backend ray needs the ray package: pip install -e '.[ray]'") from None
+    _check_reachable(address)
     if ray.is_initialized():
         return False
     kwargs = {"num_cpus": num_cpus} if address == "local" else {}
-    ray.init(address=address, include_dashboard=False, log_to_driver=False, **kwargs)
+    try:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, **kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        _refuse(f"--ray-address {address}: no Ray cluster there ({str(e).strip().splitlines()[0]})")
     return True
+
+
+def _check_reachable(address: str) -> None:
+    """Refuse a ``HOST:PORT`` where nothing listens at once: ``ray.init`` would retry for minutes."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "://" in address:
+        return  # "local", "auto", a ray:// client address: ray.init's to check
+    try:
+        socket.create_connection((host, int(port)), timeout=10).close()
+    except OSError as e:
+        _refuse(f"--ray-address {address}: nothing answers there ({e}); start the cluster's head with ray start --head")
+
+
+def _refuse(message: str) -> None:
+    """A bad --ray-address: one line on stderr, exit code 2 (as the recipes' option errors)."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+@contextlib.contextmanager
+def session(address: str | None):
+    """Ray connected (:func:`connect`) for the ``with`` block, shut down after it if it
+    started here: the driver connects before it makes any shard folder."""
+    started = connect(address)
+    try:
+        yield
+    finally:
+        if started:
+            import ray
+
+            ray.shutdown()
 
 
 def run_jobs(recipe: str, jobs: list[tuple[list[str], Path, Path]], totals: list[int], address: str | None = None,

@@ -113,6 +113,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     import common
 
+    backend = argparse.Namespace(backend=args.backend, ray_address=args.ray_address, no_progress=args.no_progress)
+    with common.backend_session(backend):  # a Ray cluster is reached before any folder is made
+        rows = run_sweep(args, recipe_argv, recipe, parsed, backend)
+    return rows
+
+
+def run_sweep(args: argparse.Namespace, recipe_argv: list[str], recipe, parsed: list[tuple[str, list[str]]],
+              backend: argparse.Namespace) -> list[dict]:
+    """The sweep's shards, run and merged; its table and figure."""
+    import common
+
     from hcgl_torch.experiment import new_run_dir
 
     folder = new_run_dir(args.out, f"sweep_{args.recipe}")
@@ -130,8 +141,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                                    "backend": args.backend}, indent=2))
     print(f"{len(parsed)} grid point(s), {len(jobs)} shard(s) on {args.backend}; sweep folder {folder}", flush=True)
     started = time.perf_counter()
-    backend = argparse.Namespace(backend=args.backend, ray_address=args.ray_address, no_progress=args.no_progress,
-                                 workers=_local_processes([j for j, _ in jobs]))
+    backend.workers = _local_processes([j for j, _ in jobs])
     done = common.run_jobs(args.recipe, [j for j, _ in jobs], backend, [t for _, t in jobs])
     rows = []
     for label, point, shards, out in plans:

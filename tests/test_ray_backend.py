@@ -166,3 +166,13 @@ def test_a_folder_the_driver_does_not_see_is_written_from_the_task(tmp_path):
     ray_backend._received(result, log)
     assert (folder / "config.json").read_text() == '{"seen": 1}'
     assert importlib.import_module("sweep").folder_name("--episodes 50 --pgpe-step 2") == "episodes_50_pgpe-step_2"
+
+
+def test_an_address_where_no_cluster_answers_is_refused_before_any_folder(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        run("ship_steering_small", [*TINY, "--backend", "ray", "--ray-address", "127.0.0.1:1", "--out",
+                                    str(tmp_path / "out")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "--ray-address 127.0.0.1:1: nothing answers there" in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()
