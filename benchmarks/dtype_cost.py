@@ -4,7 +4,7 @@
                                     [--rounds 3] [--engine runner|masked]
 
 Per setting, one runner per dtype (the recipe's flat graph, one thread; ``--engine masked``
-compiles the masked cycle ahead of time, one package per dtype), first brought past its
+compiles the masked cycle ahead of time as the recipe does, one package per dtype), first brought past its
 first cycles by an untimed ``learn``; then ``--rounds`` times, for each dtype in turn, a
 timed ``learn(episodes)``. Prints the median ms per cycle per dtype and their ratio.
 Alternating the two in one process keeps a shared machine's load out of the ratio.
@@ -34,7 +34,10 @@ from hcgl_torch.runner import Runner  # noqa: E402
 def make(setting: str, dtype: torch.dtype, runs: int, envs: int, engine: str) -> Runner:
     env = ShipSteering(small=True, batch_size=[runs, envs], seed=0, dtype=dtype)
     graph = small.flat_graph(env, runs, small.make_parser().parse_args(["--setting", setting]))
-    return Runner(env, graph, seed=0) if engine == "runner" else MaskedRunner(env, graph, seed=0, compile="aot")
+    if engine == "runner":
+        return Runner(env, graph, seed=0)
+    # the recipe's masked engine: the reset pass on every cycle (--masked-reset-pass every-cycle)
+    return MaskedRunner(env, graph, seed=0, compile="aot", skip_idle_resets=False)
 
 
 def main() -> None:
