@@ -48,18 +48,21 @@ def only(folder: Path, prefix: str) -> Path:
     return found[0]
 
 
-@pytest.fixture(scope="module")
-def on_ray(ray_instance, tmp_path_factory):
-    """An uninterrupted --backend ray run: its merged folder and its shards folder."""
-    out = tmp_path_factory.mktemp("ray")
-    run("ship_steering_small", [*TINY, "--backend", "ray", "--out", str(out)])
-    return only(out, "ship_small_PGPE_merged"), only(out, "shards_")
-
-
-def test_ray_backend_gives_the_local_backends_folders(on_ray, tmp_path):
-    run("ship_steering_small", [*TINY, "--out", str(tmp_path)])  # the local pool
-    local, local_shards = only(tmp_path, "ship_small_PGPE_merged"), only(tmp_path, "shards_")
-    merged, shards = on_ray
+def test_ray_backend_gives_the_local_backends_folders_after_a_killed_worker(ray_instance, tmp_path, monkeypatch,
+                                                                          capsys):
+    """The same shards on the local pool and as Ray tasks: the same merged folder and shard
+    layout. On Ray the shard with seeds 5-6 SIGKILLs its own worker after the checkpoint
+    before epoch 2, on its first attempt; Ray runs the task again, which resumes the folder,
+    so the merged numbers are still the uninterrupted local run's. The driver's one progress
+    bar counts both shards' epochs to the end."""
+    run("ship_steering_small", [*TINY, "--out", str(tmp_path / "local")])
+    monkeypatch.setenv(ray_backend.KILL_ENV, "5:2")
+    capsys.readouterr()
+    run("ship_steering_small", [*(a for a in TINY if a != "--no-progress"), "--backend", "ray", "--out",
+                                str(tmp_path / "ray")])
+    states = capsys.readouterr().err.split("\r")  # tqdm's states of the bar
+    assert any("2 shard(s) on Ray: 100%" in s and "6/6 " in s for s in states), states[-3:]
+    local, merged = (only(tmp_path / k, "ship_small_PGPE_merged") for k in ("local", "ray"))
     assert (merged / "metrics.csv").read_text() == (local / "metrics.csv").read_text()
     assert len((merged / "metrics.csv").read_text().splitlines()) == 1 + 3 * 4
     got, want = (json.loads((f / "summary.json").read_text()) for f in (merged, local))
@@ -67,28 +70,16 @@ def test_ray_backend_gives_the_local_backends_folders(on_ray, tmp_path):
     for name in ("J.png", "L.png", "config.json"):
         assert (merged / name).exists()
     # the shards where the local pool puts them: a log and a run folder with its TensorBoard events each
+    shards, local_shards = (only(tmp_path / k, "shards_") for k in ("ray", "local"))
     assert sorted(d.name for d in shards.iterdir()) == sorted(d.name for d in local_shards.iterdir()) == \
         ["seed3", "seed5"]
     for seed in ("seed3", "seed5"):
         (run_dir,) = [d for d in (shards / seed).iterdir() if d.is_dir()]
         assert list(run_dir.glob("events.out.tfevents.*")) and (run_dir / "DONE").exists()
-        assert (shards / seed / "log.txt").exists()
-
-
-def test_a_killed_worker_resumes_its_shard_from_the_checkpoint(on_ray, tmp_path, monkeypatch, capsys):
-    """The shard with seeds 5-6 SIGKILLs its own Ray worker after the checkpoint before epoch
-    2, on its first attempt; Ray runs the task again, which resumes the folder. The driver's
-    one progress bar counts both shards' epochs to the end."""
-    monkeypatch.setenv(ray_backend.KILL_ENV, "5:2")
-    run("ship_steering_small", [*(a for a in TINY if a != "--no-progress"), "--backend", "ray", "--out", str(tmp_path)])
-    states = capsys.readouterr().err.split("\r")  # tqdm's states of the bar
-    assert any("2 shard(s) on Ray: 100%" in s and "6/6 " in s for s in states), states[-3:]
-    merged = only(tmp_path, "ship_small_PGPE_merged")
-    assert (merged / "metrics.csv").read_text() == (on_ray[0] / "metrics.csv").read_text()
-    log = (only(tmp_path, "shards_") / "seed5" / "log.txt").read_text()
+    log = (shards / "seed5" / "log.txt").read_text()
     killed = log.index(f"{ray_backend.KILL_ENV}: killing worker")
     assert log.index("worker lost: resuming", killed) > killed  # the first attempt's log is kept
-    assert "killing" not in (only(tmp_path, "shards_") / "seed3" / "log.txt").read_text()
+    assert "killing" not in (shards / "seed3" / "log.txt").read_text()  # an uninterrupted Ray shard
 
 
 def test_sweep_runs_every_grid_point_and_compares_them(ray_instance, tmp_path, capsys):
