@@ -77,7 +77,7 @@ def _check_reachable(address: str) -> None:
     if not sep or not port.isdigit() or "://" in address:
         return  # "local", "auto", a ray:// client address: ray.init's to check
     try:
-        socket.create_connection((host, int(port)), timeout=10).close()
+        socket.create_connection((host.strip("[]"), int(port)), timeout=10).close()
     except OSError as e:
         _refuse(f"--ray-address {address}: nothing answers there ({e}); start the cluster's head with ray start --head")
 
@@ -142,7 +142,8 @@ def run_jobs(recipe: str, jobs: list[tuple[list[str], Path, Path]], totals: list
                 try:
                     done[log] = _received(ray.get(ref), log)
                 except ray.exceptions.RayError as e:
-                    print(f"shard {log.parent} failed: {e}", file=sys.stderr, flush=True)
+                    reason = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+                    print(f"shard {log.parent} failed: {reason} (its log: {log})", file=sys.stderr, flush=True)
             if bar is not None:
                 counts = ray.get(tracker.counts.remote())
                 n = sum(totals[i] if i in finished else min(counts.get(i, 0), totals[i]) for i in range(len(jobs)))
