@@ -47,19 +47,25 @@ LARGE_FILES = {"checkpoint.pt", "checkpoint.pt.tmp"}
 
 def connect(address: str | None, num_cpus: int | None = None) -> bool:
     """Connect to the Ray cluster at ``address`` (or ``RAY_ADDRESS``), or start a local
-    instance with ``num_cpus`` (default: the machine's cores) on loopback, without dashboard;
+    instance with ``num_cpus`` (default: the machine's cores) whose node address is 127.0.0.1
+    (the addresses it hands out; its gRPC servers listen on every interface), without dashboard;
     returns whether this call started Ray (so the caller shuts it down). A driver where Ray
     is running already (e.g. a test's instance) keeps it."""
     address = address or os.environ.get("RAY_ADDRESS") or "local"
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    if address == "local" and "ray" not in sys.modules:
-        # Ray's own switch for a single-machine instance: its node address and every server on
-        # 127.0.0.1 (read when ray is imported); a cluster node listens on its network address
+    if address == "local":
+        # Ray's own switch for a single-machine instance (its default on macOS and Windows): the
+        # node address 127.0.0.1 instead of the machine's network address. Read when ray is
+        # imported (the environment, for the processes it starts), and by the driver at ray.init
+        # (the constant: torchrl may have imported ray already)
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     try:
         import ray
+        from ray._private import ray_constants
     except ImportError:
         raise SystemExit("--backend ray needs the ray package: pip install -e '.[ray]'") from None
+    if address == "local" and not ray.is_initialized():
+        ray_constants.ENABLE_RAY_CLUSTER = False
     _check_reachable(address)
     if ray.is_initialized():
         return False
@@ -201,8 +207,8 @@ def _run_shard(recipe: str, argv: list[str], out: str, log: str, kill_after: int
             print(f"worker lost: resuming {resumable[0]} from its checkpoint", flush=True)
         importlib.import_module(recipe).main(argv)
     except SystemExit as e:  # the parser's exit(0): a resumed shard that had finished its epochs
-        if e.code not in (0, None):
-            raise
+        if e.code not in (0, None):  # an error, in the log: Ray would take the exit for a lost worker and retry
+            raise RuntimeError(f"the shard exited with {e.code}") from None
     except BaseException:  # in the shard's log, as a local worker's traceback
         traceback.print_exc()
         raise

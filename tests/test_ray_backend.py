@@ -1,4 +1,4 @@
-"""--backend ray: seed shards as Ray tasks on a local instance (loopback, 2 CPUs), a killed
+"""--backend ray: seed shards as Ray tasks on a local instance (127.0.0.1, 2 CPUs), a killed
 worker's shard resumed from its checkpoint, and sweeps (recipes/sweep.py)."""
 
 from __future__ import annotations
@@ -29,11 +29,11 @@ TIMING = ("wall_clock_s", "core_seconds")
 
 @pytest.fixture(scope="module")
 def ray_instance():
-    assert ray_backend.connect(None, num_cpus=2)  # a fresh local instance, started here
-    import ray
+    import ray  # imported before connect, as torchrl does in a recipe
 
+    assert ray_backend.connect(None, num_cpus=2)  # a fresh local instance, started here
     address = ray.get_runtime_context().gcs_address
-    assert address.startswith("127.0.0.1:"), address  # loopback only
+    assert address.startswith("127.0.0.1:"), address  # the node address: loopback
     yield ray
     ray.shutdown()
 
