@@ -7,7 +7,6 @@ import argparse
 import atexit
 import contextlib
 import importlib
-import json
 import math
 import multiprocessing
 import multiprocessing.forkserver
@@ -86,12 +85,8 @@ def run_in_workers(script: str, args: argparse.Namespace, argv: list[str] | None
         started = time.perf_counter()
         done = run_jobs(Path(script).stem, jobs, args, [args.epochs + 1] * len(jobs))
     folders = merge_shards(args, shards, done)
-    if len(settings) > 1:
+    if len(settings) > 1:  # the caller prints each setting's results (print_results)
         print(f"{len(settings)} settings in {time.perf_counter() - started:.0f} s", flush=True)
-        for setting, folder in zip(settings, folders):
-            summary = json.loads((folder / "summary.json").read_text())
-            print(f"  {setting:16s} final J {summary['J_mean'][-1]:9.2f} +- {summary['J_ci'][-1]:.2f}   "
-                  f"L {summary['L_mean'][-1]:7.1f}", flush=True)
     return folders
 
 
