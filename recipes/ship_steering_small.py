@@ -19,8 +19,10 @@ SETTINGS = ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
 # sum to at least -100 (-100 (1 - 0.99^t) - 100 0.99^t = -100 for a ship leaving at step t)
 J_RANGE = (-100.0, 0.0)
 # E per run that reproduces the paper (docs/results.md): at E = 25 the H low level's fits see
-# too many sub-episodes drawn under stale parameters (-60.9 against the published -59.8)
-DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "GPOMDP": 5, "PGPE": 5, "REPS": 5, "RWR": 5}
+# too many sub-episodes drawn under stale parameters (-60.9 against the published -59.8); the
+# flat settings run the original's sequential protocol (E = 1): at E = 5 a black-box fit
+# batch mixes samples of older distributions, and PGPE ends 4.5 below the published -66.0
+DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "GPOMDP": 1, "PGPE": 1, "REPS": 1, "RWR": 1}
 # the tiled settings run in float64 as the original: in float32 the start heading pi/2, rounded
 # down, lies in another heading tile (docs/results.md, "Float64 for the tiled settings")
 FLOAT64_SETTINGS = ("GPOMDP", "PGPE", "REPS", "RWR")

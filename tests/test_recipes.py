@@ -56,7 +56,7 @@ def test_recipe_writes_all_outputs(tmp_path, module, setting):
 def test_ship_small_default_envs_depend_on_the_setting():
     parser = importlib.import_module("ship_steering_small").make_parser()
     assert parser.parse_args([]).envs == 10  # H_GPOMDP_PGPE
-    assert parser.parse_args(["--setting", "REPS"]).envs == 5
+    assert parser.parse_args(["--setting", "REPS"]).envs == 1  # the flat settings: sequential
     assert parser.parse_args(["--setting", "REPS", "--envs", "3"]).envs == 3
 
 
@@ -280,7 +280,7 @@ def test_setting_lists_and_all():
     args = small.parse_args(["--setting", "PGPE,H_GPOMDP_PGPE"])
     assert args.settings == ["PGPE", "H_GPOMDP_PGPE"] and args.envs is None  # each setting's own default
     assert small.parse_args(["--setting", "REPS"]).setting == "REPS"
-    assert small.parse_args(["--setting", "REPS,"]).envs == 5
+    assert small.parse_args(["--setting", "REPS,"]).envs == 1
     # a switch that applies to one of them is kept for that one and dropped for the others
     args = small.parse_args(["--setting", "all", "--accumulator-mode", "option"])
     argv = ["--accumulator-mode", "option", "--runs", "3"]
