@@ -24,7 +24,7 @@ J_RANGE = (-100.0, 0.0)
 # batch mixes samples of older distributions, and PGPE ends 4.5 below the published -66.0
 DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "GPOMDP": 1, "PGPE": 1, "REPS": 1, "RWR": 1}
 # the tiled settings run in float64 as the original: in float32 the start heading pi/2, rounded
-# down, lies in another heading tile (docs/results.md, "Float64 for the tiled settings")
+# down, lies in another heading tile (docs/results.md, "Float64 and E = 1 for the tiled settings")
 FLOAT64_SETTINGS = ("GPOMDP", "PGPE", "REPS", "RWR")
 
 
