@@ -5,12 +5,15 @@ workers through ``__getattr__``, which, for an attribute none of them has, ends 
 ``RecursionError`` instead of an ``AttributeError``; ``getattr(env, "gamma", 1.0)`` then never
 returns its default. :func:`env_attribute` looks the attribute up statically, on the env and
 then on the env it wraps (``TransformedEnv.base_env``), and never calls ``__getattr__``.
+:func:`env_dtype` reads the env's float dtype the same way.
 """
 
 from __future__ import annotations
 
 import inspect
 from typing import Any
+
+import torch
 
 _MISSING = object()
 
@@ -26,6 +29,20 @@ def env_attribute(env: Any, name: str, default: Any = None) -> Any:
         env = _static(env, "base_env")
         env = None if env is _MISSING else env
     return default
+
+
+def env_dtype(env: Any) -> torch.dtype | None:
+    """The env's floating dtype: its ``dtype`` attribute (the batched HCGL envs), else that of
+    its first floating observation entry; ``None`` without an env or a floating observation."""
+    if env is None:
+        return None
+    dtype = env_attribute(env, "dtype")
+    if isinstance(dtype, torch.dtype) and dtype.is_floating_point:
+        return dtype
+    for spec in env.observation_spec.values(True, True):
+        if spec.dtype is not None and spec.dtype.is_floating_point:
+            return spec.dtype
+    return None
 
 
 def _static(obj: Any, name: str) -> Any:

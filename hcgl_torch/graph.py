@@ -14,6 +14,7 @@ from hcgl_torch.blocks.base import Block, GraphError, Pass
 from hcgl_torch.blocks.learning import LearningBlock
 from hcgl_torch.blocks.selector import Selector
 from hcgl_torch.compiling import maybe_compile
+from hcgl_torch.env_attrs import env_dtype
 from hcgl_torch.keys import (
     ACTION,
     DONE_KEYS,
@@ -56,20 +57,6 @@ def _env_keys(env) -> list[tuple[str, ...]]:
     keys = [as_key(k) for k in env.observation_spec.keys(True, True)]
     keys += [as_key(k) for k in env.reward_keys] + [as_key(k) for k in env.done_keys]
     return keys
-
-
-def _env_dtype(env) -> torch.dtype | None:
-    """The env's floating dtype: its ``dtype`` attribute (the batched HCGL envs), else that of
-    its first floating observation entry; ``None`` without an env or a floating observation."""
-    if env is None:
-        return None
-    dtype = getattr(env, "dtype", None)
-    if isinstance(dtype, torch.dtype) and dtype.is_floating_point:
-        return dtype
-    for spec in env.observation_spec.values(True, True):
-        if spec.dtype is not None and spec.dtype.is_floating_point:
-            return spec.dtype
-    return None
 
 
 class ControlGraph(TensorDictSequential):
@@ -130,7 +117,7 @@ class ControlGraph(TensorDictSequential):
         self.alarm_keys = self._collect_alarm_keys(everything)
         self.check_finite = check_finite
         self.learning = False
-        dtype = _env_dtype(env)
+        dtype = env_dtype(env)
         if dtype is not None:  # every learner in the env's dtype, or a GraphError naming the block now
             for b in self.learning_blocks:
                 b.adopt_dtype(dtype)

@@ -13,7 +13,7 @@ from torchrl.envs import GymEnv, ParallelEnv, SerialEnv, StepCounter, Transforme
 from envs import ShipSteering
 from hcgl_torch import ControlGraph, LearningBlock, Runner
 from hcgl_torch.agents import PGPE, AdaptiveStep, DeterministicPolicy, GaussianDiagonalDistribution
-from hcgl_torch.env_attrs import env_attribute
+from hcgl_torch.env_attrs import env_attribute, env_dtype
 
 
 def pendulum() -> GymEnv:
@@ -29,7 +29,7 @@ def pgpe_graph(env=None) -> ControlGraph:  # noqa: ANN001
 
 
 def learn_and_evaluate(env) -> tuple[torch.Tensor, torch.Tensor, int]:  # noqa: ANN001
-    graph = pgpe_graph()
+    graph = pgpe_graph(env)  # built against the env: its keys and dtype are read without __getattr__
     runner = Runner(env, graph, seed=0)
     learned, evaluated = runner.learn(2), runner.evaluate(1)
     assert runner.gamma == 1.0  # Pendulum has no gamma: the default, not a RecursionError
@@ -90,3 +90,5 @@ def test_env_attribute_never_calls_getattr():
     assert env_attribute(ship, "gamma") == 0.99 and env_attribute(ship, "horizon") == 5000
     assert env_attribute(TransformedEnv(ship, StepCounter()), "gamma") == 0.99  # from the env it transforms
     assert env_attribute(ship, "rng") is ship.rng and env_attribute(ship, "nothing", "x") == "x"
+    assert env_dtype(serial) == torch.float32 and env_dtype(ShipSteering(batch_size=[1], dtype=torch.float64)) == \
+        torch.float64
