@@ -43,6 +43,7 @@ from torch import Tensor
 from hcgl_torch.blocks.base import GraphError
 from hcgl_torch.blocks.learning import LearningBlock
 from hcgl_torch.compiling import keep_freed_memory, maybe_compile
+from hcgl_torch.env_attrs import env_attribute
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import key_str
 from hcgl_torch.masked.agents import masked_agent
@@ -116,7 +117,7 @@ class MaskedRunner(MaskedCycle, Runner):
     @staticmethod
     def check_supported(env, graph: ControlGraph) -> None:  # noqa: ANN001
         """Raise ``NotImplementedError`` naming the env, block or agent the engine cannot run."""
-        if not getattr(env, "has_pure_step", False):
+        if not env_attribute(env, "has_pure_step", False):
             raise NotImplementedError(f"MaskedRunner: {type(env).__name__} has no pure step "
                                       "(BatchedEnv._pure_transition)")
         for b in graph.all_blocks:
@@ -246,7 +247,7 @@ class MaskedRunner(MaskedCycle, Runner):
         """Move every learning block's statistics into the graph state (fixed-size buffers)."""
         out = []
         for b in self.graph.learning_blocks:
-            steps = min(b.horizon, int(getattr(self.env, "horizon", b.horizon)))
+            steps = min(b.horizon, int(env_attribute(self.env, "horizon", b.horizon)))
             trigger = b.episodes_per_fit if b.episodes_per_fit is not None else b.steps_per_fit
             m = MaskedLearning(b, masked_agent(b.agent, envs, steps, trigger + envs + self.slack))
             m.enter(self.state["blocks"][b.name])
