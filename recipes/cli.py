@@ -105,12 +105,19 @@ class RecipeParser(OneLineErrors):
         # no abbreviations: run_in_workers rewrites options by their full names
         super().__init__(*args, allow_abbrev=False, **kwargs)
         self.scopes: dict[str, tuple[Callable[[argparse.Namespace], bool], str]] = {}
+        self.masked_refusal: Callable[[argparse.Namespace], str | None] | None = None
 
     def scope(self, dest: str, applies: Callable[[argparse.Namespace], bool], where: str) -> None:
         """Refuse a non-default value of option ``dest`` when ``applies(args)`` is False;
         ``where`` names what it applies to, for the error message. With several settings,
         the value must apply to one of them, and only those get it."""
         self.scopes[dest] = (applies, where)
+
+    def runner_only(self, refusal: Callable[[argparse.Namespace], str | None]) -> None:
+        """Refuse ``--engine masked`` where ``refusal(args)`` (per setting) names what the
+        masked engine cannot run, before any folder or shard exists (the engine's own check
+        comes only once the graph is built, inside each shard)."""
+        self.masked_refusal = refusal
 
     def parse_args(self, args=None, namespace=None):  # type: ignore[override]
         unset = object()
@@ -148,6 +155,11 @@ class RecipeParser(OneLineErrors):
     # ------------------------------------------------------------------ checks
     def _check_combinations(self, ns: argparse.Namespace) -> None:
         several = len(ns.settings) > 1
+        if ns.engine == "masked" and self.masked_refusal is not None:
+            for setting in ns.settings:
+                reason = self.masked_refusal(self.for_setting(ns, setting))
+                if reason:
+                    self.error(f"--engine masked cannot run --setting {setting}: {reason}; use --engine runner")
         if ns.resume is not None and (ns.workers > 1 or several or ns.backend != "local"):
             self.error("--resume continues one run folder in one process: without --workers, several settings or "
                        "--backend ray (resume each shard folder on its own, then merge them with "

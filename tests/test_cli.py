@@ -82,6 +82,17 @@ def test_bad_values_are_one_line_with_exit_code_2_and_no_folder(tmp_path, argv, 
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("module,argv", [
+    ("ship_steering_small", ["--low-agent", "sb3-sac", "--engine", "masked"]),
+    ("ship_steering_small", ["--low-agent", "sb3-sac", "--engine", "masked", "--workers", "2", "--runs", "2"]),
+    ("ship_steering_big", ["--setting", "all", "--engine", "masked"]),
+])
+def test_a_graph_the_masked_engine_cannot_run_is_refused_before_any_shard(tmp_path, module, argv, capsys):
+    err = refused(module, [*argv, "--out", str(tmp_path / "out")], capsys)
+    assert "--engine masked cannot run --setting" in err and "--engine runner" in err
+    assert not (tmp_path / "out").exists()
+
+
 def test_bad_values_exit_2_from_the_shell(tmp_path):
     out = subprocess.run([sys.executable, str(RECIPES / "segway.py"), "--episodes", "0", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)
@@ -103,13 +114,6 @@ def test_out_that_is_a_file_is_refused(tmp_path, capsys):
 ])
 def test_the_other_recipes_refuse_bad_input_in_one_line(module, argv, names, capsys):
     assert names in refused(module, argv, capsys)
-
-
-def test_a_graph_the_engine_does_not_support_is_a_one_line_error(tmp_path, capsys):
-    err = refused("ship_steering_small", ["--low-agent", "sb3-sac", "--engine", "masked", "--out", str(tmp_path),
-                                          *TINY], capsys)
-    assert "masked engine" in err and "SB3Agent" in err
-    assert run_dirs(tmp_path) == []
 
 
 # ---------------------------------------------------------------------------- --resume
