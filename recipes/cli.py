@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from cli_defaults import MASKED_MIN_RUNS, RUNS_PER_WORKER, auto_async_epochs, auto_engine, auto_threads, auto_workers
 from cli_results import print_results, results_lines  # noqa: F401  (re-exported for the recipes)
 
 # recipes run as scripts from anywhere: make the repository importable
@@ -100,6 +101,8 @@ class RecipeParser(OneLineErrors):
     envs_by_setting: dict[str, int] | None = None
     settings: list[str] = []
     experiment: str = ""
+    #: ``--async-epochs auto`` on the masked engine (``cli_defaults.auto_async_epochs``)
+    fast_async_epochs: int = 0
 
     def __init__(self, *args, **kwargs) -> None:
         # no abbreviations: run_in_workers rewrites options by their full names
@@ -114,10 +117,18 @@ class RecipeParser(OneLineErrors):
         self.scopes[dest] = (applies, where)
 
     def runner_only(self, refusal: Callable[[argparse.Namespace], str | None]) -> None:
-        """Refuse ``--engine masked`` where ``refusal(args)`` (per setting) names what the
-        masked engine cannot run, before any folder or shard exists (the engine's own check
-        comes only once the graph is built, inside each shard)."""
+        """Say which settings the masked engine runs: ``refusal(args)`` (per setting) names
+        what it cannot run, or ``None``. ``--engine masked`` is refused there before any folder
+        or shard exists (the engine's own check comes only once the graph is built, inside
+        each shard), and ``--engine auto`` picks the masked engine elsewhere
+        (``cli_defaults.auto_engine``; a recipe that never calls this runs on the Runner)."""
         self.masked_refusal = refusal
+
+    def resolved(self, ns: argparse.Namespace, setting: str) -> tuple[str, int]:
+        """The engine and ``--async-epochs`` that ``auto`` gives ``setting``."""
+        one = self.for_setting(ns, setting)
+        engine = auto_engine(one, self.masked_refusal)
+        return engine, auto_async_epochs(one, engine, self.fast_async_epochs)
 
     def parse_args(self, args=None, namespace=None):  # type: ignore[override]
         unset = object()
@@ -136,10 +147,12 @@ class RecipeParser(OneLineErrors):
             self.error(f"--setting {ns.setting}: expected one of {', '.join(self.settings)}, several of them "
                        "separated by commas (each once), or all")
         ns.settings = names
+        ns.workers, ns.threads = auto_workers(ns), auto_threads(ns)
         if len(names) == 1:
             ns.setting = names[0]
             if ns.envs is None:
                 ns.envs = self.envs_by_setting[ns.setting]
+            ns.engine, ns.async_epochs = self.resolved(ns, ns.setting)  # several: each shard's, by run_in_workers
         for dest, (applies, where) in self.scopes.items():
             value = getattr(ns, dest)
             if value != self.get_default(dest) and not any(applies(self.for_setting(ns, s)) for s in names):
@@ -282,16 +295,22 @@ def without_option(argv: list[str], name: str, takes_value: bool = True) -> list
 
 EPILOG = """\
 examples:
-  # the paper's experiment: {runs} runs of the default setting
+  # the paper's experiment: {runs} runs of the default setting, on this machine's cores
   python {script}
   # a quick look: 4 runs, 2 short epochs
   python {script} --setting {setting} --runs 4 --epochs 2 --episodes 20 --eval-episodes 5
-  # every setting, as processes on two cores
-  python {script} --setting all --workers 2
+  # every setting, their processes sharing this machine's cores
+  python {script} --setting all
+  # the strictly sequential protocol: one process, the event-driven Runner, every run in step
+  python {script} --engine runner --async-epochs 0 --workers 1
   # continue an interrupted run (its options are read from the folder)
   python {script} --resume runs/{experiment}_{setting}_YYYYmmdd-HHMMSS
   # extend a finished run to 50 epochs
   python {script} --resume runs/{experiment}_{setting}_YYYYmmdd-HHMMSS --epochs 50
+
+Without --engine, --async-epochs, --workers and --threads a recipe runs its fast configuration
+(recipes/cli_defaults.py): the masked engine where the graph runs on it, compiled, with 10 runs
+or more; one worker process per core.
 
 Each run writes a folder under --out: config.json, metrics.csv, summary.json, J.png, L.png,
 graph diagram, TensorBoard events, checkpoint.pt. At the end the recipe prints the folder,
@@ -300,12 +319,15 @@ the final J and L, and the TensorBoard command that shows them."""
 
 def base_parser(description: str, settings: list[str], epochs: int, episodes: int, eval_episodes: int,
                 default_setting: str, envs: int | dict[str, int] = 1, rounds: bool = True,
-                masked_reset_pass: str = "when-needed", experiment: str = "", script: str = "") -> RecipeParser:
+                masked_reset_pass: str = "when-needed", experiment: str = "", script: str = "",
+                async_epochs: int = 0) -> RecipeParser:
     """The CLI every recipe shares; defaults reproduce the paper (``envs``/``rounds``: the
     recipe's default E, one for all settings or per setting, and learning rounds; see
     ``docs/results.md`` for why; ``masked_reset_pass``: the masked engine's default, by how
     often the recipe's episodes start; ``experiment``: the name of its run folders, which
-    ``--resume`` checks; ``script``: its path, for the examples)."""
+    ``--resume`` checks; ``script``: its path, for the examples; ``async_epochs``: the K of
+    ``--async-epochs`` auto on the masked engine). With no engine, worker or thread option the
+    recipe runs its fast configuration (``cli_defaults``)."""
     script = script or f"recipes/{Path(sys.argv[0]).name}"
     epilog = EPILOG.format(script=script, setting=default_setting, experiment=experiment or "NAME", runs=100)
     p = RecipeParser(prog=Path(script).name, description=short_description(description), epilog=epilog,
@@ -336,12 +358,16 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
                         "--epochs to extend it, --threads and --no-progress)")
     p.add_argument("--evaluation", choices=["stochastic", "deterministic"], default="stochastic",
                    help="evaluation policy: the paper's (stochastic) or the mean")
-    p.add_argument("--async-epochs", type=nonnegative_int, default=0, metavar="K",
+    p.fast_async_epochs = async_epochs
+    p.add_argument("--async-epochs", type=nonnegative_int, default=None, metavar="K",
                    help="let every run go through K epochs on its own between checkpoints (fewer cycles: "
-                        "no run waits for the slowest; checkpoints every K epochs); 0: all runs in step")
-    p.add_argument("--engine", choices=["runner", "masked"], default="runner",
+                        "no run waits for the slowest; checkpoints every K epochs; the same numbers); 0: all "
+                        f"runs in step (default: {async_epochs} on the masked engine with stochastic evaluation, "
+                        "else 0)")
+    p.add_argument("--engine", choices=["auto", "runner", "masked"], default="auto",
                    help="runner: the event-driven Runner; masked: the whole cycle as one compiled, sync-free "
-                        "function (hcgl_torch.masked; GPOMDP/PGPE/RWR/REPS graphs)")
+                        "function (hcgl_torch.masked; GPOMDP/PGPE/RWR/REPS graphs); auto: masked where the "
+                        f"setting's graph runs on it, compiled, with --runs {MASKED_MIN_RUNS} or more, else runner")
     p.add_argument("--masked-compile", choices=["aot", "dynamo"], default="aot",
                    help="--engine masked: compile the cycle ahead of time with AOTInductor (faster per cycle; "
                         "packages cached in ~/.cache/hcgl_torch/aot) or with torch.compile")
@@ -349,14 +375,17 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
                    help="--engine masked: the reset pass only on cycles where an element starts an episode "
                         "(torch.cond: for long episodes) or on every cycle, masked (for episodes that start on "
                         "most cycles: no cond, and the state is computed in place); the same numbers")
-    p.add_argument("--threads", type=positive_int, default=2, help="torch threads")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="torch threads, split between the --workers (default: this machine's cores)")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="torch.compile the env step with --engine runner, and the masked cycle with --engine "
                         "masked (falls back to eager where compiling fails)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    p.add_argument("--workers", type=positive_int, default=1,
+    p.add_argument("--workers", type=positive_int, default=None,
                    help="processes sharing the runs (contiguous seeds, --threads split between them), merged "
-                        "into one run folder as recipes/merge_runs.py does: how one experiment uses several cores")
+                        "into one run folder as recipes/merge_runs.py does: how one experiment uses several cores "
+                        f"(default: one per core with at least {RUNS_PER_WORKER} runs each, dividing --runs; "
+                        "1 with --resume)")
     p.add_argument("--backend", choices=["local", "ray"], default="local",
                    help="where the --workers shards run: processes on this machine (local) or Ray tasks "
                         "(recipes/ray_backend.py; needs the ray extra)")

@@ -109,7 +109,7 @@ def shard_jobs(args: argparse.Namespace, argv: list[str] | None, parser: RecipeP
     run side by side need; :func:`merge_shards` moves it there)."""
     n, settings = args.workers, args.settings
     base = list(sys.argv[1:] if argv is None else argv)
-    for name in ("--workers", "--setting", "--backend", "--ray-address"):
+    for name in ("--workers", "--setting", "--backend", "--ray-address", "--engine", "--async-epochs"):
         base = _without_option(base, name)
     sizes, threads = shard_sizes(args), shard_threads(args)
     shards: dict[str, list[Path]] = {}
@@ -122,8 +122,11 @@ def shard_jobs(args: argparse.Namespace, argv: list[str] | None, parser: RecipeP
             out = logs if n > 1 or own_folders else Path(args.out)
             logs.mkdir(parents=True, exist_ok=True)
             out.mkdir(parents=True, exist_ok=True)
+            # the engine is the whole experiment's (auto decides on all its runs, not the shard's)
+            engine, async_epochs = parser.resolved(args, setting)
             jobs.append(([*own, "--setting", setting, "--runs", str(size), "--seed", str(seed), "--out", str(out),
-                          "--threads", str(threads), "--no-progress"], out, logs / "log.txt"))
+                          "--threads", str(threads), "--workers", "1", "--no-progress", "--engine", engine,
+                          "--async-epochs", str(async_epochs)], out, logs / "log.txt"))
             shards.setdefault(setting, []).append(logs / "log.txt")
     return jobs, shards
 

@@ -43,7 +43,7 @@ def make_parser() -> argparse.ArgumentParser:
     """The recipe's command line; its defaults are the paper's settings."""
     parser = base_parser(__doc__, SETTINGS, epochs=25, episodes=200, eval_episodes=50,
                          default_setting="H_GPOMDP_PGPE", envs=DEFAULT_ENVS, rounds=False,
-                         masked_reset_pass="every-cycle", experiment="ship_small",
+                         masked_reset_pass="every-cycle", experiment="ship_small", async_epochs=25,
                          script="recipes/ship_steering_small.py")  # 250-500 elements, ~95-step episodes
     parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
                         help="GPOMDP gradient: the original's executed estimator or the correct one")
