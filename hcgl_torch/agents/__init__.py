@@ -1,16 +1,18 @@
 """Agents for learning blocks, batched over runs, by role.
 
-Algorithms: :class:`GPOMDP`, :class:`PGPE`, :class:`REPS`, :class:`RWR`, :class:`QLambda`,
-and the deep-RL adapters :class:`SB3Agent` and :class:`TorchRLAgent`. What they are built
-from: policies, parameter distributions, features and step rules. Base classes for writing
-an agent: :class:`Agent` (the protocol, :mod:`hcgl_torch.agents.base`), :class:`BlackBoxAgent`
-and :class:`DeepAgent`. Helpers (dual functions, buffers, estimators) stay importable from
-their modules, e.g. ``hcgl_torch.agents.reps.solve_eta``.
+Algorithms: :class:`GPOMDP`, :class:`REINFORCE`, :class:`ENAC`, :class:`PGPE`, :class:`REPS`,
+:class:`RWR`, :class:`QLambda`, and the deep-RL adapters :class:`SB3Agent` and
+:class:`TorchRLAgent`. What they are built from: policies, parameter distributions, features
+and step rules. Base classes for writing an agent (``docs/writing_an_agent.md``):
+:class:`Agent` (the protocol, :mod:`hcgl_torch.agents.base`), :class:`BlackBoxAgent`,
+:class:`EpisodicPolicyGradient` and :class:`DeepAgent`. Helpers (dual functions, buffers,
+estimators) stay importable from their modules, e.g. ``hcgl_torch.agents.reps.solve_eta``.
 """
 
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.black_box import BlackBoxAgent
 from hcgl_torch.agents.distributions import GaussianDiagonalDistribution
+from hcgl_torch.agents.enac import ENAC
 from hcgl_torch.agents.features import FeatureMap, Features, Identity, PolynomialBasis, Tiles
 from hcgl_torch.agents.gpomdp import GPOMDP
 from hcgl_torch.agents.pgpe import PGPE
@@ -24,6 +26,7 @@ from hcgl_torch.agents.policies import (
     ParametricPolicy,
 )
 from hcgl_torch.agents.q_lambda import QLambda
+from hcgl_torch.agents.reinforce import REINFORCE, EpisodicPolicyGradient
 from hcgl_torch.agents.reps import REPS
 from hcgl_torch.agents.rwr import RWR
 from hcgl_torch.agents.steps import AdaptiveStep, LearningRate, StepRule
@@ -46,7 +49,7 @@ def __getattr__(name: str):
 
 __all__ = [
     # algorithms
-    "GPOMDP", "PGPE", "REPS", "RWR", "QLambda", "SB3Agent", "TorchRLAgent",
+    "GPOMDP", "REINFORCE", "ENAC", "PGPE", "REPS", "RWR", "QLambda", "SB3Agent", "TorchRLAgent",
     # policies
     "DeterministicControlPolicy", "DeterministicPolicy", "DiagonalGaussianPolicy", "EpsilonGreedy",
     "FunctionPolicy", "LinearPolicy", "ParametricPolicy",
@@ -57,5 +60,5 @@ __all__ = [
     # step rules
     "AdaptiveStep", "LearningRate", "StepRule",
     # base classes for writing an agent
-    "Agent", "BlackBoxAgent", "DeepAgent",
+    "Agent", "BlackBoxAgent", "EpisodicPolicyGradient", "DeepAgent",
 ]
