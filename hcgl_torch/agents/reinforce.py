@@ -183,7 +183,7 @@ class EpisodicPolicyGradient(Agent):
         """The segments of the runs ``rows`` with at least one, as ``(group, score, ret)`` per
         segment count N: ``group`` the positions in ``rows`` of the runs with N segments,
         ``score [k, N, d]`` and ``ret [k, N]`` in float64. Never padded, so a run's numbers
-        are those it would get alone (a few distinct counts, only with E > 1)."""
+        are those it would get alone (one count with E = 1 and fits on episode counts)."""
         n = self._count.index_select(0, rows)
         out = []
         for count in n.unique().tolist():
