@@ -39,6 +39,7 @@ def make_agent(case: str, runs: int = 1, **kw):  # noqa: ANN201
         return SB3Agent(algo, runs=runs, **{**base, **copy.deepcopy(SMALL), **kw})
     base = {
         "SAC": {"learning_starts": 20, "batch_size": 16, "gradient_steps": 1, **cont},
+        "TD3": {"learning_starts": 20, "batch_size": 16, "gradient_steps": 1, **cont},
         "DQN": {
             "n_actions": 3,
             "learning_starts": 20,
@@ -51,7 +52,7 @@ def make_agent(case: str, runs: int = 1, **kw):  # noqa: ANN201
     return TorchRLAgent(algo, runs=runs, **{**base, "hidden": (16, 16), **kw})
 
 
-CASES = ["sb3-sac", "sb3-td3", "sb3-dqn", "sb3-ppo", "torchrl-sac", "torchrl-dqn", "torchrl-ppo"]
+CASES = ["sb3-sac", "sb3-td3", "sb3-dqn", "sb3-ppo", "torchrl-sac", "torchrl-td3", "torchrl-dqn", "torchrl-ppo"]
 
 
 def flat_graph(agent, runs: int, envs: int, horizon: int = 10):  # noqa: ANN001, ANN201

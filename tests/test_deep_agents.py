@@ -22,6 +22,7 @@ from hcgl_torch.agents.deep_common import action_bounds, scale_action, unscale_a
 from hcgl_torch.agents.deep_seeding import GlobalStreams
 from hcgl_torch.agents.sb3 import SB3Agent
 from hcgl_torch.agents.torchrl_agents import TorchRLAgent
+from hcgl_torch.agents.torchrl_batched import BATCHED
 from tests.deep_toys import (
     CASES,
     HIGH,
@@ -58,9 +59,13 @@ def test_constructor_errors():
     with pytest.raises(ValueError, match="continuous"):
         SB3Agent("SAC", n_actions=3)
     with pytest.raises(ValueError, match="algo"):
-        TorchRLAgent("TD3")
+        TorchRLAgent("A2C")
+    with pytest.raises(ValueError, match="continuous"):
+        TorchRLAgent("TD3", n_actions=3)
     with pytest.raises(ValueError, match="n_actions"):
         TorchRLAgent("DQN")
+    with pytest.raises(TypeError, match="policy_delay"):
+        TorchRLAgent("PPO", policy_delay=2)  # a TD3 option on the per-run PPO
 
 
 def test_torchrl_module_does_not_shadow_torchrl():
@@ -105,7 +110,7 @@ def test_acts_with_shapes_and_trains(case):
     env, graph = flat_graph(agent, runs, envs)
     runner = Runner(env, graph, seed=0)
     runner.evaluate(1)  # binds the block (builds the models) without storing or fitting
-    assert agent.built and len(agent.models) == runs
+    assert agent.built and (agent.algo in BATCHED or len(agent.models) == runs)
     obs = torch.arange(runs * envs, dtype=torch.float32).reshape(runs, envs, 1)
     a = agent.act(obs)
     assert a.shape == (runs, envs, agent.action_dim) and a.dtype == torch.float32
@@ -153,7 +158,7 @@ def test_sb3_schedules_and_counters_follow_the_graph():
 
 
 @pytest.mark.parametrize(
-    "case", ["sb3-sac", "sb3-dqn", "sb3-ppo", "torchrl-sac", "torchrl-dqn", "torchrl-ppo"]
+    "case", ["sb3-sac", "sb3-dqn", "sb3-ppo", "torchrl-sac", "torchrl-td3", "torchrl-dqn", "torchrl-ppo"]
 )
 def test_state_dict_round_trip_resumes_exactly(case):
     agent = make_agent(case, runs=2, save_replay_buffer=True)
@@ -172,7 +177,15 @@ def test_state_dict_round_trip_resumes_exactly(case):
         assert torch.equal(p1[r], run_params(agent, r))
 
 
-@pytest.mark.parametrize("case", ["sb3-sac", "sb3-td3", "torchrl-sac", "torchrl-ppo"])
+def _adam_first_moments(agent) -> list[torch.Tensor]:  # noqa: ANN001
+    if agent.algo in BATCHED and isinstance(agent, TorchRLAgent):
+        return [m for group in agent.optim.moments.values() for m, _ in group]
+    model = agent.models[0]
+    opt = model.actor.optimizer if isinstance(agent, SB3Agent) else next(iter(model.optimizers.values()))
+    return [s["exp_avg"] for s in opt.state_dict()["state"].values()]
+
+
+@pytest.mark.parametrize("case", ["sb3-sac", "sb3-td3", "torchrl-sac", "torchrl-td3", "torchrl-ppo"])
 def test_state_dict_loads_into_a_fresh_graph(case):
     agent = make_agent(case, runs=2)
     env, graph = flat_graph(agent, 2, 2)
@@ -187,21 +200,12 @@ def test_state_dict_loads_into_a_fresh_graph(case):
     assert torch.equal(agent.act(obs), fresh.act(obs))
     for r in range(2):
         assert torch.equal(run_params(agent, r), run_params(fresh, r))
-    opt_a = (
-        agent.models[0].actor.optimizer
-        if case.startswith("sb3")
-        else next(iter(agent.models[0].optimizers.values()))
-    )
-    opt_b = (
-        fresh.models[0].actor.optimizer
-        if case.startswith("sb3")
-        else next(iter(fresh.models[0].optimizers.values()))
-    )
-    sa, sb = opt_a.state_dict()["state"], opt_b.state_dict()["state"]
-    assert sa.keys() == sb.keys() and all(torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sa)
+    ma, mb = _adam_first_moments(agent), _adam_first_moments(fresh)
+    assert len(ma) == len(mb) > 0 and any(bool(m.any()) for m in ma)
+    assert all(torch.equal(a, b) for a, b in zip(ma, mb))
 
 
-@pytest.mark.parametrize("case", ["sb3-sac", "torchrl-sac"])
+@pytest.mark.parametrize("case", ["sb3-sac", "torchrl-sac", "torchrl-ppo"])
 def test_batched_runs_equal_separate_runs(case):
     def returns(runs: int, seed: int) -> torch.Tensor:
         agent = make_agent(case, runs)
@@ -209,7 +213,8 @@ def test_batched_runs_equal_separate_runs(case):
         return Runner(env, graph, seed=seed).learn(6).J
 
     batched = returns(2, 0)
-    assert torch.equal(batched[1:], returns(1, 1))
+    # the run-stacked TorchRL agents: equal to float rounding (tests/test_torchrl_batched.py)
+    assert torch.allclose(batched[1:], returns(1, 1), rtol=1e-5, atol=1e-5)
     assert torch.equal(batched, returns(2, 0))  # same seed => same numbers
 
 

@@ -96,33 +96,40 @@ def test_semi_markov_replay_buffer_extend_wraps_and_samples_discounts():
     assert buf.discounts[2, 0] == 0.5
 
 
-@pytest.mark.parametrize("algo", ["SAC", "DQN"])
+@pytest.mark.parametrize("algo", ["SAC", "TD3", "DQN"])
 @pytest.mark.parametrize("absorbing", [False, True])
 def test_torchrl_td_target_uses_steps_to_next_obs(algo, absorbing):
     gamma, k, c, reward = 0.9, 3, 2.0, 1.5
     kw = {"n_actions": 2} if algo == "DQN" else {"action_low": -1.0, "action_high": 1.0}
     agent = TorchRLAgent(algo, gamma=gamma, learning_starts=0, batch_size=4, hidden=(8, 8), **kw)
     _setup(agent)
-    m = agent.models[0]
+    loss = agent.nets.loss
+    online, target = ("value_network", "target_value_network") if algo == "DQN" else (
+        "qvalue_network", "target_qvalue_network")
+    constant_td_params(getattr(loss, f"{online}_params"), 0.0)
+    constant_td_params(getattr(loss, f"{target}_params"), c)
     if algo == "SAC":
-        constant_td_params(m.loss.qvalue_network_params, 0.0)
-        constant_td_params(m.loss.target_qvalue_network_params, c)
         with torch.no_grad():
-            m.loss.log_alpha.fill_(-30.0)
-    else:
-        constant_td_params(m.loss.value_network_params, 0.0)
-        constant_td_params(m.loss.target_value_network_params, c)
+            loss.log_alpha.fill_(-30.0)  # entropy term ~ 1e-13
     agent.store(
         one_transition([0.1, 0.2], [1.0] if algo == "DQN" else [0.5], reward, [0.3, 0.4], absorbing, k),
         torch.ones(1, 1, dtype=torch.bool),
     )
-    batch = m.buffer.sample()
+    batch = agent.replay.batch(agent.replay.sample(4, agent.stream), discrete=agent.discrete)
     assert torch.all(batch["steps_to_next_obs"] == k)
-    m.loss(batch)  # the online Q is 0, so the td error is the target (SAC: |.|, DQN: squared)
-    target = batch["td_error"].reshape(-1)
-    target = target.sqrt() if algo == "DQN" else target
+    noise = torch.zeros(1, 4, 1)
+    batch.set("noise", noise)
+    batch.set(("next", "noise"), noise)
+    # the online Q is 0, so the td error is the target (SAC: |.|, DQN: squared)
+    if algo == "SAC":
+        target = loss.qvalue_v2_loss(batch)[1]["td_error"]
+    elif algo == "TD3":
+        target = loss.value_loss(batch)[1]["target_value"]
+    else:
+        loss(batch)
+        target = batch["td_error"].sqrt()
     expected = reward + (0.0 if absorbing else gamma**k * c)
-    assert torch.allclose(target, torch.full((4,), expected), atol=1e-5)
+    assert torch.allclose(target.reshape(-1), torch.full((4,), expected), atol=1e-5)
 
 
 def _two_cycles(agent) -> None:  # noqa: ANN001
@@ -253,14 +260,14 @@ def test_alarm_gated_block_durations_reach_the_learner(case):
     Runner(env, graph).learn(2)
     durations = torch.cat(seen).tolist()
     assert durations[:3] == [4, 4, 4]
-    model = agent.models[0]
+    model = agent.models[0] if agent.models else None
     if case == "sb3-sac":
         n = model.replay_buffer.pos
         assert np.allclose(
             model.replay_buffer.discounts[:n, 0], gamma ** np.array(durations, dtype=np.float64)
         )
     elif case == "torchrl-sac":
-        stored = model.buffer[: len(model.buffer)]["steps_to_next_obs"].reshape(-1).tolist()
+        stored = agent.replay.data["duration"][0, : int(agent.replay.size[0])].tolist()
         assert stored == durations
     else:
         assert (

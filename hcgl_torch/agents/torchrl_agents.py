@@ -1,10 +1,17 @@
-"""TorchRL-loss agents (SAC, PPO, DQN) on the :class:`~hcgl_torch.agents.base.Agent` protocol.
+"""TorchRL-loss agents (SAC, TD3, DQN, PPO) on the :class:`~hcgl_torch.agents.base.Agent` protocol.
 
 (The module is not called ``torchrl.py`` so that it can never shadow the ``torchrl`` package.)
 
-One set of networks, loss module, optimizers and replay buffer per run; every call into run
-r's modules runs inside run r's global-generator streams
-(:class:`~hcgl_torch.agents.deep_seeding.GlobalStreams`), so same seed => same numbers.
+:class:`TorchRLAgent` builds, by algorithm:
+
+* SAC, TD3, DQN: :class:`~hcgl_torch.agents.torchrl_batched.BatchedTorchRLAgent`, one set
+  of run-stacked parameters for all R runs, trained in one call per gradient step;
+* PPO: :class:`PerRunTorchRLAgent`, one set of networks, loss module, optimizers and rollout
+  per run, looped over in Python; every call into run r's modules runs inside run r's
+  global-generator streams (:class:`~hcgl_torch.agents.deep_seeding.GlobalStreams`), so same
+  seed => same numbers. (It also builds SAC and DQN per run, for comparison.)
+
+The per-run pieces:
 
 =========== ========================================================================================
 algo        pieces
@@ -40,10 +47,36 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from hcgl_torch.agents.deep_common import DeepAgent, EmittedActions, check_algorithm, clone_state, run_rows
 from hcgl_torch.agents.torchrl_modules import RunModules, build_run_modules, element_sequences, replay_tensordict
 
-ALGORITHMS = ("SAC", "PPO", "DQN")
+ALGORITHMS = ("SAC", "TD3", "PPO", "DQN")
+#: what :class:`PerRunTorchRLAgent` implements
+PER_RUN_ALGORITHMS = ("SAC", "PPO", "DQN")
 
 
 class TorchRLAgent(DeepAgent):
+    """TorchRL-loss SAC / TD3 / DQN / PPO over R runs: ``TorchRLAgent(algo, runs=R, ...)``.
+
+    SAC, TD3 and DQN are :class:`~hcgl_torch.agents.torchrl_batched.BatchedTorchRLAgent`
+    (run-stacked parameters, its TD3 options ``policy_delay``, ``policy_noise``,
+    ``noise_clip``, ``exploration_noise``); PPO is :class:`PerRunTorchRLAgent`. Both take the
+    options documented on :class:`PerRunTorchRLAgent`.
+
+    Examples:
+        >>> TorchRLAgent("TD3", runs=4, action_low=-2.0, action_high=2.0, hidden=(64, 64)).algo
+        'TD3'
+    """
+
+    def __new__(cls, *args, **kwargs):  # noqa: ANN002, ANN003, ANN204
+        if cls is TorchRLAgent:
+            algo = str(args[0] if args else kwargs.get("algo", "")).upper()
+            from hcgl_torch.agents.torchrl_batched import BATCHED, BatchedTorchRLAgent
+
+            cls = BatchedTorchRLAgent if algo in BATCHED else PerRunTorchRLAgent
+        return super().__new__(cls)
+
+
+
+
+class PerRunTorchRLAgent(TorchRLAgent):
     """TorchRL-loss SAC / PPO / DQN, one set of networks per run.
 
     Parameters
@@ -116,7 +149,9 @@ class TorchRLAgent(DeepAgent):
         action_dtype: torch.dtype = torch.float32,
         loss_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        algo = check_algorithm("TorchRLAgent", algo, ALGORITHMS, n_actions, continuous=("SAC",))
+        algo = check_algorithm("TorchRLAgent", algo, ALGORITHMS, n_actions, continuous=("SAC", "TD3"))
+        if algo not in PER_RUN_ALGORITHMS:
+            raise ValueError(f"PerRunTorchRLAgent: algo must be one of {list(PER_RUN_ALGORITHMS)} (TD3: TorchRLAgent)")
         super().__init__(
             runs=runs,
             gamma=gamma,

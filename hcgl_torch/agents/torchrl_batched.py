@@ -1,0 +1,291 @@
+"""TorchRL SAC, TD3 and DQN with one set of run-stacked parameters for all R runs
+(what :class:`~hcgl_torch.agents.torchrl_agents.TorchRLAgent` builds for these algorithms).
+
+One call evaluates the TorchRL loss of every run (:mod:`~hcgl_torch.agents.torchrl_batched_losses`
+over the ``[R, ...]`` networks of :mod:`~hcgl_torch.agents.torchrl_batched_nets`), one backward
+pass and one masked Adam step (:class:`~hcgl_torch.agents.torchrl_run_optim.RunAdam`) update
+them. Run r's numbers do not depend on the other runs:
+
+* every random number (replay indices, policy noise, the losses' reparameterisation and target
+  smoothing, warm-up actions, epsilon-greedy) is drawn from run r's counter-based stream (a
+  :class:`~hcgl_torch.rng.RunRNG` derived from the block's run seeds and ``seed``), and only
+  by the runs that use it;
+* losses are averaged over each run's own batch and summed over runs;
+* runs that do not update at a gradient step (not fitting, before ``learning_starts``, fewer
+  gradient steps than others, TD3's delayed actor) keep their parameters, Adam moments, step
+  counts and targets.
+
+Replay: :class:`~hcgl_torch.agents.torchrl_replay.RunReplay` (``[R, capacity, ...]``, per-run
+cursors). Semi-Markov discount: the batches carry ``steps_to_next_obs = duration``, which
+TorchRL's TD0 estimator turns into ``gamma ** duration``.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from hcgl_torch.agents.base import Agent
+from hcgl_torch.agents.deep_common import check_algorithm
+from hcgl_torch.agents.torchrl_agents import ALGORITHMS, TorchRLAgent
+from hcgl_torch.agents.torchrl_batched_losses import RunLosses, build_dqn, build_sac, build_td3
+from hcgl_torch.agents.torchrl_replay import RunReplay
+from hcgl_torch.agents.torchrl_run_optim import RunAdam, soft_update
+from hcgl_torch.rng import RunRNG, hash32
+
+BATCHED = ("SAC", "TD3", "DQN")
+
+
+def agent_stream(rng: RunRNG, seed: int) -> RunRNG:
+    """The agent's own streams: the block's run seeds, a salt mixing the block's and ``seed``."""
+    salt = hash32(torch.tensor((rng.salt * 0x2545F491) ^ (int(seed) & 0xFFFFFFFF) ^ 0x5BD1E995, dtype=torch.int64))
+    return RunRNG(rng.seeds.clone(), salt=int(salt))
+
+
+class BatchedTorchRLAgent(TorchRLAgent):
+    """TorchRL SAC / TD3 / DQN over R runs at once; build it as ``TorchRLAgent(algo, ...)``
+    (see there for the options shared with PPO).
+
+    :param policy_delay: TD3: one actor and target update per ``policy_delay`` critic updates.
+    :param policy_noise: TD3: std of the target-smoothing noise, in units of half the action range.
+    :param noise_clip: TD3: the smoothing noise is clipped to ``+-noise_clip`` (same units).
+    :param exploration_noise: TD3: std of the Gaussian acting noise (same units).
+    :param save_replay_buffer: keep the replay storage (used slots only) in the state, so that
+        a resumed run continues exactly (default True).
+    """
+
+    def __init__(self, algo: str, runs: int = 1, gamma: float = 0.99, action_low=None, action_high=None,  # noqa: ANN001
+                 n_actions: int | None = None, action_dim: int | None = None, hidden: tuple[int, ...] | None = None,
+                 lr: float = 3e-4, batch_size: int = 256, buffer_size: int = 1_000_000, learning_starts: int = 100,
+                 gradient_steps: int = -1, tau: float = 0.005, alpha_init: float = 1.0, policy_delay: int = 2,
+                 policy_noise: float = 0.2, noise_clip: float = 0.5, exploration_noise: float = 0.1,
+                 eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 10_000, seed: int = 0,
+                 name: str | None = None, device: str | torch.device = "cpu", save_replay_buffer: bool = True,
+                 action_dtype: torch.dtype = torch.float32, loss_kwargs: dict | None = None, **ppo_options) -> None:
+        algo = check_algorithm("TorchRLAgent", algo, ALGORITHMS, n_actions, continuous=("SAC", "TD3"))
+        unknown = set(ppo_options) - {"n_epochs", "clip_epsilon", "gae_lambda", "entropy_coeff", "critic_coeff",
+                                      "max_grad_norm"}
+        if unknown:
+            raise TypeError(f"TorchRLAgent('{algo}') got unexpected options {sorted(unknown)}")
+        super().__init__(runs=runs, gamma=gamma, seed=seed, name=name or f"torchrl_{algo.lower()}",
+                         action_low=action_low, action_high=action_high, action_dim=action_dim, n_actions=n_actions,
+                         device=device, save_replay_buffer=save_replay_buffer, action_dtype=action_dtype)
+        if int(batch_size) < 1 or int(policy_delay) < 1:
+            raise ValueError(f"TorchRLAgent('{algo}'): batch_size and policy_delay must be >= 1")
+        self.algo = algo
+        self.hidden = tuple(hidden) if hidden is not None else ((256, 256) if algo in ("SAC", "TD3") else (64, 64))
+        self.lr, self.batch_size, self.buffer_size = float(lr), int(batch_size), int(buffer_size)
+        self.learning_starts, self.gradient_steps, self.tau = int(learning_starts), int(gradient_steps), float(tau)
+        self.alpha_init = float(alpha_init)
+        self.policy_delay, self.policy_noise = int(policy_delay), float(policy_noise)
+        self.noise_clip = float(noise_clip)
+        self.exploration_noise = float(exploration_noise)
+        self.eps_init, self.eps_end, self.eps_steps = float(eps_init), float(eps_end), int(eps_steps)
+        self.loss_kwargs = dict(loss_kwargs or {})
+        self.nets: RunLosses | None = None
+
+    # ------------------------------------------------------------------ set-up
+    @property
+    def built(self) -> bool:
+        return self.nets is not None
+
+    def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
+        if action_dim != self.action_dim:
+            raise ValueError(f"TorchRLAgent: block action_dim {action_dim} != agent action_dim {self.action_dim}")
+        if self.built:
+            if (obs_dim, envs) != (self.obs_dim, self.envs):
+                raise ValueError(f"TorchRLAgent: already set up for obs_dim={self.obs_dim}, envs={self.envs}; "
+                                 f"got obs_dim={obs_dim}, envs={envs}")
+            Agent.setup(self, obs_dim, action_dim, envs, rng)
+            return
+        Agent.setup(self, obs_dim, action_dim, envs, rng)
+        self.stream = agent_stream(rng, self.seed_offset)
+        common = {"hidden": self.hidden, "runs": self.runs, "device": self.device, "rng": self.stream,
+                  "gamma": self.gamma, "loss_kwargs": self.loss_kwargs}
+        if self.algo == "SAC":
+            self.nets = build_sac(obs_dim, self.action_dim, self.low, self.high, alpha_init=self.alpha_init, **common)
+        elif self.algo == "TD3":
+            self.nets = build_td3(obs_dim, self.action_dim, self.low, self.high, **common)
+        else:
+            self.nets = build_dqn(obs_dim, self.n_actions, **common)
+        self.optim = RunAdam(self.nets.groups, self.runs, self.lr)
+        self.replay = RunReplay(self.runs, self.buffer_size, obs_dim, self.action_dim, discrete=self.discrete,
+                                device=self.device)
+        if not self.discrete:
+            self.low_t = torch.as_tensor(self.low, device=self.device)
+            self.high_t = torch.as_tensor(self.high, device=self.device)
+            self.half_range = 0.5 * (self.high_t - self.low_t)
+        zeros = torch.zeros(self.runs, dtype=torch.int64)
+        self.num_timesteps, self.n_updates, self.since_fit = zeros.clone(), zeros.clone(), zeros.clone()
+        if self._pending_state is not None:
+            state, self._pending_state = self._pending_state, None
+            self.set_extra_state(state)
+
+    def clear(self, runs: Tensor | None = None) -> None:
+        if self.built:
+            self.since_fit = self.since_fit.masked_fill(
+                torch.ones(self.runs, dtype=torch.bool) if runs is None else runs.reshape(self.runs).cpu(), 0
+            )
+
+    # ------------------------------------------------------------------ acting
+    def epsilon(self) -> Tensor:
+        """DQN's exploration rate per run ``[R]``: linear from ``eps_init`` to ``eps_end`` over
+        ``eps_steps`` stored transitions."""
+        frac = (self.num_timesteps.to(torch.float64) / max(self.eps_steps, 1)).clamp(max=1.0)
+        return self.eps_init + (self.eps_end - self.eps_init) * frac
+
+    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
+        use = self._act_mask(obs, mask)
+        active = use.any(1)
+        r_, e = obs.shape[:2]
+        x = obs.detach().to(self.device, torch.float32).reshape(r_, e, -1)
+        explore = not self.deterministic
+        warm = (self.num_timesteps < self.learning_starts) & explore
+        draw = active & ~warm
+        mode = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
+        if self.discrete:
+            with torch.no_grad():
+                out = self.nets.policy(TensorDict(observation=x, batch_size=[r_, e]))["action"].cpu()
+            if explore:
+                u = self.stream.uniform((r_, e), active)
+                rand = self.stream.integers(self.n_actions, (r_, e), active)
+                pick = (u < self.epsilon()[:, None].float()) | warm[:, None]
+                out = torch.where(pick, rand, out)
+            return self._emit(torch.where(use[..., None], out.reshape(r_, e, 1).float(), 0.0), obs)
+        a = self.action_dim
+        noise = torch.zeros(r_, e, a)
+        if explore:
+            noise = self.stream.normal((r_, e, a), draw)
+        noise = noise.to(self.device)
+        if self.algo == "TD3":
+            noise = noise * (self.exploration_noise * self.half_range)
+        with torch.no_grad(), set_exploration_type(mode):
+            out = self.nets.policy(TensorDict(observation=x, noise=noise, batch_size=[r_, e]))["action"]
+        if bool(warm.any()):  # before learning_starts: uniform over the action box
+            u = self.stream.uniform((r_, e, a), active & warm).to(self.device)
+            out = torch.where(warm.to(self.device)[:, None, None], self.low_t + u * (self.high_t - self.low_t), out)
+        return self._emit(torch.where(use[..., None], out.float().cpu(), 0.0), obs)  # unused elements: 0
+
+    def store(self, transition: TensorDict, mask: Tensor) -> None:
+        mask = mask.to(torch.bool).cpu().reshape(self.runs, -1)
+        self.replay.extend(transition, mask)
+        n = mask.sum(1)
+        self.num_timesteps = self.num_timesteps + n
+        self.since_fit = self.since_fit + n
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        fitting = run_mask.reshape(self.runs).to(torch.bool).cpu()
+        ready = fitting & (self.num_timesteps > self.learning_starts) & (self.replay.size.cpu() > 0)
+        steps = self.since_fit.clone()
+        if self.gradient_steps >= 0:
+            steps = torch.full_like(steps, self.gradient_steps)
+        steps = torch.where(ready, steps, 0)
+        self.since_fit = self.since_fit.masked_fill(fitting, 0)
+        sums: dict[str, Tensor] = {}
+        for k in range(int(steps.max()) if self.runs else 0):
+            active = steps > k
+            for key, v in self._update(active, self.n_updates + k + 1).items():
+                sums[key] = sums.get(key, torch.zeros(self.runs, dtype=torch.float64)) + torch.where(active, v, 0.0)
+        self.n_updates = self.n_updates + steps
+        out = {key: torch.where(steps > 0, v / steps.clamp(min=1), float("nan")).float() for key, v in sums.items()}
+        if self.algo == "DQN":
+            out["epsilon"] = torch.where(fitting, self.epsilon(), float("nan")).float()
+        return out
+
+    def _update(self, active: Tensor, update_index: Tensor) -> dict[str, Tensor]:
+        """One gradient step of the runs in ``active``; their per-run diagnostics ``[R]``."""
+        r_, b, st = self.runs, self.batch_size, self.stream
+        dev = self.device
+        batch = self.replay.batch(self.replay.sample(b, st, active), self.discrete)
+        loss = self.nets.loss
+        mask = active.to(dev)
+        self.optim.zero_grad()
+        if self.algo == "SAC":
+            shape = (r_, b, self.action_dim)
+            batch.set("noise", st.normal(shape, active).to(dev))
+            batch.set(("next", "noise"), st.normal(shape, active).to(dev))
+            loss_q, _ = loss.qvalue_v2_loss(batch)
+            loss_pi, meta = loss.actor_loss(batch)
+            loss_alpha = loss.alpha_loss(meta["log_prob"])
+            per_run = {"loss_qvalue": loss_q.mean(1), "loss_actor": loss_pi.mean(1), "loss_alpha": loss_alpha.mean(1)}
+            total = sum(torch.where(mask, v, 0.0).sum() for v in per_run.values())
+            masks = {"actor": mask, "critic": mask, "alpha": mask}
+            diag = {"alpha": loss.log_alpha.detach().exp().reshape(r_), "entropy": -meta["log_prob"].mean(1)}
+        elif self.algo == "TD3":
+            shape = (r_, b, self.action_dim)
+            smooth = (st.normal(shape, active).to(dev) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
+            batch.set("noise", torch.zeros(shape, device=dev))
+            batch.set(("next", "noise"), smooth * self.half_range)
+            actor_mask = mask & (update_index % self.policy_delay == 0).to(dev)
+            with self._forked_rng():  # TD3Loss draws randn_like for its (zero) own smoothing noise
+                loss_q, _ = loss.value_loss(batch)
+            loss_pi, _ = loss.actor_loss(batch)
+            per_run = {"loss_qvalue": loss_q.mean(1), "loss_actor": loss_pi.mean(1)}
+            total = torch.where(mask, per_run["loss_qvalue"], 0.0).sum() + torch.where(
+                actor_mask, per_run["loss_actor"], 0.0).sum()
+            masks = {"actor": actor_mask, "critic": mask}
+            diag = {}
+        else:
+            per_run = {"loss": loss(batch)["loss"].mean(1)}
+            total = torch.where(mask, per_run["loss"], 0.0).sum()
+            masks = {"q": mask}
+            diag = {}
+        total.backward()
+        self.optim.step(masks)
+        for group, pairs in self.nets.targets.items():
+            soft_update(pairs, self.tau, masks[group])
+        return {k: v.detach().to(torch.float64).cpu() for k, v in {**per_run, **diag}.items()}
+
+    def _forked_rng(self):  # noqa: ANN202
+        return torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else [])
+
+    # ------------------------------------------------------------------ state
+    def _all_params(self) -> list[tuple[Tensor, int]]:
+        return [pd for group in self.nets.groups.values() for pd in group]
+
+    def _run_parameters(self, r: int) -> list[Tensor]:
+        return [p.select(dim, r) for p, dim in self._all_params()]
+
+    def parameter_norm(self) -> Tensor:
+        """Per-run norm ``[R]`` of the learned network parameters."""
+        if not self.built:
+            return torch.zeros(self.runs)
+        sq = sum(p.detach().double().movedim(d, 0).reshape(self.runs, -1).pow(2).sum(1).cpu()
+                 for p, d in self._all_params())
+        return sq.sqrt().float()
+
+    def get_extra_state(self) -> dict:
+        if not self.built:
+            return {"built": False} if self._pending_state is None else self._pending_state
+        state = {
+            "built": True, "algo": self.algo, "obs_dim": self.obs_dim, "envs": self.envs, "runs": self.runs,
+            "loss": {k: v.detach().clone() for k, v in self.nets.loss.state_dict().items()},
+            "optim": self.optim.state_dict(),
+            "stream": self.stream.state_dict(),
+            "num_timesteps": self.num_timesteps.clone(), "n_updates": self.n_updates.clone(),
+            "since_fit": self.since_fit.clone(),
+        }
+        if self.save_replay_buffer:
+            state["replay"] = self.replay.state_dict()
+        return state
+
+    def set_extra_state(self, state: dict) -> None:
+        if not state.get("built", False):
+            return
+        if not self.built:
+            self._pending_state = state  # applied by setup() once the shapes are known
+            return
+        if (state.get("algo"), state["obs_dim"], state.get("runs")) != (self.algo, self.obs_dim, self.runs):
+            raise ValueError(f"TorchRLAgent: state of {state.get('algo')} for obs_dim={state['obs_dim']}, "
+                             f"{state.get('runs')} runs; agent is {self.algo}, obs_dim={self.obs_dim}, "
+                             f"{self.runs} runs")
+        self.nets.loss.load_state_dict(state["loss"])
+        self.optim.load_state_dict(state["optim"])
+        self.stream.load_state_dict(state["stream"])
+        self.num_timesteps, self.n_updates = state["num_timesteps"].clone(), state["n_updates"].clone()
+        self.since_fit = state["since_fit"].clone()
+        if "replay" in state:
+            self.replay.load_state_dict(state["replay"])

@@ -1,0 +1,150 @@
+"""TorchRL losses over run-stacked networks (:mod:`~hcgl_torch.agents.torchrl_batched_nets`):
+``SACLoss``, ``TD3Loss`` and ``DQNLoss`` evaluated on ``[R, B]`` batches, ``reduction="none"``
+so that the caller takes each run's mean over its batch and sums over runs (run r's gradient
+is then the gradient it would have alone).
+
+What would couple the runs, and how it is kept per run:
+
+* SAC's entropy coefficient: ``log_alpha`` is ``[R, 1]`` (one per run) instead of a scalar;
+  :class:`RunSACLoss` computes the soft target with that shape (TorchRL's own target code
+  broadcasts a scalar alpha only).
+* Random draws inside the losses (SAC's reparameterised actions, TD3's target smoothing) come
+  in as ``noise`` entries the agent draws per run; TD3Loss's own draw is multiplied by
+  ``policy_noise=0`` and the smoothing noise enters through the policy's ``noise`` input.
+* Target entropy (``-action_dim``), the Q-ensembles (``[2, R, ...]`` stacked by the losses),
+  TD0 targets with ``gamma ** steps_to_next_obs``: elementwise already.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import Tensor, nn
+from torchrl.data import Bounded, Categorical
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor, QValueActor, ValueOperator
+from torchrl.objectives import DQNLoss, SACLoss, TD3Loss, ValueEstimators
+from torchrl.objectives.sac import compute_rsample_log_prob
+
+from hcgl_torch.agents.torchrl_batched_nets import BoundedNoisyAction, NoiseTanhNormal, init_run_linears, run_mlp
+from hcgl_torch.rng import RunRNG
+
+
+class RunSACLoss(SACLoss):
+    """``SACLoss`` (version 2, no value network) with one entropy coefficient per run:
+    ``log_alpha`` ``[R, 1]`` against losses ``[R, B]``."""
+
+    def _compute_target_v2(self, tensordict: TensorDictBase) -> Tensor:
+        tensordict = tensordict.clone(False)
+        with torch.no_grad():
+            with set_exploration_type(ExplorationType.RANDOM), self.actor_network_params.to_module(
+                self.actor_network, preserve_module_state=False
+            ):
+                next_td = tensordict.get("next").copy()
+                next_action, next_log_prob = compute_rsample_log_prob(self.actor_network.get_dist(next_td))
+                next_td.set(self.tensor_keys.action, next_action)
+            q = self._vmap_qnetworkN0(next_td, self.target_qvalue_network_params).get(
+                self.tensor_keys.state_action_value
+            )  # [num_q, R, B, 1]
+            alpha = self._alpha.reshape(-1, *([1] * (next_log_prob.dim() - 1)), 1)  # [R, 1, .., 1]
+            next_value = q.min(0)[0] - alpha * next_log_prob.unsqueeze(-1)
+            tensordict.set(("next", self.value_estimator.tensor_keys.value), next_value)
+            return self.value_estimator.value_estimate(tensordict).squeeze(-1)
+
+
+@dataclass
+class RunLosses:
+    """One algorithm's pieces for R runs: ``loss``; ``policy`` (what acts: reads
+    ``observation`` and ``noise``); optimiser ``groups`` ``{name: [(param, run_dim)]}``;
+    target ``pairs`` ``[(online, target, run_dim)]`` per group that drives them."""
+
+    loss: nn.Module
+    policy: nn.Module
+    groups: dict[str, list[tuple[Tensor, int]]]
+    targets: dict[str, list[tuple[Tensor, Tensor, int]]] = field(default_factory=dict)
+
+
+def _leaves(params, run_dim: int) -> list[tuple[Tensor, int]]:  # noqa: ANN001
+    return [(p, run_dim) for p in params.values(True, True) if isinstance(p, nn.Parameter)]
+
+
+def _pairs(loss: nn.Module, name: str, run_dim: int) -> list[tuple[Tensor, Tensor, int]]:
+    loss._has_update_associated[name] = True  # the agent's masked soft update drives these targets
+    online, target = getattr(loss, f"{name}_params"), getattr(loss, f"target_{name}_params")
+    return [(online.get(k), target.get(k), run_dim) for k, p in online.items(True, True)
+            if isinstance(p, nn.Parameter)]
+
+
+def _q_nets(obs_dim: int, action_dim: int, hidden, runs: int, device, rng: RunRNG) -> list[ValueOperator]:  # noqa: ANN001
+    nets = []
+    for _ in range(2):
+        net = run_mlp(obs_dim + action_dim, 1, hidden, runs, device)
+        init_run_linears(net, rng)
+        nets.append(ValueOperator(net, in_keys=["observation", "action"]))
+    return nets
+
+
+def build_sac(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, *, hidden, runs: int,  # noqa: ANN001
+              device: torch.device, rng: RunRNG, gamma: float, alpha_init: float, loss_kwargs: dict) -> RunLosses:
+    """SAC: a ``NoiseTanhNormal`` actor on ``[low, high]``, two Q-nets, :class:`RunSACLoss`."""
+    lo, hi = torch.as_tensor(low, device=device), torch.as_tensor(high, device=device)
+    net = nn.Sequential(run_mlp(obs_dim, 2 * action_dim, hidden, runs, device), NormalParamExtractor())
+    init_run_linears(net, rng)
+    spec = Bounded(lo, hi, (action_dim,), device=device)
+    actor = ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys={"loc": "loc", "scale": "scale", "noise": "noise"},
+        spec=spec,
+        distribution_class=NoiseTanhNormal,
+        distribution_kwargs={"low": lo, "high": hi},
+        return_log_prob=True,
+        default_interaction_type=ExplorationType.RANDOM,
+    )
+    loss = RunSACLoss(actor, _q_nets(obs_dim, action_dim, hidden, runs, device, rng), num_qvalue_nets=2,
+                      loss_function="l2", alpha_init=alpha_init, action_spec=spec, delay_qvalue=True,
+                      reduction="none", scalar_output_mode="exclude", **loss_kwargs)
+    loss.log_alpha = nn.Parameter(torch.full((runs, 1), math.log(alpha_init), device=device))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    groups = {"actor": _leaves(loss.actor_network_params, 0),
+              "critic": _leaves(loss.qvalue_network_params, 1),
+              "alpha": [(loss.log_alpha, 0)]}
+    return RunLosses(loss, actor, groups, {"critic": _pairs(loss, "qvalue_network", 1)})
+
+
+def build_td3(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, *, hidden, runs: int,  # noqa: ANN001
+              device: torch.device, rng: RunRNG, gamma: float, loss_kwargs: dict) -> RunLosses:
+    """TD3: a deterministic tanh policy plus its ``noise`` input (:class:`BoundedNoisyAction`),
+    two Q-nets, ``TD3Loss`` (target actor and target Q-nets)."""
+    lo, hi = torch.as_tensor(low, device=device), torch.as_tensor(high, device=device)
+    net = run_mlp(obs_dim, action_dim, hidden, runs, device)
+    init_run_linears(net, rng)
+    actor = TensorDictSequential(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["action_param"]),
+        TensorDictModule(BoundedNoisyAction(lo, hi), in_keys=["action_param", "noise"], out_keys=["action"]),
+    )
+    loss = TD3Loss(actor, _q_nets(obs_dim, action_dim, hidden, runs, device, rng),
+                   action_spec=Bounded(lo, hi, (action_dim,), device=device), num_qvalue_nets=2,
+                   policy_noise=0.0, noise_clip=0.0, loss_function="l2", delay_actor=True, delay_qvalue=True,
+                   reduction="none", **loss_kwargs)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    groups = {"actor": _leaves(loss.actor_network_params, 0), "critic": _leaves(loss.qvalue_network_params, 1)}
+    targets = {"actor": _pairs(loss, "actor_network", 0) + _pairs(loss, "qvalue_network", 1)}
+    return RunLosses(loss, actor, groups, targets)
+
+
+def build_dqn(obs_dim: int, n_actions: int, *, hidden, runs: int, device: torch.device, rng: RunRNG,  # noqa: ANN001
+              gamma: float, loss_kwargs: dict) -> RunLosses:
+    """DQN: a ``QValueActor`` over a run-stacked MLP, ``DQNLoss`` with a target network."""
+    net = run_mlp(obs_dim, n_actions, hidden, runs, device)
+    init_run_linears(net, rng)
+    actor = QValueActor(net, in_keys=["observation"], spec=Categorical(n_actions, device=device))
+    loss = DQNLoss(actor, action_space="categorical", delay_value=True, loss_function="l2", reduction="none",
+                   **loss_kwargs)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    return RunLosses(loss, actor, {"q": _leaves(loss.value_network_params, 0)},
+                     {"q": _pairs(loss, "value_network", 0)})
