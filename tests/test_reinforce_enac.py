@@ -221,6 +221,41 @@ def test_batched_runs_equal_separate_runs(name: str) -> None:
     assert not torch.equal(ret_b[0], ret_b[1])  # the runs really differ
 
 
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_estimates_match_the_analytic_lqr_gradient(name: str) -> None:
+    """1-D LQR s' = s + a, r = -(s^2 + a^2), a ~ N(w s, sigma^2), s0 = 1, T = 4 steps. REINFORCE
+    estimates grad J; eNAC the natural gradient F^-1 grad J, with the trajectory Fisher matrix
+    F = diag(sum_t E[s_t^2] / sigma^2, 2 T / sigma^2) (the noise eps_t = (a_t - w s_t) / sigma
+    is independent of s_t and of the past, so the cross terms vanish)."""
+    w0, sigma0, gamma, T, R, E = -0.3, 0.5, 0.9, 4, 8, 4000
+    params = torch.tensor([w0, sigma0], dtype=F64, requires_grad=True)
+    m, J, fisher_w = torch.tensor(1.0, dtype=F64), torch.tensor(0.0, dtype=F64), 0.0
+    for t in range(T):
+        w, sg = params
+        J = J - gamma**t * ((1 + w**2) * m + sg**2)
+        fisher_w += float(m.detach()) / sigma0**2
+        m = (1 + w) ** 2 * m + sg**2
+    (true,) = torch.autograd.grad(J, params)
+    if name == "enac":
+        true = true / torch.tensor([fisher_w, 2 * T / sigma0**2], dtype=F64)
+    policy = DiagonalGaussianPolicy(Identity(1), std_init=sigma0, weights_init=[[w0]])
+    agent = AGENTS[name](policy, 1.0, runs=R, gamma=gamma, dtype=F64)
+    agent.setup(1, 1, E, RunRNG(seeds_for_runs(0, R)))
+    s = torch.ones(R, E, 1, dtype=F64)
+    on = torch.ones(R, E, dtype=torch.bool)
+    agent.start_episode(s, on)
+    for t in range(T):
+        a = agent.act(s, on)
+        r = -(s[..., 0] ** 2 + a[..., 0] ** 2)
+        last = torch.full((R, E), t == T - 1)
+        agent.store(transition(s, a, r, s + a, torch.zeros_like(last), last), on)
+        s = s + a
+    est = agent.gradient()  # [R, 2]: one independent estimate per run
+    mean, se = est.mean(0), est.std(0) / R**0.5
+    assert torch.all((mean - true).abs() < 4 * se + 0.02 * true.abs()), (mean, se, true)
+    assert torch.allclose(mean, true, rtol=0.1), (mean, true)
+
+
 # ---------------------------------------------------------------------------- learning
 @pytest.mark.parametrize("name", list(AGENTS))
 def test_improves_on_toy_task(name: str) -> None:

@@ -8,7 +8,8 @@ steps t counted from the segment start::
     b    = sum_i S_i^2 J_i / sum_i S_i^2       componentwise; non-finite -> 0
     grad = (1/N) sum_i S_i (J_i - b)           N segments in the batch
 
-and the step rule moves the policy's ``[W, std]`` by ``step(grad)``.
+and the step rule moves the policy's ``[W, std]`` by ``step(grad)``. As in GPOMDP, t counts
+the agent's stored steps: an action held for several env steps (``duration``) is one step.
 
 Segments follow GPOMDP's rules: a sub-episode still in flight at a fit (E > 1 elements, or
 fits on step counts) is by default not cut (``fit_partial=False``): it keeps its score and
