@@ -12,6 +12,8 @@ from hcgl_torch.agents.sb3 import SB3Agent
 from hcgl_torch.agents.torchrl_agents import TorchRLAgent
 from hcgl_torch.testing import CounterEnv
 
+TRACK_TARGETS = (-0.25, 1.75, 0.75)  # the best action at t = 0, 1, 2 (mod 3) of TrackEnv
+
 LOW, HIGH = -0.5, 2.0
 SMALL = {"policy_kwargs": {"net_arch": [16, 16]}}
 
@@ -102,3 +104,18 @@ def constant_td_params(td, value: float) -> None:  # noqa: ANN001
             td.get(k).zero_()
         out_bias = max((k for k in keys if k[-1] == "bias"), key=lambda k: int(k[-2]))
         td.get(out_bias).fill_(value)
+
+
+class TrackEnv(CounterEnv):
+    """CounterEnv whose reward is ``-(a - targets[t % 3])**2`` (t: the steps since reset, the
+    observation): the best action depends on the state (a small learning toy)."""
+
+    def __init__(self, batch_size=(), horizon: int = 6, targets: tuple[float, ...] = TRACK_TARGETS) -> None:  # noqa: ANN001
+        super().__init__(batch_size, horizon=horizon)
+        self.targets = torch.tensor(targets)
+
+    def _step(self, tensordict):  # noqa: ANN001, ANN202
+        target = self.targets[self.t % len(self.targets)].unsqueeze(-1)
+        out = super()._step(tensordict)
+        out.set("reward", -(tensordict.get("action")[..., :1] - target) ** 2)
+        return out

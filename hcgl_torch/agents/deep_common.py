@@ -270,6 +270,11 @@ class DeepAgent(Agent):
 
     def clear(self, runs: Tensor | None = None) -> None:
         if not self.built:
+            if self._pending_state is not None and "since_fit" in self._pending_state:
+                # a loaded state not applied yet (the block binds on the first pass, after the clear)
+                keep = [False] * self.runs if runs is None else (~runs.reshape(self.runs).cpu()).tolist()
+                since = [n if k else 0 for n, k in zip(self._pending_state["since_fit"], keep)]
+                self._pending_state = {**self._pending_state, "since_fit": since}
             return
         if runs is None:
             self._since_fit = [0] * self.runs

@@ -124,10 +124,14 @@ class BatchedTorchRLAgent(TorchRLAgent):
             self.set_extra_state(state)
 
     def clear(self, runs: Tensor | None = None) -> None:
+        which = torch.ones(self.runs, dtype=torch.bool) if runs is None else runs.reshape(self.runs).cpu()
         if self.built:
-            self.since_fit = self.since_fit.masked_fill(
-                torch.ones(self.runs, dtype=torch.bool) if runs is None else runs.reshape(self.runs).cpu(), 0
-            )
+            self.since_fit = self.since_fit.masked_fill(which, 0)
+        elif self._pending_state is not None and "since_fit" in self._pending_state:
+            # a loaded state not applied yet (the block binds on the first pass, after the clear)
+            pending = dict(self._pending_state)
+            pending["since_fit"] = pending["since_fit"].masked_fill(which, 0)
+            self._pending_state = pending
 
     # ------------------------------------------------------------------ acting
     def epsilon(self) -> Tensor:
