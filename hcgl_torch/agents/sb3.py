@@ -52,7 +52,14 @@ from hcgl_torch.agents.deep_common import (
     run_rows,
 )
 from hcgl_torch.agents.sb3_buffers import SemiMarkovReplayBuffer, _TagPrefix
-from hcgl_torch.agents.sb3_model import load_model_state, model_state, off_policy_action, prepare_model
+from hcgl_torch.agents.sb3_model import (
+    load_model_state,
+    load_sde_state,
+    model_state,
+    off_policy_action,
+    prepare_model,
+    sde_state,
+)
 from hcgl_torch.agents.sb3_ppo import ppo_action, ppo_batch, rollout_buffer
 
 ALGORITHMS = {"SAC": SAC, "TD3": TD3, "DQN": DQN, "PPO": PPO}
@@ -152,6 +159,7 @@ class SB3Agent(DeepAgent):
         self._tb: TensorBoardOutputFormat | None = None
         self._rollouts: list[list[dict[str, Tensor]]] = []
         self._last_dump: list[int] = []
+        self._sde_steps: list[int] = []  # per run: acting steps since its gSDE noise was last drawn
 
     # ------------------------------------------------------------------ set-up
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng) -> None:  # noqa: ANN001
@@ -162,6 +170,7 @@ class SB3Agent(DeepAgent):
                 os.makedirs(self.tensorboard_log, exist_ok=True)
                 self._tb = TensorBoardOutputFormat(self.tensorboard_log)
             self._last_dump = [0] * self.runs
+            self._sde_steps = [0] * self.runs
             self._rollouts = [[] for _ in range(self.runs)]
             self.emitted = EmittedActions(self.runs, envs)
         super().setup(obs_dim, action_dim, envs, rng)
@@ -178,7 +187,8 @@ class SB3Agent(DeepAgent):
             if kwargs.get("optimize_memory_usage"):
                 raise ValueError("SB3Agent: optimize_memory_usage is not supported")
             kwargs["replay_buffer_class"] = SemiMarkovReplayBuffer
-            kwargs["replay_buffer_kwargs"] = {"gamma": self.gamma, **kwargs.get("replay_buffer_kwargs", {})}
+            kwargs["replay_buffer_kwargs"] = {"gamma": self.gamma, "seed": self.seeds[r],
+                                              **kwargs.get("replay_buffer_kwargs", {})}
             if self.algo == "TD3" and "action_noise" not in kwargs:
                 kwargs["action_noise"] = NormalActionNoise(
                     np.zeros(self.action_dim), 0.1 * np.ones(self.action_dim)
@@ -215,26 +225,32 @@ class SB3Agent(DeepAgent):
 
     def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
         use = self._act_mask(obs, mask)
+        use_np = use.numpy()
         r_, e = obs.shape[:2]
         obs_np = obs.detach().to("cpu", torch.float32).numpy()
-        out = torch.zeros(r_, e, self.action_dim)
-        raw = torch.zeros(r_, e, self.action_dim)
-        logp = torch.zeros(r_, e)
+        out = np.zeros((r_, e, self.action_dim), dtype=np.float32)
+        ppo = self.algo == "PPO"
+        raw = torch.zeros(r_, e, self.action_dim) if ppo else None
+        logp = torch.zeros(r_, e) if ppo else None
         for r in range(self.runs):
-            m = use[r]
-            if not bool(m.any()):
+            m = use_np[r]
+            every = bool(m.all())  # the common case: no boolean indexing (~10 us a call)
+            if not every and not m.any():
                 continue
             with self.streams.use(r, numpy=self._act_draws_numpy(r)):
-                a, extra = self._act_run(r, obs_np[r][m.numpy()], m)
-            out[r][m] = torch.as_tensor(np.asarray(a, dtype=np.float32)).reshape(-1, self.action_dim)
-            if extra is not None:
-                raw[r][m] = extra[0].reshape(-1, self.action_dim)
-                logp[r][m] = extra[1]
+                a, extra = self._act_run(r, obs_np[r] if every else obs_np[r][m], use[r])
+            a = np.asarray(a, dtype=np.float32).reshape(-1, self.action_dim)
+            if every:
+                out[r] = a
             else:
-                raw[r][m] = out[r][m]
-        if self.algo == "PPO":  # what the next stored transitions of these elements used
+                out[r][m] = a
+            if ppo:
+                raw[r][use[r]] = torch.from_numpy(a) if extra is None else extra[0].reshape(-1, self.action_dim)
+                if extra is not None:
+                    logp[r][use[r]] = extra[1]
+        if ppo:  # what the next stored transitions of these elements used
             self.emitted.record(mask, action=raw, log_prob=logp)
-        return self._emit(out, obs)
+        return self._emit(torch.from_numpy(out), obs)
 
     def _act_draws_numpy(self, r: int) -> bool:
         """Whether acting draws from numpy's global generator (DQN's epsilon, action noise)."""
@@ -247,33 +263,32 @@ class SB3Agent(DeepAgent):
         model = self.models[r]
         if self.deterministic:
             return model.predict(obs, deterministic=True)[0], None
+        if getattr(model, "use_sde", False):
+            self._resample_sde(r, obs.shape[0])
         if self.algo == "PPO":
             return ppo_action(model, self.act_space, obs)
         return off_policy_action(model, self.algo, obs, m), None
+
+    def _resample_sde(self, r: int, n: int) -> None:
+        """gSDE as SB3's ``collect_rollouts`` draws it: new exploration matrices (one per acting
+        element) at the first step after a fit and every ``sde_sample_freq`` steps."""
+        model, k = self.models[r], self._sde_steps[r]
+        if k == 0 or (model.sde_sample_freq > 0 and k % model.sde_sample_freq == 0):
+            model.policy.reset_noise(n)
+        self._sde_steps[r] = k + 1
 
     def store(self, transition: TensorDict, mask: Tensor) -> None:
         self.emitted.mark(mask)
         for r in range(self.runs):
             if not bool(mask[r].any()):
                 continue
-            rows = run_rows(transition, mask, r)
-            n = rows["reward"].shape[0]
             model = self.models[r]
-            discount = self.gamma ** rows["duration"].double()
             if self.off_policy:
-                if self.discrete:
-                    buf_action = rows["action"].round().long().numpy()
-                else:
-                    buf_action = np.clip(model.policy.scale_action(rows["action"].float().numpy()), -1.0, 1.0)
-                model.replay_buffer.extend(
-                    rows["observation"].numpy(),
-                    rows["next_observation"].numpy(),
-                    buf_action,
-                    rows["reward"].numpy(),
-                    rows["absorbing"].numpy().astype(np.float32),
-                    discount.float().numpy(),
-                )
+                n = self._store_replay(model, transition, mask[r].cpu(), r)
             else:
+                rows = run_rows(transition, mask, r)
+                n = rows["reward"].shape[0]
+                discount = self.gamma ** rows["duration"].double()
                 m = mask[r].cpu()
                 rows["raw_action"] = self.emitted.get("action", r, m)
                 rows["log_prob"] = self.emitted.get("log_prob", r, m)
@@ -289,14 +304,43 @@ class SB3Agent(DeepAgent):
                     model._on_step()
             self._since_fit[r] += n
 
+    def _store_replay(self, model, transition: TensorDict, m: Tensor, r: int) -> int:  # noqa: ANN001
+        """Append run r's transitions of the elements ``m`` to its replay buffer; returns how
+        many. (``run_rows``' work, in numpy and without indexing where every element stored.)"""
+        every = bool(m.all())
+        n = int(m.shape[0]) if every else int(m.sum())
+
+        def rows(key: str, scalar: bool = False) -> np.ndarray:
+            x = transition[key][r].detach().cpu().reshape(m.shape[0], -1)
+            x = (x if every else x[m]).numpy()
+            return x[:, 0] if scalar else x
+
+        obs, next_obs = rows("observation").astype(np.float32), rows("next_observation").astype(np.float32)
+        action = rows("action")
+        duration = transition.get("duration", None)
+        if duration is None:
+            discount = np.full(n, self.gamma, dtype=np.float32)
+        else:
+            k = duration[r].detach().cpu().reshape(-1)
+            discount = (self.gamma ** (k if every else k[m]).double()).float().numpy()
+        if self.discrete:
+            action = np.rint(action).astype(np.int64)
+        else:
+            action = np.clip(model.policy.scale_action(action.astype(np.float32)), -1.0, 1.0)
+        model.replay_buffer.extend(obs, next_obs, action, rows("reward", True).astype(np.float32),
+                                   rows("absorbing", True).astype(np.float32), discount)
+        return n
+
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
         per_run: dict[int, dict[str, float]] = {}
         for r in self._runs_to_fit(run_mask):
-            with self.streams.use(r):
+            # off-policy replay draws from the buffer's own generator, not numpy's global one
+            with self.streams.use(r, numpy=not self.off_policy):
                 d = self._fit_ppo(r) if self.algo == "PPO" else self._fit_off_policy(r)
             if d:
                 per_run[r] = d
             self._since_fit[r] = 0
+            self._sde_steps[r] = 0
             self._rollouts[r] = []
             self._maybe_dump(r)
         return self._diagnostics(per_run)
@@ -316,8 +360,7 @@ class SB3Agent(DeepAgent):
         steps = model.gradient_steps if model.gradient_steps >= 0 else self._since_fit[r]
         if steps <= 0 or model.replay_buffer.size() == 0:
             return {}
-        model.train(gradient_steps=steps, batch_size=model.batch_size)
-        model.policy.set_training_mode(False)
+        model.train(gradient_steps=steps, batch_size=model.batch_size)  # act's predict() sets eval mode
         return self._train_diagnostics(model)
 
     def ppo_batch(self, r: int) -> dict[str, Tensor] | None:
@@ -354,17 +397,24 @@ class SB3Agent(DeepAgent):
     # ------------------------------------------------------------------ state
     def _run_state(self, r: int) -> dict:
         model = self.models[r]
-        state: dict[str, Any] = {**model_state(model), "last_dump": self._last_dump[r]}
-        if self.off_policy and self.save_replay_buffer:
-            state["replay_buffer"] = model.replay_buffer.state_dict()
+        state: dict[str, Any] = {**model_state(model), "last_dump": self._last_dump[r], **sde_state(model)}
+        state["sde_steps"] = self._sde_steps[r]
+        if self.off_policy:
+            state["replay_rng"] = model.replay_buffer.rng.bit_generator.state
+            if self.save_replay_buffer:
+                state["replay_buffer"] = model.replay_buffer.state_dict()
         return state
 
     def _load_run_state(self, r: int, state: dict) -> None:
         model = self.models[r]
         load_model_state(model, state)
         self._last_dump[r] = state.get("last_dump", 0)
+        self._sde_steps[r] = state.get("sde_steps", 0)
+        load_sde_state(model, state)
         if "replay_buffer" in state and self.off_policy:
             model.replay_buffer.load_state_dict(state["replay_buffer"])
+        if "replay_rng" in state and self.off_policy:
+            model.replay_buffer.rng.bit_generator.state = state["replay_rng"]
 
     def _run_parameters(self, r: int) -> list[Tensor]:
         return list(self.models[r].policy.parameters())

@@ -25,16 +25,26 @@ class SemiMarkovReplayBuffer(ReplayBuffer):
     in the TD target. ``dones`` hold *absorbing* (truncated or option-ended transitions
     bootstrap), so timeout handling is off by default.
 
+    Replay indices come from the buffer's own generator ``rng`` (seeded ``seed``), not numpy's
+    global one: a fit then needs no swap of numpy's global state (~0.3 ms per fit).
+
     :param gamma: discount of transitions added without an explicit one (``add``).
+    :param seed: seed of ``rng``.
     """
 
-    def __init__(self, *args: Any, gamma: float = 0.99, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, gamma: float = 0.99, seed: int = 0, **kwargs: Any) -> None:
         kwargs.setdefault("handle_timeout_termination", False)
         super().__init__(*args, **kwargs)
         if self.optimize_memory_usage:
             raise ValueError("SemiMarkovReplayBuffer does not support optimize_memory_usage=True")
         self.gamma = float(gamma)
         self.discounts = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+        self.rng = np.random.default_rng(int(seed))
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """``batch_size`` stored transitions drawn uniformly (with replacement) by ``rng``."""
+        upper = self.buffer_size if self.full else self.pos
+        return self._get_samples(self.rng.integers(0, upper, size=batch_size), env=env)
 
     def add(self, obs, next_obs, action, reward, done, infos, discount=None) -> None:  # noqa: ANN001
         pos = self.pos
@@ -82,7 +92,10 @@ class SemiMarkovReplayBuffer(ReplayBuffer):
         self.pos = int((self.pos + n) % self.buffer_size)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
-        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        if self.n_envs == 1:
+            env_indices = np.zeros(len(batch_inds), dtype=np.int64)
+        else:
+            env_indices = self.rng.integers(0, self.n_envs, size=len(batch_inds))
         next_obs = self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env)
         data = (
             self._normalize_obs(self.observations[batch_inds, env_indices, :], env),

@@ -112,3 +112,28 @@ def load_model_state(model: BaseAlgorithm, state: dict[str, Any]) -> None:
     for k, v in state["counters"].items():
         setattr(model, k, v)
     model.action_space.np_random.bit_generator.state = state["action_space_rng"]
+
+
+def _sde_distribution(model: BaseAlgorithm) -> Any:
+    """The gSDE distribution of a model that uses it (PPO's policy, SAC's actor), else None."""
+    if not getattr(model, "use_sde", False):
+        return None
+    owner = getattr(model.policy, "actor", model.policy)
+    return getattr(owner, "action_dist", None)
+
+
+def sde_state(model: BaseAlgorithm) -> dict[str, Any]:
+    """The current gSDE exploration matrices (``{}`` without gSDE, or before they are drawn)."""
+    dist = _sde_distribution(model)
+    names = ("exploration_mat", "exploration_matrices")
+    if dist is None or not all(isinstance(getattr(dist, n, None), Tensor) for n in names):
+        return {}
+    return {"sde": {n: getattr(dist, n).detach().clone() for n in names}}
+
+
+def load_sde_state(model: BaseAlgorithm, state: dict[str, Any]) -> None:
+    """Restore what :func:`sde_state` saved."""
+    dist = _sde_distribution(model)
+    if dist is not None and "sde" in state:
+        for name, value in state["sde"].items():
+            setattr(dist, name, value.clone())
