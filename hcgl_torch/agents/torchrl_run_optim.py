@@ -49,20 +49,32 @@ class RunAdam:
         b1, b2 = self.betas
         for g, ps in self.groups.items():
             mask = masks[g]
+            if not bool(mask.any()):
+                continue
+            every = bool(mask.all())  # the common case: no masking needed
             steps = self.steps[g] + mask.to(torch.float64)
             self.steps[g] = steps
             safe = steps.clamp(min=1.0)
             step_size = (self.lr / (1.0 - b1**safe)).to(torch.float32)
             bc2_sqrt = (1.0 - b2**safe).sqrt().to(torch.float32)
             for (p, dim), (m, v) in zip(ps, self.moments[g]):
-                if p.grad is None:
-                    continue
                 grad = p.grad
-                keep = run_view(mask, p, dim)
-                m.copy_(torch.where(keep, m * b1 + grad * (1.0 - b1), m))
-                v.copy_(torch.where(keep, v * b2 + grad * grad * (1.0 - b2), v))
-                denom = v.sqrt() / run_view(bc2_sqrt, p, dim) + self.eps
-                p.copy_(torch.where(keep, p - run_view(step_size, p, dim) * m / denom, p))
+                if grad is None:
+                    continue
+                # torch.optim.Adam's update: lerp, addcmul, (sqrt(v) / sqrt(bc2) + eps), p - lr/bc1 m/denom
+                new_m = m.lerp(grad, 1.0 - b1)
+                new_v = (v * b2).addcmul_(grad, grad, value=1.0 - b2)
+                denom = (new_v.sqrt() / run_view(bc2_sqrt, p, dim)).add_(self.eps)
+                new_p = p - run_view(step_size, p, dim) * (new_m / denom)
+                if every:
+                    m.copy_(new_m)
+                    v.copy_(new_v)
+                    p.copy_(new_p)
+                else:
+                    keep = run_view(mask, p, dim)
+                    m.copy_(torch.where(keep, new_m, m))
+                    v.copy_(torch.where(keep, new_v, v))
+                    p.copy_(torch.where(keep, new_p, p))
 
     def state_dict(self) -> dict:
         return {"steps": {g: s.clone() for g, s in self.steps.items()},
