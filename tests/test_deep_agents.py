@@ -64,8 +64,8 @@ def test_constructor_errors():
         TorchRLAgent("TD3", n_actions=3)
     with pytest.raises(ValueError, match="n_actions"):
         TorchRLAgent("DQN")
-    with pytest.raises(TypeError, match="policy_delay"):
-        TorchRLAgent("PPO", policy_delay=2)  # a TD3 option on the per-run PPO
+    with pytest.raises(TypeError, match="policy_delay"):  # a TD3 option on the per-run PPO
+        TorchRLAgent("PPO", action_low=-1.0, action_high=1.0, entropy_coeff=0.01, policy_delay=2)
 
 
 def test_torchrl_module_does_not_shadow_torchrl():

@@ -16,7 +16,6 @@ from hcgl_torch import ControlGraph, LearningBlock, Runner
 from hcgl_torch.agents.sb3 import SB3Agent
 from hcgl_torch.agents.sb3_buffers import SemiMarkovReplayBuffer, semi_markov_gae
 from hcgl_torch.agents.torchrl_agents import TorchRLAgent
-from hcgl_torch.agents.torchrl_modules import element_sequences
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 from hcgl_torch.testing import CounterEnv, RecordingAgent
 from tests.deep_toys import (
@@ -160,17 +159,16 @@ def test_torchrl_ppo_gae_uses_steps_to_next_obs():
     gamma, lam, c = 0.9, 0.8, 2.0
     agent = TorchRLAgent("PPO", gamma=gamma, gae_lambda=lam, hidden=(8, 8), action_low=-1.0, action_high=1.0)
     _setup(agent, obs_dim=1, envs=2)
-    constant_td_params(agent.models[0].loss.critic_network_params, c)
+    constant_td_params(agent.nets.loss.critic_network_params, c)
     _two_cycles(agent)
-    rollouts = agent._rollouts[0]
-    seq, valid = element_sequences([td for td, _ in rollouts], [mk for _, mk in rollouts], 2)
-    assert valid.tolist() == [[True, True], [True, False]]
+    seq, valid = agent.rollouts.sequences(torch.tensor([True]), discrete=False, action_dim=1, device="cpu")
+    assert valid[0].tolist() == [[True, True], [True, False]]
     assert seq["steps_to_next_obs"][valid].reshape(-1).tolist() == [2, 3, 1]
-    out = agent.advantages(0, seq)
+    out = agent.nets.loss.value_estimator(seq)
     assert torch.allclose(
         out["advantage"][valid].reshape(-1), torch.tensor(_hand_gae(gamma, lam, c)), atol=1e-5
     )
-    assert torch.isfinite(seq["action_log_prob"][valid]).all()
+    assert torch.isfinite(seq["action_log_prob"][valid]).all() and bool((seq["action_log_prob"][valid] != 0).all())
 
 
 def test_sb3_ppo_gae_is_semi_markov():

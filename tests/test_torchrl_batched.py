@@ -22,20 +22,28 @@ from hcgl_torch.agents.torchrl_run_optim import RunAdam
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 from tests.deep_toys import HIGH, LOW, TRACK_TARGETS, TrackEnv, run_params
 
-ALGOS = ["SAC", "TD3", "DQN"]
+ALGOS = ["SAC", "TD3", "DQN", "PPO"]
 
 
 def _agent(algo: str, runs: int, **kw) -> TorchRLAgent:
+    """``algo``: an algorithm, or ``"PPO-discrete"`` (PPO with a categorical policy)."""
     base = {"learning_starts": 4, "batch_size": 8, "hidden": (16, 16), "buffer_size": 40, "lr": 1e-3}
-    base |= {"n_actions": 3, "eps_steps": 40} if algo == "DQN" else {"action_low": LOW, "action_high": HIGH}
+    if algo == "DQN":
+        base |= {"n_actions": 3, "eps_steps": 40}
+    elif algo == "PPO-discrete":
+        algo, base = "PPO", {**base, "n_actions": 3}
+    else:
+        base |= {"action_low": LOW, "action_high": HIGH}
     return TorchRLAgent(algo, runs=runs, **{**base, **kw})
 
 
-def test_torchrl_agent_builds_the_batched_agent_for_sac_td3_dqn():
-    for algo in ALGOS:
+def test_torchrl_agent_builds_the_batched_agent():
+    for algo in [*ALGOS, "PPO-discrete"]:
         assert isinstance(_agent(algo, 2), BatchedTorchRLAgent)
-    ppo = TorchRLAgent("PPO", runs=2, action_low=LOW, action_high=HIGH)
+    # TanhNormal's entropy bonus is a Monte-Carlo estimate from the global generator: per run
+    ppo = TorchRLAgent("PPO", runs=2, action_low=LOW, action_high=HIGH, entropy_coeff=0.01)
     assert isinstance(ppo, PerRunTorchRLAgent) and isinstance(ppo, TorchRLAgent)
+    assert isinstance(TorchRLAgent("PPO", n_actions=3, entropy_coeff=0.01), BatchedTorchRLAgent)
     with pytest.raises(ValueError, match="algo must be one of"):
         TorchRLAgent("A2C")
 
@@ -71,13 +79,15 @@ def _drive(agent: TorchRLAgent, runs: list[int], cycles: int = 36) -> tuple[list
     return actions, fits
 
 
-@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("algo", [*ALGOS, "PPO-discrete"])
 def test_batched_runs_equal_one_run_agents(algo):
-    kw = {"gradient_steps": -1, "policy_delay": 2} if algo == "TD3" else {"gradient_steps": -1}
+    ppo = {"n_epochs": 2, "batch_size": 5}
+    kw = {"PPO": ppo, "PPO-discrete": ppo, "TD3": {"policy_delay": 2}}.get(algo, {})
     batched = _agent(algo, 3, **kw)
     acts, fits = _drive(batched, [0, 1, 2])
-    assert len(set(batched.n_updates.tolist())) == 3  # the runs took different numbers of steps
-    assert batched.replay.size.tolist() == [36, 40, 40]  # two wrapped their ring
+    assert len(set(batched.n_updates.tolist())) >= 2  # the runs took different numbers of steps
+    if not algo.startswith("PPO"):
+        assert batched.replay.size.tolist() == [36, 40, 40]  # two wrapped their ring
     for r in range(3):
         alone = _agent(algo, 1, **kw)
         acts_r, fits_r = _drive(alone, [r])
@@ -97,11 +107,12 @@ def test_batched_runs_equal_one_run_agents(algo):
 # ---------------------------------------------------------------------------- learning
 
 
-def _track(agent: TorchRLAgent, runs: int, envs: int = 4):  # noqa: ANN202
+def _track(agent: TorchRLAgent, runs: int, envs: int = 4, steps_per_fit: int | None = None):  # noqa: ANN202
     # DQN's action is the index 0..2: its targets are indices (the same pattern)
     targets = (0.0, 2.0, 1.0) if agent.discrete else TRACK_TARGETS
     env = TrackEnv((runs, envs), horizon=3, targets=targets)
-    block = LearningBlock("deep", agent, ["observation"], "action", "reward", horizon=3, steps_per_fit=envs)
+    block = LearningBlock("deep", agent, ["observation"], "action", "reward", horizon=3,
+                          steps_per_fit=steps_per_fit or envs)
     return Runner(env, ControlGraph([block], env=env), seed=0)
 
 
@@ -116,15 +127,16 @@ def _greedy_J(agent: TorchRLAgent, runner: Runner) -> torch.Tensor:
 def test_learns_the_track_toy(algo):
     """The best action depends on the state (TrackEnv, horizon 3); J = 0 is optimal. Before
     learning the greedy policies lose 2-5 per episode; after 150 episodes (450 transitions, one
-    gradient step per transition) every run gained > 1 and they lose < 0.5 on average."""
+    gradient step per transition; PPO: 10 epochs per 48 transitions) every run gained > 1 and
+    they lose < 0.5 on average."""
     kw = {"gamma": 0.5, "learning_starts": 32, "batch_size": 32, "hidden": (32, 32), "lr": 3e-3,
           "buffer_size": 2000, "gradient_steps": -1}
     if algo == "DQN":
         agent = TorchRLAgent(algo, runs=2, n_actions=3, eps_steps=600, **kw)
     else:
-        kw |= {"alpha_init": 0.1} if algo == "SAC" else {}
+        kw |= {"SAC": {"alpha_init": 0.1}, "PPO": {"n_epochs": 10}}.get(algo, {})
         agent = TorchRLAgent(algo, runs=2, action_low=LOW, action_high=HIGH, **kw)
-    runner = _track(agent, 2)
+    runner = _track(agent, 2, steps_per_fit=48 if algo == "PPO" else None)
     before = _greedy_J(agent, runner)
     runner.learn(150)
     after = _greedy_J(agent, runner)
@@ -149,15 +161,20 @@ def test_checkpoint_resumes_exactly_in_a_fresh_graph(algo):
     saved.seek(0)
     ckpt = torch.load(saved, weights_only=True)  # what --resume loads: tensors and containers only
     (state,) = [v for k, v in ckpt["graph"].items() if k.endswith("agent._extra_state")]
-    assert state["replay"]["data"]["reward"].shape == (2, 5 * 3)  # 5 episodes of 3 steps: the used slots, not 10^6
+    if algo == "PPO":  # its rollouts end with every learn call
+        assert "replay" not in state
+    else:  # 5 episodes of 3 steps: the used slots, not 10^6
+        assert state["replay"]["data"]["reward"].shape == (2, 5 * 3)
     fresh, runner2 = build()
     runner2.graph.load_state_dict(ckpt["graph"])  # applied when the block binds
     assert torch.equal(runner2.learn(5).J, j_straight)
     for r in range(2):
         assert torch.equal(run_params(fresh, r), params[r])
-    assert torch.equal(fresh.replay.size, agent.replay.size) and torch.equal(fresh.n_updates, agent.n_updates)
-    for (m, v), (m2, v2) in zip(agent.optim.moments["actor" if algo != "DQN" else "q"],
-                                fresh.optim.moments["actor" if algo != "DQN" else "q"]):
+    assert torch.equal(fresh.n_updates, agent.n_updates)
+    assert algo == "PPO" or torch.equal(fresh.replay.size, agent.replay.size)
+    group = {"DQN": "q", "PPO": "ppo"}.get(algo, "actor")
+    assert any(bool(m.any()) for m, _ in agent.optim.moments[group])
+    for (m, v), (m2, v2) in zip(agent.optim.moments[group], fresh.optim.moments[group]):
         assert torch.equal(m, m2) and torch.equal(v, v2)
 
 

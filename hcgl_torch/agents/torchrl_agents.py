@@ -4,12 +4,14 @@
 
 :class:`TorchRLAgent` builds, by algorithm:
 
-* SAC, TD3, DQN: :class:`~hcgl_torch.agents.torchrl_batched.BatchedTorchRLAgent`, one set
-  of run-stacked parameters for all R runs, trained in one call per gradient step;
-* PPO: :class:`PerRunTorchRLAgent`, one set of networks, loss module, optimizers and rollout
-  per run, looped over in Python; every call into run r's modules runs inside run r's
-  global-generator streams (:class:`~hcgl_torch.agents.deep_seeding.GlobalStreams`), so same
-  seed => same numbers. (It also builds SAC and DQN per run, for comparison.)
+* SAC, TD3, DQN, PPO: :class:`~hcgl_torch.agents.torchrl_batched.BatchedTorchRLAgent`, one
+  set of run-stacked parameters for all R runs, trained in one call per gradient step;
+* PPO with ``entropy_coeff > 0`` on a continuous action: :class:`PerRunTorchRLAgent`, one set
+  of networks, loss module, optimizers and rollout per run, looped over in Python (TanhNormal's
+  entropy is a Monte-Carlo estimate drawn from the global generator); every call into run r's
+  modules runs inside run r's global-generator streams
+  (:class:`~hcgl_torch.agents.deep_seeding.GlobalStreams`), so same seed => same numbers.
+  It builds SAC and DQN per run too (``PerRunTorchRLAgent("SAC", ...)``, for comparison).
 
 The per-run pieces:
 
@@ -55,10 +57,11 @@ PER_RUN_ALGORITHMS = ("SAC", "PPO", "DQN")
 class TorchRLAgent(DeepAgent):
     """TorchRL-loss SAC / TD3 / DQN / PPO over R runs: ``TorchRLAgent(algo, runs=R, ...)``.
 
-    SAC, TD3 and DQN are :class:`~hcgl_torch.agents.torchrl_batched.BatchedTorchRLAgent`
-    (run-stacked parameters, its TD3 options ``policy_delay``, ``policy_noise``,
-    ``noise_clip``, ``exploration_noise``); PPO is :class:`PerRunTorchRLAgent`. Both take the
-    options documented on :class:`PerRunTorchRLAgent`.
+    Builds :class:`~hcgl_torch.agents.torchrl_batched.BatchedTorchRLAgent` (run-stacked
+    parameters; TD3's options ``policy_delay``, ``policy_noise``, ``noise_clip``,
+    ``exploration_noise``; the replay storage saved with the state by default), or
+    :class:`PerRunTorchRLAgent` for a continuous PPO with ``entropy_coeff > 0``. Both take
+    the options documented on :class:`PerRunTorchRLAgent`.
 
     Examples:
         >>> TorchRLAgent("TD3", runs=4, action_low=-2.0, action_high=2.0, hidden=(64, 64)).algo
@@ -68,9 +71,10 @@ class TorchRLAgent(DeepAgent):
     def __new__(cls, *args, **kwargs):  # noqa: ANN002, ANN003, ANN204
         if cls is TorchRLAgent:
             algo = str(args[0] if args else kwargs.get("algo", "")).upper()
-            from hcgl_torch.agents.torchrl_batched import BATCHED, BatchedTorchRLAgent
+            from hcgl_torch.agents.torchrl_batched import BatchedTorchRLAgent, batched_algorithm
 
-            cls = BatchedTorchRLAgent if algo in BATCHED else PerRunTorchRLAgent
+            batched = batched_algorithm(algo, kwargs.get("n_actions"), kwargs.get("entropy_coeff", 0.0))
+            cls = BatchedTorchRLAgent if batched else PerRunTorchRLAgent
         return super().__new__(cls)
 
 

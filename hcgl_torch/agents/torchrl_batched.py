@@ -1,4 +1,4 @@
-"""TorchRL SAC, TD3 and DQN with one set of run-stacked parameters for all R runs
+"""TorchRL SAC, TD3, DQN and PPO with one set of run-stacked parameters for all R runs
 (what :class:`~hcgl_torch.agents.torchrl_agents.TorchRLAgent` builds for these algorithms).
 
 One call evaluates the TorchRL loss of every run (:mod:`~hcgl_torch.agents.torchrl_batched_losses`
@@ -7,17 +7,18 @@ pass and one masked Adam step (:class:`~hcgl_torch.agents.torchrl_run_optim.RunA
 them. Run r's numbers do not depend on the other runs:
 
 * every random number (replay indices, policy noise, the losses' reparameterisation and target
-  smoothing, warm-up actions, epsilon-greedy) is drawn from run r's counter-based stream (a
-  :class:`~hcgl_torch.rng.RunRNG` derived from the block's run seeds and ``seed``), and only
-  by the runs that use it;
+  smoothing, warm-up actions, epsilon-greedy, PPO's categorical draws and minibatches) is
+  drawn from run r's counter-based stream (a :class:`~hcgl_torch.rng.RunRNG` derived from the
+  block's run seeds and ``seed``), and only by the runs that use it;
 * losses are averaged over each run's own batch and summed over runs;
 * runs that do not update at a gradient step (not fitting, before ``learning_starts``, fewer
   gradient steps than others, TD3's delayed actor) keep their parameters, Adam moments, step
   counts and targets.
 
 Replay: :class:`~hcgl_torch.agents.torchrl_replay.RunReplay` (``[R, capacity, ...]``, per-run
-cursors). Semi-Markov discount: the batches carry ``steps_to_next_obs = duration``, which
-TorchRL's TD0 estimator turns into ``gamma ** duration``.
+cursors); PPO's rollouts: :mod:`~hcgl_torch.agents.torchrl_batched_ppo`. Semi-Markov
+discount: the batches carry ``steps_to_next_obs = duration``, which TorchRL's TD0 and GAE
+estimators turn into ``gamma ** duration``.
 """
 
 from __future__ import annotations
@@ -28,14 +29,23 @@ from torch import Tensor
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from hcgl_torch.agents.base import Agent
-from hcgl_torch.agents.deep_common import check_algorithm
+from hcgl_torch.agents.deep_common import EmittedActions, check_algorithm
 from hcgl_torch.agents.torchrl_agents import ALGORITHMS, TorchRLAgent
-from hcgl_torch.agents.torchrl_batched_losses import RunLosses, build_dqn, build_sac, build_td3
+from hcgl_torch.agents.torchrl_batched_losses import RunLosses, build_dqn, build_ppo, build_sac, build_td3
+from hcgl_torch.agents.torchrl_batched_ppo import RunRollouts, ppo_fit
 from hcgl_torch.agents.torchrl_replay import RunReplay
 from hcgl_torch.agents.torchrl_run_optim import RunAdam, soft_update
 from hcgl_torch.rng import RunRNG, hash32
 
-BATCHED = ("SAC", "TD3", "DQN")
+BATCHED = ("SAC", "TD3", "DQN", "PPO")
+
+
+def batched_algorithm(algo: str, n_actions: int | None = None, entropy_coeff: float = 0.0) -> bool:
+    """Whether ``TorchRLAgent(algo, ...)`` is run-stacked: all but PPO with an entropy bonus on
+    a continuous action (TanhNormal's entropy is a Monte-Carlo estimate from the global
+    generator; that one stays per run)."""
+    algo = str(algo).upper()
+    return algo in BATCHED and not (algo == "PPO" and n_actions is None and float(entropy_coeff) > 0)
 
 
 def agent_stream(rng: RunRNG, seed: int) -> RunRNG:
@@ -45,8 +55,8 @@ def agent_stream(rng: RunRNG, seed: int) -> RunRNG:
 
 
 class BatchedTorchRLAgent(TorchRLAgent):
-    """TorchRL SAC / TD3 / DQN over R runs at once; build it as ``TorchRLAgent(algo, ...)``
-    (see there for the options shared with PPO).
+    """TorchRL SAC / TD3 / DQN / PPO over R runs at once; build it as ``TorchRLAgent(algo, ...)``
+    (:class:`~hcgl_torch.agents.torchrl_agents.PerRunTorchRLAgent` documents the shared options).
 
     :param policy_delay: TD3: one actor and target update per ``policy_delay`` critic updates.
     :param policy_noise: TD3: std of the target-smoothing noise, in units of half the action range.
@@ -61,14 +71,15 @@ class BatchedTorchRLAgent(TorchRLAgent):
                  lr: float = 3e-4, batch_size: int = 256, buffer_size: int = 1_000_000, learning_starts: int = 100,
                  gradient_steps: int = -1, tau: float = 0.005, alpha_init: float = 1.0, policy_delay: int = 2,
                  policy_noise: float = 0.2, noise_clip: float = 0.5, exploration_noise: float = 0.1,
+                 n_epochs: int = 10, clip_epsilon: float = 0.2, gae_lambda: float = 0.95, entropy_coeff: float = 0.0,
+                 critic_coeff: float = 0.5, max_grad_norm: float = 0.5,
                  eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 10_000, seed: int = 0,
                  name: str | None = None, device: str | torch.device = "cpu", save_replay_buffer: bool = True,
-                 action_dtype: torch.dtype = torch.float32, loss_kwargs: dict | None = None, **ppo_options) -> None:
+                 action_dtype: torch.dtype = torch.float32, loss_kwargs: dict | None = None) -> None:
         algo = check_algorithm("TorchRLAgent", algo, ALGORITHMS, n_actions, continuous=("SAC", "TD3"))
-        unknown = set(ppo_options) - {"n_epochs", "clip_epsilon", "gae_lambda", "entropy_coeff", "critic_coeff",
-                                      "max_grad_norm"}
-        if unknown:
-            raise TypeError(f"TorchRLAgent('{algo}') got unexpected options {sorted(unknown)}")
+        if not batched_algorithm(algo, n_actions, entropy_coeff):
+            raise ValueError("BatchedTorchRLAgent: continuous PPO with entropy_coeff > 0 runs per run "
+                             "(TorchRLAgent builds PerRunTorchRLAgent for it)")
         super().__init__(runs=runs, gamma=gamma, seed=seed, name=name or f"torchrl_{algo.lower()}",
                          action_low=action_low, action_high=action_high, action_dim=action_dim, n_actions=n_actions,
                          device=device, save_replay_buffer=save_replay_buffer, action_dtype=action_dtype)
@@ -83,6 +94,9 @@ class BatchedTorchRLAgent(TorchRLAgent):
         self.noise_clip = float(noise_clip)
         self.exploration_noise = float(exploration_noise)
         self.eps_init, self.eps_end, self.eps_steps = float(eps_init), float(eps_end), int(eps_steps)
+        self.n_epochs, self.clip_epsilon, self.gae_lambda = int(n_epochs), float(clip_epsilon), float(gae_lambda)
+        self.entropy_coeff, self.critic_coeff = float(entropy_coeff), float(critic_coeff)
+        self.max_grad_norm = float(max_grad_norm)
         self.loss_kwargs = dict(loss_kwargs or {})
         self.nets: RunLosses | None = None
 
@@ -108,11 +122,17 @@ class BatchedTorchRLAgent(TorchRLAgent):
             self.nets = build_sac(obs_dim, self.action_dim, self.low, self.high, alpha_init=self.alpha_init, **common)
         elif self.algo == "TD3":
             self.nets = build_td3(obs_dim, self.action_dim, self.low, self.high, **common)
-        else:
+        elif self.algo == "DQN":
             self.nets = build_dqn(obs_dim, self.n_actions, **common)
+        else:
+            self.nets = build_ppo(obs_dim, self.action_dim, self.n_actions, self.low, self.high,
+                                  gae_lambda=self.gae_lambda, clip_epsilon=self.clip_epsilon,
+                                  entropy_coeff=self.entropy_coeff, critic_coeff=self.critic_coeff, **common)
+            self.rollouts = RunRollouts(self.runs)
+            self.emitted = EmittedActions(self.runs, envs)
         self.optim = RunAdam(self.nets.groups, self.runs, self.lr)
-        self.replay = RunReplay(self.runs, self.buffer_size, obs_dim, self.action_dim, discrete=self.discrete,
-                                device=self.device)
+        self.replay = None if self.algo == "PPO" else RunReplay(
+            self.runs, self.buffer_size, obs_dim, self.action_dim, discrete=self.discrete, device=self.device)
         if not self.discrete:
             self.low_t = torch.as_tensor(self.low, device=self.device)
             self.high_t = torch.as_tensor(self.high, device=self.device)
@@ -127,6 +147,8 @@ class BatchedTorchRLAgent(TorchRLAgent):
         which = torch.ones(self.runs, dtype=torch.bool) if runs is None else runs.reshape(self.runs).cpu()
         if self.built:
             self.since_fit = self.since_fit.masked_fill(which, 0)
+            if self.algo == "PPO":
+                self.rollouts.drop(which)
         elif self._pending_state is not None and "since_fit" in self._pending_state:
             # a loaded state not applied yet (the block binds on the first pass, after the clear)
             pending = dict(self._pending_state)
@@ -140,7 +162,13 @@ class BatchedTorchRLAgent(TorchRLAgent):
         frac = (self.num_timesteps.to(torch.float64) / max(self.eps_steps, 1)).clamp(max=1.0)
         return self.eps_init + (self.eps_end - self.eps_init) * frac
 
+    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
+        if self.built and self.algo == "PPO":
+            self.emitted.mark(mask)
+
     def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
+        if self.algo == "PPO":
+            return self._act_ppo(obs, mask)
         use = self._act_mask(obs, mask)
         active = use.any(1)
         r_, e = obs.shape[:2]
@@ -172,9 +200,50 @@ class BatchedTorchRLAgent(TorchRLAgent):
             out = torch.where(warm.to(self.device)[:, None, None], self.low_t + u * (self.high_t - self.low_t), out)
         return self._emit(torch.where(use[..., None], out.float().cpu(), 0.0), obs)  # unused elements: 0
 
+    def _act_ppo(self, obs: Tensor, mask: Tensor | None) -> Tensor:
+        """PPO's actions; the emitting elements' action and log-probability are kept for the
+        transitions they will store (:class:`~hcgl_torch.agents.deep_common.EmittedActions`)."""
+        use = self._act_mask(obs, mask)
+        active = use.any(1)
+        r_, e = obs.shape[:2]
+        x = obs.detach().to(self.device, torch.float32).reshape(r_, e, -1)
+        explore = not self.deterministic
+        logp = torch.zeros(r_, e)
+        with torch.no_grad():
+            if self.discrete:
+                dist = self.nets.policy.get_dist(TensorDict(observation=x, batch_size=[r_, e]))
+                if explore:  # inverse CDF on the run's own uniforms
+                    u = self.stream.uniform((r_, e), active).to(self.device)
+                    out = (dist.probs.cumsum(-1) < u[..., None]).sum(-1).clamp(max=self.n_actions - 1)
+                    logp = dist.log_prob(out).cpu()
+                else:
+                    out = dist.probs.argmax(-1)
+                out = out.reshape(r_, e, 1).float().cpu()
+            else:
+                noise = self.stream.normal((r_, e, self.action_dim), active) if explore else torch.zeros(
+                    r_, e, self.action_dim)
+                mode = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
+                with set_exploration_type(mode):
+                    res = self.nets.policy(TensorDict(observation=x, noise=noise.to(self.device), batch_size=[r_, e]))
+                out = res["action"].float().cpu()
+                if explore:
+                    logp = res["action_log_prob"].float().cpu()
+        out = torch.where(use[..., None], out, 0.0)
+        self.emitted.record(mask, action=out, log_prob=torch.where(use, logp, 0.0))
+        return self._emit(out, obs)
+
     def store(self, transition: TensorDict, mask: Tensor) -> None:
         mask = mask.to(torch.bool).cpu().reshape(self.runs, -1)
-        self.replay.extend(transition, mask)
+        if self.algo == "PPO":
+            self.emitted.mark(mask)
+            rows = {k: transition[k].detach().cpu() for k in ("observation", "next_observation", "absorbing", "last")}
+            rows["reward"] = transition["reward"].detach().cpu().reshape(mask.shape)
+            duration = transition.get("duration", None)
+            rows["duration"] = torch.ones(mask.shape, dtype=torch.int64) if duration is None else duration.cpu()
+            rows["action"], rows["log_prob"] = self.emitted.values["action"], self.emitted.values["log_prob"]
+            self.rollouts.append({k: v.reshape(*mask.shape, *v.shape[2:]) for k, v in rows.items()}, mask)
+        else:
+            self.replay.extend(transition, mask)
         n = mask.sum(1)
         self.num_timesteps = self.num_timesteps + n
         self.since_fit = self.since_fit + n
@@ -182,6 +251,11 @@ class BatchedTorchRLAgent(TorchRLAgent):
     # ------------------------------------------------------------------ fitting
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
         fitting = run_mask.reshape(self.runs).to(torch.bool).cpu()
+        if self.algo == "PPO":
+            out = ppo_fit(self, fitting) if bool((fitting & (self.since_fit > 0)).any()) else {}
+            self.rollouts.drop(fitting)
+            self.since_fit = self.since_fit.masked_fill(fitting, 0)
+            return out
         ready = fitting & (self.num_timesteps > self.learning_starts) & (self.replay.size.cpu() > 0)
         steps = self.since_fit.clone()
         if self.gradient_steps >= 0:
@@ -272,7 +346,7 @@ class BatchedTorchRLAgent(TorchRLAgent):
             "num_timesteps": self.num_timesteps.clone(), "n_updates": self.n_updates.clone(),
             "since_fit": self.since_fit.clone(),
         }
-        if self.save_replay_buffer:
+        if self.save_replay_buffer and self.replay is not None:
             state["replay"] = self.replay.state_dict()
         return state
 

@@ -11,6 +11,8 @@ What would couple the runs, and how it is kept per run:
 * Random draws inside the losses (SAC's reparameterised actions, TD3's target smoothing) come
   in as ``noise`` entries the agent draws per run; TD3Loss's own draw is multiplied by
   ``policy_noise=0`` and the smoothing noise enters through the policy's ``noise`` input.
+* PPO's advantage normalisation (per run and minibatch, by the agent: the loss's own would
+  pool the runs) and gradient clipping (per run, :func:`~hcgl_torch.agents.torchrl_run_optim.clip_grad_norm_per_run`).
 * Target entropy (``-action_dim``), the Q-ensembles (``[2, R, ...]`` stacked by the losses),
   TD0 targets with ``gamma ** steps_to_next_obs``: elementwise already.
 """
@@ -28,7 +30,7 @@ from torch import Tensor, nn
 from torchrl.data import Bounded, Categorical
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor, QValueActor, ValueOperator
-from torchrl.objectives import DQNLoss, SACLoss, TD3Loss, ValueEstimators
+from torchrl.objectives import ClipPPOLoss, DQNLoss, SACLoss, TD3Loss, ValueEstimators
 from torchrl.objectives.sac import compute_rsample_log_prob
 
 from hcgl_torch.agents.torchrl_batched_nets import BoundedNoisyAction, NoiseTanhNormal, init_run_linears, run_mlp
@@ -93,18 +95,8 @@ def build_sac(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, 
               device: torch.device, rng: RunRNG, gamma: float, alpha_init: float, loss_kwargs: dict) -> RunLosses:
     """SAC: a ``NoiseTanhNormal`` actor on ``[low, high]``, two Q-nets, :class:`RunSACLoss`."""
     lo, hi = torch.as_tensor(low, device=device), torch.as_tensor(high, device=device)
-    net = nn.Sequential(run_mlp(obs_dim, 2 * action_dim, hidden, runs, device), NormalParamExtractor())
-    init_run_linears(net, rng)
-    spec = Bounded(lo, hi, (action_dim,), device=device)
-    actor = ProbabilisticActor(
-        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
-        in_keys={"loc": "loc", "scale": "scale", "noise": "noise"},
-        spec=spec,
-        distribution_class=NoiseTanhNormal,
-        distribution_kwargs={"low": lo, "high": hi},
-        return_log_prob=True,
-        default_interaction_type=ExplorationType.RANDOM,
-    )
+    actor = _sac_actor(obs_dim, action_dim, lo, hi, hidden, runs, device, rng)
+    spec = actor.spec["action"]
     loss = RunSACLoss(actor, _q_nets(obs_dim, action_dim, hidden, runs, device, rng), num_qvalue_nets=2,
                       loss_function="l2", alpha_init=alpha_init, action_spec=spec, delay_qvalue=True,
                       reduction="none", scalar_output_mode="exclude", **loss_kwargs)
@@ -148,3 +140,46 @@ def build_dqn(obs_dim: int, n_actions: int, *, hidden, runs: int, device: torch.
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     return RunLosses(loss, actor, {"q": _leaves(loss.value_network_params, 0)},
                      {"q": _pairs(loss, "value_network", 0)})
+
+
+def _sac_actor(obs_dim: int, action_dim: int, lo: Tensor, hi: Tensor, hidden, runs: int, device,  # noqa: ANN001
+               rng: RunRNG) -> ProbabilisticActor:
+    net = nn.Sequential(run_mlp(obs_dim, 2 * action_dim, hidden, runs, device), NormalParamExtractor())
+    init_run_linears(net, rng)
+    return ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys={"loc": "loc", "scale": "scale", "noise": "noise"},
+        spec=Bounded(lo, hi, (action_dim,), device=device),
+        distribution_class=NoiseTanhNormal,
+        distribution_kwargs={"low": lo, "high": hi},
+        return_log_prob=True,
+        default_interaction_type=ExplorationType.RANDOM,
+    )
+
+
+def build_ppo(obs_dim: int, action_dim: int, n_actions: int | None, low, high, *, hidden, runs: int,  # noqa: ANN001
+              device: torch.device, rng: RunRNG, gamma: float, gae_lambda: float, clip_epsilon: float,
+              entropy_coeff: float, critic_coeff: float, loss_kwargs: dict) -> RunLosses:
+    """PPO: a ``NoiseTanhNormal`` (or ``Categorical`` over ``n_actions``) policy, a critic,
+    ``ClipPPOLoss`` with its ``GAE`` estimator; advantages are normalised by the agent."""
+    if n_actions is not None:
+        net = run_mlp(obs_dim, n_actions, hidden, runs, device)
+        init_run_linears(net, rng)
+        actor = ProbabilisticActor(
+            TensorDictModule(net, in_keys=["observation"], out_keys=["logits"]), in_keys=["logits"],
+            spec=Categorical(n_actions, device=device), distribution_class=torch.distributions.Categorical,
+            return_log_prob=True, default_interaction_type=ExplorationType.RANDOM,
+        )
+    else:
+        lo, hi = torch.as_tensor(low, device=device), torch.as_tensor(high, device=device)
+        actor = _sac_actor(obs_dim, action_dim, lo, hi, hidden, runs, device, rng)
+    critic_net = run_mlp(obs_dim, 1, hidden, runs, device)
+    init_run_linears(critic_net, rng)
+    critic = ValueOperator(critic_net, in_keys=["observation"])
+    kwargs = {"clip_epsilon": clip_epsilon, "entropy_bonus": entropy_coeff > 0, "entropy_coeff": entropy_coeff,
+              "critic_coeff": critic_coeff, "loss_critic_type": "l2", "normalize_advantage": False,
+              "reduction": "none", **loss_kwargs}
+    loss = ClipPPOLoss(actor, critic, **kwargs)
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=gae_lambda)
+    groups = {"ppo": _leaves(loss.actor_network_params, 0) + _leaves(loss.critic_network_params, 0)}
+    return RunLosses(loss, actor, groups)
