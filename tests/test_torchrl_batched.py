@@ -231,3 +231,31 @@ def test_run_replay_rings_per_run_and_saves_the_used_slots():
     assert again.size.tolist() == [3, 1] and torch.equal(again.data["reward"][0], again_step["reward"][0])
     rows = buf.sample(64, RunRNG(seeds_for_runs(0, 2)))
     assert set(rows["reward"][1].tolist()) <= {1.0, 3.0, 3.5}
+
+
+def test_fit_diagnostics_reach_tensorboard_under_the_block_name(tmp_path):
+    """fit() returns [R] tensors; the block logs their mean over runs and fits per epoch as
+    ``<block>/fit/<name>``: losses, SAC's alpha and entropy, DQN's epsilon."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    expected = {"SAC": {"loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"},
+                "TD3": {"loss_actor", "loss_qvalue"}, "DQN": {"loss", "epsilon"},
+                "PPO": {"loss_objective", "loss_critic"}}
+    for algo, keys in expected.items():
+        agent = _agent(algo, 2)
+        env = TrackEnv((2, 2), horizon=3)
+        block = LearningBlock("deep", agent, ["observation"], "action", "reward", horizon=3,
+                              steps_per_fit=12 if algo == "PPO" else 2)
+        runner = Runner(env, ControlGraph([block], env=env), seed=0, log_dir=tmp_path / algo)
+        runner.evaluate(1, log=False)  # binds the block; stores nothing
+        d = agent.fit(torch.ones(2, dtype=torch.bool))  # nothing stored: no update, no numbers
+        assert all(bool(torch.isnan(v).all()) for k, v in d.items() if k != "epsilon")
+        runner.learn(12)
+        runner.writer.flush()
+        acc = EventAccumulator(str(tmp_path / algo))
+        acc.Reload()
+        tags = {t.split("/")[-1] for t in acc.Tags()["scalars"] if t.startswith("deep/fit/")}
+        assert tags == keys, (algo, tags)
+        alpha = [e.value for e in acc.Scalars("deep/fit/alpha")] if algo == "SAC" else [1.0]
+        assert all(0 < a <= 1.0 for a in alpha) and all(math.isfinite(e.value) for e in acc.Scalars(
+            f"deep/fit/{sorted(keys)[0]}"))

@@ -250,6 +250,8 @@ class BatchedTorchRLAgent(TorchRLAgent):
 
     # ------------------------------------------------------------------ fitting
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        if not self.built:
+            return {}
         fitting = run_mask.reshape(self.runs).to(torch.bool).cpu()
         if self.algo == "PPO":
             out = ppo_fit(self, fitting) if bool((fitting & (self.since_fit > 0)).any()) else {}
