@@ -195,6 +195,17 @@ def test_run_adam_is_torch_adam_per_run_and_masked_runs_keep_their_state():
         ref_opt.step()
     assert torch.allclose(w[0], ref, atol=1e-6)
     assert torch.equal(w[1], w0[1]) and opt.steps["g"].tolist() == [3.0, 0.0]
+    both = w0.clone().requires_grad_()  # every run steps: the foreach path
+    opt = RunAdam({"g": [(both, 0)]}, runs=2, lr=0.1)
+    refs = [w0[r].clone().requires_grad_() for r in range(2)]
+    ref_opt = torch.optim.Adam(refs, lr=0.1)
+    for g in grads:
+        both.grad = g.clone()
+        for r in range(2):
+            refs[r].grad = g[r].clone()
+        opt.step({"g": torch.tensor([True, True])})
+        ref_opt.step()
+    assert torch.allclose(both, torch.stack(refs), atol=1e-6)
 
 
 def test_noise_tanh_normal_is_the_reparameterised_tanh_normal():

@@ -57,24 +57,39 @@ class RunAdam:
             safe = steps.clamp(min=1.0)
             step_size = (self.lr / (1.0 - b1**safe)).to(torch.float32)
             bc2_sqrt = (1.0 - b2**safe).sqrt().to(torch.float32)
-            for (p, dim), (m, v) in zip(ps, self.moments[g]):
+            live = [(p, dim, m, v) for (p, dim), (m, v) in zip(ps, self.moments[g]) if p.grad is not None]
+            if every:
+                self._step_all(live, step_size, bc2_sqrt)
+                continue
+            for p, dim, m, v in live:
                 grad = p.grad
-                if grad is None:
-                    continue
                 # torch.optim.Adam's update: lerp, addcmul, (sqrt(v) / sqrt(bc2) + eps), p - lr/bc1 m/denom
                 new_m = m.lerp(grad, 1.0 - b1)
                 new_v = (v * b2).addcmul_(grad, grad, value=1.0 - b2)
                 denom = (new_v.sqrt() / run_view(bc2_sqrt, p, dim)).add_(self.eps)
                 new_p = p - run_view(step_size, p, dim) * (new_m / denom)
-                if every:
-                    m.copy_(new_m)
-                    v.copy_(new_v)
-                    p.copy_(new_p)
-                else:
-                    keep = run_view(mask, p, dim)
-                    m.copy_(torch.where(keep, new_m, m))
-                    v.copy_(torch.where(keep, new_v, v))
-                    p.copy_(torch.where(keep, new_p, p))
+                keep = run_view(mask, p, dim)
+                m.copy_(torch.where(keep, new_m, m))
+                v.copy_(torch.where(keep, new_v, v))
+                p.copy_(torch.where(keep, new_p, p))
+
+    def _step_all(self, live: list, step_size: Tensor, bc2_sqrt: Tensor) -> None:
+        """The same update for every run at once, with ``torch._foreach_*`` (what
+        ``torch.optim.Adam(foreach=True)`` uses): a few kernels per group instead of several per tensor."""
+        if not live:
+            return
+        b1, b2 = self.betas
+        params, ms, vs = [x[0] for x in live], [x[2] for x in live], [x[3] for x in live]
+        grads = [p.grad for p in params]
+        torch._foreach_lerp_(ms, grads, 1.0 - b1)
+        torch._foreach_mul_(vs, b2)
+        torch._foreach_addcmul_(vs, grads, grads, value=1.0 - b2)
+        denom = torch._foreach_sqrt(vs)
+        torch._foreach_div_(denom, [run_view(bc2_sqrt, p, d) for p, d, _, _ in live])
+        torch._foreach_add_(denom, self.eps)
+        update = torch._foreach_div(ms, denom)
+        torch._foreach_mul_(update, [run_view(step_size, p, d) for p, d, _, _ in live])
+        torch._foreach_sub_(params, update)
 
     def state_dict(self) -> dict:
         return {"steps": {g: s.clone() for g, s in self.steps.items()},
@@ -109,5 +124,10 @@ def clip_grad_norm_per_run(params: list[tuple[Tensor, int]], max_norm: float, ru
 def soft_update(pairs: list[tuple[Tensor, Tensor, int]], tau: float, mask: Tensor) -> None:
     """``target <- target + tau (online - target)`` (TorchRL's ``SoftUpdate``) for the runs in
     ``mask``; ``pairs`` are ``(online, target, run_dim)``."""
+    if not pairs or not bool(mask.any()):
+        return
+    if bool(mask.all()):
+        torch._foreach_lerp_([t for _, t, _ in pairs], [o for o, _, _ in pairs], tau)
+        return
     for online, target, dim in pairs:
         target.copy_(torch.where(run_view(mask, target, dim), torch.lerp(target, online, tau), target))
