@@ -1,0 +1,118 @@
+"""SAC on gymnasium Pendulum-v1 for a fixed number of env steps: plain SB3 ``learn`` against the
+graph's deep agents (the SB3 adapter at R = 1, the TorchRL agent at R = 1, 8, 32).
+
+Every configuration learns ``--steps`` env steps per run with the same settings as
+``recipes/pendulum.py --agent ...-sac`` (64-64 MLPs, lr 1e-3, batch 256, 100 warm-up steps, one
+gradient step per env step); only ``learn`` / ``runner.learn`` is timed (building the models
+is not). The configurations are measured in turn, ``--repeats`` times in rotated order (this
+VM's speed drifts between minutes), one torch thread. Each is timed by the wall clock and by
+the process's CPU time: with one thread the CPU seconds are the work done, which other jobs
+on a shared machine inflate far less than the wall clock (``--clock`` picks the one the
+rates and ratios use). The table shows each one's best and median time, env steps/s in total
+and per run, and the ratios the goals are about:
+each adapter at R = 1 against plain SB3 (goal <= 1.3x), and the TorchRL agent at R = 32
+against 32 plain SB3 runs one after another (their time estimated as 32 x one run's; goal
+>= 10x the total steps/s).
+
+    python benchmarks/deep_agents.py [--steps 2000] [--runs 1 8 32] [--repeats 2] [--clock cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+for path in (ROOT, ROOT / "recipes"):
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
+
+
+def plain_sb3(steps: int, seed: int, hidden: tuple[int, ...]):  # noqa: ANN201
+    """A plain SB3 SAC on gymnasium Pendulum-v1 and the call that learns ``steps`` steps."""
+    import gymnasium
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", gymnasium.make("Pendulum-v1"), learning_rate=1e-3, batch_size=256, learning_starts=100,
+                buffer_size=max(steps, 1000), gamma=0.99, tau=0.005, train_freq=1, gradient_steps=1,
+                policy_kwargs={"net_arch": list(hidden)}, seed=seed, device="cpu", verbose=0)
+    return lambda: model.learn(total_timesteps=steps)
+
+
+def graph_agent(spec: str, runs: int, steps: int, seed: int, hidden: tuple[int, ...]):  # noqa: ANN201
+    """``recipes/pendulum.py``'s graph for ``spec`` over R = ``runs`` runs, and the call that
+    learns ``steps`` steps per run (whole episodes)."""
+    import pendulum
+
+    from envs.gym_runs import GymRunsEnv
+    from hcgl_torch import Runner
+
+    env = GymRunsEnv("Pendulum-v1", runs=runs, envs=1, seed=seed)
+    graph = pendulum.build_graph(env, spec, steps, hidden)
+    runner = Runner(env, graph, seed=seed)
+    return lambda: runner.learn(max(1, steps // pendulum.EPISODE_STEPS))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--steps", type=int, default=2000, help="env steps per run (a multiple of 200)")
+    parser.add_argument("--runs", type=int, nargs="+", default=[1, 8, 32], help="R of the TorchRL agent")
+    parser.add_argument("--repeats", type=int, default=2, help="times each configuration is measured")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--hidden", type=int, nargs="+", default=[64, 64], help="hidden layer sizes")
+    parser.add_argument("--clock", choices=["cpu", "wall"], default="cpu",
+                        help="the time the rates and ratios use: the process's CPU time or the wall clock")
+    parser.add_argument("--skip", nargs="*", default=[], choices=["sb3", "sb3-sac", "torchrl-sac"],
+                        help="configurations to leave out")
+    args = parser.parse_args(argv)
+    if args.steps < 200 or args.steps % 200:
+        parser.error(f"--steps {args.steps}: expected a positive multiple of 200 (Pendulum's episodes)")
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    hidden = tuple(args.hidden)
+    configs = [("plain SB3 learn", 1, lambda: plain_sb3(args.steps, 0, hidden))]
+    configs += [("SB3 adapter", 1, lambda: graph_agent("sb3-sac", 1, args.steps, 0, hidden))]
+    configs += [(f"TorchRL agent R={r}", r, lambda r=r: graph_agent("torchrl-sac", r, args.steps, 0, hidden))
+                for r in args.runs]
+    skip = {"sb3": "plain SB3 learn", "sb3-sac": "SB3 adapter", "torchrl-sac": "TorchRL"}
+    configs = [c for c in configs if not any(c[0].startswith(skip[s]) for s in args.skip)]
+    times: dict[str, list[float]] = {name: [] for name, _, _ in configs}
+    walls: dict[str, list[float]] = {name: [] for name, _, _ in configs}
+    for rep in range(args.repeats):
+        order = configs[rep % len(configs):] + configs[:rep % len(configs)]
+        for name, _, make in order:
+            learn = make()
+            t0, c0 = time.perf_counter(), time.process_time()
+            learn()
+            walls[name].append(time.perf_counter() - t0)
+            times[name].append(time.process_time() - c0 if args.clock == "cpu" else walls[name][-1])
+            print(f"  repeat {rep + 1}: {name:22s} {walls[name][-1]:8.2f} s wall {times[name][-1]:8.2f} s "
+                  f"{args.clock}", file=sys.stderr, flush=True)
+
+    print(f"SAC on Pendulum-v1, {args.steps} env steps per run, MLPs {'-'.join(map(str, hidden))}, "
+          f"torch {torch.__version__}, {args.threads} thread(s), best and median of {args.repeats}; rates and "
+          f"ratios from the {'CPU time' if args.clock == 'cpu' else 'wall clock'}")
+    print(f"\n| configuration | runs | {args.clock} s (best) | {args.clock} s (median) | wall s (best) "
+          "| env steps/s total | env steps/s per run | vs plain SB3 |\n|---|---|---|---|---|---|---|---|")
+    base = min(times["plain SB3 learn"]) if "plain SB3 learn" in times else None
+    for name, runs, _ in configs:
+        best, med = min(times[name]), statistics.median(times[name])
+        total = runs * args.steps / best
+        if base is None:
+            ratio = ""
+        elif runs == 1:
+            ratio = f"{best / base:.2f}x the time"
+        else:  # against R plain runs one after another
+            ratio = f"{total / (args.steps / base):.1f}x the steps/s of {runs} sequential"
+        print(f"| {name} | {runs} | {best:.2f} | {med:.2f} | {min(walls[name]):.2f} | {total:,.0f} "
+              f"| {args.steps / best:,.0f} | {ratio} |")
+
+
+if __name__ == "__main__":
+    main()
