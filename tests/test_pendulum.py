@@ -110,6 +110,13 @@ def test_each_agent_writes_a_run_folder(tmp_path, agent):
     assert all(pendulum.J_RANGE[0] <= float(r["J"]) <= 0 and float(r["L"]) == 200 for r in rows)
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["epochs"] == [0, 1] and summary["runs"] == 2 and len(summary["J_ci"]) == 2
+    if agent.endswith("sac"):  # past its 100 warm-up steps: the losses, under the block's name
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        events = EventAccumulator(str(folder))
+        events.Reload()
+        losses = [t for t in events.Tags()["scalars"] if t.startswith("pendulum/fit/") and "loss" in t]
+        assert len(losses) >= 2, events.Tags()["scalars"]
 
 
 @pytest.mark.parametrize("agent", [a for a in ("sb3-sac", "torchrl-sac") if a in AVAILABLE])
