@@ -119,11 +119,17 @@ def test_each_agent_writes_a_run_folder(tmp_path, agent):
         assert len(losses) >= 2, events.Tags()["scalars"]
 
 
-@pytest.mark.parametrize("agent", [a for a in ("sb3-sac", "torchrl-sac") if a in AVAILABLE])
+RESUMED = [pytest.param(a, marks=[pytest.mark.slow] if a.endswith("ppo") else []) for a in AVAILABLE
+           if a in ("sb3-sac", "torchrl-sac", "sb3-ppo", "torchrl-ppo")]
+
+
+@pytest.mark.parametrize("agent", RESUMED)
 def test_resume_gives_identical_results(tmp_path, agent):
-    """Networks, optimisers, replay buffers, generators and the env's copies come back from
-    the checkpoint: the resumed run is the uninterrupted one."""
-    base = ["--agent", agent, "--runs", "1", "--episodes", "1", "--eval-episodes", "1", "--no-progress",
+    """Networks, optimisers, replay buffers, generators (gSDE's noise too) and the env's copies
+    come back from the checkpoint: the resumed run is the uninterrupted one. PPO: one fit per
+    epoch (24 episodes, ~10 s a run)."""
+    episodes = str(pendulum.PPO_EPISODES_PER_FIT) if agent.endswith("ppo") else "1"
+    base = ["--agent", agent, "--runs", "1", "--episodes", episodes, "--eval-episodes", "1", "--no-progress",
             "--threads", "1"]
     full, part = tmp_path / "full", tmp_path / "part"
     pendulum.main([*base, "--epochs", "2", "--out", str(full)])
