@@ -212,9 +212,11 @@ def test_batched_runs_equal_separate_runs(case):
         env, graph = flat_graph(agent, runs, 2)
         return Runner(env, graph, seed=seed).learn(6).J
 
-    batched = returns(2, 0)
-    # the run-stacked TorchRL agents: equal to float rounding (tests/test_torchrl_batched.py)
-    assert torch.allclose(batched[1:], returns(1, 1), rtol=1e-5, atol=1e-5)
+    batched, alone = returns(2, 0), returns(1, 1)
+    if case.startswith("sb3"):  # one model per run: bitwise
+        assert torch.equal(batched[1:], alone)
+    else:  # run-stacked parameters: to float rounding (tests/test_torchrl_batched.py)
+        assert torch.allclose(batched[1:], alone, rtol=1e-5, atol=1e-5)
     assert torch.equal(batched, returns(2, 0))  # same seed => same numbers
 
 
