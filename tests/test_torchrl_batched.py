@@ -270,3 +270,20 @@ def test_fit_diagnostics_reach_tensorboard_under_the_block_name(tmp_path):
         alpha = [e.value for e in acc.Scalars("deep/fit/alpha")] if algo == "SAC" else [1.0]
         assert all(0 < a <= 1.0 for a in alpha) and all(math.isfinite(e.value) for e in acc.Scalars(
             f"deep/fit/{sorted(keys)[0]}"))
+
+
+@pytest.mark.parametrize("algo", ["SAC", "PPO"])
+def test_per_run_agent_still_trains(algo):
+    """The per-run path: continuous PPO with an entropy bonus (what TorchRLAgent builds for it)
+    and PerRunTorchRLAgent's SAC (kept for comparison)."""
+    kw = {"entropy_coeff": 0.01, "batch_size": 8, "n_epochs": 2} if algo == "PPO" else {
+        "learning_starts": 8, "batch_size": 8, "gradient_steps": 1}
+    agent = (TorchRLAgent if algo == "PPO" else PerRunTorchRLAgent)(
+        algo, runs=2, action_low=LOW, action_high=HIGH, hidden=(8, 8), **kw)
+    assert isinstance(agent, PerRunTorchRLAgent)
+    runner = _track(agent, 2, steps_per_fit=12)
+    runner.evaluate(1, log=False)
+    before = [run_params(agent, r) for r in range(2)]
+    runner.learn(12)
+    for r in range(2):
+        assert not torch.equal(before[r], run_params(agent, r))
