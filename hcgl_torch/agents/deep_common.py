@@ -1,11 +1,13 @@
 """What the deep-RL adapters (:mod:`~hcgl_torch.agents.sb3`, :mod:`~hcgl_torch.agents.torchrl_agents`)
 share: action bounds and scaling, gymnasium spaces of the induced environment, per-element
 bookkeeping of emitted actions, copies of saved state, and the :class:`DeepAgent` base (one
-model per run, state carried by ``get_extra_state``).
+model per run, state carried by ``get_extra_state``; the run-stacked
+:class:`~hcgl_torch.agents.torchrl_batched.BatchedTorchRLAgent` replaces the per-run parts).
 
 Randomness: every call into run r's model runs inside run r's own global-generator streams
 (per-run seeds and :class:`~hcgl_torch.agents.deep_seeding.GlobalStreams`), so same seed =>
-same numbers, batched or alone.
+same numbers, batched or alone. (The run-stacked agent draws from its per-run
+:class:`~hcgl_torch.rng.RunRNG` instead.)
 """
 
 from __future__ import annotations
