@@ -10,13 +10,16 @@ protocol        SB3
 ``act``         SAC/TD3: ``_sample_action`` (warm-up uniform before ``learning_starts``, then
                 ``predict``; TD3 adds its action noise); DQN: per-element epsilon-greedy with
                 SB3's ``exploration_rate``; PPO: ``policy(obs)`` (clipped to the bounds).
+                gSDE (``use_sde``): new exploration matrices at the first step after a fit
+                and every ``sde_sample_freq`` steps, as ``collect_rollouts`` draws them.
                 ``deterministic=True``: ``predict(obs, deterministic=True)``.
 ``store``       off-policy: rows appended to the run's :class:`SemiMarkovReplayBuffer`;
                 ``num_timesteps``, ``_current_progress_remaining`` and ``_on_step`` (DQN target
                 updates, exploration schedule) advance per stored transition.
                 PPO: the transitions (and the sampled, unclipped actions) are kept until the fit.
 ``fit``         off-policy: ``train(gradient_steps, batch_size)`` once ``num_timesteps >
-                learning_starts``; PPO: GAE (below) into a ``RolloutBuffer``, then ``train()``.
+                learning_starts``, replay indices from the buffer's own generator; PPO: GAE
+                (below) into a ``RolloutBuffer``, then ``train()``.
 =============== ==================================================================================
 
 Semi-Markov discount. A transition whose action was held ``k = duration`` env steps is
@@ -51,7 +54,7 @@ from hcgl_torch.agents.deep_common import (
     observation_space,
     run_rows,
 )
-from hcgl_torch.agents.sb3_buffers import SemiMarkovReplayBuffer, _TagPrefix
+from hcgl_torch.agents.sb3_buffers import SemiMarkovReplayBuffer, _TagPrefix, store_replay
 from hcgl_torch.agents.sb3_model import (
     load_model_state,
     load_sde_state,
@@ -284,7 +287,7 @@ class SB3Agent(DeepAgent):
                 continue
             model = self.models[r]
             if self.off_policy:
-                n = self._store_replay(model, transition, mask[r].cpu(), r)
+                n = store_replay(model, transition, mask[r].cpu(), r, self.gamma, self.discrete)
             else:
                 rows = run_rows(transition, mask, r)
                 n = rows["reward"].shape[0]
@@ -303,33 +306,6 @@ class SB3Agent(DeepAgent):
                 for _ in range(n):
                     model._on_step()
             self._since_fit[r] += n
-
-    def _store_replay(self, model, transition: TensorDict, m: Tensor, r: int) -> int:  # noqa: ANN001
-        """Append run r's transitions of the elements ``m`` to its replay buffer; returns how
-        many. (``run_rows``' work, in numpy and without indexing where every element stored.)"""
-        every = bool(m.all())
-        n = int(m.shape[0]) if every else int(m.sum())
-
-        def rows(key: str, scalar: bool = False) -> np.ndarray:
-            x = transition[key][r].detach().cpu().reshape(m.shape[0], -1)
-            x = (x if every else x[m]).numpy()
-            return x[:, 0] if scalar else x
-
-        obs, next_obs = rows("observation").astype(np.float32), rows("next_observation").astype(np.float32)
-        action = rows("action")
-        duration = transition.get("duration", None)
-        if duration is None:
-            discount = np.full(n, self.gamma, dtype=np.float32)
-        else:
-            k = duration[r].detach().cpu().reshape(-1)
-            discount = (self.gamma ** (k if every else k[m]).double()).float().numpy()
-        if self.discrete:
-            action = np.rint(action).astype(np.int64)
-        else:
-            action = np.clip(model.policy.scale_action(action.astype(np.float32)), -1.0, 1.0)
-        model.replay_buffer.extend(obs, next_obs, action, rows("reward", True).astype(np.float32),
-                                   rows("absorbing", True).astype(np.float32), discount)
-        return n
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
         per_run: dict[int, dict[str, float]] = {}

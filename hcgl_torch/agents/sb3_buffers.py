@@ -12,6 +12,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import KVWriter, TensorBoardOutputFormat
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
+from tensordict import TensorDict
 from torch import Tensor
 
 # ---------------------------------------------------------------------------- replay buffer
@@ -126,6 +127,36 @@ class SemiMarkovReplayBuffer(ReplayBuffer):
         for k in self._ARRAYS:
             getattr(self, k)[:n] = state[k].numpy()
         self.pos, self.full = state["pos"], state["full"]
+
+
+def store_replay(model: Any, transition: TensorDict, m: Tensor, r: int, gamma: float, discrete: bool) -> int:
+    """Append run r's transitions of the elements ``m`` (bool ``[E]``) to ``model``'s
+    :class:`SemiMarkovReplayBuffer` (actions scaled to SB3's [-1, 1], or indices with
+    ``discrete``; discount ``gamma ** duration``); returns how many. ``run_rows``' work in
+    numpy, without indexing where every element stored (the common case)."""
+    every = bool(m.all())
+    n = int(m.shape[0]) if every else int(m.sum())
+
+    def rows(key: str, scalar: bool = False) -> np.ndarray:
+        x = transition[key][r].detach().cpu().reshape(m.shape[0], -1)
+        x = (x if every else x[m]).numpy()
+        return x[:, 0] if scalar else x
+
+    action = rows("action")
+    duration = transition.get("duration", None)
+    if duration is None:
+        discount = np.full(n, gamma, dtype=np.float32)
+    else:
+        k = duration[r].detach().cpu().reshape(-1)
+        discount = (gamma ** (k if every else k[m]).double()).float().numpy()
+    if discrete:
+        action = np.rint(action).astype(np.int64)
+    else:
+        action = np.clip(model.policy.scale_action(action.astype(np.float32)), -1.0, 1.0)
+    model.replay_buffer.extend(rows("observation").astype(np.float32), rows("next_observation").astype(np.float32),
+                               action, rows("reward", True).astype(np.float32),
+                               rows("absorbing", True).astype(np.float32), discount)
+    return n
 
 
 def semi_markov_gae(
