@@ -109,7 +109,7 @@ def test_out_that_is_a_file_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("module,argv,names", [
-    ("pendulum", ["--steps", "0"], "--steps"), ("pendulum", ["--hidden", "64", "0"], "--hidden"),
+    ("pendulum", ["--episodes", "0"], "--episodes"), ("pendulum", ["--hidden", "64", "0"], "--hidden"),
     ("compare", ["/nonexistent/run"], "no such folder"), ("merge_runs", ["/nonexistent/run"], "no such folder"),
 ])
 def test_the_other_recipes_refuse_bad_input_in_one_line(module, argv, names, capsys):
