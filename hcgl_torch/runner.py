@@ -11,6 +11,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from hcgl_torch.env_attrs import env_attribute
+from hcgl_torch.episodes import add_ended, episode_starts
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import LEARNING, LIVE, Frame
 from hcgl_torch.run_logging import learn_snapshot, log_eval, log_fits, log_learn
@@ -284,19 +285,11 @@ class Runner:
                 report()
                 continue
             ended = ended.reshape(per_run)
-            sum_j += torch.where(ended, ret.reshape(per_run), 0.0).sum(1)
-            sum_l += torch.where(ended, length.reshape(per_run), 0).sum(1)
-            counts += ended.sum(1)
+            sum_j, sum_l, counts = add_ended(ended, ret.reshape(per_run), length.reshape(per_run), sum_j, sum_l,
+                                             counts)
             playing = playing & ~ended
-            left = (target - started).unsqueeze(1)
-            if self.rounds and learning is not False:
-                # a learning run's next round starts when none of its elements is in an episode
-                start = ~playing.any(1, keepdim=True) & (element < left)
-                if learning is not True:  # the evaluating runs start episodes as they end
-                    start = torch.where(learning.reshape(per_run), start,
-                                        ended & (torch.cumsum(ended, 1) <= left))
-            else:
-                start = ended & (torch.cumsum(ended, 1) <= left)
+            start = episode_starts(ended, playing, (target - started).unsqueeze(1), self.rounds,
+                                   learning if isinstance(learning, bool) else learning.reshape(per_run))
             started += start.sum(1)
             playing = playing | start
             reset = start

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from envs import SegwayLinearMotion, ShipSteering
-from hcgl_torch.agents import GaussianDiagonalDistribution
+from hcgl_torch.agents import PGPE, AdaptiveStep, GaussianDiagonalDistribution
 from hcgl_torch.agents.black_box import BlackBoxAgent
 from hcgl_torch.agents.policies import DeterministicPolicy
 from hcgl_torch.blocks import LearningBlock
@@ -190,7 +190,17 @@ def test_unsupported_graphs_and_calls_are_refused():
     agent = CustomBlackBox(policy, GaussianDiagonalDistribution(torch.zeros(policy.n_params), 0.4), runs=2)
     graph = ControlGraph([LearningBlock("custom", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
                          env=env)
-    with pytest.raises(NotImplementedError, match="black-box agent CustomBlackBox"):
+    with pytest.raises(NotImplementedError, match="block 'custom': .*black-box agent CustomBlackBox"):
+        MaskedRunner(env, graph)
+
+    class TunedPGPE(PGPE):  # a subclass may compute something else than PGPE's masked twin
+        pass
+
+    agent = TunedPGPE(policy, GaussianDiagonalDistribution(torch.zeros(policy.n_params), 0.4), AdaptiveStep(1.0),
+                      runs=2)
+    graph = ControlGraph([LearningBlock("tuned", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
+                         env=env)
+    with pytest.raises(NotImplementedError, match="block 'tuned': .*agent TunedPGPE, a subclass of PGPE"):
         MaskedRunner(env, graph)
     runner = ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
     with pytest.raises(NotImplementedError, match="before_epoch"):

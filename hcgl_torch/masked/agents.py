@@ -224,14 +224,11 @@ def masked_agent(agent: Agent, envs: int, steps: int, segments: int) -> MaskedAg
     from hcgl_torch.masked.black_box import MaskedPGPE, MaskedREPS, MaskedRWR  # they build on MaskedAgent
     from hcgl_torch.masked.gpomdp import MaskedGPOMDP
 
-    if isinstance(agent, GPOMDP):
-        return MaskedGPOMDP(agent, envs, steps, segments)
-    if isinstance(agent, PGPE):
-        return MaskedPGPE(agent, envs, steps, segments)
-    if isinstance(agent, RWR):
-        return MaskedRWR(agent, envs, steps, segments)
-    if isinstance(agent, REPS):
-        return MaskedREPS(agent, envs, steps, segments)
+    # the exact class: a subclass may change what its parent's masked twin computes
+    twin = {GPOMDP: MaskedGPOMDP, PGPE: MaskedPGPE, RWR: MaskedRWR, REPS: MaskedREPS}.get(type(agent))
+    if twin is not None:
+        return twin(agent, envs, steps, segments)
     kind = "black-box " if isinstance(agent, BlackBoxAgent) else ""
+    sub = next((f", a subclass of {c.__name__}" for c in (GPOMDP, PGPE, RWR, REPS) if isinstance(agent, c)), "")
     raise NotImplementedError(f"the masked engine has no masked version of the {kind}agent "
-                              f"{type(agent).__name__} (GPOMDP, PGPE, RWR and REPS only)")
+                              f"{type(agent).__name__}{sub} (GPOMDP, PGPE, RWR and REPS only)")

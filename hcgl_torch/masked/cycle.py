@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from hcgl_torch.episodes import add_ended, episode_starts
 from hcgl_torch.keys import Frame
 from hcgl_torch.masked.aot import tensor_leaves
 from hcgl_torch.masked.traced_cond import traced_cond
@@ -52,15 +53,10 @@ class MaskedCycle:
         run["busy"] = run["busy"] + playing.any(1)
         run["steps"] = run["steps"] + playing.sum(1)
         ended = done.reshape(R, -1) & playing
-        run["sum_j"] = run["sum_j"] + torch.where(ended, ret.reshape(R, -1), 0.0).sum(1)
-        run["sum_l"] = run["sum_l"] + torch.where(ended, length.reshape(R, -1), 0).sum(1)
-        run["counts"] = run["counts"] + ended.sum(1)
-        left = (run["target"] - run["started"]).unsqueeze(1)
-        start = ended & (torch.cumsum(ended, 1) <= left)
-        if self.rounds:  # a learning run's next round starts when none of its elements is in an episode
-            idle = ~(playing & ~ended).any(1, keepdim=True)
-            in_rounds = idle & (torch.arange(ended.shape[1]).unsqueeze(0) < left)
-            start = torch.where(run["learning"].reshape(ended.shape), in_rounds, start)
+        run["sum_j"], run["sum_l"], run["counts"] = add_ended(ended, ret.reshape(R, -1), length.reshape(R, -1),
+                                                              run["sum_j"], run["sum_l"], run["counts"])
+        start = episode_starts(ended, playing & ~ended, (run["target"] - run["started"]).unsqueeze(1), self.rounds,
+                               run["learning"].reshape(ended.shape))
         run["started"] = run["started"] + start.sum(1)
         playing = (playing & ~ended) | start
         over = ~playing.any(1) & ~run["finished"]  # runs whose phase just ended

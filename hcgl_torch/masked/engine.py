@@ -125,7 +125,10 @@ class MaskedRunner(MaskedCycle, Runner):
                 raise NotImplementedError(f"MaskedRunner: block '{b.name}' ({type(b).__name__}) has no masked "
                                           "evaluation (function, dynamical, accumulator and learning blocks do)")
             if isinstance(b, LearningBlock):
-                masked_agent(b.agent, 1, 1, 1)  # raises for agents without a masked version
+                try:
+                    masked_agent(b.agent, 1, 1, 1)
+                except NotImplementedError as e:
+                    raise NotImplementedError(f"MaskedRunner: block '{b.name}': {e}") from None
 
     # ------------------------------------------------------------------ calls
     def run_epochs(self, epochs, episodes: int, eval_episodes: int, before_epoch=None,  # noqa: ANN001
