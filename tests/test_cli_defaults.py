@@ -35,7 +35,9 @@ def parse(recipe: str, argv: list[str], cores: int, monkeypatch):  # noqa: ANN00
     ("ship_steering_small", ["--async-epochs", "5"], "masked", 5),
     ("ship_steering_big", [], "masked", 10),
     ("ship_steering_big", ["--setting", "ghavamzadeh"], "runner", 0),  # selector and Q(lambda)
-    ("segway", [], "runner", 0),  # the recipe does not say which settings run masked
+    ("segway", [], "masked", 0),  # its epochs have a hook (the high level unfreezes): every run in step
+    ("segway", ["--setting", "REPS", "--runs", "4"], "runner", 0),
+    ("pendulum", [], "runner", 0),  # the recipe does not say which settings run masked
 ])
 def test_auto_engine_and_async_epochs(recipe, argv, engine, async_epochs, monkeypatch):  # noqa: ANN001
     _, ns = parse(recipe, argv, 2, monkeypatch)
