@@ -210,8 +210,9 @@ def main(argv: list[str] | None = None) -> None:
                               high_agent=args.high_agent, pgpe_step=args.pgpe_step)
     if args.low_agent != "pgpe" or args.high_agent != "gpomdp":
         config.setting += f"_{args.high_agent}_{args.low_agent}"
-    if args.resume and (args.low_agent != "pgpe" or args.high_agent != "gpomdp"):
-        print("note: the deep agents' replay buffers are not in the checkpoint (100 runs' buffers would be GBs); "
+    if args.resume and "sb3" in args.low_agent + args.high_agent:
+        # the TorchRL agents keep their replay (its used rows) in the checkpoint; SB3's are allocated in full
+        print("note: the SB3 agents' replay buffers are not in the checkpoint (100 runs' buffers would be GBs); "
               "the resumed run refills them, so its numbers differ from an uninterrupted run's", file=sys.stderr)
     run_experiment(parser, args, config, env, graph, trajectories=draw_trajectories, j_range=J_RANGE)
 
