@@ -17,14 +17,13 @@ the undiscounted return of the mean policy (--evaluation deterministic), in [-32
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 from pathlib import Path
 
 if str(Path(__file__).resolve().parent) not in sys.path:  # loaded by path (tests): its sibling cli
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from cli import ROOT, base_parser, positive_int
+from cli import base_parser, positive_int
 
 AGENTS = ["sb3-sac", "sb3-td3", "sb3-ppo", "torchrl-sac", "torchrl-td3", "torchrl-ppo"]
 DEFAULT_ENVS = {a: 4 if a.endswith("ppo") else 1 for a in AGENTS}
@@ -54,22 +53,6 @@ checkpoint.pt (networks, optimisers, replay buffers and env generators: a resume
 the numbers of an uninterrupted one)."""
 
 
-def torchrl_algorithms() -> tuple[str, ...]:
-    """``hcgl_torch.agents.torchrl_agents.ALGORITHMS``, read from its source (no torch import,
-    so a refused --agent answers at once); imported where it is not a literal."""
-    source = ROOT / "hcgl_torch" / "agents" / "torchrl_agents.py"
-    for node in ast.parse(source.read_text()).body:
-        targets = node.targets if isinstance(node, ast.Assign) else [getattr(node, "target", None)]
-        if any(isinstance(t, ast.Name) and t.id == "ALGORITHMS" for t in targets) and node.value is not None:
-            try:
-                return tuple(ast.literal_eval(node.value))
-            except ValueError:
-                break
-    from hcgl_torch.agents.torchrl_agents import ALGORITHMS
-
-    return tuple(ALGORITHMS)
-
-
 def make_parser() -> argparse.ArgumentParser:
     """The recipe's command line (the shared one of ``cli.base_parser``, ``--agent`` naming
     its setting)."""
@@ -92,11 +75,6 @@ def make_parser() -> argparse.ArgumentParser:
 def parse(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> argparse.Namespace:
     """Parsed and checked arguments, each agent's default episodes filled in."""
     args = parser.parse_args(argv)
-    missing = sorted(set(a.split("-")[1].upper() for a in args.settings if a.startswith("torchrl-"))
-                     - set(torchrl_algorithms()))
-    if missing:
-        parser.error(f"--agent {args.setting}: TorchRLAgent has no {', '.join(missing)} yet "
-                     f"(hcgl_torch.agents.torchrl_agents.ALGORITHMS: {', '.join(torchrl_algorithms())})")
     if args.episodes is None and len(args.settings) == 1:
         args.episodes = EPISODES[args.setting]
     return args

@@ -21,8 +21,7 @@ if str(RECIPES) not in sys.path:
 
 pendulum = importlib.import_module("pendulum")
 TINY = ["--runs", "2", "--epochs", "1", "--episodes", "1", "--eval-episodes", "1", "--no-progress", "--threads", "1"]
-AVAILABLE = [a for a in pendulum.AGENTS if not a.startswith("torchrl-")
-             or a.split("-")[1].upper() in pendulum.torchrl_algorithms()]
+AVAILABLE = list(pendulum.AGENTS)
 
 
 def only_run_dir(out: Path) -> Path:
@@ -71,11 +70,11 @@ def test_partial_reset_and_generator_state():
 
 
 # ---------------------------------------------------------------------------- the command line
-def test_agents_torchrl_lacks_are_refused_naming_its_algorithms(monkeypatch, capsys, tmp_path):
-    monkeypatch.setattr(pendulum, "torchrl_algorithms", lambda: ("SAC", "PPO"))
-    err = refused(["--agent", "torchrl-td3", "--out", str(tmp_path / "out")], capsys)
-    assert "TorchRLAgent has no TD3" in err and "ALGORITHMS: SAC, PPO" in err
-    assert not (tmp_path / "out").exists()
+def test_every_torchrl_agent_of_the_recipe_is_one_torchrl_agent_has():
+    from hcgl_torch.agents.torchrl_agents import ALGORITHMS
+
+    offered = {a.split("-")[1].upper() for a in pendulum.AGENTS if a.startswith("torchrl-")}
+    assert offered == {"SAC", "TD3", "PPO"} and offered <= set(ALGORITHMS)
 
 
 @pytest.mark.parametrize("argv,names", [
