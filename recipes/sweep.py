@@ -21,13 +21,13 @@ import csv
 import importlib
 import itertools
 import json
-import os
 import shlex
 import sys
 import time
 from pathlib import Path
 
 from cli import ROOT, OneLineErrors
+from cli_defaults import cores
 
 RECIPES = ["ship_steering_small", "ship_steering_big", "segway"]  # the run-folder recipes (base_parser)
 SWEEP_OWNS = ("--out", "--resume", "--backend", "--ray-address")
@@ -164,7 +164,7 @@ def _local_processes(jobs: list[tuple[list[str], Path, Path]]) -> int:
     from ray_backend import _value
 
     threads = max(int(_value(argv, "--threads", "1")) for argv, _, _ in jobs)
-    return max(1, (os.cpu_count() or 1) // threads)
+    return max(1, cores() // threads)
 
 
 def write_table(rows: list[dict], folder: Path) -> None:
