@@ -116,7 +116,7 @@ class RecipeParser(OneLineErrors):
         the value must apply to one of them, and only those get it."""
         self.scopes[dest] = (applies, where)
 
-    def runner_only(self, refusal: Callable[[argparse.Namespace], str | None]) -> None:
+    def masked_support(self, refusal: Callable[[argparse.Namespace], str | None]) -> None:
         """Say which settings the masked engine runs: ``refusal(args)`` (per setting) names
         what it cannot run, or ``None``. ``--engine masked`` is refused there before any folder
         or shard exists (the engine's own check comes only once the graph is built, inside

@@ -68,7 +68,7 @@ def make_parser() -> argparse.ArgumentParser:
         if action.dest == "episodes":
             action.help = "learning episodes per epoch and run (default per agent: SAC, TD3 10; PPO 48)"
     parser.set_defaults(runs=10, episodes=None, evaluation="deterministic")
-    parser.runner_only(lambda a: "its deep agents run on the Runner only")
+    parser.masked_support(lambda a: "its deep agents run on the Runner only")
     return parser
 
 

@@ -34,7 +34,7 @@ def make_parser() -> argparse.ArgumentParser:
                              "policy wrote wrap(alpha - w0 x) into the env's state at reset, so every episode "
                              "started from the angle wrap(-pi/8 + w0)")
     parser.scope("state_write", lambda a: not a.setting.startswith("H_"), "the flat settings (REPS, RWR)")
-    parser.runner_only(lambda a: None)  # every Segway graph runs on the masked engine (--engine auto picks it)
+    parser.masked_support(lambda a: None)  # every Segway graph runs on the masked engine (--engine auto picks it)
     return parser
 
 

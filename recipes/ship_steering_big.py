@@ -36,7 +36,7 @@ def make_parser() -> argparse.ArgumentParser:
                         help="the env's and agents' float dtype (default per setting: float64 for ghavamzadeh, "
                              "whose low levels read tiles, as the original; float32 for H_GPOMDP_PGPE)")
     parser.scope("heading", lambda a: a.setting == "ghavamzadeh", "--setting ghavamzadeh")
-    parser.runner_only(lambda a: "its selector and Q(lambda) high level run on the Runner only"
+    parser.masked_support(lambda a: "its selector and Q(lambda) high level run on the Runner only"
                        if a.setting == "ghavamzadeh" else None)
     return parser
 

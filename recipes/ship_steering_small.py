@@ -66,7 +66,7 @@ def make_parser() -> argparse.ArgumentParser:
     for dest in ("accumulator_mode", "low_agent", "high_agent"):
         parser.scope(dest, lambda a: a.setting == "H_GPOMDP_PGPE", hierarchical)
     parser.scope("pgpe_step", lambda a: a.setting == "PGPE", "--setting PGPE")
-    parser.runner_only(lambda a: "its deep agents run on the Runner only" if a.setting == "H_GPOMDP_PGPE" and
+    parser.masked_support(lambda a: "its deep agents run on the Runner only" if a.setting == "H_GPOMDP_PGPE" and
                        (a.low_agent != "pgpe" or a.high_agent != "gpomdp") else None)
     return parser
 
