@@ -31,8 +31,8 @@ sys.path.insert(0, str(ROOT))
 import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
+from hcgl_torch.agents.state import START_DRAWS  # noqa: E402
 from hcgl_torch.masked import MaskedRunner, engine  # noqa: E402
-from hcgl_torch.masked.black_box import START_DRAWS  # noqa: E402
 
 
 def main() -> None:

@@ -177,30 +177,51 @@ def test_masked_black_box_equals_runner(setting, rounds):
     assert not torch.equal(ref.graph.block("low").agent.distribution.sigma, torch.full((2, 3), 2.0))  # it learned
 
 
-class CustomBlackBox(BlackBoxAgent):
-    """A black-box agent the masked engine has no masked version of."""
+class MedianBlackBox(BlackBoxAgent):
+    """A user's black-box agent: mu moves to the best sample, sigma stays (its one method)."""
 
-    def _update(self, rows, theta, j, j_max, valid):  # noqa: ANN001, ANN202
-        return {}
+    def _fit_rows(self, sub, valid, do):  # noqa: ANN001, ANN202
+        j, _ = self._returns(sub, valid, do)
+        best = torch.where(valid, j, torch.full_like(j, -torch.inf)).argmax(1)
+        theta = sub["_buf_theta"][torch.arange(best.shape[0]), best]
+        return {"mu": torch.where(do.unsqueeze(-1), theta, sub["mu"]), "sigma": sub["sigma"]}
+
+
+def test_a_users_black_box_agent_runs_on_the_masked_engine_as_on_the_runner():
+    """An agent in the one agent form (here a BlackBoxAgent subclass with its own fit, and a
+    PGPE subclass) runs on the masked engine with no masked version written for it."""
+    def run(cls: type, agent_cls: type) -> tuple:
+        env = ShipSteering(small=True, batch_size=[2, 2], seed=0)
+        policy = DeterministicPolicy(small.ship_tiles())
+        dist = GaussianDiagonalDistribution(torch.zeros(policy.n_params), 0.4)
+        agent = agent_cls(policy, dist, AdaptiveStep(1.0), runs=2) if issubclass(agent_cls, PGPE) else \
+            agent_cls(policy, dist, runs=2)
+        graph = ControlGraph([LearningBlock("user", agent, ["observation"], "action", "reward",
+                                            episodes_per_fit=4)], env=env)
+        runner = cls(env, graph, seed=3, **({} if cls is Runner else {"compile": False}))
+        stats = runner.learn(12)
+        return stats, agent.distribution.mu.detach().clone(), graph.block("user").n_fits.clone()
+
+    class TunedPGPE(PGPE):
+        pass
+
+    for agent_cls in (MedianBlackBox, TunedPGPE):
+        (a, mu_a, fits_a), (b, mu_b, fits_b) = run(Runner, agent_cls), run(MaskedRunner, agent_cls)
+        assert torch.equal(a.episodes, b.episodes) and torch.equal(fits_a, fits_b) and fits_a.min() >= 2
+        torch.testing.assert_close(a.J, b.J, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(mu_a, mu_b, rtol=1e-6, atol=1e-6)
+        assert mu_a.abs().sum() > 0  # it learned
 
 
 def test_unsupported_graphs_and_calls_are_refused():
+    from hcgl_torch.agents import REINFORCE
+    from hcgl_torch.agents.policies import DiagonalGaussianPolicy
+
     env = ShipSteering(small=True, batch_size=[2, 2], seed=0)
-    policy = DeterministicPolicy(small.ship_tiles())
-    agent = CustomBlackBox(policy, GaussianDiagonalDistribution(torch.zeros(policy.n_params), 0.4), runs=2)
+    agent = REINFORCE(DiagonalGaussianPolicy(small.ship_tiles(), std_init=0.5), 1e-3, runs=2)
     graph = ControlGraph([LearningBlock("custom", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
                          env=env)
-    with pytest.raises(NotImplementedError, match="block 'custom': .*black-box agent CustomBlackBox"):
-        MaskedRunner(env, graph)
-
-    class TunedPGPE(PGPE):  # a subclass may compute something else than PGPE's masked twin
-        pass
-
-    agent = TunedPGPE(policy, GaussianDiagonalDistribution(torch.zeros(policy.n_params), 0.4), AdaptiveStep(1.0),
-                      runs=2)
-    graph = ControlGraph([LearningBlock("tuned", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
-                         env=env)
-    with pytest.raises(NotImplementedError, match="block 'tuned': .*agent TunedPGPE, a subclass of PGPE"):
+    with pytest.raises(NotImplementedError, match="block 'custom': .*not REINFORCE"):
         MaskedRunner(env, graph)
     runner = ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
     with pytest.raises(NotImplementedError, match="before_epoch"):
@@ -315,11 +336,12 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
     seeds, counter = torch.tensor([4, 5, 6]), torch.tensor([0, 3, 1])
     ref = CounterRNG(seeds, 7, counter)
     want = torch.where(mask.unsqueeze(-1), agent.distribution.sample(ref, E, mask.any(1), mu=mu, sigma=sigma), theta)
+    hashes = CounterRNG.row_index_hashes((R, E, 2))
     assert (0 < starts <= START_DRAWS) == (starts == 3)
 
     def draw(theta, mu, sigma, mask, seeds, counter):  # noqa: ANN001, ANN202
         rng = CounterRNG(seeds, 7, counter)
-        return normal_where(theta, mu.unsqueeze(1), sigma, mask, rng, (R, E, 2), masked._index_hashes), rng.counter
+        return normal_where(theta, mu.unsqueeze(1), sigma, mask, rng, (R, E, 2), hashes), rng.counter
 
     class Draw(torch.nn.Module):
         def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -346,10 +368,12 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
 def test_gpomdp_act_draws_the_emitting_elements_as_the_policy(emits):
     """Masked GPOMDP's act computes the Gaussian noise of the emitting elements alone: their
     actions and the counters are policy.sample's, eagerly and exported; the others get the mean."""
-    from hcgl_torch.rng import CounterRNG
+    from hcgl_torch.rng import CounterRNG, RunRNG
 
     R, E = 3, 4
     agent, masked, gen, mask = masked_toy("gpomdp", emits, R, E)
+    agent.setup(1, 1, E, RunRNG(torch.arange(R)))
+    masked.enter()  # the fixed layout
     obs = torch.randn(R, E, 1, generator=gen)
     W, std = torch.randn(R, 1, 1, generator=gen), torch.rand(R, 1, generator=gen) + 0.1
     seeds, counter = torch.tensor([4, 5, 6]), torch.tensor([0, 3, 1])
@@ -372,39 +396,42 @@ def test_gpomdp_act_draws_the_emitting_elements_as_the_policy(emits):
 @pytest.mark.parametrize("name", ["pgpe", "rwr", "reps"])
 @pytest.mark.parametrize("fitting", [0, 2, 7])
 def test_black_box_fit_of_the_fitting_runs_rows(name, fitting):
-    """A black-box fit computed on the fitting runs' rows alone (at most FIT_ROWS fit) or on
-    all runs gives every run's new mu and sigma as the all-rows update does (fitting runs
-    updated, the others unchanged), eagerly and as exported conds."""
-    from hcgl_torch.masked.agents import masked_agent
-    from hcgl_torch.masked.black_box import FIT_ROWS
+    """A black-box fit in the fixed layout, computed on the fitting runs' rows alone (at most
+    FIT_ROWS fit) or on all runs, gives every run's new mu and sigma as the growing layout's
+    fit (the fitting runs' rows, trimmed to their used slots) does: fitting runs updated, the
+    others unchanged; eagerly and as exported conds."""
+    from hcgl_torch.agents.state import FIT_ROWS, GROWING, Layout
     from tests.agent_toys import AGENTS
 
     R, N = 9, 6
-    masked = masked_agent(AGENTS[name](R), 2, 10, N)
-    d = masked.agent.distribution.dim
+    agent = AGENTS[name](R)
+    d = agent.distribution.dim
     gen = torch.Generator().manual_seed(fitting)
     mu, sigma = torch.randn(R, d, generator=gen), torch.rand(R, d, generator=gen) + 0.2
     st = {"mu": mu, "sigma": sigma, "_count": torch.randint(2, N + 1, (R,), generator=gen),
-          "_buf_theta": torch.randn(R * (N + 1), d, generator=gen),
-          "_buf_j": -100 * torch.rand(R * (N + 1), generator=gen, dtype=torch.float64)}
-    if masked.records_origin:
+          "_buf_theta": torch.randn(R, N + 1, d, generator=gen),
+          "_buf_j": -100 * torch.rand(R, N + 1, generator=gen, dtype=torch.float64)}
+    if agent.records_origin:
         for k, v in (("_buf_origin_mu", mu), ("_buf_origin_sigma", sigma)):
-            st[k] = (v.unsqueeze(1) + 0.1 * torch.rand(R, N + 1, d, generator=gen)).reshape(R * (N + 1), -1)
+            st[k] = v.unsqueeze(1) + 0.1 * torch.rand(R, N + 1, d, generator=gen)
     do = torch.zeros(R, dtype=torch.bool)
     do[torch.randperm(R, generator=gen)[:fitting]] = True
     assert (0 < fitting <= FIT_ROWS) == (fitting == 2)
-    want = masked._update_rows(st, do)
+    want = agent.update_s(dict(st), do) if fitting else {"mu": mu, "sigma": sigma}
     assert torch.equal(want["mu"][~do], mu[~do]) and (fitting == 0 or not torch.equal(want["mu"][do], mu[do]))
+    agent.layout = Layout(slots=N)
+    rows = {k: v.reshape(R * (N + 1), *v.shape[2:]) if k in agent.slot_keys else v for k, v in st.items()}
 
     class Update(torch.nn.Module):
         def forward(self, do: torch.Tensor, *values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            out = masked._update(dict(zip(st, values)), do)
+            out = agent.update_s(dict(zip(rows, values)), do)
             return out["mu"], out["sigma"]
 
-    exported = torch.export.export(Update(), (do, *st.values()), strict=False).module()
-    for got in (tuple(masked._update(st, do).values()), exported(do, *st.values())):
+    exported = torch.export.export(Update(), (do, *rows.values()), strict=False).module()
+    for got in (Update()(do, *rows.values()), exported(do, *rows.values())):
         torch.testing.assert_close(got[0], want["mu"], rtol=1e-6, atol=1e-7)
         torch.testing.assert_close(got[1], want["sigma"], rtol=1e-6, atol=1e-7)
+    agent.layout = GROWING
 
 
 def flat_gpomdp(cls: type, estimator: str, R: int = 5, E: int = 2, **kw: object) -> Runner:
@@ -423,10 +450,10 @@ def test_masked_flat_gpomdp_equals_runner(monkeypatch, estimator, fit_rows, shor
     generation tags): the Runner's episodes and parameters, whether a fit reads the fitting
     runs' rows or all, the first SHORT_STEPS step indices or all; the agent gets the
     Runner's statistics back."""
-    from hcgl_torch.masked import gpomdp
+    from hcgl_torch.agents import step_sums
 
-    monkeypatch.setattr(gpomdp, "FIT_ROWS", fit_rows)
-    monkeypatch.setattr(gpomdp, "SHORT_STEPS", short_steps)
+    monkeypatch.setattr(step_sums, "FIT_ROWS", fit_rows)
+    monkeypatch.setattr(step_sums, "SHORT_STEPS", short_steps)
     ref, masked = flat_gpomdp(Runner, estimator), flat_gpomdp(MaskedRunner, estimator, compile=False)
     a = [ref.learn(9), ref.evaluate(2, log=False), ref.learn(4)]
     b = [masked.learn(9), masked.evaluate(2, log=False), masked.learn(4)]
@@ -436,15 +463,16 @@ def test_masked_flat_gpomdp_equals_runner(monkeypatch, estimator, fit_rows, shor
     assert ref.total_cycles == masked.total_cycles
     x, y = ref.graph.block("gpomdp"), masked.graph.block("gpomdp")
     assert torch.equal(x.n_fits, y.n_fits) and x.n_fits.min() >= 3
+    xs, ys = x.agent.state, y.agent.state
     if short_steps < 256:  # batches are longer: fits read the whole table
-        assert int(x.agent._used.max()) > short_steps
+        assert int(xs["used"].max()) > short_steps
     for name in ("weights", "std"):
         torch.testing.assert_close(getattr(x.agent.policy, name), getattr(y.agent.policy, name), rtol=1e-4, atol=1e-6)
-    assert torch.equal(x.agent._used, y.agent._used)
-    runs, n = torch.arange(x.agent.runs), int(x.agent._used.max())
+    assert torch.equal(xs["used"], ys["used"])
+    runs, n = torch.arange(x.agent.runs), int(xs["used"].max())
     # rows for the steps each run's batch reached (a segment carried over a fit reached only its later ones)
-    assert 0 < y.agent.sums.rows_in_use <= x.agent.sums.rows_in_use <= int(x.agent._used.sum())
-    for want, got in zip(x.agent.sums.dense(runs, n + 5), y.agent.sums.dense(runs, n + 5), strict=True):
+    assert 0 < ys["sums"].rows_in_use <= xs["sums"].rows_in_use <= int(xs["used"].sum())
+    for want, got in zip(xs["sums"].dense(runs, n + 5), ys["sums"].dense(runs, n + 5), strict=True):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
         assert not want[:, n:].any()
     assert not torch.equal(x.agent.policy.weights, torch.zeros_like(x.agent.policy.weights))  # it learned

@@ -45,16 +45,21 @@ class PGPE(BlackBoxAgent):
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
         self.step = as_step(step)
 
-    def _update(self, rows: Tensor, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor) -> dict[str, Tensor]:
-        omega = self.distribution.get_flat(rows).to(torch.float64)  # [k, 2d]
+    def _fit_rows(self, sub: dict[str, Tensor], valid: Tensor, do: Tensor) -> dict[str, Tensor]:
         d = self.distribution.dim
-        origin = self._buf_origin[rows, : j.shape[1]].to(torch.float64)
-        origin = torch.where(valid.unsqueeze(-1), origin, omega.unsqueeze(1))  # [k, C, 2d]
-        g = gaussian_grad_log_prob(theta.to(torch.float64), origin[..., :d], origin[..., d:])  # [k, C, 2d]
+        mu, sigma = sub["mu"].to(torch.float64), sub["sigma"].to(torch.float64)
+        vd = valid.unsqueeze(-1)
+        origin_mu = torch.where(vd, sub["_buf_origin_mu"].to(torch.float64), mu.unsqueeze(1))  # [k, C, d]
+        origin_sigma = torch.where(vd, sub["_buf_origin_sigma"].to(torch.float64), sigma.unsqueeze(1))
+        g = gaussian_grad_log_prob(sub["_buf_theta"].to(torch.float64), origin_mu, origin_sigma)  # [k, C, 2d]
         g2 = g**2
-        jj = j.unsqueeze(-1)
+        jj = sub["_buf_j"].to(torch.float64).unsqueeze(-1)
         baseline = masked_mean(jj * g2, valid) / masked_mean(g2, valid)
         baseline = torch.where(torch.isfinite(baseline), baseline, torch.zeros_like(baseline))
         grad = masked_mean(g * (jj - baseline.unsqueeze(1)), valid)
-        self.distribution.set_flat(omega + self.step(grad), rows=rows)
-        return {"grad_norm": grad.norm(dim=-1)}
+        due = do.unsqueeze(-1)
+        grad = torch.where(due, grad, torch.zeros_like(grad))  # the others' 0/0 must not reach the step rule
+        step = self.step(grad)
+        return {"mu": torch.where(due, mu + step[:, :d], mu).to(sub["mu"].dtype),
+                "sigma": torch.where(due, sigma + step[:, d:], sigma).to(sub["sigma"].dtype),
+                "grad_norm": grad.norm(dim=-1)}

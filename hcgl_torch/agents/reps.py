@@ -139,8 +139,9 @@ class REPS(BlackBoxAgent):
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
         self.eps = float(eps)
 
-    def _update(self, rows: Tensor, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor) -> dict[str, Tensor]:
-        eta = solve_eta(j, valid, self.eps)
+    def _fit_rows(self, sub: dict[str, Tensor], valid: Tensor, do: Tensor) -> dict[str, Tensor]:
+        j, j_max = self._returns(sub, valid, do)
+        # [rows, 255, C] exponentials per bracket cut: a fixed-layout fit passes the fitting runs' rows alone
+        eta = torch.where(do, solve_eta(j, valid, self.eps, sync_free=self.layout.fixed), 1.0)
         w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
-        z = self.distribution.mle(theta, w, rows=rows)
-        return {"eta": eta, "mle_z": z}
+        return {**self._mle(sub, w, do), "eta": eta}

@@ -37,7 +37,7 @@ class RWR(BlackBoxAgent):
         super().__init__(policy, distribution, runs, gamma, fit_partial, dtype)
         self.beta = float(beta)
 
-    def _update(self, rows: Tensor, theta: Tensor, j: Tensor, j_max: Tensor, valid: Tensor) -> dict[str, Tensor]:
+    def _fit_rows(self, sub: dict[str, Tensor], valid: Tensor, do: Tensor) -> dict[str, Tensor]:
+        j, j_max = self._returns(sub, valid, do)
         w = torch.where(valid, torch.exp(self.beta * (j - j_max.unsqueeze(1))), torch.zeros_like(j))
-        z = self.distribution.mle(theta, w, rows=rows)
-        return {"mle_z": z}
+        return self._mle(sub, w, do)

@@ -1,0 +1,280 @@
+"""The one agent form: an agent written once over a state dict that the engine owns.
+
+A :class:`StateAgent` keeps its per-run and per-element statistics as the tensors of one dict
+``st`` (:attr:`StateAgent.state` between engine calls) and its learned parameters as
+``nn.Parameter`` s, seen by its methods as ``st[key]`` (:meth:`StateAgent.param_keys`). Its
+``start_s / act_s / store_s / update_s / after_fit_s / clear_s`` are written once over ``st``;
+both engines call them:
+
+* the event-driven :class:`~hcgl_torch.runner.Runner` through the agent protocol of
+  :class:`~hcgl_torch.agents.base.Agent` (``start_episode``, ``act``, ``store``, ``fit``,
+  ``clear``), which this class derives from them, with ``st`` in the growing
+  :class:`Layout` (buffers grow on the host, a fit gathers the fitting runs' rows);
+* the masked engine on the whole ``[R, E]`` batch every cycle, eagerly or compiled, with
+  ``st`` in a fixed layout (``N + 1`` slots per run, a dense per-step table).
+
+Where the layouts differ (how a buffer is written, which rows a fit computes), the agent
+asks its :attr:`StateAgent.layout`; the formulas are written once. Work skipped where a mask
+is empty goes through :func:`run_if`: a host branch eagerly, a traced cond when compiled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from hcgl_torch.agents.base import Agent
+from hcgl_torch.rng import CounterRNG, RunRNG
+
+#: a fixed-layout fit computes only the fitting runs' rows when at most this many runs fit in a cycle
+FIT_ROWS = 4
+#: a draw computes only the drawing elements' rows when at most this many draw in a cycle
+#: (:func:`normal_where`)
+START_DRAWS = 8
+
+
+class Layout(NamedTuple):
+    """How an agent's growing statistics are laid out.
+
+    :param slots: ``None``: buffers grow on the host as needed (the Runner); ``N``: ``N + 1``
+        fixed slots per run, kept as ``[R (N + 1), ...]`` rows (slot ``N`` takes the writes of
+        elements that write nothing; a write past it sets ``st["overflow"]``).
+    :param steps: ``None``: per-step statistics as growing rows; ``T``: a dense ``[R, T, ...]`` table.
+    """
+
+    slots: int | None = None
+    steps: int | None = None
+
+    @property
+    def fixed(self) -> bool:
+        """Fixed shapes (the masked engine): no host sync, no growth."""
+        return self.slots is not None
+
+    def slots_of(self, buf: Tensor) -> Tensor:
+        """A slot buffer's ``[R, C, ...]`` view (in the fixed layout from its ``[R (N + 1), ...]`` rows)."""
+        return buf.reshape(-1, self.slots + 1, *buf.shape[1:]) if self.fixed else buf
+
+
+GROWING = Layout()
+
+
+class StateAgent(Agent):
+    """An agent whose statistics are one dict of tensors, its methods written once over it.
+
+    Subclasses give :meth:`param_keys`, :meth:`init_state` and the ``*_s`` methods; the agent
+    protocol the Runner drives is derived here. Between engine calls :attr:`state` holds the
+    statistics in the growing layout.
+    """
+
+    #: state entries with a slot dim (dim 1) that :attr:`Layout.slots` sizes
+    slot_keys: tuple[str, ...] = ()
+    #: state entries only ``store_s`` and the fit read or write (kept out of the masked reset pass)
+    buffer_keys: tuple[str, ...] = ()
+    #: the layout the ``*_s`` methods see ``st`` in
+    layout: Layout = GROWING
+
+    def __init__(self, runs: int = 1, gamma: float = 1.0) -> None:
+        super().__init__(runs, gamma)
+        self.state: dict[str, Tensor] = {}
+
+    # ------------------------------------------------------------------ to override
+    def param_keys(self) -> dict[str, nn.Parameter]:
+        """The learned parameters by state key (what a fit writes)."""
+        raise NotImplementedError
+
+    def init_state(self, envs: int) -> dict[str, Tensor]:
+        """The statistics of ``envs`` elements per run, in :attr:`layout` (the growing one)."""
+        raise NotImplementedError
+
+    def start_s(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> None:
+        """Elements in ``mask [R, E]`` start a sub-episode."""
+
+    def act_s(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
+        """Actions ``[R, E, action_dim]`` (those of the elements in ``mask`` are used)."""
+        raise NotImplementedError
+
+    def store_s(self, st: dict, tr: dict, mask: Tensor) -> None:
+        """Accumulate the transitions ``tr`` (``[R, E, ...]`` entries) of the elements in ``mask``."""
+        raise NotImplementedError
+
+    def update_s(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        """The new values of the parameters (:meth:`param_keys`): the runs in ``run_mask [R]``
+        updated, the others unchanged; diagnostics ``[R]`` as ``"info/<name>"`` entries (in the
+        growing layout only). A pure function of ``st``."""
+        raise NotImplementedError
+
+    def after_fit_s(self, st: dict, run_mask: Tensor) -> None:
+        """Drop the batches of the runs in ``run_mask``."""
+        raise NotImplementedError
+
+    def clear_s(self, st: dict, runs: Tensor) -> None:
+        """Drop what the runs in ``runs [R]`` stored since their last fit."""
+        raise NotImplementedError
+
+    def relayout(self, st: dict, layout: Layout) -> dict[str, Tensor]:
+        """``st`` in ``layout``: to a fixed one, the slot buffers padded or cut to ``N + 1``
+        slots (the cut tail must be unused) as rows; to the growing one, back to ``[R, C, ...]``."""
+        out = dict(st)
+        for k in self.slot_keys:
+            buf = self.layout.slots_of(st[k])
+            if layout.fixed:
+                buf = fit_slots(buf, layout.slots + 1)
+                buf = buf.reshape(-1, *buf.shape[2:])
+            out[k] = buf
+        return out
+
+    # ------------------------------------------------------------------ the derived protocol
+    def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
+        super().setup(obs_dim, action_dim, envs, rng)
+        self.layout = GROWING
+        self.state = self.init_state(envs)
+
+    def _open(self) -> dict[str, Tensor]:
+        """The state with the parameters, for one call of a ``*_s`` method."""
+        return {**self.state, **{k: p.detach() for k, p in self.param_keys().items()}}
+
+    def _close(self, st: dict) -> None:
+        self.state = {k: st[k] for k in self.state}
+
+    def _mask(self, mask: Tensor) -> Tensor:
+        return mask.reshape(self.runs, self.envs).to(torch.bool)
+
+    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
+        st = self._open()
+        self.start_s(st, obs, self._mask(mask), self.rng)
+        self._close(st)
+
+    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
+        if mask is None:
+            mask = torch.ones(self.runs, self.envs, dtype=torch.bool)
+        st = self._open()
+        out = self.act_s(st, obs, self._mask(mask), self.rng)
+        self._close(st)
+        return out
+
+    def store(self, transition, mask: Tensor) -> None:  # noqa: ANN001
+        st = self._open()
+        self.store_s(st, {k: transition[k] for k in self.transition_keys}, self._mask(mask))
+        self._close(st)
+
+    def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        run_mask = run_mask.reshape(self.runs).to(torch.bool)
+        st, info = self._open(), {}
+        if bool(run_mask.any()):
+            new = self.update_s(st, run_mask)
+            for k, p in self.param_keys().items():
+                if k in new:
+                    p.data.copy_(new[k])
+            info = {k[len("info/"):]: v for k, v in new.items() if k.startswith("info/")}
+        self.after_fit_s(st, run_mask)
+        self._close(st)
+        return info
+
+    def clear(self, runs: Tensor | None = None) -> None:
+        if not self.state:
+            return
+        runs = torch.ones(self.runs, dtype=torch.bool) if runs is None else runs.reshape(self.runs).to(torch.bool)
+        st = self._open()
+        self.clear_s(st, runs)
+        self._close(st)
+
+
+# ---------------------------------------------------------------------- helpers
+def run_if(pred: Tensor, then: Callable, otherwise: Callable, operands: tuple) -> object:
+    """``then(*operands)`` if ``pred`` (a bool tensor) holds, else ``otherwise(*operands)``:
+    :func:`~hcgl_torch.masked.traced_cond.traced_cond` when compiled (``torch.export``; under
+    ``torch.compile`` it is ``torch.cond``; both branches return new tensors of the same
+    layout), a host branch eagerly."""
+    if torch.compiler.is_compiling():
+        from hcgl_torch.masked.traced_cond import traced_cond
+
+        return traced_cond(pred, then, otherwise, operands)
+    return then(*operands) if bool(pred) else otherwise(*operands)
+
+
+def grow_slots(buf: Tensor, extra: int) -> Tensor:
+    """``buf [R, C, ...]`` with ``extra`` zero slots appended along dim 1."""
+    return torch.cat([buf, buf.new_zeros(buf.shape[0], extra, *buf.shape[2:])], 1)
+
+
+def fit_slots(buf: Tensor, slots: int) -> Tensor:
+    """``buf [R, C, ...]`` with exactly ``slots`` slots along dim 1 (zero-padded; the
+    dropped tail must be unused)."""
+    have = buf.shape[1]
+    return grow_slots(buf, slots - have) if have < slots else buf[:, :slots].clone()
+
+
+def pick_rows(mask: Tensor, k: int, n: int) -> tuple[Tensor, Tensor]:
+    """The indices of the first ``k`` set entries of ``mask [n]`` (``n`` where fewer are set:
+    no row) and the same clamped to valid rows, for a fixed-size gather."""
+    pick = torch.nonzero_static(mask, size=k, fill_value=n).squeeze(1)
+    return pick, pick.clamp(max=n - 1)
+
+
+def put_rows(base: Tensor, pick: Tensor, values: Tensor) -> Tensor:
+    """``base [n, ...]`` with rows ``pick`` (:func:`pick_rows`) replaced by ``values``; the
+    filler index ``n`` writes a dropped extra row."""
+    n = base.shape[0]
+    return torch.cat([base, base.new_zeros(1, *base.shape[1:])]).index_copy(0, pick, values.to(base.dtype))[:n]
+
+
+def put_slots(buf: Tensor, slot: Tensor, write: Tensor, values: Tensor, in_place: bool = False) -> Tensor:
+    """``buf [R (N + 1), ...]`` (a run's N + 1 slots as consecutive rows) with ``values
+    [R, E, ...]`` of the elements in ``write [R, E]`` at their run's slot ``slot [R, E]``;
+    the others' slot is N, which gets zeros (the same for all of them: deterministic).
+
+    ``index_put`` on the rows rather than a ``scatter`` along a slot dim: AOTInductor
+    vectorised that scatter, and the values' computation fused into it, over the E
+    elements of a run (5 lanes of 8, with gathers along every feature). ``in_place``:
+    written into ``buf`` (which the engine then does not copy every cycle)."""
+    R, E = write.shape
+    rows = (torch.arange(R).unsqueeze(1) * (buf.shape[0] // R) + slot).reshape(-1)
+    keep = write.reshape(R * E, *([1] * (buf.dim() - 1)))
+    vals = torch.where(keep, values.reshape(R * E, *buf.shape[1:]), 0).to(buf.dtype)
+    return buf.index_put_((rows,), vals) if in_place else buf.index_put((rows,), vals)
+
+
+def normal_where(base: Tensor, loc: Tensor, scale: Tensor, mask: Tensor, rng: RunRNG, shape: tuple[int, int, int],
+                 index_hashes: Tensor) -> Tensor:
+    """``base [R, E, d]`` with the rows of the elements in ``mask [R, E]`` replaced by ``loc +
+    scale * z``, ``z`` those rows of ``rng.normal(shape, mask.any(1))``; ``rng`` advances as
+    that draw would. ``loc``: ``[R, E, d]`` or ``[R, 1, d]``; ``scale``: ``[R, d]``; z in
+    ``loc``'s dtype, the result in ``base``'s.
+
+    Where no element draws, nothing is computed; where at most :data:`START_DRAWS` do, only
+    their rows (:meth:`~hcgl_torch.rng.RunRNG.normal_at`, the same numbers). ``shape`` and
+    ``index_hashes`` (:meth:`~hcgl_torch.rng.RunRNG.row_index_hashes` of ``shape``, made once
+    outside the traced code) come from the caller: export passes a tensor's sizes to a nested
+    cond as ints it cannot name, and a table computed in the cycle is inlined into every number."""
+    R, E, d = shape
+    n, k, salt = R * E, min(START_DRAWS, R * E), rng.salt
+
+    def rows_of(element: Tensor, mask: Tensor, seeds: Tensor, counter: Tensor, key: Tensor,
+                loc: Tensor, scale: Tensor) -> Tensor:
+        rows, cols = element // E, element % E
+        z = CounterRNG(seeds, salt, counter).normal_at(shape, rows, cols, mask.any(1), dtype=loc.dtype, key=key,
+                                                      index_hashes=index_hashes)
+        return loc[rows, cols if loc.shape[1] > 1 else torch.zeros_like(cols)] + scale[rows] * z
+
+    def every(base: Tensor, *operands: Tensor) -> Tensor:
+        new = rows_of(torch.arange(n), *operands).reshape(R, E, d)
+        return torch.where(operands[0].unsqueeze(-1), new.to(base.dtype), base)
+
+    def few(base: Tensor, *operands: Tensor) -> Tensor:
+        pick, element = pick_rows(operands[0].reshape(-1), k, n)
+        return put_rows(base.reshape(n, d), pick, rows_of(element, *operands)).reshape(base.shape)
+
+    def some(*operands: Tensor) -> Tensor:
+        return run_if(operands[1].sum() > k, every, few, operands)
+
+    def none(base: Tensor, *_: Tensor) -> Tensor:
+        return base.clone()
+
+    # Both draws advance the counters one step per drawing run, so that is done here. The
+    # key is computed out here: a branch's operand is a buffer of its own (RunRNG.normal_at)
+    out = run_if(mask.any(), some, none, (base, mask, rng.seeds, rng.counter, rng._key(), loc, scale))
+    rng._advance(mask.any(1))
+    return out
