@@ -4,7 +4,9 @@
 
 Settings: the hierarchical H_GPOMDP_PGPE graph (a GPOMDP high level picks a position
 setpoint, held until the PGPE low level's sub-episode ends) and the flat GPOMDP, PGPE,
-REPS and RWR baselines on a 5x5x8 tiling.
+REPS and RWR baselines on a 5x5x8 tiling. H_SAC_PGPE is the same graph with a TorchRL SAC
+high level (run-stacked over the runs) reading the state scaled to [-1, 1], its reward the
+option's return discounted from the option start (semi-Markov: gamma ** option length).
 """
 
 # ruff: noqa: E402  (the command line is parsed before the slow imports, so --help answers at once)
@@ -14,7 +16,9 @@ import argparse
 
 from cli import base_parser
 
-SETTINGS = ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
+SETTINGS = ["H_GPOMDP_PGPE", "H_SAC_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
+# the tuned deep mixes: setting -> (high agent, low agent) of hierarchical_graph
+DEEP_SETTINGS = {"H_SAC_PGPE": ("torchrl-sac", "pgpe")}
 # J's possible range: -1 per step, 0 at the gate, -100 on leaving the field, discounted by 0.99,
 # sum to at least -100 (-100 (1 - 0.99^t) - 100 0.99^t = -100 for a ship leaving at step t)
 J_RANGE = (-100.0, 0.0)
@@ -22,10 +26,15 @@ J_RANGE = (-100.0, 0.0)
 # too many sub-episodes drawn under stale parameters (-60.9 against the published -59.8); the
 # flat settings run the original's sequential protocol (E = 1): at E = 5 a black-box fit
 # batch mixes samples of older distributions, and PGPE ends 4.5 below the published -66.0
-DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "GPOMDP": 1, "PGPE": 1, "REPS": 1, "RWR": 1}
+DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "H_SAC_PGPE": 10, "GPOMDP": 1, "PGPE": 1, "REPS": 1, "RWR": 1}
 # the tiled settings run in float64 as the original: in float32 the start heading pi/2, rounded
 # down, lies in another heading tile (docs/results.md, "Float64 and E = 1 for the tiled settings")
 FLOAT64_SETTINGS = ("GPOMDP", "PGPE", "REPS", "RWR")
+
+
+def is_hierarchical(setting: str) -> bool:
+    """Whether ``setting`` runs Fig. 1's graph (:func:`hierarchical_graph`)."""
+    return setting == "H_GPOMDP_PGPE" or setting in DEEP_SETTINGS
 
 
 def positive_float(text: str) -> float:
@@ -58,7 +67,7 @@ def make_parser() -> argparse.ArgumentParser:
                         help="--setting PGPE: the adaptive step size of its fits (the paper's 1.5)")
     parser.add_argument("--dtype", choices=["float32", "float64"], default=None,
                         help="the env's and agents' float dtype (default per setting: float64 for "
-                             f"{', '.join(FLOAT64_SETTINGS)}, float32 for H_GPOMDP_PGPE)")
+                             f"{', '.join(FLOAT64_SETTINGS)}, float32 for the H settings)")
     hierarchical = "--setting H_GPOMDP_PGPE"
     parser.scope("gpomdp_estimator", lambda a: a.setting == "GPOMDP" or
                  (a.setting == "H_GPOMDP_PGPE" and a.high_agent == "gpomdp"),
@@ -66,8 +75,8 @@ def make_parser() -> argparse.ArgumentParser:
     for dest in ("accumulator_mode", "low_agent", "high_agent"):
         parser.scope(dest, lambda a: a.setting == "H_GPOMDP_PGPE", hierarchical)
     parser.scope("pgpe_step", lambda a: a.setting == "PGPE", "--setting PGPE")
-    parser.masked_support(lambda a: "its deep agents run on the Runner only" if a.setting == "H_GPOMDP_PGPE" and
-                       (a.low_agent != "pgpe" or a.high_agent != "gpomdp") else None)
+    parser.masked_support(lambda a: "its deep agents run on the Runner only" if a.setting in DEEP_SETTINGS or (
+        a.setting == "H_GPOMDP_PGPE" and (a.low_agent != "pgpe" or a.high_agent != "gpomdp")) else None)
     return parser
 
 
@@ -125,9 +134,18 @@ def hierarchical_graph(env: ShipSteering, runs: int, args, high_eps: float = 10.
 
     The defaults are the small field's (§4.1); the big field (§4.3) passes its own.
     ``args.high_agent`` / ``args.low_agent`` (if present) swap in a deep agent for a level.
+    A setting of :data:`DEEP_SETTINGS` names its agents; a deep high level there reads the
+    state scaled to [-1, 1] and gets the option's return discounted from the option start
+    (what its ``gamma ** duration`` targets assume; the paper's accumulator discounts from
+    the episode start, for its undiscounted GPOMDP).
     """
     f = env.field_size
-    high_spec, low_spec = getattr(args, "high_agent", "gpomdp"), getattr(args, "low_agent", "pgpe")
+    setting = getattr(args, "setting", "H_GPOMDP_PGPE")
+    if setting in DEEP_SETTINGS:
+        high_spec, low_spec = DEEP_SETTINGS[setting]
+    else:
+        high_spec, low_spec = getattr(args, "high_agent", "gpomdp"), getattr(args, "low_agent", "pgpe")
+    tuned_high = setting in DEEP_SETTINGS and high_spec != "gpomdp"
     if high_spec == "gpomdp":
         high_agent = GPOMDP(DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[f / 2, f / 2],
                                                    std_init=[high_std, high_std]),
@@ -144,19 +162,32 @@ def hierarchical_graph(env: ShipSteering, runs: int, args, high_eps: float = 10.
     else:
         low_agent = deep_agent(low_spec, runs, [-env.omega_max], [env.omega_max], getattr(args, "seed", 0))
         low_fit = {"steps_per_fit": 512 if low_spec.endswith("ppo") else 1}
-    high = LearningBlock("high", high_agent, in_keys=["observation"], out_key="setpoint", reward_key="option_reward",
-                         alarm_keys=[("low", "alarm")], horizon=100, **high_fit)
+    scale = FunctionBlock(_state_scaler(f, env.omega_max), ["observation"], ["high_obs"], name="scale")
+    high = LearningBlock("high", high_agent, in_keys=["high_obs" if tuned_high else "observation"], out_key="setpoint",
+                         reward_key="option_reward", alarm_keys=[("low", "alarm")], horizon=100, **high_fit)
     low = LearningBlock("low", low_agent, in_keys=[("err", "dtheta"), ("err", "distance")], out_key="action",
                         reward_key="low_reward", termination=lambda obs: obs[..., 1] <= reach, horizon=100,
                         **low_fit)
     return ControlGraph([
         RewardAccumulator("option_reward", in_key="reward", reset_keys=[("low", "alarm")], gamma=0.99,
-                          mode=args.accumulator_mode),
+                          mode="option" if tuned_high else args.accumulator_mode),
+        *([scale] if tuned_high else []),
         high,
         FunctionBlock(heading_and_distance, ["setpoint", "observation"], ["err"], name="f1"),
         FunctionBlock(torch.cos, [("err", "dtheta")], ["low_reward"], name="f2"),
         low,
     ], env=env)
+
+
+def _state_scaler(field: float, omega_max: float):  # noqa: ANN202
+    """``observation -> [2x/F - 1, 2y/F - 1, theta/pi, omega/omega_max]``: the field's box on [-1, 1]."""
+    center = torch.tensor([field / 2, field / 2, 0.0, 0.0])
+    half = torch.tensor([field / 2, field / 2, math.pi, omega_max])
+
+    def scaled_state(observation: torch.Tensor) -> torch.Tensor:
+        return (observation - center.to(observation)) / half.to(observation)
+
+    return scaled_state
 
 
 def ship_tiles() -> Tiles:
@@ -203,12 +234,14 @@ def main(argv: list[str] | None = None) -> None:
 
     env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=args.seed,
                        dtype=env_dtype(args, FLOAT64_SETTINGS), compile_step=compile_env_step(args))
-    build = hierarchical_graph if args.setting == "H_GPOMDP_PGPE" else flat_graph
+    build = hierarchical_graph if is_hierarchical(args.setting) else flat_graph
     graph = build(env, args.runs, args)
+    high_agent, low_agent = DEEP_SETTINGS.get(args.setting, (args.high_agent, args.low_agent))
+    accumulator = "option" if args.setting in DEEP_SETTINGS and high_agent != "gpomdp" else args.accumulator_mode
     config = config_from_args("ship_small", args, dtype=args.dtype, gpomdp_estimator=args.gpomdp_estimator,
-                              accumulator_mode=args.accumulator_mode, low_agent=args.low_agent,
-                              high_agent=args.high_agent, pgpe_step=args.pgpe_step)
-    if args.low_agent != "pgpe" or args.high_agent != "gpomdp":
+                              accumulator_mode=accumulator, low_agent=low_agent,
+                              high_agent=high_agent, pgpe_step=args.pgpe_step)
+    if args.setting == "H_GPOMDP_PGPE" and (args.low_agent != "pgpe" or args.high_agent != "gpomdp"):
         config.setting += f"_{args.high_agent}_{args.low_agent}"
     if args.resume and "sb3" in args.low_agent + args.high_agent:
         # the TorchRL agents keep their replay (its used rows) in the checkpoint; SB3's are allocated in full
