@@ -61,9 +61,10 @@ def main() -> None:
     ms = median_fit_ms(agent, fit_mask, args.repeats)
     print(f"torch {torch.__version__}, {args.threads} thread(s); R x E = {args.runs} x {args.envs}, d = "
           f"{agent.policy.n_params}, fitting run's segments T = {args.short}")
-    rows, dense = agent.sums.rows_in_use, args.runs * args.long  # a dense [R, T, d] per sum: R x longest rows
-    mb = agent.sums.k * agent.policy.n_params * agent.sums.pools[0].element_size() / 2**20
-    print(f"per-step sums: {rows} rows in use, {agent.sums.capacity} allocated ({agent.sums.capacity * mb:.0f} MiB); "
+    sums = agent.state["sums"]
+    rows, dense = sums.rows_in_use, args.runs * args.long  # a dense [R, T, d] per sum: R x longest rows
+    mb = sums.k * agent.policy.n_params * sums.pools[0].element_size() / 2**20
+    print(f"per-step sums: {rows} rows in use, {sums.capacity} allocated ({sums.capacity * mb:.0f} MiB); "
           f"a dense array as long as the longest segment: {dense} rows ({dense * mb:.0f} MiB)")
     print(f"one run's fit: {ms:.2f} ms (median of {args.repeats})")
 

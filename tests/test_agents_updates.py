@@ -264,10 +264,11 @@ def test_q_lambda_epsilon_settable_and_frozen_runs() -> None:
 def test_gpomdp_memory_is_per_step_not_per_episode() -> None:
     agent = GPOMDP(DiagonalGaussianPolicy(Identity(1), std_init=0.5), 1e-3, runs=2, gamma=0.99)
     drive(agent, PointMass(2, 3, 0, horizon=20), 60, per_fit=1000, seed=0, envs=3)  # never fits
-    assert agent._segments.tolist() >= [60, 60]
+    st = agent.state
+    assert st["segments"].tolist() >= [60, 60]
     # per-step rows for the step indices reached (horizon 20), never per episode
-    assert agent._seg_g.shape[1] == 0 and int(agent._used.max()) <= 20
-    assert agent.sums.rows_in_use == int(agent._used.sum()) and agent.sums.capacity <= 64
+    assert "seg_g" not in st and int(st["used"].max()) <= 20
+    assert st["sums"].rows_in_use == int(st["used"].sum()) and st["sums"].capacity <= 64
     agent.clear()
     before = agent.policy.get_flat()
     agent.fit(torch.ones(2, dtype=torch.bool))

@@ -88,12 +88,12 @@ def long_and_short(runs: int = 6, envs: int = 4, long: int = 300, short: int = 1
 def test_gpomdp_keeps_each_runs_steps_only_and_frees_them_at_its_fit() -> None:
     agent = long_and_short()
     R, long, short = agent.runs, 300, 10
-    assert agent.sums.rows_in_use == long + (R - 1) * short  # a dense array held R x long rows
+    assert agent.state['sums'].rows_in_use == long + (R - 1) * short  # a dense array held R x long rows
     before = agent.policy.get_flat().clone()
     agent.fit(torch.arange(R) > 0)
-    assert agent.sums.rows_in_use == long  # the short runs' rows handed back, the long one kept
+    assert agent.state['sums'].rows_in_use == long  # the short runs' rows handed back, the long one kept
     after = agent.policy.get_flat()
     assert after[0].equal(before[0]) and not after[1:].eq(before[1:]).all(-1).any()
     agent.fit(torch.arange(R) == 0)  # the long segment, still in flight, counts in the next batch
-    assert agent.sums.rows_in_use == 0 and agent.sums.capacity == 1
+    assert agent.state['sums'].rows_in_use == 0 and agent.state['sums'].capacity == 1
 

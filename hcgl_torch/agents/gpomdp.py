@@ -8,44 +8,48 @@ the segment start): ``rho_it = gamma^t r_it``, ``G_it = sum_{k<=t} grad log pi(a
 per run and step index as ``A_t = sum_i rho_it G_it^2``, ``B_t = sum_i G_it^2``,
 ``C_t = sum_i G_it`` and ``P = sum_it G_it rho_it``, so that
 ``grad = (P - sum_t (A_t / B_t) C_t) / N``. Memory: ``3 d`` numbers per (run, step index)
-that the run's current batch reached (:class:`~hcgl_torch.agents.step_sums.StepSums`: ``3 d
-sum_r T_r``, ``T_r`` the longest segment of run r's batch), plus ``3 n T d`` at a fit of n runs,
-never ``R N T d``.
+that the run's current batch reached (:mod:`~hcgl_torch.agents.step_sums`: ``3 d sum_r T_r``
+on the Runner, ``T_r`` the longest segment of run r's batch; a ``[R, T, 3 d + 1]`` table in
+the masked engine), plus ``3 n T d`` at a fit of n runs.
 
 ``estimator="2018"``: the estimator the original executed (a missing array copy made every
 stored partial score alias the final one): ``grad = (1/N) sum_i G_{i,T_i} sum_t (rho_it - b_t)``;
-per segment ``G_{i,T_i}``, ``sum_t rho_it`` and ``T_i`` are kept and ``sum_{t<T_i} b_t`` is a
-cumulative sum of ``b`` once the batch is complete. ``b_t`` still uses the correct partial
-scores (``A_t``, ``B_t``), as in the original.
+per segment ``G_{i,T_i}``, ``sum_t rho_it`` and ``T_i`` are kept (slots of the
+:class:`~hcgl_torch.agents.state.Layout`) and ``sum_{t<T_i} b_t`` is a cumulative sum of ``b``
+once the batch is complete. ``b_t`` still uses the correct partial scores (``A_t``, ``B_t``),
+as in the original.
 
 ``N`` counts the segments of the batch. Sub-episodes still in flight at a fit (with E > 1
 elements, or fits on step counts) are by default not cut (``fit_partial=False``): they keep
 their score and step index and count as a segment of the batch in which they end ("correct":
 the terms of their steps before the fit are already in this batch's sums, the rest go to the
 next; "2018": the whole segment goes to the batch where it ends). ``fit_partial=True`` cuts
-them instead: the head counts as a segment of this batch, the rest continues as a fresh
-segment (score, step index and discount restart). The original kept such a cut head only in
-the baseline sums, not in the gradient or ``N``. The paper's settings (fit on episode counts,
-one element) never have a segment in flight at a fit, so all of these agree there.
+them instead (the Runner only): the head counts as a segment of this batch, the rest continues
+as a fresh segment (score, step index and discount restart). The original kept such a cut head
+only in the baseline sums, not in the gradient or ``N``. The paper's settings (fit on episode
+counts, one element) never have a segment in flight at a fit, so all of these agree there.
 """
 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
-from torch import Tensor
+from torch import Tensor, nn
 
-from hcgl_torch.agents.base import Agent
-from hcgl_torch.agents.black_box import as_mask, grow_slots, transition_reward
 from hcgl_torch.agents.policies import DiagonalGaussianPolicy
-from hcgl_torch.agents.step_sums import StepSums
+from hcgl_torch.agents.state import Layout, StateAgent, grow_slots, normal_where, put_slots
+from hcgl_torch.agents.step_sums import elements, step_sums
 from hcgl_torch.agents.steps import StepRule, as_step
 from hcgl_torch.rng import RunRNG
 
 ESTIMATORS = ("correct", "2018")
+#: per element: the running score G (kept as [R E, d] rows), the step index in the segment,
+#: the discount and sum_t rho_t of the segment
+ELEMENT_KEYS = ("g", "t", "disc", "s")
+#: the 2018 estimator's per-segment records (G_T, sum rho, T)
+SEGMENT_KEYS = ("seg_g", "seg_s", "seg_t")
 
 
-class GPOMDP(Agent):
+class GPOMDP(StateAgent):
     """GPOMDP policy gradient with a per-step baseline and a step rule on ``[W, std]``.
 
     :param policy: the Gaussian policy whose ``[W, std]`` is learned.
@@ -57,6 +61,10 @@ class GPOMDP(Agent):
     :param dtype: dtype of the parameters and accumulators (default: the environment's, float32 until
         the control graph sets it, :meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`).
     """
+
+    transition_keys = ("observation", "action", "reward", "last")
+    #: the masked reset pass leaves these out (the fixed layout's per-step table and batch sums)
+    buffer_keys = ("tab", "gen", "p", "used")
 
     def __init__(
         self,
@@ -76,167 +84,191 @@ class GPOMDP(Agent):
         self.policy = policy
         self.step = as_step(step)
         self.estimator = estimator
+        self.correct = estimator == "correct"
+        self.slot_keys = () if self.correct else SEGMENT_KEYS
         self.fit_partial = bool(fit_partial)
         self.dtype = dtype
-        self._ready = False
 
     # ------------------------------------------------------------------ set-up
     def _rebuild(self, dtype: torch.dtype) -> None:
         self.policy.build(self.runs, dtype)
 
+    def param_keys(self) -> dict[str, nn.Parameter]:
+        return {"W": self.policy.weights, "std": self.policy.std}
+
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
-        super().setup(obs_dim, action_dim, envs, rng)
         if action_dim != self.policy.action_dim:
             raise ValueError(f"GPOMDP: action_dim {action_dim} != policy's {self.policy.action_dim}")
-        self._ready = True
-        self.clear()
+        super().setup(obs_dim, action_dim, envs, rng)
 
-    def _device(self) -> torch.device:
-        return self.policy.weights.device
+    def init_state(self, envs: int) -> dict[str, Tensor]:
+        R, E, d, dt = self.runs, envs, self.policy.n_params, self.dtype
+        dev = self.policy.weights.device
+        # a Gaussian policy's noise is drawn for the emitting elements alone in the fixed layout
+        # (act_s): constants of the compiled cycle, the draw's shape and index hashes
+        self._noise_shape = None
+        if type(self.policy).sample is DiagonalGaussianPolicy.sample:
+            self._noise_shape = (R, E, self.policy.action_dim)
+            self._index_hashes = RunRNG.row_index_hashes(self._noise_shape)
+        st = {"g": torch.zeros(R * E, d, dtype=dt, device=dev), "t": torch.zeros(R * E, dtype=torch.int64, device=dev),
+              "disc": torch.ones(R * E, dtype=dt, device=dev), "s": torch.zeros(R * E, dtype=dt, device=dev),
+              "segments": torch.zeros(R, dtype=torch.int64, device=dev),
+              # step indices < used[r] hold data of run r's batch in the per-step sums
+              "used": torch.zeros(R, dtype=torch.int64, device=dev), "p": torch.zeros(R, d, dtype=dt, device=dev)}
+        if not self.correct:
+            st.update(seg_g=torch.zeros(R, 0, d, dtype=dt, device=dev), seg_s=torch.zeros(R, 0, dtype=dt, device=dev),
+                      seg_t=torch.zeros(R, 0, dtype=torch.int64, device=dev))
+        st.update(self._sums(self.layout).load([torch.zeros(R, 0, d, dtype=dt)] * self._k, st["used"], dt))
+        return st
 
-    def clear(self, runs: Tensor | None = None) -> None:
-        if not self._ready:
-            return
-        if runs is not None:  # those runs' in-flight segments and batch statistics only
-            runs = runs.reshape(self.runs).to(self._t.device)
-            in_flight = runs.unsqueeze(1).expand_as(self._t)
-            self._g.masked_fill_(in_flight.unsqueeze(-1), 0.0)
-            self._t.masked_fill_(in_flight, 0)
-            self._s.masked_fill_(in_flight, 0.0)
-            self._disc.masked_fill_(in_flight, 1.0)
-            self._reset_runs(runs, runs.nonzero().squeeze(-1))
-            return
-        R, E, d, dev, dt = self.runs, self.envs, self.policy.n_params, self._device(), self.dtype
-        self._g = torch.zeros(R, E, d, dtype=dt, device=dev)  # running score G per element
-        self._t = torch.zeros(R, E, dtype=torch.int64, device=dev)  # step index in the segment
-        self._disc = torch.ones(R, E, dtype=dt, device=dev)
-        self._s = torch.zeros(R, E, dtype=dt, device=dev)  # sum_t rho_t of the segment
-        self._segments = torch.zeros(R, dtype=torch.int64, device=dev)
-        # per run: step indices < _used hold data in A, B, C (what a fit reads and resets)
-        self._used = torch.zeros(R, dtype=torch.int64, device=dev)
-        self.sums = StepSums(R, d, 3 if self.estimator == "correct" else 2, dt, dev)  # A, B (, C)
-        self._p = torch.zeros(R, d, dtype=dt, device=dev)
-        self._cap = 0  # 2018: per-segment buffers
-        self._seg_g = torch.zeros(R, 0, d, dtype=dt, device=dev)
-        self._seg_s = torch.zeros(R, 0, dtype=dt, device=dev)
-        self._seg_t = torch.zeros(R, 0, dtype=torch.int64, device=dev)
+    def relayout(self, st: dict, layout: Layout) -> dict[str, Tensor]:
+        out = super().relayout(st, layout)
+        old, new = self._sums(self.layout), self._sums(layout)
+        if layout.steps != self.layout.steps:
+            arrays = old.dense(st)
+            for k in old.keys:
+                del out[k]
+            out.update(new.load(arrays, st["used"], self.dtype))
+        return out
 
-    # ------------------------------------------------------------------ protocol
-    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
-        active = None if mask is None else RunRNG.active_from(mask, self.runs)
-        return self.policy.sample(obs, self.rng, self.deterministic, active)
+    @property
+    def _k(self) -> int:
+        return 3 if self.correct else 2  # per-step sums: A_t, B_t (, C_t)
 
-    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
-        mask = as_mask(mask, self.runs, self.envs)
-        self._close(mask & (self._t > 0))  # an unfinished segment still counts
+    def _sums(self, layout: Layout):  # noqa: ANN202
+        return step_sums(layout, self.runs, self.policy.n_params, self._k)
 
-    def store(self, transition: TensorDict, mask: Tensor) -> None:
-        R, E = self.runs, self.envs
-        mask = as_mask(mask, R, E)
-        # only the rows of elements that stored a transition are touched (with a selector or
-        # an alarm-gated level, few of them per cycle), never the whole [R, E, d] state
-        rows = mask.reshape(-1).nonzero().squeeze(-1)
-        if rows.numel() == 0:
+    # ------------------------------------------------------------------ the agent, over st
+    def start_s(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> None:
+        self._close_segments(st, mask & (st["t"] > 0).reshape(mask.shape))  # an unfinished segment still counts
+
+    def act_s(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
+        """The policy's actions; in the fixed layout only the ``mask`` elements' noise is drawn
+        (the others' rows are the engine's to discard: for a Gaussian policy they are its mean)."""
+        policy = self.policy
+        if self.layout.fixed and not self.deterministic and self._noise_shape is not None:
+            mu = policy.mean(obs, st["W"])
+            # ship small H's high level emits on a few of its 500 elements per cycle; the float64
+            # Box-Muller of every element's noise was ~10% of the cycle's time
+            return normal_where(mu, mu, st["std"], mask, rng, self._noise_shape, self._index_hashes)
+        return policy.sample(obs, rng, self.deterministic, mask.any(1), weights=st["W"], std=st["std"])
+
+    def store_s(self, st: dict, tr: dict, mask: Tensor) -> None:
+        at = elements(self.layout, mask)  # only the rows of elements that store (growing layout)
+        if at.empty:
             return  # nothing stored (e.g. a reset pass)
-        run = torch.div(rows, E, rounding_mode="floor")
-        obs = transition["observation"].reshape(R * E, 1, -1).index_select(0, rows)
-        action = transition["action"].reshape(R * E, 1, -1).index_select(0, rows)
-        g = self.policy.grad_log_prob(obs, action, runs=run)[:, 0]  # [n, d]
-        r = transition_reward(transition, R, E).reshape(-1).index_select(0, rows).to(self.dtype)
-        g_all = self._g.view(R * E, -1)
-        g = g_all.index_select(0, rows) + g  # G_t of each stored element
-        g_all.index_copy_(0, rows, g)
-        t = self._t.view(-1).index_select(0, rows)
-        disc = self._disc.view(-1).index_select(0, rows)
+        d = self.policy.n_params
+        g = self.policy.grad_log_prob(at.take(tr["observation"]), at.take(tr["action"]), runs=at.runs,
+                                      weights=st["W"], std=st["std"]).reshape(-1, d)
+        r = at.take(tr["reward"]).reshape(-1).to(self.dtype)
+        G = at.get(st["g"]) + g  # G_t of each stored element
+        at.put(st, "g", G)
+        t, disc = at.get(st["t"]), at.get(st["disc"])
         rho = disc * r
-        g2 = g**2
-        correct = self.estimator == "correct"
-        self.sums.add(run, t, [rho.unsqueeze(-1) * g2, g2] + ([g] if correct else []))
-        if correct:
-            self._p.index_add_(0, run, g * rho.unsqueeze(-1))
-        self._s.view(-1).index_add_(0, rows, rho)
-        self._used.scatter_reduce_(0, run, t + 1, reduce="amax")
-        self._t.view(-1).index_add_(0, rows, torch.ones_like(t))
-        self._disc.view(-1).index_copy_(0, rows, disc * self.gamma)
-        self._close(mask & as_mask(transition["last"], R, E))
+        G2, r2 = G * G, rho.reshape(-1, 1)
+        self._sums(self.layout).add(st, at, t, [r2 * G2, G2] + ([G] if self.correct else []))
+        if self.correct:
+            st["p"] = at.add_to_runs(st["p"], G * r2)
+        at.put(st, "s", at.get(st["s"]) + rho)
+        st["used"] = at.max_to_runs(st["used"], t + 1)
+        at.put(st, "t", t + 1)
+        at.put(st, "disc", disc * self.gamma)
+        self._close_segments(st, mask & tr["last"].reshape(mask.shape))
+
+    def update_s(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        do = run_mask & (st["segments"] > 0)
+        grad = self._sums(self.layout).gradient(st, run_mask, do, self._rows_gradient)
+        W, std = st["W"], st["std"]
+        n_w, due, w, step = W[0].numel(), do.unsqueeze(-1), W.reshape(self.runs, -1), self.step(grad)
+        # each parameter updated on its own rather than sliced out of one concatenated result:
+        # AOTInductor returned such slices as wrong views (the same numbers)
+        out = {"W": torch.where(due, w + step[:, :n_w], w).reshape(W.shape).to(W.dtype),
+               "std": torch.where(due, std + step[:, n_w:], std).to(std.dtype)}
+        if not self.layout.fixed:
+            n = st["segments"].to(self.dtype)
+            out.update({"info/segments": torch.where(run_mask, n, torch.zeros_like(n)),
+                        "info/grad_norm": grad.norm(dim=-1)})
+        return out
+
+    def gradient(self) -> Tensor:
+        """The current batches' gradient estimates ``[R, d]`` (segments in flight not closed; zero
+        for a run without a segment)."""
+        st, every = self._open(), torch.ones(self.runs, dtype=torch.bool)
+        return self._sums(self.layout).gradient(st, every, st["segments"] > 0, self._rows_gradient)
+
+    def _rows_gradient(self, st: dict, rows: Tensor, sums: list[Tensor], live: Tensor | None, length: int) -> Tensor:
+        """The estimate ``[n, d]`` of the runs ``rows [n]`` from their per-step sums ``[n, length, d]``."""
+        a, b, *c = sums
+        base = a / b
+        base = torch.where(torch.isfinite(base) if live is None else live & torch.isfinite(base), base, 0.0)
+        segments = st["segments"].index_select(0, rows)
+        n = segments.clamp(min=1).to(base.dtype).unsqueeze(-1)
+        if c:
+            return (st["p"].index_select(0, rows) - (base * c[0]).sum(1)) / n
+        seg = {k: self.layout.slots_of(st[k]).index_select(0, rows) for k in SEGMENT_KEYS}
+        valid = torch.arange(seg["seg_g"].shape[1]).unsqueeze(0) < segments.unsqueeze(1)
+        cum = base.cumsum(1)  # cum[t] = sum_{k<=t} b_k
+        idx = (seg["seg_t"] - 1).clamp(0, length - 1).unsqueeze(-1).expand_as(seg["seg_g"])
+        inner = seg["seg_s"].unsqueeze(-1) - torch.gather(cum, 1, idx)
+        return torch.where(valid.unsqueeze(-1), seg["seg_g"] * inner, torch.zeros_like(seg["seg_g"])).sum(1) / n
+
+    def after_fit_s(self, st: dict, run_mask: Tensor) -> None:
+        self._drop_batches(st, run_mask)
+
+    def clear_s(self, st: dict, runs: Tensor) -> None:
+        at = elements(self.layout, runs.unsqueeze(1).expand(self.runs, self.envs))
+        if not at.empty:
+            for k, v in zip(ELEMENT_KEYS, (0.0, 0, 1.0, 0.0)):
+                at.fill(st, k, v)
+        self._drop_batches(st, runs)
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
-        run_mask = run_mask.reshape(self.runs).to(torch.bool).to(self._t.device)
-        if self.fit_partial:
-            self._close((self._t > 0) & run_mask.unsqueeze(1))  # cut segments restart
-        n = self._segments.to(self.dtype)
-        do = run_mask & (self._segments > 0)
-        # runs fit at different cycles: only the fitting runs' [T, d] statistics are read
-        rows = run_mask.nonzero().squeeze(-1)
-        grad = torch.zeros_like(self._p)
-        grad.index_copy_(0, rows, self.gradient(rows))
-        grad = torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
-        self.policy.set_flat(self.policy.get_flat() + self.step(grad), do)
-        info = {"segments": torch.where(run_mask, n, torch.zeros_like(n)), "grad_norm": grad.norm(dim=-1)}
-        self._reset_runs(run_mask, rows)
-        return info
-
-    def gradient(self, runs: Tensor | None = None) -> Tensor:
-        """The current batch's gradient estimate ``[R, d]`` (without closing segments).
-
-        :param runs: optional run indices ``[n]``; the estimate of those runs only, ``[n, d]``.
-        """
-        if runs is None:
-            runs = torch.arange(self.runs, device=self._p.device)
-        segments = self._segments.index_select(0, runs)
-        n = segments.to(self.dtype).unsqueeze(-1)
-        p = self._p.index_select(0, runs)
-        if runs.numel() == 0:
-            return torch.zeros_like(p)
-        used = int(self._used.index_select(0, runs).max())
-        if used == 0:
-            return torch.zeros_like(p)
-        a, b, *c = self.sums.dense(runs, used)  # [n, T, d] each
-        base = a.div_(b)
-        base.masked_fill_(~torch.isfinite(base), 0.0)
-        if c:
-            return (p - base.mul_(c[0]).sum(1)) / n
-        seg_g, seg_t = self._seg_g.index_select(0, runs), self._seg_t.index_select(0, runs)
-        valid = torch.arange(self._cap, device=n.device).unsqueeze(0) < segments.unsqueeze(1)
-        cum = base.cumsum_(1)  # cum[t] = sum_{k<=t} b_k
-        idx = (seg_t - 1).clamp(0, cum.shape[1] - 1).unsqueeze(-1).expand_as(seg_g)
-        inner = self._seg_s.index_select(0, runs).unsqueeze(-1) - torch.gather(cum, 1, idx)
-        terms = torch.where(valid.unsqueeze(-1), seg_g * inner, torch.zeros_like(seg_g))
-        return terms.sum(1) / n
+        if self.fit_partial:  # cut segments restart
+            st = self._open()
+            self._close_segments(st, (st["t"] > 0).reshape(self.runs, -1) & run_mask.reshape(self.runs, 1))
+            self._close(st)
+        return super().fit(run_mask)
 
     def parameter_norm(self) -> Tensor:
         return self.policy.get_flat().norm(dim=-1)
 
     # ------------------------------------------------------------------ helpers
-    def _close(self, end: Tensor) -> None:
+    def _close_segments(self, st: dict, end: Tensor) -> None:
         """End the segments of the elements in ``end [R, E]`` and restart their statistics."""
-        r_idx, e_idx = end.nonzero(as_tuple=True)
-        if r_idx.numel() == 0:
+        at = elements(self.layout, end)
+        if at.empty:
             return
-        if self.estimator == "2018":  # keep (G_T, sum rho, T) per segment
-            k = end.sum(1)
-            need = int((self._segments + k).max())
-            if need > self._cap:
-                new = max(need, 2 * self._cap, 8)
-                pad = new - self._cap
-                self._seg_g = grow_slots(self._seg_g, pad)
-                self._seg_s = grow_slots(self._seg_s, pad)
-                self._seg_t = grow_slots(self._seg_t, pad)
-                self._cap = new
-            pos = self._segments.unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
-            p = pos[r_idx, e_idx]
-            self._seg_g[r_idx, p] = self._g[r_idx, e_idx]
-            self._seg_s[r_idx, p] = self._s[r_idx, e_idx]
-            self._seg_t[r_idx, p] = self._t[r_idx, e_idx]
-        self._segments = self._segments + end.sum(1)
-        self._g[r_idx, e_idx] = 0.0
-        self._t[r_idx, e_idx] = 0
-        self._s[r_idx, e_idx] = 0.0
-        self._disc[r_idx, e_idx] = 1.0
+        if not self.correct:  # keep (G_T, sum rho, T) per segment
+            self._record(st, end)
+        st["segments"] = st["segments"] + end.sum(1)
+        for k, v in zip(ELEMENT_KEYS, (0.0, 0, 1.0, 0.0)):
+            at.fill(st, k, v)
 
-    def _reset_runs(self, run_mask: Tensor, rows: Tensor) -> None:
-        """Clear the batch statistics of the runs in ``run_mask`` (``rows``: their indices)."""
-        self.sums.drop(rows)
-        self._p.index_fill_(0, rows, 0.0)
-        self._used.index_fill_(0, rows, 0)
-        self._segments = torch.where(run_mask, torch.zeros_like(self._segments), self._segments)
+    def _record(self, st: dict, end: Tensor) -> None:
+        """Write ``(G, sum rho, t)`` of the elements in ``end`` at their runs' next segment slots."""
+        pos = st["segments"].unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
+        values = dict(zip(SEGMENT_KEYS, (st["g"], st["s"], st["t"])))
+        if self.layout.fixed:
+            slots = self.layout.slots
+            st["overflow"] = st["overflow"] | (end & (pos >= slots)).any()
+            slot = torch.where(end, pos.clamp(max=slots - 1), slots)  # slot N: discarded
+            # not in place: the reset pass (a torch.cond branch, which may not write into its
+            # inputs) closes segments too
+            for k, v in values.items():
+                st[k] = put_slots(st[k], slot, end, v)
+            return
+        cap, need = st["seg_s"].shape[1], int((st["segments"] + end.sum(1)).max())
+        if need > cap:
+            for k in SEGMENT_KEYS:
+                st[k] = grow_slots(st[k], max(need, 2 * cap, 8) - cap)
+        r_idx, e_idx = end.nonzero(as_tuple=True)
+        p, flat = pos[r_idx, e_idx], r_idx * end.shape[1] + e_idx
+        for k, v in values.items():
+            st[k][r_idx, p] = v[flat]
+
+    def _drop_batches(self, st: dict, runs: Tensor) -> None:
+        """Clear the batch statistics of the runs in ``runs [R]``."""
+        self._sums(self.layout).drop(st, runs)
+        st["p"] = st["p"].masked_fill(runs.unsqueeze(-1), 0.0)
+        st["used"] = st["used"].masked_fill(runs, 0)
+        st["segments"] = st["segments"].masked_fill(runs, 0)

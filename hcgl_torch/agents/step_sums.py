@@ -1,26 +1,227 @@
-"""Per-run, per-step-index sums kept only for the step indices each run's batch reached.
+"""GPOMDP's statistics in the two layouts of :class:`~hcgl_torch.agents.state.Layout`: one interface.
 
-GPOMDP's baseline needs, per run r and step index t of its current batch, sums of ``d``
-numbers (``A_t``, ``B_t``, ``C_t``). A dense ``[R, T, d]`` array must be as long as the
-longest segment of *any* run, and with E > 1 elements some run always has a segment in
-flight, so it never shrinks: on ship big Ghavamzadeh (d = 751, horizon 5000) one long
-sub-episode made every run's array that long (100 runs: gigabytes per array).
+The agent (:class:`~hcgl_torch.agents.gpomdp.GPOMDP`) writes its formulas once; what it
+reads and writes goes through two small objects chosen by the layout:
 
-Here the numbers live in pool rows ``[M, d]`` (one pool per sum), found through a table
-``rows [R, T]`` of row numbers (0: no row; pool row 0 stays zero). A store takes rows for the
-(run, step) pairs that have none; a fit hands the fitting runs' rows back (zeroed) for reuse.
-The pool holds ``sum_r used_r`` rows, not ``R max_r used_r``. Values are added with the same
-``index_put_`` in the same order as into a dense array, so every sum is bitwise the same.
+* the **elements** a store or a segment end touches (:func:`elements`): in the growing layout
+  their rows, gathered (``nonzero``) and written back by index; in the fixed one every
+  element, written with ``torch.where`` (no host sync);
+* the **per-step sums** ``A_t, B_t, C_t`` of each run's batch (:func:`step_sums`):
+
+  - ``Layout(steps=None)``: :class:`StepSums`, pool rows ``[M, d]`` (one pool per sum) found
+    through a table ``rows [R, T]`` (0: no row; pool row 0 stays zero). A store takes rows for
+    the (run, step) pairs that have none, a fit hands the fitting runs' rows back (zeroed).
+    The pool holds ``sum_r used_r`` rows, not ``R max_r used_r``: a dense ``[R, T, d]`` array
+    must be as long as the longest segment of any run, and with E > 1 some run always has a
+    segment in flight (ship big Ghavamzadeh, d = 751, horizon 5000: gigabytes per array).
+    Values are added with the same ``index_put_`` in the same order as into a dense array.
+  - ``Layout(steps=T)``: one table ``tab [R, T, k d + 1]`` of columns ``[A_t | B_t | C_t | tag]``,
+    written in place. Row (r, t) is in run r's batch iff its tag is the run's generation
+    ``gen[r]``; a fit or a clear advances the generation (no pass over T x d numbers; a
+    functional update copied the 50 x 5000 x 403 table of flat ship small every cycle). A fit
+    reads the first :data:`SHORT_STEPS` step indices when every fitting run's batch is that
+    short, and only the fitting runs' rows when at most
+    :data:`~hcgl_torch.agents.state.FIT_ROWS` fit.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
-from hcgl_torch.agents.black_box import grow_slots
+from hcgl_torch.agents.state import FIT_ROWS, Layout, grow_slots, pick_rows, put_rows, run_if
+
+#: a fixed-layout fit reads this many step indices of the table when no fitting run's batch is longer
+SHORT_STEPS = 256
 
 
+# ---------------------------------------------------------------------- the elements
+class Gathered:
+    """The elements of ``mask [R, E]``, growing layout: their rows of the flat ``[R E, ...]``
+    state, gathered; writes go to those rows in place."""
+
+    def __init__(self, mask: Tensor) -> None:
+        self.rows = mask.reshape(-1).nonzero().squeeze(-1)
+        self.run = torch.div(self.rows, mask.shape[1], rounding_mode="floor")
+        self.empty = self.rows.numel() == 0
+        self.runs = self.run  # the policy's rows use these runs' parameters
+
+    def take(self, x: Tensor) -> Tensor:
+        """A transition entry ``[R, E, ...]`` as the policy's ``[n, 1, ...]`` rows."""
+        return x.reshape(-1, 1, *x.shape[2:]).index_select(0, self.rows)
+
+    def get(self, x: Tensor) -> Tensor:
+        return x.index_select(0, self.rows)
+
+    def put(self, st: dict, key: str, value: Tensor) -> None:
+        st[key].index_copy_(0, self.rows, value)
+
+    def fill(self, st: dict, key: str, value: float) -> None:
+        st[key].index_fill_(0, self.rows, value)
+
+    def add_to_runs(self, x: Tensor, value: Tensor) -> Tensor:
+        return x.index_add_(0, self.run, value)
+
+    def max_to_runs(self, x: Tensor, value: Tensor) -> Tensor:
+        return x.scatter_reduce_(0, self.run, value, reduce="amax")
+
+
+class Every:
+    """The elements of ``mask [R, E]``, fixed layout: all rows, the others' left as they were."""
+
+    empty, runs = False, None
+
+    def __init__(self, mask: Tensor) -> None:
+        self.mask, self.flat = mask, mask.reshape(-1)
+        self.run = torch.arange(mask.shape[0]).repeat_interleave(mask.shape[1])  # each element's run
+
+    def keep(self, x: Tensor) -> Tensor:
+        return self.flat.reshape(-1, *([1] * (x.dim() - 1)))
+
+    def take(self, x: Tensor) -> Tensor:
+        return x
+
+    def get(self, x: Tensor) -> Tensor:
+        return x
+
+    def put(self, st: dict, key: str, value: Tensor) -> None:
+        st[key] = torch.where(self.keep(value), value, st[key])
+
+    def fill(self, st: dict, key: str, value: float) -> None:
+        st[key] = st[key].masked_fill(self.keep(st[key]), value)
+
+    def add_to_runs(self, x: Tensor, value: Tensor) -> Tensor:
+        # added element by element, in the growing layout's order (index_add)
+        return x.index_add(0, self.run, torch.where(self.keep(value), value, 0.0))
+
+    def max_to_runs(self, x: Tensor, value: Tensor) -> Tensor:
+        return torch.maximum(x, torch.where(self.flat, value, 0).reshape(x.shape[0], -1).amax(1))
+
+
+def elements(layout: Layout, mask: Tensor) -> Gathered | Every:
+    """The elements of ``mask [R, E]`` as ``layout`` reads and writes them."""
+    return Every(mask) if layout.fixed else Gathered(mask)
+
+
+# ---------------------------------------------------------------------- the per-step sums
+#: ``rows_gradient(st, rows [n], sums, live, length) -> [n, d]``: the estimate of the runs
+#: ``rows`` from their sums ``[n, length, d]`` (``live [n, length, 1]``: the rows of their
+#: batches, ``None`` where every other row is zero)
+RowsGradient = Callable[[dict, Tensor, list, "Tensor | None", int], Tensor]
+
+
+class RowSums:
+    """The per-step sums of ``Layout(steps=None)``: ``st["sums"]``, a :class:`StepSums`."""
+
+    keys = ("sums",)
+
+    def __init__(self, runs: int, d: int, k: int) -> None:
+        self.runs, self.d, self.k = runs, d, k
+
+    def load(self, arrays: list[Tensor], used: Tensor, dtype: torch.dtype) -> dict:
+        """The state entries holding dense ``arrays[i] [R, T, d]`` (zero past ``used``)."""
+        sums = StepSums(self.runs, self.d, self.k, dtype, used.device)
+        if arrays[0].shape[1]:
+            sums.load(arrays, used)
+        return {"sums": sums}
+
+    def dense(self, st: dict) -> list[Tensor]:
+        return st["sums"].dense(torch.arange(self.runs), int(st["used"].max()))
+
+    def add(self, st: dict, at: Gathered, t: Tensor, columns: list[Tensor]) -> None:
+        st["sums"].add(at.run, t, columns)
+
+    def gradient(self, st: dict, run_mask: Tensor, do: Tensor, rows_gradient: RowsGradient) -> Tensor:
+        """The estimate ``[R, d]`` of the runs in ``do`` (zero elsewhere), computed on the rows of
+        ``run_mask`` up to their longest batch."""
+        rows = run_mask.nonzero().squeeze(-1)
+        grad = torch.zeros_like(st["p"])
+        used = int(st["used"].index_select(0, rows).max()) if rows.numel() else 0
+        if used:
+            grad.index_copy_(0, rows, rows_gradient(st, rows, st["sums"].dense(rows, used), None, used))
+        return torch.where(do.unsqueeze(-1), grad, torch.zeros_like(grad))
+
+    def drop(self, st: dict, runs: Tensor) -> None:
+        st["sums"].drop(runs.nonzero().squeeze(-1))
+
+
+class TableSums:
+    """The per-step sums of ``Layout(steps=T)``: ``st["tab"] [R, T, k d + 1]`` and ``st["gen"] [R]``."""
+
+    keys = ("tab", "gen")
+
+    def __init__(self, runs: int, d: int, k: int, steps: int) -> None:
+        self.runs, self.d, self.k, self.steps = runs, d, k, steps
+
+    def load(self, arrays: list[Tensor], used: Tensor, dtype: torch.dtype) -> dict:
+        d, have = self.d, min(arrays[0].shape[1], self.steps)
+        tab = torch.zeros(self.runs, self.steps, self.k * d + 1, dtype=dtype)  # all tags 0: generation 0
+        for i, x in enumerate(arrays):
+            tab[:, :have, i * d:(i + 1) * d] = x[:, :have]
+        return {"tab": tab, "gen": torch.zeros(self.runs, dtype=dtype)}
+
+    def dense(self, st: dict) -> list[Tensor]:
+        d, tab = self.d, st["tab"][:, :int(st["used"].max())]
+        live = (tab[..., -1] == st["gen"].unsqueeze(1)).unsqueeze(-1)
+        return [torch.where(live, tab[..., i * d:(i + 1) * d], 0.0) for i in range(self.k)]
+
+    def add(self, st: dict, at: Every, t: Tensor, columns: list[Tensor]) -> None:
+        """Add ``columns`` (``[R E, d]`` each) of the elements ``at`` to the rows ``(run, t)``, in
+        place: the stale rows first become zeros of the current batch (every element's row:
+        for those that store nothing that changes no value a fit reads)."""
+        st["overflow"] = st["overflow"] | (at.flat & (t >= self.steps)).any()
+        d, tab, run, t = self.d, st["tab"], at.run, t.clamp(max=self.steps - 1)
+        tag = st["gen"].index_select(0, run)
+        row = tab[run, t]
+        # column by column, not one concatenated row: AOTInductor computed a concatenation's
+        # inputs once per column
+        tab.index_put_((run, t), torch.where((row[:, -1] == tag).unsqueeze(-1), row, 0.0))
+        tab.index_put_((run, t, torch.full_like(t, len(columns) * d)), tag)
+        span = torch.arange(d)
+        for i, c in enumerate(columns):
+            tab.index_put_((run.unsqueeze(1), t.unsqueeze(1), span + i * d), torch.where(at.keep(c), c, 0.0),
+                           accumulate=True)
+
+    def gradient(self, st: dict, run_mask: Tensor, do: Tensor, rows_gradient: RowsGradient) -> Tensor:
+        """The estimate ``[R, d]`` of the runs in ``do`` (zero elsewhere): their rows alone where
+        at most FIT_ROWS fit, the first SHORT_STEPS step indices where their batches are that short."""
+        R, k = self.runs, min(FIT_ROWS, self.runs)
+        used = torch.where(do, st["used"], 0).amax()
+
+        def rows_of(st: dict, rows: Tensor, length: int) -> Tensor:
+            tab = st["tab"][:, :length].index_select(0, rows)
+            live = (tab[..., -1] == st["gen"].index_select(0, rows).unsqueeze(1)).unsqueeze(-1)
+            sums = [tab[..., i * self.d:(i + 1) * self.d] for i in range(self.k)]
+            return rows_gradient(st, rows, sums, live, length)
+
+        def on_rows(st: dict, rows: Tensor, used: Tensor) -> Tensor:
+            if self.steps <= SHORT_STEPS:
+                return rows_of(st, rows, self.steps)
+            return run_if(used <= SHORT_STEPS, lambda st, rows: rows_of(st, rows, SHORT_STEPS),
+                          lambda st, rows: rows_of(st, rows, self.steps), (st, rows))
+
+        def every(st: dict, do: Tensor, used: Tensor) -> Tensor:
+            return torch.where(do.unsqueeze(-1), on_rows(st, torch.arange(R), used), 0.0)
+
+        def few(st: dict, do: Tensor, used: Tensor) -> Tensor:
+            pick, rows = pick_rows(do, k, R)
+            grad = on_rows(st, rows, used)
+            return put_rows(torch.zeros(R, self.d, dtype=grad.dtype), pick, grad)
+
+        return run_if(do.sum() > k, every, few, (st, do, used))
+
+    def drop(self, st: dict, runs: Tensor) -> None:
+        st["gen"] = st["gen"] + runs.to(st["gen"].dtype)
+
+
+def step_sums(layout: Layout, runs: int, d: int, k: int) -> RowSums | TableSums:
+    """``k`` per-step sums of ``d`` numbers per run as ``layout`` keeps them."""
+    return RowSums(runs, d, k) if layout.steps is None else TableSums(runs, d, k, layout.steps)
+
+
+# ---------------------------------------------------------------------- the growing layout's pool rows
 class StepSums:
     """``k`` sums of ``d`` numbers per (run, step index), stored as pool rows.
 

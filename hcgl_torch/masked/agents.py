@@ -4,14 +4,11 @@ The masked engine (:mod:`hcgl_torch.masked.engine`) keeps every tensor an agent 
 its own state dict ``st`` and calls the agent on the whole ``[R, E]`` batch every cycle, with
 masks where the Runner gathers rows (``nonzero``) or skips calls (``mask.any()``).
 
-* An agent in the one agent form (:class:`~hcgl_torch.agents.state.StateAgent`: PGPE, RWR,
-  REPS and their subclasses) runs as it is: :class:`StateAgentAdapter` calls its own methods
-  with its layout fixed (``N + 1`` slots per run, ``N`` the most segments a fit batch can hold).
-* GPOMDP has a masked version of its own (:mod:`hcgl_torch.masked.gpomdp`): its per-step sums
-  ``A_t, B_t, C_t`` are one ``[R, T, k d + 1]`` table from the start, with ``T`` the longest
-  possible segment (the block's horizon, at most the env's), written in place and reset by
-  generation tags, and the 2018 estimator's per-segment records are ``N + 1`` slots per run
-  kept as ``[R (N + 1), d]`` rows (:func:`put_slots`).
+* An agent in the one agent form (:class:`~hcgl_torch.agents.state.StateAgent`: GPOMDP, PGPE,
+  RWR, REPS and their subclasses) runs as it is: :class:`StateAgentAdapter` calls its own methods
+  with its layout fixed (``N + 1`` slots per run, ``N`` the most segments a fit batch can hold;
+  GPOMDP's per-step sums a ``[R, T, k d + 1]`` table, ``T`` the block's horizon:
+  :mod:`~hcgl_torch.agents.step_sums`).
 * A fit is computed on cycles where some run is due (``torch.cond`` when compiled, a host
   branch eagerly: :func:`run_if`) and applied where the run is due (``torch.where``).
 
@@ -26,7 +23,6 @@ import torch
 from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
-from hcgl_torch.agents.gpomdp import GPOMDP
 from hcgl_torch.agents.state import (
     FIT_ROWS,
     START_DRAWS,
@@ -185,14 +181,8 @@ class StateAgentAdapter(MaskedAgent):
 
 def masked_agent(agent: Agent, envs: int, steps: int, segments: int) -> MaskedAgent:
     """The masked protocol of ``agent``, or a ``NotImplementedError`` naming what is missing."""
-    from hcgl_torch.masked.gpomdp import MaskedGPOMDP  # it builds on MaskedAgent
-
     if isinstance(agent, StateAgent):
         return StateAgentAdapter(agent, envs, steps, segments)
-    # the exact class: a subclass may change what its parent's masked twin computes
-    if type(agent) is GPOMDP:
-        return MaskedGPOMDP(agent, envs, steps, segments)
-    sub = ", a subclass of GPOMDP" if isinstance(agent, GPOMDP) else ""
-    raise NotImplementedError(f"the masked engine runs agents written over engine-owned state "
-                              f"(hcgl_torch.agents.state.StateAgent: PGPE, RWR, REPS and their subclasses) "
-                              f"and GPOMDP; not {type(agent).__name__}{sub}")
+    raise NotImplementedError(f"the masked engine has no masked version of the agent {type(agent).__name__}: it "
+                              f"runs agents written over engine-owned state (hcgl_torch.agents.state.StateAgent: "
+                              f"GPOMDP, PGPE, RWR, REPS and their subclasses)")
