@@ -3,8 +3,8 @@
 What a user composes and runs, by role: blocks (:class:`FunctionBlock`, the dynamical systems
 :class:`SampleHold`, :class:`Integrator` and :class:`PID`, :class:`RewardAccumulator`,
 :class:`Selector`, :class:`LearningBlock`, and :class:`Block` to write one's own), the
-:class:`ControlGraph` that wires them, the engines that run it (:class:`Runner`,
-:class:`MaskedRunner`) and the recipe harness (:class:`Experiment`). Agents are in
+:class:`ControlGraph` that wires them, the :class:`Runner` that runs it (event driven, or
+compiled with ``compile="aot"``) and the recipe harness (:class:`Experiment`). Agents are in
 :mod:`hcgl_torch.agents`; helpers stay importable from their modules (``hcgl_torch.rng``,
 ``hcgl_torch.blocks.base.Cycle``, ...).
 """
@@ -22,7 +22,6 @@ from hcgl_torch.blocks import (
 )
 from hcgl_torch.experiment import Experiment, ExperimentConfig
 from hcgl_torch.graph import ControlGraph
-from hcgl_torch.masked import MaskedRunner
 from hcgl_torch.runner import EpisodeStats, Runner
 
 __version__ = "0.1.0"
@@ -33,7 +32,7 @@ __all__ = [
     # graph
     "ControlGraph", "GraphError",
     # engines
-    "EpisodeStats", "MaskedRunner", "Runner",
+    "EpisodeStats", "Runner",
     # experiments
     "Experiment", "ExperimentConfig",
 ]

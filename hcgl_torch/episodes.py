@@ -10,8 +10,35 @@ them on cycles where no episode ends.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
+
+
+@dataclass
+class Phase:
+    """One learn (``learning=True``) or evaluate call: ``episodes`` per run."""
+
+    learning: bool
+    episodes: int
+
+
+@dataclass
+class EpisodeStats:
+    """Per-run results of a learn/evaluate call (all ``[R]``).
+
+    ``J``: mean discounted return (env gamma) of the counted episodes; ``L``: mean length;
+    ``episodes``: episodes counted; ``steps``: env steps taken by live elements;
+    ``busy_cycles``: cycles in which the run had a live element (the call's length had the
+    run not waited for the others).
+    """
+
+    J: Tensor
+    L: Tensor
+    episodes: Tensor
+    steps: Tensor
+    busy_cycles: Tensor | None = None
 
 
 def add_ended(ended: Tensor, ret: Tensor, length: Tensor, sum_j: Tensor, sum_l: Tensor,

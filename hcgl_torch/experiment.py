@@ -131,7 +131,7 @@ class Experiment:
     own (:meth:`~hcgl_torch.runner.Runner.run_epochs`) between checkpoints, which are then
     written every K epochs (and each epoch's wall clock is the K epochs' share).
     ``config.options["engine"] = "masked"`` runs the learn / evaluate calls on the masked
-    engine (:class:`~hcgl_torch.masked.MaskedRunner`; not with async epochs and a ``before_epoch``
+    engine (:class:`~hcgl_torch.runner.Runner` with ``compile`` set; not with async epochs and a ``before_epoch``
     hook).
     """
 
@@ -156,21 +156,16 @@ class Experiment:
             raise ValueError(f"engine must be 'runner' or 'masked', got {engine!r}")
         runner_kw = {"rounds": bool(config.options.get("rounds", False))}
         if engine == "masked":
-            from hcgl_torch.masked import MaskedRunner
-
-            MaskedRunner.check_supported(env, graph)
+            Runner.check_supported(env, graph)
             if self.async_epochs and before_epoch is not None:
                 raise ValueError("the masked engine runs async epochs without before_epoch hooks (use the runner "
                                  "engine, or no async_epochs)")
-            backend = config.options.get("masked_compile", "aot") if config.options.get("compile", True) else False
-            runner_kw["compile"] = backend
+            runner_kw["compile"] = config.options.get("masked_compile", "aot") if config.options.get("compile", True) \
+                else "eager"
             reset_pass = config.options.get("masked_reset_pass", "when-needed")
             if reset_pass not in ("when-needed", "every-cycle"):
                 raise ValueError(f"masked_reset_pass must be 'when-needed' or 'every-cycle', got {reset_pass!r}")
             runner_kw["skip_idle_resets"] = reset_pass == "when-needed"
-            runner_cls = MaskedRunner
-        else:
-            runner_cls = Runner
         if run_dir is None:
             self.dir = new_run_dir(config.out, f"{config.experiment}_{config.setting}")
             self.resumed = False
@@ -181,7 +176,7 @@ class Experiment:
         if self.resumed:  # before the runner opens a TensorBoard file in the folder
             self._check_same_config()
             self._checkpoint = load_checkpoint(self.dir / "checkpoint.pt")
-        self.runner = runner_cls(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True, **runner_kw)
+        self.runner = Runner(env, graph, seed=config.seed, log_dir=self.dir, log_per_run=True, **runner_kw)
         self.metrics: list[tuple[int, int, float, float]] = []
         self.epoch_seconds: list[float] = []
 

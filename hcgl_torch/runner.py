@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -11,12 +10,15 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from hcgl_torch.env_attrs import env_attribute
-from hcgl_torch.episodes import add_ended, episode_starts
+from hcgl_torch.episodes import EpisodeStats, Phase, add_ended, episode_starts
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import LEARNING, LIVE, Frame
+from hcgl_torch.masked.engine import MaskedEngine
 from hcgl_torch.run_logging import learn_snapshot, log_eval, log_fits, log_learn
 
 DONE = ("done",)
+#: the Runner's execution modes (``compile=``)
+COMPILE_MODES = (None, "aot", "dynamo", "eager")
 REWARD_KEY = ("reward",)
 
 
@@ -25,32 +27,7 @@ Progress = Callable[[int, int], None]
 EpochHook = Callable[[int, ControlGraph, Tensor], None]
 
 
-@dataclass
-class Phase:
-    """One learn (``learning=True``) or evaluate call: ``episodes`` per run."""
-
-    learning: bool
-    episodes: int
-
-
-@dataclass
-class EpisodeStats:
-    """Per-run results of a learn/evaluate call (all ``[R]``).
-
-    ``J``: mean discounted return (env gamma) of the counted episodes; ``L``: mean length;
-    ``episodes``: episodes counted; ``steps``: env steps taken by live elements;
-    ``busy_cycles``: cycles in which the run had a live element (the call's length had the
-    run not waited for the others).
-    """
-
-    J: Tensor
-    L: Tensor
-    episodes: Tensor
-    steps: Tensor
-    busy_cycles: Tensor | None = None
-
-
-class Runner:
+class Runner(MaskedEngine):
     """Drives ``graph`` on ``env`` with batch ``[R, E]`` (or ``[E]``/``[]``: R = 1).
 
     Each :meth:`learn` / :meth:`evaluate` call resets every environment, drops partial fit
@@ -87,6 +64,14 @@ class Runner:
         starts its next episode at once; fit batches then fill with whichever episodes end
         first (short ones, e.g. falls). Evaluation never waits. No effect for E = 1.
 
+    compile:
+        ``None`` (default): the event-driven cycle above, eager. ``"aot"`` / ``"dynamo"``:
+        the whole cycle as one masked, sync-free function compiled ahead of time
+        (AOTInductor) or with ``torch.compile``; ``"eager"``: that masked cycle uncompiled
+        (debugging). The same semantics and random numbers, results to float rounding; see
+        :class:`~hcgl_torch.masked.engine.MaskedEngine` for what it runs (and refuses, with a
+        clear error, at construction) and for ``slack`` and ``skip_idle_resets``, its options.
+
     Attributes
     ----------
     progress:
@@ -98,7 +83,13 @@ class Runner:
     progress_every: int = 200
 
     def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
-                 log_dir: str | Path | None = None, log_per_run: bool = False, rounds: bool = False) -> None:
+                 log_dir: str | Path | None = None, log_per_run: bool = False, rounds: bool = False, *,
+                 compile: str | None = None, slack: int = 0, skip_idle_resets: bool = True) -> None:
+        if compile not in COMPILE_MODES:
+            raise ValueError(f"Runner: compile must be one of {COMPILE_MODES}, got {compile!r}")
+        if compile is not None:
+            self.check_supported(env, graph)
+        self.compile = compile
         self.env, self.graph = env, graph
         self.rounds = bool(rounds)
         # the toolkit's batched envs step and partially reset without TorchRL's generic
@@ -124,6 +115,8 @@ class Runner:
         self.total_cycles = 0  # control cycles (each steps the whole batch)
         # per run: cycles in which it had a live element, summed over calls (its own length)
         self.run_cycles = torch.zeros(self.runs, dtype=torch.int64)
+        if compile is not None:
+            self._init_masked(compile, slack, skip_idle_resets)
 
     # ------------------------------------------------------------------ public
     def learn(self, n_episodes: int, callback: Callback | None = None) -> EpisodeStats:
@@ -165,6 +158,9 @@ class Runner:
         learning elements). Agents must act stochastically in evaluation (the
         ``deterministic`` flag is shared by all runs).
         """
+        if self.compile is not None and before_epoch is not None:
+            raise NotImplementedError("Runner.run_epochs: before_epoch hooks need compile=None (on the compiled "
+                                      "path a run's hook would come after its first reset pass of the epoch)")
         phases, tags = [], []
         for e in epochs:
             if e > 0:
@@ -206,7 +202,13 @@ class Runner:
         self.epoch += 1
 
     # ------------------------------------------------------------------ loop
-    def _run_phases(self, phases: list[Phase], callback: Callback | None = None,
+    def _run_phases(self, phases: list[Phase], callback: Callback | None = None, on_start=None,  # noqa: ANN001
+                    on_end=None) -> list[EpisodeStats]:  # noqa: ANN001
+        if self.compile is not None:
+            return self._masked_run_phases(phases, callback, on_start, on_end)
+        return self._event_run_phases(phases, callback, on_start, on_end)
+
+    def _event_run_phases(self, phases: list[Phase], callback: Callback | None = None,
                     on_start: Callable[[int, Tensor], None] | None = None,
                     on_end: Callable[[int, Tensor], None] | None = None) -> list[EpisodeStats]:
         """Every run goes through ``phases`` in order, each at its own pace (see

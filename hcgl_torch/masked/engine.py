@@ -1,7 +1,8 @@
 """The masked engine: a whole control cycle as one sync-free function, compiled once.
 
-:class:`MaskedRunner` runs the same control cycle as :class:`~hcgl_torch.runner.Runner`
-(``docs/semantics.md``) with another execution model. The Runner is event driven: each
+:class:`~hcgl_torch.runner.Runner` with ``compile`` set (:class:`MaskedEngine`, its compiled
+path) runs the same control cycle as with ``compile=None`` (``docs/semantics.md``) with another
+execution model. ``compile=None`` is event driven: each
 cycle asks the host 5-8 times which elements act, fit, end or reset, and runs only those
 parts, as ~540 small eager ops. Here every event is a mask: one cycle (env step, graph
 pass, episode bookkeeping, masked partial reset, reset pass) touches every element with
@@ -24,13 +25,16 @@ machines' would; compare runs within one engine.
 
 What it supports (refused with a clear error otherwise): envs with a pure step
 (``BatchedEnv._pure_transition``: ShipSteering, Segway); function and dynamical blocks and
-reward accumulators; learning blocks with GPOMDP, PGPE, RWR or REPS agents (episode- or step-count fit
+reward accumulators; learning blocks whose agent is in the one agent form
+(:class:`~hcgl_torch.agents.state.StateAgent`: PGPE, RWR, REPS) or GPOMDP (episode- or step-count fit
 triggers, frozen runs); :meth:`learn`, :meth:`evaluate` and :meth:`run_epochs` (runs at their
 own pace: a run moves on to its next phase inside the cycle; without ``before_epoch``
 hooks). A call with a per-cycle callback (e.g. recording trajectories) runs on the Runner's
-event-driven path, with the same semantics. Learning rounds (``rounds=True``) follow the
-Runner's rule: a learning run's next round starts when none of its elements is in an
-episode. Not (yet): selectors, the other agents.
+event-driven path, with the same semantics, unless the callback has a masked form
+(``masked_state`` and ``masked_step``: :meth:`MaskedEngine._masked_run_phases`), which runs
+inside the cycle. Learning rounds (``rounds=True``) follow the Runner's rule: a learning
+run's next round starts when none of its elements is in an episode. Not (yet): selectors,
+the other agents.
 """
 
 from __future__ import annotations
@@ -42,29 +46,32 @@ from torch import Tensor
 
 from hcgl_torch.blocks.base import GraphError
 from hcgl_torch.blocks.learning import LearningBlock
+from hcgl_torch.blocks.selector import Selector
 from hcgl_torch.compiling import keep_freed_memory, maybe_compile
 from hcgl_torch.env_attrs import env_attribute
+from hcgl_torch.episodes import EpisodeStats, Phase
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import key_str
 from hcgl_torch.masked.agents import masked_agent
 from hcgl_torch.masked.aot import AOTCycle
 from hcgl_torch.masked.cycle import SUMS, MaskedCycle
 from hcgl_torch.masked.learning import MaskedLearning
-from hcgl_torch.runner import EpisodeStats, Phase, Runner
 
 
-class MaskedRunner(MaskedCycle, Runner):
-    """A :class:`~hcgl_torch.runner.Runner` whose learn / evaluate calls run masked.
+class MaskedEngine(MaskedCycle):
+    """The compiled path of :class:`~hcgl_torch.runner.Runner` (``compile`` set): its learn /
+    evaluate / run_epochs calls run the masked cycle. A base class of the Runner, so that
+    both paths share one object's graph, env, counters and logging.
 
-    Parameters are the Runner's, plus:
+    The Runner's options of this path (keyword-only):
 
     compile:
         ``"aot"``: compile the cycle ahead of time with AOTInductor (:mod:`hcgl_torch.masked.aot`;
         one package per variant, kept on disk, ~1-2 min to compile each; block, agent and env
         attributes other than the learning and frozen flags are fixed at a runner's first
-        call); ``True`` / ``"dynamo"``: ``torch.compile`` (one graph per variant, guarded;
-        slower per cycle); ``False``: the same masked cycle eagerly, which is slower than the
-        Runner (it computes every element every cycle).
+        call); ``"dynamo"``: ``torch.compile`` (one graph per variant, guarded; slower per
+        cycle); ``"eager"``: the same masked cycle uncompiled (debugging and tests), which is
+        slower than ``compile=None`` (it computes every element every cycle).
     slack:
         extra slots per run in the fit buffers beyond ``episodes_per_fit + E`` (a fit batch
         can end up to E sub-episodes past its trigger in one cycle).
@@ -83,23 +90,17 @@ class MaskedRunner(MaskedCycle, Runner):
     #: ``None``: where the reset pass is not behind a cond (``skip_idle_resets=False``)
     write_in_place: bool | None = None
 
-    def __init__(self, env, graph: ControlGraph, gamma: float | None = None, seed: int = 0,
-                 log_dir=None, log_per_run: bool = False, rounds: bool = False,  # noqa: ANN001
-                 compile: bool | str = "aot", slack: int = 0, skip_idle_resets: bool = True) -> None:
-        self.check_supported(env, graph)
-        super().__init__(env, graph, gamma, seed, log_dir, log_per_run, rounds)
+    def _init_masked(self, compile: str, slack: int, skip_idle_resets: bool) -> None:
+        """Set up the compiled path (called by the Runner's ``__init__``)."""
         self.slack = int(slack)
         self.skip_idle_resets = bool(skip_idle_resets)
         self._multi_phase = False  # set per call: runs move on to later phases inside the cycle
-        if compile not in (True, False, "dynamo", "aot"):
-            raise ValueError(f"MaskedRunner: compile must be True, False, 'dynamo' or 'aot', got {compile!r}")
-        self.compile = compile if isinstance(compile, str) else ("dynamo" if compile else False)
-        if self.compile:
+        if compile != "eager":
             keep_freed_memory()  # the compiled cycle's outputs are new tensors every cycle
-        self._cycle_fn: Callable = maybe_compile(self._masked_cycle, bool(self.compile), reraise=(GraphError,))
+        self._cycle_fn: Callable = maybe_compile(self._masked_cycle, compile != "eager", reraise=(GraphError,))
         self._aot: AOTCycle | None = None
         self._call_variant: tuple = ()  # _variant() of the current call (fixed within a call)
-        if self.compile == "aot":
+        if compile == "aot":
             aot = self._aot = AOTCycle(self._masked_cycle, reraise=(GraphError,), fallback=self._cycle_fn)
             self._cycle_fn = lambda S: aot(S, self._call_variant)
 
@@ -118,39 +119,40 @@ class MaskedRunner(MaskedCycle, Runner):
     def check_supported(env, graph: ControlGraph) -> None:  # noqa: ANN001
         """Raise ``NotImplementedError`` naming the env, block or agent the engine cannot run."""
         if not env_attribute(env, "has_pure_step", False):
-            raise NotImplementedError(f"MaskedRunner: {type(env).__name__} has no pure step "
+            raise NotImplementedError(f"Runner(compile=...): {type(env).__name__} has no pure step "
                                       "(BatchedEnv._pure_transition)")
         for b in graph.all_blocks:
-            if not (b.sync_free or isinstance(b, LearningBlock)):
-                raise NotImplementedError(f"MaskedRunner: block '{b.name}' ({type(b).__name__}) has no masked "
-                                          "evaluation (function, dynamical, accumulator and learning blocks do)")
+            if not (b.sync_free or isinstance(b, (LearningBlock, Selector))):
+                raise NotImplementedError(f"Runner(compile=...): block '{b.name}' ({type(b).__name__}) has no masked "
+                                          "evaluation (function, dynamical, accumulator, selector and learning "
+                                          "blocks do)")
             if isinstance(b, LearningBlock):
                 try:
                     masked_agent(b.agent, 1, 1, 1)
                 except NotImplementedError as e:
-                    raise NotImplementedError(f"MaskedRunner: block '{b.name}': {e}") from None
+                    raise NotImplementedError(f"Runner(compile=...): block '{b.name}': {e}") from None
 
     # ------------------------------------------------------------------ calls
-    def run_epochs(self, epochs, episodes: int, eval_episodes: int, before_epoch=None,  # noqa: ANN001
-                   callback=None) -> list[EpisodeStats]:  # noqa: ANN001
-        """:meth:`Runner.run_epochs <hcgl_torch.runner.Runner.run_epochs>`, masked: a run moves
-        on to its next phase inside the compiled cycle. Not with ``before_epoch`` (the hook
-        would run after the run's first reset pass of the epoch, not before)."""
-        if before_epoch is not None:
-            raise NotImplementedError("MaskedRunner.run_epochs: before_epoch hooks are not supported "
-                                      "(use Runner, or learn / evaluate per epoch)")
-        return super().run_epochs(epochs, episodes, eval_episodes, None, callback)
-
-    def _run_phases(self, phases: list[Phase], callback=None, on_start=None, on_end=None) -> list[EpisodeStats]:  # noqa: ANN001
+    def _masked_run_phases(self, phases: list[Phase], callback=None, on_start=None, on_end=None) -> list[EpisodeStats]:  # noqa: ANN001
         """:meth:`Runner._run_phases <hcgl_torch.runner.Runner._run_phases>`, masked. The
         cycle moves the runs whose phase ended on (their sums saved and zeroed, the next
         phase's episodes started, the fit counters and partial batches dropped, before the
         reset pass); on the host, after that cycle, their sums are filed, ``on_end`` called
         (it sees the blocks' counters and the agents' parameters, not their fit statistics:
         :meth:`~hcgl_torch.masked.learning.MaskedLearning.lend`) and their logged returns
-        zeroed. ``on_start`` is only called for phase 0 (:meth:`run_epochs` refuses hooks)."""
-        if callback is not None:  # a callback sees every cycle's data: the event-driven path has it
-            return super()._run_phases(phases, callback, on_start, on_end)
+        zeroed. ``on_start`` is only called for phase 0 (the Runner refuses ``before_epoch``
+        hooks on this path).
+
+        A ``callback`` with a masked form runs inside the cycle: ``callback.masked_state()``
+        (a dict of tensors, taken at the call's start) and ``callback.masked_step(hook, run,
+        blocks)``, a traced function called every cycle after the episode bookkeeping and
+        before the reset pass, where the Runner calls ``callback(td)``: ``hook`` is that dict,
+        ``run`` the engine's per-run entries (``counts``: the episodes ended in the current
+        phase, ``learning``), ``blocks`` the blocks' states (an agent's under ``"agent"``),
+        whose entries it may rebind. Any other callback runs the call on the Runner's path."""
+        hook = getattr(callback, "masked_step", None)
+        if callback is not None and hook is None:  # it sees every cycle's data: the event-driven path has it
+            return self._event_run_phases(phases, callback, on_start, on_end)
         if any(ph.episodes < 1 for ph in phases):
             raise ValueError(f"every learn/evaluate call needs n_episodes >= 1, got {[ph.episodes for ph in phases]}")
         env, graph, R, P = self.env, self.graph, self.runs, len(phases)
@@ -179,13 +181,16 @@ class MaskedRunner(MaskedCycle, Runner):
         # stores and fits it skips. The keys are there either way: the compiled cycles' guards
         # read them.
         self._multi_phase = P > 1
-        self._call_variant = self._variant()
+        self._hook = hook
+        self._call_variant = (*self._variant(), type(callback).__qualname__ if hook else None)
         if self._aot is not None:
             in_place = self.write_in_place
             self._aot.write_in_place = not self.skip_idle_resets if in_place is None else bool(in_place)
         run["learning"] = torch.full(batch, phases[0].learning)
         run["next_learning"] = learning_of[phase + 1]
         S = {"graph": self.state, "env": env.pure_state(), "action": td.get(graph.action_key), "run": run}
+        if hook is not None:
+            S["hook"] = callback.masked_state()
         out = {k: torch.zeros(P, R, dtype=dt) for k, dt in SUMS.items()}
         ended_before, total = 0, R * sum(ph.episodes for ph in phases)
         try:
@@ -255,12 +260,19 @@ class MaskedRunner(MaskedCycle, Runner):
             m = MaskedLearning(b, masked_agent(b.agent, envs, steps, trigger + envs + self.slack))
             m.enter(self.state["blocks"][b.name])
             out.append(m)
+        for s in self._selectors():
+            self.state["blocks"][s.name]["bad_index"] = torch.zeros((), dtype=torch.bool)
         return out
+
+    def _selectors(self) -> list[Selector]:
+        return [b for b in self.graph.all_blocks if isinstance(b, Selector)]
 
     def _exit(self, S: dict, masked: list[MaskedLearning]) -> None:
         """Hand the state back to the blocks, agents and env (also after an error)."""
         for m in masked:
             m.exit(S["graph"]["blocks"][m.block.name])
+        for s in self._selectors():
+            S["graph"]["blocks"][s.name].pop("bad_index", None)
         self.env.load_pure_state(S["env"])
 
     def _raise(self, S: dict, masked: list[MaskedLearning], bad_action: bool) -> None:
@@ -270,8 +282,12 @@ class MaskedRunner(MaskedCycle, Runner):
             if bool(st["nan"]):
                 raise GraphError(f"block '{m.block.name}' produced a NaN action for key '{key_str(m.block.out_key)}'")
             if bool(st["agent"]["overflow"]):
-                raise RuntimeError(f"MaskedRunner: block '{m.block.name}': a fit batch outgrew its {m.agent.slots} "
-                                   f"slots or a segment its {m.agent.steps} steps (raise slack=)")
+                raise RuntimeError(f"Runner(compile=...): block '{m.block.name}': a fit batch outgrew its "
+                                   f"{m.agent.slots} slots or a segment its {m.agent.steps} steps (raise slack=)")
+        for s in self._selectors():
+            if bool(S["graph"]["blocks"][s.name]["bad_index"]):
+                raise GraphError(f"selector '{s.name}': index key '{key_str(s.index_key)}' has a value outside "
+                                 f"[0, {len(s.chains)})")
         if bad_action:
             writer = graph._writer[graph.action_key].name
             raise GraphError(f"block '{writer}' wrote a non-finite (NaN/inf) action to '{key_str(graph.action_key)}'")
