@@ -85,6 +85,7 @@ class GPOMDP(StateAgent):
         self.step = as_step(step)
         self.estimator = estimator
         self.correct = estimator == "correct"
+        self._k = 3 if self.correct else 2  # per-step sums: A_t, B_t (, C_t)
         self.slot_keys = () if self.correct else SEGMENT_KEYS
         self.fit_partial = bool(fit_partial)
         self.dtype = dtype
@@ -130,10 +131,6 @@ class GPOMDP(StateAgent):
                 del out[k]
             out.update(new.load(arrays, st["used"], self.dtype))
         return out
-
-    @property
-    def _k(self) -> int:
-        return 3 if self.correct else 2  # per-step sums: A_t, B_t (, C_t)
 
     def _sums(self, layout: Layout):  # noqa: ANN202
         return step_sums(layout, self.runs, self.policy.n_params, self._k)

@@ -26,8 +26,6 @@ reads and writes goes through two small objects chosen by the layout:
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 from torch import Tensor
 
@@ -45,8 +43,7 @@ class Gathered:
     def __init__(self, mask: Tensor) -> None:
         self.rows = mask.reshape(-1).nonzero().squeeze(-1)
         self.run = torch.div(self.rows, mask.shape[1], rounding_mode="floor")
-        self.empty = self.rows.numel() == 0
-        self.runs = self.run  # the policy's rows use these runs' parameters
+        self.empty, self.runs = self.rows.numel() == 0, self.run  # runs: whose parameters the policy's rows use
 
     def take(self, x: Tensor) -> Tensor:
         """A transition entry ``[R, E, ...]`` as the policy's ``[n, 1, ...]`` rows."""
@@ -106,11 +103,6 @@ def elements(layout: Layout, mask: Tensor) -> Gathered | Every:
 
 
 # ---------------------------------------------------------------------- the per-step sums
-#: ``rows_gradient(st, rows [n], sums, live, length) -> [n, d]``: the estimate of the runs
-#: ``rows`` from their sums ``[n, length, d]`` (``live [n, length, 1]``: the rows of their
-#: batches, ``None`` where every other row is zero)
-RowsGradient = Callable[[dict, Tensor, list, "Tensor | None", int], Tensor]
-
 
 class RowSums:
     """The per-step sums of ``Layout(steps=None)``: ``st["sums"]``, a :class:`StepSums`."""
@@ -123,8 +115,7 @@ class RowSums:
     def load(self, arrays: list[Tensor], used: Tensor, dtype: torch.dtype) -> dict:
         """The state entries holding dense ``arrays[i] [R, T, d]`` (zero past ``used``)."""
         sums = StepSums(self.runs, self.d, self.k, dtype, used.device)
-        if arrays[0].shape[1]:
-            sums.load(arrays, used)
+        sums.load(arrays, used)
         return {"sums": sums}
 
     def dense(self, st: dict) -> list[Tensor]:
@@ -133,9 +124,10 @@ class RowSums:
     def add(self, st: dict, at: Gathered, t: Tensor, columns: list[Tensor]) -> None:
         st["sums"].add(at.run, t, columns)
 
-    def gradient(self, st: dict, run_mask: Tensor, do: Tensor, rows_gradient: RowsGradient) -> Tensor:
-        """The estimate ``[R, d]`` of the runs in ``do`` (zero elsewhere), computed on the rows of
-        ``run_mask`` up to their longest batch."""
+    def gradient(self, st: dict, run_mask: Tensor, do: Tensor, rows_gradient) -> Tensor:  # noqa: ANN001
+        """The estimate ``[R, d]`` of the runs in ``do`` (zero elsewhere): ``rows_gradient(st, rows,
+        sums, live, length)`` on the rows of ``run_mask`` and their sums ``[n, length, d]`` up to
+        their longest batch (``live``: ``None``, the sums are zero off the batches)."""
         rows = run_mask.nonzero().squeeze(-1)
         grad = torch.zeros_like(st["p"])
         used = int(st["used"].index_select(0, rows).max()) if rows.numel() else 0
@@ -184,9 +176,10 @@ class TableSums:
             tab.index_put_((run.unsqueeze(1), t.unsqueeze(1), span + i * d), torch.where(at.keep(c), c, 0.0),
                            accumulate=True)
 
-    def gradient(self, st: dict, run_mask: Tensor, do: Tensor, rows_gradient: RowsGradient) -> Tensor:
-        """The estimate ``[R, d]`` of the runs in ``do`` (zero elsewhere): their rows alone where
-        at most FIT_ROWS fit, the first SHORT_STEPS step indices where their batches are that short."""
+    def gradient(self, st: dict, run_mask: Tensor, do: Tensor, rows_gradient) -> Tensor:  # noqa: ANN001
+        """As :meth:`RowSums.gradient` (``live [n, length, 1]``: the rows of the batches): on the
+        rows of ``do`` alone where at most FIT_ROWS fit, on the first SHORT_STEPS step indices
+        where their batches are that short."""
         R, k = self.runs, min(FIT_ROWS, self.runs)
         used = torch.where(do, st["used"], 0).amax()
 
