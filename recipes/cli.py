@@ -101,8 +101,9 @@ class RecipeParser(OneLineErrors):
     envs_by_setting: dict[str, int] | None = None
     settings: list[str] = []
     experiment: str = ""
-    #: ``--async-epochs auto`` on the masked engine (``cli_defaults.auto_async_epochs``)
-    fast_async_epochs: int = 0
+    #: ``--async-epochs auto`` on the masked engine (``cli_defaults.auto_async_epochs``); or a
+    #: function of the setting's arguments giving it
+    fast_async_epochs: int | Callable[[argparse.Namespace], int] = 0
 
     def __init__(self, *args, **kwargs) -> None:
         # no abbreviations: run_in_workers rewrites options by their full names
@@ -128,7 +129,8 @@ class RecipeParser(OneLineErrors):
         """The engine and ``--async-epochs`` that ``auto`` gives ``setting``."""
         one = self.for_setting(ns, setting)
         engine = auto_engine(one, self.masked_refusal)
-        return engine, auto_async_epochs(one, engine, self.fast_async_epochs)
+        k = self.fast_async_epochs
+        return engine, auto_async_epochs(one, engine, k(one) if callable(k) else k)
 
     def parse_args(self, args=None, namespace=None):  # type: ignore[override]
         unset = object()

@@ -36,8 +36,10 @@ def make_parser() -> argparse.ArgumentParser:
                         help="the env's and agents' float dtype (default per setting: float64 for ghavamzadeh, "
                              "whose low levels read tiles, as the original; float32 for H_GPOMDP_PGPE)")
     parser.scope("heading", lambda a: a.setting == "ghavamzadeh", "--setting ghavamzadeh")
-    parser.masked_support(lambda a: "its selector and Q(lambda) high level run on the Runner only"
-                       if a.setting == "ghavamzadeh" else None)
+    parser.masked_support(lambda a: None)  # both graphs run on the masked engine (--engine auto picks it)
+    # ghavamzadeh's epsilon schedule is a before_epoch hook, which the masked engine cannot run
+    # with async epochs: its runs go in step there
+    parser.fast_async_epochs = lambda a: 0 if a.setting == "ghavamzadeh" else 10
     return parser
 
 
@@ -164,7 +166,11 @@ class EpsilonSchedule:
     """epsilon = 0.1 for the first ``hold_epochs`` learning epochs, then divided by 1.01 every
     50 learning episodes, per run. Derived from each run's epoch number and the episodes it
     finished in its current learning epoch, so a resumed run gets the same schedule, and runs
-    may be in different epochs (``--async-epochs``)."""
+    may be in different epochs (``--async-epochs``, on the Runner).
+
+    Called after every learning cycle (the Runner's callback); on the masked engine its masked
+    form (:meth:`masked_state`, :meth:`masked_step`) computes the same epsilon inside the cycle,
+    from the episodes each run ended in the learn call (one learn call per epoch)."""
 
     def __init__(self, runs: int, episodes_per_epoch: int, hold_epochs: int = 5) -> None:
         self.runs, self.per_epoch, self.hold_epochs = runs, episodes_per_epoch, hold_epochs
@@ -190,9 +196,23 @@ class EpsilonSchedule:
             self.in_epoch += ended.sum(-1)
             self._apply()
 
+    __call__ = on_cycle
+
     def _apply(self) -> None:
-        episodes = torch.where(self.decaying, self.base + torch.clamp(self.in_epoch, max=self.per_epoch), 0)
-        self.q.epsilon = 0.1 / 1.01 ** torch.div(episodes, 50, rounding_mode="floor").double()
+        self.q.epsilon = self._epsilon(self.decaying, self.base, self.in_epoch)
+
+    def _epsilon(self, decaying: torch.Tensor, base: torch.Tensor, in_epoch: torch.Tensor) -> torch.Tensor:
+        episodes = torch.where(decaying, base + torch.clamp(in_epoch, max=self.per_epoch), 0)
+        return 0.1 / 1.01 ** torch.div(episodes, 50, rounding_mode="floor").double()
+
+    def masked_state(self) -> dict[str, torch.Tensor]:
+        """What :meth:`masked_step` reads, for one masked learn call (after :meth:`before_epoch`)."""
+        return {"base": self.base.clone(), "decaying": self.decaying.clone()}
+
+    def masked_step(self, hook: dict, run: dict, blocks: dict) -> None:
+        """:meth:`on_cycle` inside the masked engine's cycle: ``run["counts"]`` holds the
+        episodes each run ended in this learn call, which is this epoch's ``in_epoch``."""
+        blocks["high"]["agent"]["epsilon"] = self._epsilon(hook["decaying"], hook["base"], run["counts"])
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -215,7 +235,7 @@ def main(argv: list[str] | None = None) -> None:
     config = config_from_args("ship_big", args, dtype=args.dtype, gpomdp_estimator=args.gpomdp_estimator,
                               accumulator_mode=args.accumulator_mode, heading=args.heading)
     run_experiment(parser, args, config, env, graph, before_epoch=schedule.before_epoch if schedule else None,
-                   learn_callback=schedule.on_cycle if schedule else None, trajectories=draw_trajectories,
+                   learn_callback=schedule, trajectories=draw_trajectories,
                    j_range=J_RANGE)
 
 

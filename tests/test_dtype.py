@@ -63,7 +63,7 @@ def _segway(setting: str, dtype: torch.dtype) -> tuple:
 GRAPHS = {
     "small_H": (_small, "H_GPOMDP_PGPE", True), "small_GPOMDP": (_small, "GPOMDP", True),
     "small_PGPE": (_small, "PGPE", True), "small_REPS": (_small, "REPS", True), "small_RWR": (_small, "RWR", True),
-    "big_H": (_big, "H_GPOMDP_PGPE", True), "big_ghavamzadeh": (_big, "ghavamzadeh", False),
+    "big_H": (_big, "H_GPOMDP_PGPE", True), "big_ghavamzadeh": (_big, "ghavamzadeh", True),
     "segway_H_RWR_RWR": (_segway, "H_RWR_RWR", True), "segway_H_REPS_RWR": (_segway, "H_REPS_RWR", True),
     "segway_REPS": (_segway, "REPS", True), "segway_RWR": (_segway, "RWR", True),
 }

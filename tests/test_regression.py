@@ -47,10 +47,10 @@ CASES = {
 }
 # how many learning blocks only collect at these budgets (the others fit in every run)
 NO_FIT = {("ship_steering_big", "H_GPOMDP_PGPE"): 1, ("ship_steering_big", "ghavamzadeh"): 2}
-# Ghavamzadeh's selector and Q(lambda) run on the Runner only; the long eager masked runs are slow tests
-SLOW_MASKED = {("ship_steering_big", "H_GPOMDP_PGPE"), ("segway", "H_RWR_RWR"), ("segway", "H_REPS_RWR")}
-MASKED = [pytest.param(case, marks=[pytest.mark.slow] if case in SLOW_MASKED else [])
-          for case in CASES if case[1] != "ghavamzadeh"]
+# the long eager masked runs are slow tests
+SLOW_MASKED = {("ship_steering_big", "H_GPOMDP_PGPE"), ("ship_steering_big", "ghavamzadeh"), ("segway", "H_RWR_RWR"),
+               ("segway", "H_REPS_RWR")}
+MASKED = [pytest.param(case, marks=[pytest.mark.slow] if case in SLOW_MASKED else []) for case in CASES]
 RECORD = os.environ.get("HCGL_RECORD_REGRESSION") == "1"
 
 

@@ -24,20 +24,38 @@ Trace rules:
   cycle, after the fit), so the decay is applied lazily there, with the updated Q.
 
 Traces reset at :meth:`QLambda.start_episode`.
+
+Written once over the state dict ``st`` (:class:`~hcgl_torch.agents.state.StateAgent`), so the
+Runner and the masked engine run the same formulas. Q only changes at its run's fits, so
+``a*`` is taken when a transition is stored (``st["a_star"]``) and the trace update after the
+fit (:meth:`QLambda.after_fit_s`) reads it there. The layouts differ in the traces only:
+
+* growing (the Runner): ``st["traces"] [R, E, S, A]``, rows gathered and written back for the
+  elements that act (``nonzero``), as always;
+* fixed (the masked engine): a trace row is ``c * T`` where its entries' ``tag`` equal the
+  element's generation ``gen`` and 0 elsewhere. A decay scales ``c`` (``[R E]``), a reset
+  advances ``gen``, a replacing trace writes one entry of ``T`` and ``tag`` in place (row
+  ``R E`` takes the writes of the elements that write nothing). So no cycle touches the
+  ``[R E, S A]`` tables but for the few rows a fit reads (:func:`_fit_rows`).
 """
 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
 from torch import Tensor, nn
 
-from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.black_box import as_mask, transition_reward
 from hcgl_torch.agents.policies import EpsilonGreedy
+from hcgl_torch.agents.state import Layout, StateAgent, pick_rows, run_if
 from hcgl_torch.rng import RunRNG
 
 TRACE_RULES = ("reference", "watkins")
+#: fixed layout: a fit reads only the rows of the fitting elements when at most this many
+#: fit in a cycle (then at most :data:`MORE_ROWS`, then all)
+FEW_ROWS = 32
+MORE_ROWS = 256
+#: fixed layout: a trace scale below this (after ~6,700 decays by 0.9) would overflow ``1 / c``
+TINY_SCALE = 1e-280
 
 
 def _index(x: Tensor) -> Tensor:
@@ -46,7 +64,7 @@ def _index(x: Tensor) -> Tensor:
     return x.long() if not torch.is_floating_point(x) else torch.round(x).long()
 
 
-class QLambda(Agent):
+class QLambda(StateAgent):
     """Tabular Q(lambda).
 
     :param n_states: number of states S.
@@ -61,6 +79,9 @@ class QLambda(Agent):
     :param dtype: dtype of Q, traces and returned actions (default: the environment's, float32 until
         the control graph sets it, :meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`).
     """
+
+    transition_keys = ("observation", "action", "reward", "next_observation", "absorbing")
+    buffer_keys = ("has", "s", "a", "r", "s_next", "absorbing", "a_star", "T", "tag")
 
     def __init__(
         self,
@@ -88,120 +109,260 @@ class QLambda(Agent):
 
     @property
     def epsilon(self) -> float | Tensor:
-        """Exploration probability of the epsilon-greedy policy (float or ``[R]``)."""
-        return self.policy.epsilon
+        """Exploration probability of the epsilon-greedy policy (float or ``[R]``; once set up,
+        the ``[R]`` float64 values it acts with, which a masked engine call may have moved)."""
+        return self.state["epsilon"] if self.state else self.policy.epsilon
 
     @epsilon.setter
     def epsilon(self, value: float | Tensor) -> None:
         self.policy.epsilon = value
+        if self.state:
+            self.state["epsilon"] = self._epsilon_of(value)
+
+    def _epsilon_of(self, value: float | Tensor) -> Tensor:
+        """``[R]`` float64: the values the policy compares its uniform draws with."""
+        return torch.as_tensor(value, dtype=torch.float64).expand(self.runs).clone()
+
+    @property
+    def traces(self) -> Tensor:
+        """The eligibility traces ``[R, E, S, A]`` (between engine calls)."""
+        return self.state["traces"]
 
     # ------------------------------------------------------------------ set-up
     def _rebuild(self, dtype: torch.dtype) -> None:
         q = torch.full((self.runs, self.n_states, self.n_actions), self.q_init, dtype=dtype)
         self.q = nn.Parameter(q, requires_grad=False)
 
+    def param_keys(self) -> dict[str, nn.Parameter]:
+        return {"q": self.q}
+
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
-        super().setup(obs_dim, action_dim, envs, rng)
         if obs_dim != 1 or action_dim != 1:
             raise ValueError("QLambda: observations and actions are single indices ([R, E, 1])")
-        R, E, dev = self.runs, envs, self.q.device
-        self.traces = torch.zeros(R, E, self.n_states, self.n_actions, dtype=self.dtype, device=dev)
-        self._decay_pending = torch.zeros(R, E, dtype=torch.bool, device=dev)
+        super().setup(obs_dim, action_dim, envs, rng)
+
+    def init_state(self, envs: int) -> dict[str, Tensor]:
+        R, E, dev, i64 = self.runs, envs, self.q.device, torch.int64
         self._decay = torch.tensor(self.gamma * self.lambda_, dtype=self.dtype, device=dev)
-        self.clear()
+        return {"traces": torch.zeros(R, E, self.n_states, self.n_actions, dtype=self.dtype, device=dev),
+                "decay_pending": torch.zeros(R, E, dtype=torch.bool, device=dev),
+                "has": torch.zeros(R, E, dtype=torch.bool, device=dev),
+                "s": torch.zeros(R, E, dtype=i64, device=dev), "a": torch.zeros(R, E, dtype=i64, device=dev),
+                "r": torch.zeros(R, E, dtype=self.dtype, device=dev),
+                "s_next": torch.zeros(R, E, dtype=i64, device=dev),
+                "absorbing": torch.zeros(R, E, dtype=torch.bool, device=dev),
+                "a_star": torch.zeros(R, E, dtype=i64, device=dev),
+                "epsilon": self._epsilon_of(self.policy.epsilon)}
 
-    def clear(self, runs: Tensor | None = None) -> None:
-        if self.envs is None:
-            return
-        if runs is not None:  # those runs' pending transitions and traces only
-            el = runs.reshape(self.runs, 1).to(self._has.device).expand_as(self._has)
-            for buf in (self._has, self._s, self._a, self._r, self._s_next, self._absorbing, self._decay_pending):
-                buf.masked_fill_(el, 0)
-            self.traces.masked_fill_(el.reshape(*el.shape, 1, 1), 0.0)
-            return
-        R, E, dev = self.runs, self.envs, self.q.device
-        self._has = torch.zeros(R, E, dtype=torch.bool, device=dev)
-        self._s = torch.zeros(R, E, dtype=torch.int64, device=dev)
-        self._a = torch.zeros(R, E, dtype=torch.int64, device=dev)
-        self._r = torch.zeros(R, E, dtype=self.dtype, device=dev)
-        self._s_next = torch.zeros(R, E, dtype=torch.int64, device=dev)
-        self._absorbing = torch.zeros(R, E, dtype=torch.bool, device=dev)
-        self.traces.zero_()
-        self._decay_pending.zero_()
+    def relayout(self, st: dict, layout: Layout) -> dict[str, Tensor]:
+        """The traces as ``c * T`` with generation tags (fixed) or dense (growing)."""
+        out = dict(st)
+        n, sa = self.runs * self.envs, self.n_states * self.n_actions
+        if layout.fixed and not self.layout.fixed:
+            dense = out.pop("traces").reshape(n, sa).to(torch.float64)
+            out["T"] = torch.cat([dense, dense.new_zeros(1, sa)])
+            out["tag"] = torch.zeros(n + 1, sa, dtype=torch.int32)
+            out["gen"] = torch.zeros(n, dtype=torch.int32)
+            out["c"] = torch.ones(n, dtype=torch.float64)
+        elif self.layout.fixed and not layout.fixed:
+            T, tag, gen, c = out.pop("T"), out.pop("tag"), out.pop("gen"), out.pop("c")
+            dense = torch.where(tag[:n] == gen.unsqueeze(1), c.unsqueeze(1) * T[:n], 0.0)
+            out["traces"] = dense.to(self.dtype).reshape(self.runs, self.envs, self.n_states, self.n_actions)
+        return out
 
-    # ------------------------------------------------------------------ protocol
-    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
-        mask = as_mask(mask, self.runs, self.envs)
-        rows = mask.reshape(-1).nonzero().squeeze(-1)
-        if rows.numel():
-            self._trace_rows().index_fill_(0, rows, 0.0)
-        self._decay_pending = self._decay_pending & ~mask
-
-    def _trace_rows(self) -> Tensor:
+    # ------------------------------------------------------------------ traces (the layout's part)
+    def _trace_rows(self, st: dict) -> Tensor:
         """The traces as ``[R * E, S * A]`` (a view): per-cycle updates touch only the rows
         of the few elements whose option ended, never the whole ``[R, E, S, A]`` array."""
-        return self.traces.view(self.runs * self.envs, self.n_states * self.n_actions)
+        return st["traces"].view(self.runs * self.envs, self.n_states * self.n_actions)
 
-    def _values(self, s: Tensor) -> Tensor:
+    def _rows_of(self, st: dict, rows: Tensor) -> Tensor:
+        """The trace rows ``[k, S * A]`` of elements ``rows`` (fixed layout: ``c * T`` where tagged)."""
+        if not self.layout.fixed:
+            return self._trace_rows(st).index_select(0, rows)
+        live = st["tag"][rows] == st["gen"][rows].unsqueeze(1)
+        return torch.where(live, st["c"][rows].unsqueeze(1) * st["T"][rows], 0.0).to(self.dtype)
+
+    def _reset_traces(self, st: dict, mask: Tensor) -> None:
+        """Zero the traces of the elements in ``mask [R, E]``."""
+        if self.layout.fixed:
+            flat = mask.reshape(-1)
+            st["gen"] = st["gen"] + flat.to(torch.int32)
+            st["c"] = st["c"].masked_fill(flat, 1.0)
+            return
+        rows = mask.reshape(-1).nonzero().squeeze(-1)
+        if rows.numel():
+            self._trace_rows(st).index_fill_(0, rows, 0.0)
+
+    def _scale_fixed(self, st: dict, mask: Tensor, factor: Tensor) -> None:
+        """Fixed layout: the traces of the elements in ``mask [n]`` times ``factor [n]`` (0: reset)."""
+        zero = mask & (factor == 0)
+        st["c"] = torch.where(mask, st["c"] * factor.to(torch.float64), st["c"]).masked_fill(zero, 1.0)
+        st["gen"] = st["gen"] + zero.to(torch.int32)
+        st["overflow"] = st["overflow"] | (st["c"] < TINY_SCALE).any()
+
+    # ------------------------------------------------------------------ protocol
+    def start_s(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> None:
+        self._reset_traces(st, mask)
+        st["decay_pending"] = st["decay_pending"] & ~mask
+
+    def _values(self, q: Tensor, s: Tensor) -> Tensor:
         """``Q[r, s[r, e], :]`` ``[R, E, A]``."""
-        return torch.gather(self.q.detach(), 1, s.unsqueeze(-1).expand(*s.shape, self.n_actions))
+        return torch.gather(q, 1, s.unsqueeze(-1).expand(*s.shape, self.n_actions))
 
-    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
+    def act_s(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
         s = _index(obs).to(self.q.device)
-        q = self._values(s)
-        eps = 0.0 if self.deterministic else None
-        active = None if mask is None else RunRNG.active_from(mask, self.runs)
-        a = self.policy.sample(q, self.rng, eps, active).to(self.q.device)
-        rows = self._decay_pending.reshape(-1).nonzero().squeeze(-1)
-        if rows.numel():  # Watkins: the next action decides the decay
-            greedy = torch.gather(q, -1, a.unsqueeze(-1))[..., 0] == q.max(-1).values
-            factor = torch.where(greedy, self._decay, torch.zeros_like(self._decay)).reshape(-1)[rows]
-            traces = self._trace_rows()
-            traces.index_copy_(0, rows, traces.index_select(0, rows) * factor.unsqueeze(-1))
-            self._decay_pending = torch.zeros_like(self._decay_pending)
+        q = self._values(st["q"], s)
+        eps = 0.0 if self.deterministic else st["epsilon"]
+        a = self.policy.sample(q, rng, eps, RunRNG.active_from(mask, self.runs)).to(self.q.device)
+        if self.trace_rule == "watkins":  # the next action decides the decay
+            self._decay_on_greedy(st, q, a, mask)
         return a.to(self.dtype).unsqueeze(-1)
 
-    def store(self, transition: TensorDict, mask: Tensor) -> None:
+    def _decay_on_greedy(self, st: dict, q: Tensor, a: Tensor, mask: Tensor) -> None:
+        pending = st["decay_pending"]
+        greedy = torch.gather(q, -1, a.unsqueeze(-1))[..., 0] == q.max(-1).values
+        factor = torch.where(greedy, self._decay, torch.zeros_like(self._decay)).reshape(-1)
+        if self.layout.fixed:
+            # the Runner acts only on passes where some element of the batch emits (and then
+            # decays every pending trace); the masked engine calls act on every pass
+            due = mask.any()
+            self._scale_fixed(st, pending.reshape(-1) & due, factor)
+            st["decay_pending"] = pending & ~due
+        else:
+            rows = pending.reshape(-1).nonzero().squeeze(-1)
+            if not rows.numel():
+                return
+            traces = self._trace_rows(st)
+            traces.index_copy_(0, rows, traces.index_select(0, rows) * factor[rows].unsqueeze(-1))
+            st["decay_pending"] = torch.zeros_like(pending)
+
+    def store_s(self, st: dict, tr: dict, mask: Tensor) -> None:
         R, E = self.runs, self.envs
         mask = as_mask(mask, R, E).to(self.q.device)
-        self._s = torch.where(mask, _index(transition["observation"]).to(self.q.device), self._s)
-        self._a = torch.where(mask, _index(transition["action"]).to(self.q.device), self._a)
-        self._r = torch.where(mask, transition_reward(transition, R, E).to(self.dtype), self._r)
-        self._s_next = torch.where(
-            mask, _index(transition["next_observation"]).to(self.q.device), self._s_next
-        )
-        self._absorbing = torch.where(mask, as_mask(transition["absorbing"], R, E), self._absorbing)
-        self._has = self._has | mask
+        s_next = _index(tr["next_observation"]).to(self.q.device)
+        st["s"] = torch.where(mask, _index(tr["observation"]).to(self.q.device), st["s"])
+        st["a"] = torch.where(mask, _index(tr["action"]).to(self.q.device), st["a"])
+        st["r"] = torch.where(mask, transition_reward(tr, R, E).to(self.dtype), st["r"])
+        st["s_next"] = torch.where(mask, s_next, st["s_next"])
+        st["absorbing"] = torch.where(mask, as_mask(tr["absorbing"], R, E), st["absorbing"])
+        # Q[r] changes only at run r's fits, so a* now is a* at the fit that uses this transition
+        # (clamped: the other elements' observations may be anything)
+        a_star = self._values(st["q"], s_next.clamp(0, self.n_states - 1)).argmax(-1)
+        st["a_star"] = torch.where(mask, a_star, st["a_star"])
+        st["has"] = st["has"] | mask
+
+    def _fitting(self, st: dict, run_mask: Tensor) -> Tensor:
+        """``[R, E]``: the elements of the runs in ``run_mask`` holding a transition."""
+        return st["has"] & run_mask.reshape(self.runs, 1).to(torch.bool).to(self.q.device)
+
+    def update_s(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        m = self._fitting(st, run_mask)
+        n = m.sum(1)
+        if self.layout.fixed:
+            q, td = _fit_rows(lambda rows, valid: self._update_rows(st, rows, valid), m.reshape(-1),
+                              self.runs, st["q"], n.dtype)
+        else:
+            rows = m.reshape(-1).nonzero().squeeze(-1)  # elements holding a transition
+            q, td = self._update_rows(st, rows, None)
+        td = td / n.clamp_min(1).to(self.dtype)
+        return {"q": q, "info/td_error": td, "info/transitions": n.to(self.dtype)}
+
+    def _update_rows(self, st: dict, rows: Tensor, valid: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The new Q and each run's summed ``|delta|`` from the transitions of elements ``rows``
+        (``valid``: which of them count; ``None``: all)."""
+        R, E, A = self.runs, self.envs, self.n_actions
+        q0 = st["q"]
+        run = torch.div(rows, E, rounding_mode="floor")
+        s, a = st["s"].reshape(-1)[rows], st["a"].reshape(-1)[rows]
+        s_next, absorbing = st["s_next"].reshape(-1)[rows], st["absorbing"].reshape(-1)[rows]
+        q = q0.reshape(R, -1)  # [R, S * A]
+        sa = s * A + a
+        q_cur = q[run, sa]
+        q_next_all = q0[run, s_next]  # [n, A]
+        a_star = st["a_star"].reshape(-1)[rows]
+        q_next = torch.where(absorbing, 0.0, q_next_all.gather(-1, a_star.unsqueeze(-1))[..., 0])
+        delta = st["r"].reshape(-1)[rows] + self.gamma * q_next - q_cur
+        if valid is not None:
+            delta = torch.where(valid, delta, 0.0)
+        e = self._rows_of(st, rows)
+        e[torch.arange(rows.numel(), device=rows.device), sa] = 1.0  # replacing trace
+        new_q = q.index_add(0, run, self.alpha * delta.unsqueeze(-1) * e)  # deltas all from the old Q
+        td = torch.zeros(R, dtype=self.dtype, device=q.device).index_add(0, run, delta.abs())
+        return new_q.view_as(q0), td
+
+    def after_fit_s(self, st: dict, run_mask: Tensor) -> None:
+        """The fitted elements' traces: the replacing trace, then the trace rule's decay."""
+        m = self._fitting(st, run_mask)
+        sa, cont = st["s"] * self.n_actions + st["a"], ~st["absorbing"]
+        if self.trace_rule == "reference":
+            factor = torch.where(st["a"] == st["a_star"], self._decay, torch.zeros_like(self._decay))
+            factor = torch.where(cont, factor, torch.ones_like(factor))
+        else:
+            factor = torch.ones(m.shape, dtype=self.dtype, device=m.device)
+        if self.layout.fixed:
+            self._replace_fixed(st, m.reshape(-1), sa.reshape(-1))
+            self._scale_fixed(st, m.reshape(-1), factor.reshape(-1))
+        else:
+            rows = m.reshape(-1).nonzero().squeeze(-1)
+            if rows.numel():
+                traces = self._trace_rows(st)
+                e = traces.index_select(0, rows)
+                e[torch.arange(rows.numel(), device=rows.device), sa.reshape(-1)[rows]] = 1.0
+                traces.index_copy_(0, rows, e * factor.reshape(-1)[rows].unsqueeze(-1))
+        if self.trace_rule == "watkins":
+            st["decay_pending"] = st["decay_pending"] | (m & cont)
+        st["has"] = st["has"] & ~m
+
+    def _replace_fixed(self, st: dict, write: Tensor, sa: Tensor) -> None:
+        """Fixed layout: the trace entry ``sa [n]`` of the elements in ``write [n]`` becomes 1
+        (in place; the others write zeros into the spare row)."""
+        n = write.numel()
+        row = torch.where(write, torch.arange(n), n)
+        col = torch.where(write, sa, 0)
+        st["T"].index_put_((row, col), torch.where(write, 1.0 / st["c"], 0.0))
+        st["tag"].index_put_((row, col), torch.where(write, st["gen"], 0))
+
+    def clear_s(self, st: dict, runs: Tensor) -> None:
+        el = runs.reshape(self.runs, 1).to(st["has"].device).expand_as(st["has"])
+        if self.layout.fixed:
+            for k in ("has", "s", "a", "r", "s_next", "absorbing", "a_star", "decay_pending"):
+                st[k] = st[k].masked_fill(el, 0)
+            self._reset_traces(st, el)
+            return
+        for k in ("has", "s", "a", "r", "s_next", "absorbing", "a_star", "decay_pending"):
+            st[k].masked_fill_(el, 0)
+        st["traces"].masked_fill_(el.reshape(*el.shape, 1, 1), 0.0)
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
-        R, E, A = self.runs, self.envs, self.n_actions
-        m = self._has & run_mask.reshape(R, 1).to(torch.bool).to(self.q.device)
-        n = m.sum(1)
-        td = torch.zeros(R, dtype=self.dtype, device=self.q.device)
-        rows = m.reshape(-1).nonzero().squeeze(-1)  # elements holding a transition
-        if rows.numel():
-            run = torch.div(rows, E, rounding_mode="floor")
-            s, a = self._s.reshape(-1)[rows], self._a.reshape(-1)[rows]
-            s_next, absorbing = self._s_next.reshape(-1)[rows], self._absorbing.reshape(-1)[rows]
-            q = self.q.data.view(R, -1)  # [R, S * A]
-            sa = s * A + a
-            q_cur = q[run, sa]
-            q_next_all = self.q.data[run, s_next]  # [n, A]
-            a_star = q_next_all.argmax(-1)
-            q_next = torch.where(absorbing, 0.0, q_next_all.gather(-1, a_star.unsqueeze(-1))[..., 0])
-            delta = self._r.reshape(-1)[rows] + self.gamma * q_next - q_cur
-            traces = self._trace_rows()
-            e = traces.index_select(0, rows)
-            e[torch.arange(rows.numel(), device=rows.device), sa] = 1.0  # replacing trace
-            q.index_add_(0, run, self.alpha * delta.unsqueeze(-1) * e)  # deltas all from the old Q
-            cont = ~absorbing
-            if self.trace_rule == "reference":
-                factor = torch.where(a == a_star, self._decay, torch.zeros_like(self._decay))
-                e = e * torch.where(cont, factor, torch.ones_like(factor)).unsqueeze(-1)
-            else:
-                self._decay_pending.view(-1)[rows] = self._decay_pending.view(-1)[rows] | cont
-            traces.index_copy_(0, rows, e)
-            td.index_add_(0, run, delta.abs())
-        self._has = self._has & ~m
-        td = td / n.clamp_min(1).to(self.dtype)
-        return {"td_error": td, "transitions": n.to(self.dtype)}
+        info = super().fit(run_mask)
+        if not info:  # no run due: the diagnostics of a fit of nothing
+            zeros = torch.zeros(self.runs, dtype=self.dtype, device=self.q.device)
+            info = {"td_error": zeros, "transitions": zeros.clone()}
+        return info
+
+
+def _fit_rows(update, m: Tensor, runs: int, q: Tensor, count_dtype: torch.dtype) -> tuple[Tensor, Tensor]:  # noqa: ANN001
+    """``update(rows, valid)`` on the fitting elements ``m [n]`` only: at most :data:`FEW_ROWS`,
+    at most :data:`MORE_ROWS` or all of them (a fixed-size gather each; the filler rows do not
+    count). Eagerly a host branch, compiled a cond."""
+    n = m.numel()
+
+    def gather(k: int):  # noqa: ANN202
+        def branch(m: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+            pick, rows = pick_rows(m, k, n)
+            new_q, td = update(rows, pick < n)
+            return new_q.contiguous(), td.contiguous()
+        return branch
+
+    def every(m: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+        new_q, td = update(torch.arange(n), m)
+        return new_q.contiguous(), td.contiguous()
+
+    few, more = (gather(min(k, n)) for k in (FEW_ROWS, MORE_ROWS))
+    count = m.sum()
+
+    def many(m: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+        return run_if(count > MORE_ROWS, every, more, (m, q))
+
+    return run_if(count > FEW_ROWS, many, few, (m, q))

@@ -65,7 +65,7 @@ class Cycle:
     batch, or a bool ``[*batch]`` mask: only those elements store, only their runs fit);
     ``prev_alarms``: alarm values of the previous cycle; ``live``: elements taking part in
     this pass at all; ``all_live``: a Python-level fact, every element of the batch is live;
-    ``masked``: see :class:`Pass`.
+    ``masked``: see :class:`Pass`; ``owner``: the pass itself (a selector runs its chains in it).
     """
 
     first: Tensor
@@ -79,6 +79,7 @@ class Cycle:
     reset_only: bool = False
     all_live: bool = False
     masked: bool = False
+    owner: Pass | None = None
 
     def alarm(self, keys: list[tuple[str, ...]]) -> Tensor:
         """OR of the previous cycle's values of ``keys``."""
@@ -176,7 +177,7 @@ class Block(TensorDictModuleBase):
         else:
             active = live
         cycle = Cycle(first, last, active, p.learning, p.prev_alarms, any_first=any_first, live=live,
-                      reset_only=p.reset_only, all_live=all_live, masked=p.masked)
+                      reset_only=p.reset_only, all_live=all_live, masked=p.masked, owner=p)
         frame = p.frame
         if not (self.has_state or self.gated or self.masks_itself):
             self._compute_checked(frame, None, cycle)

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import nn
 
-from hcgl_torch.blocks.base import Block, Cycle, GraphError, Pass
+from hcgl_torch.blocks.base import Block, Cycle, GraphError
 from hcgl_torch.keys import Frame, NestedKey, as_key, key_overlaps, key_str, where_value
 
 
@@ -23,6 +23,11 @@ class Selector(Block):
     theirs). Per element, blocks of non-selected chains are not evaluated: they hold their
     state and outputs and emit alarm False. A chain's first activation since the episode
     start uses reset semantics (learning blocks start a sub-episode, store nothing).
+
+    In the masked engine (:mod:`hcgl_torch.masked`) every chain is computed for every
+    element on every cycle, with the selection as its ``live`` mask, so a chain's blocks
+    keep (hold) everything where it is not selected; an index outside the range sets the
+    state's ``bad_index`` flag (which the engine adds and reads) instead of raising at once.
     """
 
     masks_itself = True
@@ -54,17 +59,15 @@ class Selector(Block):
     def inner_blocks(self) -> list[Block]:
         return list(self.blocks)
 
-    def run(self, p: Pass, first: Tensor, last: Tensor, live: Tensor, *, any_first: bool, all_live: bool) -> None:
-        self._pass = p
-        super().run(p, first, last, live, any_first=any_first, all_live=all_live)
-
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
-        p = self._pass
+        p = cycle.owner  # no attribute store: a traced cond refuses one
         idx = frame.read(self.index_key)
         idx = idx.reshape(frame.batch_size).to(torch.int64)
         n = len(self.chains)
         bad = cycle.active & ((idx < 0) | (idx >= n))
-        if bool(bad.any()):
+        if cycle.masked:  # no host sync: the masked engine reads the flag after the cycle
+            state["bad_index"] = state["bad_index"] | bad.any()
+        elif bool(bad.any()):
             raise GraphError(
                 f"selector '{self.name}': index key '{key_str(self.index_key)}' has value(s) "
                 f"{sorted(set(idx[bad].tolist()))[:5]} outside [0, {n})"

@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from hcgl_torch.blocks.selector import Selector
 from hcgl_torch.episodes import add_ended, episode_starts
 from hcgl_torch.keys import Frame
 from hcgl_torch.masked.aot import tensor_leaves
@@ -27,7 +28,7 @@ SUMS = {"counts": torch.int64, "sum_j": torch.float64, "sum_l": torch.float64, "
 class MaskedCycle:
     """:class:`~hcgl_torch.masked.engine.MaskedRunner`'s traced cycle (a base class of it:
     it reads the runner's ``env``, ``graph``, ``runs``, ``gamma``, ``rounds``,
-    ``skip_idle_resets``, ``_batch`` and ``_multi_phase``)."""
+    ``skip_idle_resets``, ``_batch``, ``_multi_phase`` and ``_hook``)."""
 
     def _masked_cycle(self, S: dict) -> Tensor:
         """One control cycle of every element (updates ``S`` in place): step the env with the
@@ -55,6 +56,8 @@ class MaskedCycle:
         ended = done.reshape(R, -1) & playing
         run["sum_j"], run["sum_l"], run["counts"] = add_ended(ended, ret.reshape(R, -1), length.reshape(R, -1),
                                                               run["sum_j"], run["sum_l"], run["counts"])
+        if self._hook is not None:  # the callback's masked form, where the Runner calls it
+            self._hook(S["hook"], run, S["graph"]["blocks"])
         start = episode_starts(ended, playing & ~ended, (run["target"] - run["started"]).unsqueeze(1), self.rounds,
                                run["learning"].reshape(ended.shape))
         run["started"] = run["started"] + start.sum(1)
@@ -95,6 +98,9 @@ class MaskedCycle:
         for b in graph.learning_blocks:
             st = S["graph"]["blocks"][b.name]
             broken = broken | st["nan"] | st["agent"]["overflow"]
+        for b in graph.all_blocks:
+            if isinstance(b, Selector):
+                broken = broken | S["graph"]["blocks"][b.name]["bad_index"]
         return torch.stack([~playing.any(), bad, broken, over.any()])
 
     def _without_buffers(self, graph_state: dict) -> tuple[dict, dict[str, tuple[list, dict[str, Tensor]]]]:
