@@ -42,7 +42,8 @@ def keep_freed_memory() -> bool:
     return _kept
 
 
-def maybe_compile(fn: Callable, enabled: bool, reraise: tuple[type[BaseException], ...] = ()) -> Callable:
+def maybe_compile(fn: Callable, enabled: bool, reraise: tuple[type[BaseException], ...] = (),
+                  fullgraph: bool = True) -> Callable:
     """``fn`` itself, or ``torch.compile(fn)`` (static shapes, one graph) with an eager fallback.
 
     Compilation happens on the first call (seconds), and again for each new variant of the
@@ -52,11 +53,13 @@ def maybe_compile(fn: Callable, enabled: bool, reraise: tuple[type[BaseException
     anything ran, so the eager retry does not repeat side effects. Exceptions of the types
     in ``reraise`` (the toolkit's own errors raised by ``fn``) propagate unchanged. The
     compiled kernels agree with eager to float rounding (not bit for bit), so compare runs
-    only within one mode.
+    only within one mode. ``fullgraph=False``: graph breaks allowed (code that must run on the
+    host, :func:`torch.compiler.disable`, splits the graph into compiled segments); a failure
+    may then come after some of ``fn`` ran.
     """
     if not enabled:
         return fn
-    compiled = torch.compile(fn, dynamic=False, fullgraph=True)
+    compiled = torch.compile(fn, dynamic=False, fullgraph=fullgraph)
     impl = [compiled]
 
     def call(*args: object, **kwargs: object) -> object:

@@ -221,8 +221,8 @@ def test_unsupported_graphs_and_calls_are_refused():
     agent = REINFORCE(DiagonalGaussianPolicy(small.ship_tiles(), std_init=0.5), 1e-3, runs=2)
     graph = ControlGraph([LearningBlock("custom", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
                          env=env)
-    with pytest.raises(NotImplementedError, match="block 'custom': .*not REINFORCE"):
-        MaskedRunner(env, graph)
+    with pytest.raises(NotImplementedError, match="block\\(s\\) 'custom' run their agent on the host"):
+        MaskedRunner(env, graph)  # compile="aot": one exported graph, no host calls
     runner = ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
     with pytest.raises(NotImplementedError, match="before_epoch"):
         runner.run_epochs([0, 1], 2, 1, before_epoch=lambda epoch, graph, runs: None)

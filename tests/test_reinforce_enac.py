@@ -23,7 +23,6 @@ from hcgl_torch.agents import (
     LearningRate,
     PolynomialBasis,
 )
-from hcgl_torch.masked import MaskedRunner
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 from tests.agent_toys import F64, PointMass, drive, script, transition
 
@@ -296,7 +295,7 @@ def test_refused_where_they_cannot_run(name: str) -> None:
                                          r"dtype=torch.float32, the environment runs in torch.float64"):
         flat_ship(name, 2, 1, torch.float64, agent_dtype=torch.float32)
     env, graph, _ = flat_ship(name, 2, 1, torch.float32)
-    with pytest.raises(NotImplementedError, match=rf"no masked version of the agent {AGENTS[name].__name__}"):
-        MaskedRunner.check_supported(env, graph)
+    with pytest.raises(NotImplementedError, match=rf"block\(s\) '{name}' run their agent on the host"):
+        Runner(env, graph, compile="aot")  # one exported graph: no host calls (compile="eager"/"dynamo" run them)
     with pytest.raises(ValueError, match="action_dim 2 != policy's 1"):
         AGENTS[name](DiagonalGaussianPolicy(Identity(1)), 0.1).setup(1, 2, 1, RunRNG(seeds_for_runs(0, 1)))

@@ -20,6 +20,7 @@ the engine checks.
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
 from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
@@ -38,8 +39,8 @@ from hcgl_torch.agents.state import (
 from hcgl_torch.rng import CounterRNG, RunRNG
 
 # the helpers live with the agent form; re-exported for the engine's modules
-__all__ = ["FIT_ROWS", "START_DRAWS", "MaskedAgent", "StateAgentAdapter", "masked_agent", "normal_where",
-           "pick_rows", "put_rows", "put_slots", "run_if"]
+__all__ = ["FIT_ROWS", "START_DRAWS", "HostAgentAdapter", "MaskedAgent", "StateAgentAdapter", "masked_agent",
+           "normal_where", "pick_rows", "put_rows", "put_slots", "run_if"]
 
 _fit_to = fit_slots
 
@@ -179,10 +180,70 @@ class StateAgentAdapter(MaskedAgent):
         self.agent.clear_s(st, runs)
 
 
+class HostAgentAdapter(MaskedAgent):
+    """An agent that runs on the host (SB3 and TorchRL deep agents, and any agent not in the
+    one agent form): its own protocol, called as on the Runner (skipped where its mask is
+    empty), outside the compiled code. Under ``torch.compile`` each call is a graph break
+    (:func:`torch.compiler.disable`): the blocks before and after it stay compiled, in
+    segments. Ahead-of-time export takes one graph, so ``compile="aot"`` refuses it.
+
+    Its random stream is the block's: the counters the engine holds are handed to the
+    agent's :class:`~hcgl_torch.rng.RunRNG` for the call and read back after it."""
+
+    host = True
+
+    def __init__(self, agent: Agent, envs: int, steps: int, segments: int) -> None:  # noqa: D107
+        super().__init__(agent, envs, steps, segments)
+        self.envs = int(envs)
+
+    def _params(self) -> dict[str, Tensor]:
+        return {}  # the agent keeps its parameters (and everything else) itself
+
+    def enter(self) -> dict[str, Tensor]:
+        return {"overflow": torch.zeros((), dtype=torch.bool)}
+
+    def exit(self, st: dict[str, Tensor]) -> None:
+        pass
+
+    def _lend_stream(self, rng: RunRNG) -> None:
+        self.agent.rng.counter = rng.counter.clone()
+        self.agent.rng._keys = None  # its key cache belonged to other counters
+
+    @torch.compiler.disable
+    def start(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> None:
+        if bool(mask.any()):
+            self._lend_stream(rng)
+            self.agent.start_episode(obs, mask)
+            rng.counter = self.agent.rng.counter.clone()
+
+    @torch.compiler.disable
+    def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
+        self._lend_stream(rng)
+        action = self.agent.act(obs, mask) if bool(mask.any()) else None
+        rng.counter = self.agent.rng.counter.clone()
+        if action is None:  # nobody uses it: the Runner would not have asked
+            return torch.zeros(*mask.shape, self.agent.action_dim, dtype=self.agent.dtype)
+        return action
+
+    @torch.compiler.disable
+    def store(self, st: dict, tr: dict, mask: Tensor) -> None:
+        if bool(mask.any()):
+            self.agent.store(TensorDict(tr, batch_size=mask.shape), mask)
+
+    @torch.compiler.disable
+    def fit(self, st: dict, run_mask: Tensor) -> dict[str, Tensor] | None:
+        """The agent's fit of the runs in ``run_mask``; its diagnostics, for the block's log."""
+        return self.agent.fit(run_mask) if bool(run_mask.any()) else None
+
+    @torch.compiler.disable
+    def clear(self, st: dict, runs: Tensor) -> None:
+        if bool(runs.any()):
+            self.agent.clear(runs)
+
+
 def masked_agent(agent: Agent, envs: int, steps: int, segments: int) -> MaskedAgent:
-    """The masked protocol of ``agent``, or a ``NotImplementedError`` naming what is missing."""
+    """The masked protocol of ``agent``: its own methods over the engine's state for an agent
+    in the one agent form, its host-side protocol otherwise."""
     if isinstance(agent, StateAgent):
         return StateAgentAdapter(agent, envs, steps, segments)
-    raise NotImplementedError(f"the masked engine has no masked version of the agent {type(agent).__name__}: it "
-                              f"runs agents written over engine-owned state (hcgl_torch.agents.state.StateAgent: "
-                              f"GPOMDP, PGPE, RWR, REPS and their subclasses)")
+    return HostAgentAdapter(agent, envs, steps, segments)

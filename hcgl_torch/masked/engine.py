@@ -44,6 +44,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from hcgl_torch.agents.state import StateAgent
 from hcgl_torch.blocks.base import GraphError
 from hcgl_torch.blocks.learning import LearningBlock
 from hcgl_torch.blocks.selector import Selector
@@ -92,12 +93,20 @@ class MaskedEngine(MaskedCycle):
 
     def _init_masked(self, compile: str, slack: int, skip_idle_resets: bool) -> None:
         """Set up the compiled path (called by the Runner's ``__init__``)."""
+        host = [b.name for b in self.graph.learning_blocks if not isinstance(b.agent, StateAgent)]
+        if host and compile == "aot":
+            raise NotImplementedError(f"Runner(compile='aot'): block(s) {', '.join(map(repr, host))} run their agent "
+                                      "on the host (not a hcgl_torch.agents.state.StateAgent) and ahead-of-time "
+                                      "export takes the cycle as one graph; use compile='dynamo' (compiled around "
+                                      "them) or compile=None")
         self.slack = int(slack)
-        self.skip_idle_resets = bool(skip_idle_resets)
+        # a host call may not sit in a torch.cond branch: with host blocks the reset pass runs masked
+        self.skip_idle_resets = bool(skip_idle_resets) and not (host and compile == "dynamo")
         self._multi_phase = False  # set per call: runs move on to later phases inside the cycle
         if compile != "eager":
             keep_freed_memory()  # the compiled cycle's outputs are new tensors every cycle
-        self._cycle_fn: Callable = maybe_compile(self._masked_cycle, compile != "eager", reraise=(GraphError,))
+        self._cycle_fn: Callable = maybe_compile(self._masked_cycle, compile != "eager", reraise=(GraphError,),
+                                                 fullgraph=not host)
         self._aot: AOTCycle | None = None
         self._call_variant: tuple = ()  # _variant() of the current call (fixed within a call)
         if compile == "aot":

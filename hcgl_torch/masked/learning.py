@@ -138,7 +138,9 @@ class MaskedLearning:
         else:  # the event-driven block then clears every run's statistics
             fit, drop = None, ready.any().expand_as(ready)
         if fit is not None:
-            self.agent.fit(st, fit)
+            info = self.agent.fit(st, fit)  # a host-side agent's diagnostics (the others' fits return none)
+            if info:
+                b._record_fit(info)
             state["n_fits"] = state["n_fits"] + fit.to(torch.int64)
         if drop is not None:
             self.agent.clear(st, drop)
