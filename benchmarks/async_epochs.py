@@ -9,7 +9,7 @@ step), for epochs 0..``--epochs`` both ways, alternating, in one process: in ste
 every run on its own (``run_epochs``: a run goes on as soon as its own phase ends). Prints
 the cycles and seconds of each (median over repeats) and their ratios, and checks that both
 give every run the same J and L. With ``--engine masked`` both protocols run on the compiled
-``MaskedRunner`` (after an untimed warm-up of each that compiles its cycles); its two
+``Runner(compile="aot")`` (after an untimed warm-up of each that compiles its cycles); its two
 protocols use different compiled graphs, whose rounding makes some runs' trajectories drift
 apart, so it prints how many (run, epoch) values differ instead of checking them.
 """
@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
-from hcgl_torch import MaskedRunner, Runner  # noqa: E402
+from hcgl_torch import Runner  # noqa: E402
 
 
 def play(on_their_own: bool, args: argparse.Namespace, epochs: int | None = None, episodes: int | None = None,
@@ -40,7 +40,7 @@ def play(on_their_own: bool, args: argparse.Namespace, epochs: int | None = None
     env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=0, compile_step=False)
     recipe_args = small.make_parser().parse_args(["--runs", str(args.runs)])
     graph = small.hierarchical_graph(env, args.runs, recipe_args)
-    runner = MaskedRunner(env, graph, seed=0) if args.engine == "masked" else Runner(env, graph, seed=0)
+    runner = Runner(env, graph, seed=0, compile="aot") if args.engine == "masked" else Runner(env, graph, seed=0)
     epochs = list(range((args.epochs if epochs is None else epochs) + 1))
     episodes = args.episodes if episodes is None else episodes
     eval_episodes = args.eval_episodes if eval_episodes is None else eval_episodes

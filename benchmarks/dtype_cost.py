@@ -27,7 +27,6 @@ sys.path.insert(0, str(ROOT))
 import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
-from hcgl_torch.masked import MaskedRunner  # noqa: E402
 from hcgl_torch.runner import Runner  # noqa: E402
 
 
@@ -37,7 +36,7 @@ def make(setting: str, dtype: torch.dtype, runs: int, envs: int, engine: str) ->
     if engine == "runner":
         return Runner(env, graph, seed=0)
     # the recipe's masked engine: the reset pass on every cycle (--masked-reset-pass every-cycle)
-    return MaskedRunner(env, graph, seed=0, compile="aot", skip_idle_resets=False)
+    return Runner(env, graph, seed=0, compile="aot", skip_idle_resets=False)
 
 
 def main() -> None:

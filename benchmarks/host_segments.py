@@ -4,9 +4,9 @@ Ship small's hierarchy with the paper's GPOMDP high level and a deep low level (
 default; ``--low-agent torchrl-sac`` for the batched TorchRL one) on ``Runner(compile=None)``
 (event driven), ``compile="eager"`` (the masked cycle, the deep agent called on the host) and
 ``compile="dynamo"`` (the masked cycle compiled around the host calls, which are graph
-breaks). Prints µs per control cycle after a warm-up call (compilation excluded), each mode's
-J, and the ratios to ``compile=None``. The deep agent's updates dominate a cycle; the numbers
-say what the compiled segments around it save or cost.
+breaks). Prints µs per control cycle after a warm-up call (compilation excluded), the modes
+alternated ``--repeats`` times, their medians and ratios to the first mode. The deep agent's
+updates dominate a cycle; the numbers say what the compiled segments around it save or cost.
 
 Run: ``python benchmarks/host_segments.py [--runs 2 --envs 5 --episodes 6 --low-agent sb3-sac]``
 """
@@ -14,6 +14,7 @@ Run: ``python benchmarks/host_segments.py [--runs 2 --envs 5 --episodes 6 --low-
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -45,19 +46,24 @@ def main() -> None:
     p.add_argument("--low-agent", default="sb3-sac")
     p.add_argument("--modes", default="none,eager,dynamo")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
     torch.set_num_threads(1)
-    base = None
-    for name in args.modes.split(","):
-        runner = build(args, None if name == "none" else name)
+    modes = args.modes.split(",")
+    runners = {name: build(args, None if name == "none" else name) for name in modes}
+    for runner in runners.values():
         runner.learn(args.envs)  # warm-up: compiles, fills the replay past learning_starts
-        cycles, t = runner.total_cycles, time.perf_counter()
-        stats = runner.learn(args.episodes)
-        us = 1e6 * (time.perf_counter() - t) / (runner.total_cycles - cycles)
-        base = base or us
-        print(f"compile={name:7s} {us:9.0f} us/cycle  x{us / base:.2f}  J {stats.J.mean():.2f}  "
-              f"cycles {runner.total_cycles - cycles}", flush=True)
-
+    times: dict[str, list[float]] = {name: [] for name in modes}
+    for _ in range(args.repeats):  # alternated: the machine's speed drifts
+        for name, runner in runners.items():
+            cycles, t = runner.total_cycles, time.perf_counter()
+            stats = runner.learn(args.episodes)
+            times[name].append(1e6 * (time.perf_counter() - t) / (runner.total_cycles - cycles))
+            print(f"  compile={name:7s} {times[name][-1]:9.0f} us/cycle  J {stats.J.mean():.2f}", flush=True)
+    base = statistics.median(times[modes[0]])
+    for name in modes:
+        us = statistics.median(times[name])
+        print(f"compile={name:7s} median {us:9.0f} us/cycle  x{us / base:.2f} of compile={modes[0]}")
 
 if __name__ == "__main__":
     main()

@@ -4,7 +4,7 @@ AOT package with other kernels, on ship small H (or ship big H).
     python benchmarks/masked_aot.py [--against dynamo|scalar|tail-vec] [--graph small|big] [--batch 100 10]
                                     [--block 50] [--episodes 20] [--threads 1] [--cold]
 
-One MaskedRunner plays ``learn(episodes)`` twice (the first untimed: it compiles both
+One ``Runner(compile="aot")`` plays ``learn(episodes)`` twice (the first untimed: it compiles both
 backends, minutes on a cold cache) with its cycle function switching between the two
 backends every ``--block`` cycles, so that both see the same states and the same drift of
 this VM's speed. ``--against dynamo``: ``torch.compile``; ``--against scalar``: an AOT package
@@ -38,8 +38,8 @@ import ship_steering_small as small  # noqa: E402
 import hcgl_torch.masked.aot as aot_module  # noqa: E402
 from envs import ShipSteering  # noqa: E402
 from hcgl_torch.compiling import maybe_compile  # noqa: E402
-from hcgl_torch.masked import MaskedRunner  # noqa: E402
 from hcgl_torch.masked.aot import INDUCTOR_CONFIGS, SCALAR_CONFIGS, AOTCycle  # noqa: E402
+from hcgl_torch.runner import Runner  # noqa: E402
 
 #: --against -> inductor options of the other AOT package
 OTHER_CONFIGS = {"scalar": SCALAR_CONFIGS, "tail-vec": {**INDUCTOR_CONFIGS, "cpp.enable_loop_tail_vec": True}}
@@ -59,7 +59,7 @@ def main() -> None:
     R, E = args.batch
     recipe = small if args.graph == "small" else big
     env = ShipSteering(small=args.graph == "small", batch_size=[R, E], seed=0)
-    runner = MaskedRunner(env, recipe.hierarchical_graph(env, R, recipe.make_parser().parse_args([])), seed=3,
+    runner = Runner(env, recipe.hierarchical_graph(env, R, recipe.make_parser().parse_args([])), seed=3,
                           compile="aot")
     aot = runner._cycle_fn
     if args.against == "dynamo":

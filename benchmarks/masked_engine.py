@@ -1,4 +1,4 @@
-"""The masked engine (`MaskedRunner`) against the event-driven `Runner` on ship small H.
+"""The compiled path (`Runner(compile="aot")`) against the event-driven `Runner` on ship small H.
 
     python benchmarks/masked_engine.py [--batch 100 10] [--episodes 20] [--repeats 3] [--threads 1]
                                        [--compile aot|dynamo] [--skip-every-cycle]
@@ -9,7 +9,7 @@ call of each, alternated in one process (this VM's speed drifts between minutes)
 warm-up call of each that also compiles the masked cycle (``--compile aot``, the engine's
 default: one package per variant, compiled or loaded from the package cache; ``dynamo``:
 ``torch.compile``). The masked engine runs twice: with the reset pass behind ``torch.cond``
-(``MaskedRunner``'s default) and on every cycle (``skip_idle_resets=False``, the ship-small
+(the compiled path's default) and on every cycle (``skip_idle_resets=False``, the ship-small
 recipe's ``--masked-reset-pass every-cycle``). Printed: µs per control cycle, and the ratio to
 the Runner.
 The engines play the same episodes (same cycle counts: checked).
@@ -32,7 +32,6 @@ sys.path.insert(0, str(ROOT))
 import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
-from hcgl_torch.masked import MaskedRunner  # noqa: E402
 from hcgl_torch.runner import Runner  # noqa: E402
 
 
@@ -63,9 +62,9 @@ def main() -> None:
     R, E = args.batch
     engines = {"Runner": make(Runner, R, E, args.estimator)}
     if not args.skip_every_cycle:
-        engines["MaskedRunner, reset pass every cycle"] = make(MaskedRunner, R, E, args.estimator,
+        engines["compiled, reset pass every cycle"] = make(Runner, R, E, args.estimator,
                                                                compile=args.compile, skip_idle_resets=False)
-    engines["MaskedRunner"] = make(MaskedRunner, R, E, args.estimator, compile=args.compile)
+    engines["compiled"] = make(Runner, R, E, args.estimator, compile=args.compile)
     for name, runner in engines.items():  # warm-up (and compile)
         t0 = time.perf_counter()
         runner.learn(args.episodes)

@@ -3,7 +3,7 @@
     python benchmarks/masked_flat.py [--setting RWR|REPS|PGPE|GPOMDP] [--batch 50 5] [--epochs 4] [--episodes 200]
                                      [--default-malloc]
 
-One MaskedRunner (the recipe's flat graph, one thread) plays ``run_epochs`` over the first
+One ``Runner(compile="aot")`` (the recipe's flat graph, one thread) plays ``run_epochs`` over the first
 ``--epochs`` epochs (untimed: it compiles the packages and brings the runs to the episode
 lengths of training), then ``learn(episodes)`` with every cycle timed. Prints the cycles
 and the median µs per cycle grouped by the number of elements that started an episode in
@@ -32,7 +32,8 @@ import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
 from hcgl_torch.agents.state import START_DRAWS  # noqa: E402
-from hcgl_torch.masked import MaskedRunner, engine  # noqa: E402
+from hcgl_torch.masked import engine  # noqa: E402
+from hcgl_torch.runner import Runner  # noqa: E402
 
 
 def main() -> None:
@@ -49,7 +50,7 @@ def main() -> None:
     R, E = args.batch
     env = ShipSteering(small=True, batch_size=[R, E], seed=50)
     graph = small.flat_graph(env, R, small.make_parser().parse_args(["--setting", args.setting]))
-    runner = MaskedRunner(env, graph, seed=50, compile="aot")
+    runner = Runner(env, graph, seed=50, compile="aot")
     t0 = time.perf_counter()
     runner.run_epochs(list(range(args.epochs)), args.episodes, 50)
     print(f"untimed epochs 0-{args.epochs - 1}: {time.perf_counter() - t0:.1f} s", flush=True)

@@ -2,14 +2,14 @@
 
     python benchmarks/masked_reset_pass.py [--setting H|GPOMDP|PGPE|REPS|RWR] [--batch 50 5] [--repeats 8]
 
-One MaskedRunner (the ship-small recipe's graph, one thread, AOT) plays ``run_epochs`` over
+One ``Runner(compile="aot")`` (the ship-small recipe's graph, one thread, AOT) plays ``run_epochs`` over
 epochs 0-2 (untimed: it compiles or loads the packages and brings the runs to training's
 episode lengths), then alternates ``learn(20)`` calls between three configurations, each
 with its own package (compiled or loaded in an untimed ``learn(5)`` first):
 
 * ``when-needed``: the reset pass behind ``torch.cond``, run only on cycles where some
   element starts an episode; the package returns the entries it changes (the default of
-  ``MaskedRunner``);
+  ``Runner(compile="aot")``);
 * ``every-cycle, outputs``: the reset pass on every cycle, masked; entries returned;
 * ``every-cycle, in place``: the same, every entry computed into its input's buffer
   (``AOTCycle.write_in_place``; the ship-small recipe's ``--masked-reset-pass every-cycle``).
@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
-from hcgl_torch.masked import MaskedRunner  # noqa: E402
+from hcgl_torch.runner import Runner  # noqa: E402
 
 #: (name, skip_idle_resets, write_in_place)
 CONFIGS = [("when-needed", True, False), ("every-cycle, outputs", False, False), ("every-cycle, in place", False, True)]
@@ -57,7 +57,7 @@ def main() -> None:
         graph = small.hierarchical_graph(env, R, small.make_parser().parse_args([]))
     else:
         graph = small.flat_graph(env, R, small.make_parser().parse_args(["--setting", args.setting]))
-    runner = MaskedRunner(env, graph, seed=50, compile="aot")
+    runner = Runner(env, graph, seed=50, compile="aot")
     runner.run_epochs(list(range(3)), 200, 50)
 
     def play(config: tuple[str, bool, bool], episodes: int) -> tuple[float, float]:

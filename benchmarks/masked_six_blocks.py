@@ -22,7 +22,6 @@ import torch
 
 from envs import ShipSteering
 from hcgl_torch import PID, ControlGraph, FunctionBlock, RewardAccumulator, Runner, SampleHold
-from hcgl_torch.masked import MaskedRunner
 
 
 def six_block_graph(env: ShipSteering) -> ControlGraph:
@@ -50,7 +49,7 @@ def main() -> None:
     print("| batch | Runner µs per cycle | masked (AOT) µs per cycle | ratio |\n|---|---|---|---|")
     for b in args.batches:
         runners = {}
-        for name, cls, kw in (("runner", Runner, {}), ("masked", MaskedRunner,
+        for name, cls, kw in (("runner", Runner, {}), ("masked", Runner,
                                                         {"compile": "aot", "skip_idle_resets": False})):
             env = ShipSteering(small=True, batch_size=[1, b], seed=1)
             runners[name] = cls(env, six_block_graph(env), seed=1, **kw)

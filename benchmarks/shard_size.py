@@ -24,7 +24,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from masked_engine import make, us_per_cycle  # noqa: E402
 
-from hcgl_torch.masked import MaskedRunner  # noqa: E402
 from hcgl_torch.runner import Runner  # noqa: E402
 
 
@@ -38,7 +37,7 @@ def main() -> None:
     torch.set_num_threads(1)
     engines = {}
     for R in args.runs:
-        engines["masked", R] = make(MaskedRunner, R, args.envs, "2018", compile="aot", skip_idle_resets=False)
+        engines["masked", R] = make(Runner, R, args.envs, "2018", compile="aot", skip_idle_resets=False)
         engines["Runner", R] = make(Runner, R, args.envs, "2018")
     for key, runner in engines.items():
         t0 = time.perf_counter()

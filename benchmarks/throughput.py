@@ -9,7 +9,7 @@
 (b) the same env through a graph of trivial function blocks with an alarm-gated hold;
 (c) the hierarchical ship-small H_GPOMDP_PGPE graph with learning (``Runner.learn``);
 (d) Segway H_RWR_RWR with learning;
-(c') with ``--masked``: (c) on the masked engine (``MaskedRunner``, compiled ahead of time, the
+(c') with ``--masked``: (c) on the masked engine (``Runner(compile="aot")``, compiled ahead of time, the
     reset pass on every cycle as the ship-small recipe runs it; a package per batch size, compiled
     in the warm-up the first time).
 B = R x E with R = B runs of one env each. Median of ``--repeats``.
@@ -98,9 +98,8 @@ def learning_graph(kind: str, b: int, masked: bool = False):
         env = SegwayLinearMotion(batch_size=[b, 1], compile_step=COMPILE)
         graph = segway_recipe.hierarchical_graph(env, b, "H_RWR_RWR")
     if masked:
-        from hcgl_torch.masked import MaskedRunner
 
-        runner = MaskedRunner(env, graph, compile="aot", skip_idle_resets=False)
+        runner = Runner(env, graph, compile="aot", skip_idle_resets=False)
     else:
         runner = Runner(env, graph)
 
