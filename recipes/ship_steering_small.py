@@ -6,7 +6,8 @@ Settings: the hierarchical H_GPOMDP_PGPE graph (a GPOMDP high level picks a posi
 setpoint, held until the PGPE low level's sub-episode ends) and the flat GPOMDP, PGPE,
 REPS and RWR baselines on a 5x5x8 tiling. H_SAC_PGPE is the same graph with a TorchRL SAC
 high level (run-stacked over the runs) reading the state scaled to [-1, 1], its reward the
-option's return discounted from the option start (semi-Markov: gamma ** option length).
+option's return discounted from the option start (semi-Markov: gamma ** option length);
+H_GPOMDP_SAC keeps the paper's high level over a TorchRL SAC low level.
 """
 
 # ruff: noqa: E402  (the command line is parsed before the slow imports, so --help answers at once)
@@ -16,9 +17,14 @@ import argparse
 
 from cli import base_parser
 
-SETTINGS = ["H_GPOMDP_PGPE", "H_SAC_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
+SETTINGS = ["H_GPOMDP_PGPE", "H_SAC_PGPE", "H_GPOMDP_SAC", "GPOMDP", "PGPE", "REPS", "RWR"]
 # the tuned deep mixes: setting -> (high agent, low agent) of hierarchical_graph
-DEEP_SETTINGS = {"H_SAC_PGPE": ("torchrl-sac", "pgpe")}
+DEEP_SETTINGS = {"H_SAC_PGPE": ("torchrl-sac", "pgpe"), "H_GPOMDP_SAC": ("gpomdp", "torchrl-sac")}
+# their deep levels' options: one gradient step per stored transition, on all R runs' stacked
+# nets at once (a fit of any run costs a step of all R): small nets keep it cheap; the low level
+# acts on every env step, so it explores at random for its first 100 cycles (E = 10)
+TUNED_HIGH = {"hidden": (64, 64), "batch_size": 128}
+TUNED_LOW = {"hidden": (64, 64), "batch_size": 128, "learning_starts": 1000}
 # J's possible range: -1 per step, 0 at the gate, -100 on leaving the field, discounted by 0.99,
 # sum to at least -100 (-100 (1 - 0.99^t) - 100 0.99^t = -100 for a ship leaving at step t)
 J_RANGE = (-100.0, 0.0)
@@ -26,7 +32,7 @@ J_RANGE = (-100.0, 0.0)
 # too many sub-episodes drawn under stale parameters (-60.9 against the published -59.8); the
 # flat settings run the original's sequential protocol (E = 1): at E = 5 a black-box fit
 # batch mixes samples of older distributions, and PGPE ends 4.5 below the published -66.0
-DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "H_SAC_PGPE": 10, "GPOMDP": 1, "PGPE": 1, "REPS": 1, "RWR": 1}
+DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "H_SAC_PGPE": 10, "H_GPOMDP_SAC": 10, "GPOMDP": 1, "PGPE": 1, "REPS": 1, "RWR": 1}
 # the tiled settings run in float64 as the original: in float32 the start heading pi/2, rounded
 # down, lies in another heading tile (docs/results.md, "Float64 and E = 1 for the tiled settings")
 FLOAT64_SETTINGS = ("GPOMDP", "PGPE", "REPS", "RWR")
@@ -116,8 +122,9 @@ from hcgl_torch.agents import (
 )
 
 
-def deep_agent(spec: str, runs: int, low, high, seed: int):
-    """A deep agent from a CLI name: sb3-sac, sb3-td3, sb3-ppo, torchrl-sac, torchrl-ppo."""
+def deep_agent(spec: str, runs: int, low, high, seed: int, **options):
+    """A deep agent from a CLI name: sb3-sac, sb3-td3, sb3-ppo, torchrl-sac, torchrl-ppo
+    (``options``: the TorchRL agent's)."""
     library, algo = spec.split("-")
     if library == "sb3":
         from hcgl_torch.agents import SB3Agent
@@ -125,7 +132,7 @@ def deep_agent(spec: str, runs: int, low, high, seed: int):
         return SB3Agent(algo.upper(), runs=runs, gamma=0.99, action_low=low, action_high=high, seed=seed)
     from hcgl_torch.agents import TorchRLAgent
 
-    return TorchRLAgent(algo.upper(), runs=runs, gamma=0.99, action_low=low, action_high=high, seed=seed)
+    return TorchRLAgent(algo.upper(), runs=runs, gamma=0.99, action_low=low, action_high=high, seed=seed, **options)
 
 
 def hierarchical_graph(env: ShipSteering, runs: int, args, high_eps: float = 10.0, high_std: float = 40.0,
@@ -135,9 +142,9 @@ def hierarchical_graph(env: ShipSteering, runs: int, args, high_eps: float = 10.
     The defaults are the small field's (§4.1); the big field (§4.3) passes its own.
     ``args.high_agent`` / ``args.low_agent`` (if present) swap in a deep agent for a level.
     A setting of :data:`DEEP_SETTINGS` names its agents; a deep high level there reads the
-    state scaled to [-1, 1] and gets the option's return discounted from the option start
-    (what its ``gamma ** duration`` targets assume; the paper's accumulator discounts from
-    the episode start, for its undiscounted GPOMDP).
+    state scaled to [-1, 1], acts on [-1, 1]^2 (``setpoint = F (a + 1) / 2``) and gets the
+    option's return discounted from the option start (what its ``gamma ** duration`` targets
+    assume; the paper's accumulator discounts from the episode start, for its undiscounted GPOMDP).
     """
     f = env.field_size
     setting = getattr(args, "setting", "H_GPOMDP_PGPE")
@@ -146,36 +153,51 @@ def hierarchical_graph(env: ShipSteering, runs: int, args, high_eps: float = 10.
     else:
         high_spec, low_spec = getattr(args, "high_agent", "gpomdp"), getattr(args, "low_agent", "pgpe")
     tuned_high = setting in DEEP_SETTINGS and high_spec != "gpomdp"
+    tuned_low = setting in DEEP_SETTINGS and low_spec != "pgpe"
     if high_spec == "gpomdp":
         high_agent = GPOMDP(DiagonalGaussianPolicy(PolynomialBasis(), mean_init=[f / 2, f / 2],
                                                    std_init=[high_std, high_std]),
                             AdaptiveStep(high_eps), runs=runs, gamma=1.0, estimator=args.gpomdp_estimator)
         high_fit = {"episodes_per_fit": high_episodes_per_fit}
     else:  # one option per transition, semi-Markov (discounted by gamma ** option length)
-        high_agent = deep_agent(high_spec, runs, [0.0, 0.0], [f, f], getattr(args, "seed", 0))
+        box = ([-1.0, -1.0], [1.0, 1.0]) if tuned_high else ([0.0, 0.0], [f, f])
+        high_agent = deep_agent(high_spec, runs, *box, getattr(args, "seed", 0), **(TUNED_HIGH if tuned_high else {}))
         high_fit = {"steps_per_fit": 1}
     if low_spec == "pgpe":
         low_agent = PGPE(DeterministicControlPolicy(PolynomialBasis([0], [1])),
                          GaussianDiagonalDistribution(mu=[0.0], sigma=[1e-3]), AdaptiveStep(5e-4), runs=runs,
                          gamma=0.99)
         low_fit = {"episodes_per_fit": 10}
+    elif tuned_low:
+        low_agent = deep_agent(low_spec, runs, [-1.0], [1.0], getattr(args, "seed", 0), **TUNED_LOW)
+        low_fit = {"steps_per_fit": 1}
     else:
         low_agent = deep_agent(low_spec, runs, [-env.omega_max], [env.omega_max], getattr(args, "seed", 0))
         low_fit = {"steps_per_fit": 512 if low_spec.endswith("ppo") else 1}
-    scale = FunctionBlock(_state_scaler(f, env.omega_max), ["observation"], ["high_obs"], name="scale")
-    high = LearningBlock("high", high_agent, in_keys=["high_obs" if tuned_high else "observation"], out_key="setpoint",
-                         reward_key="option_reward", alarm_keys=[("low", "alarm")], horizon=100, **high_fit)
-    low = LearningBlock("low", low_agent, in_keys=[("err", "dtheta"), ("err", "distance")], out_key="action",
-                        reward_key="low_reward", termination=lambda obs: obs[..., 1] <= reach, horizon=100,
-                        **low_fit)
+    high = LearningBlock("high", high_agent, in_keys=["high_obs" if tuned_high else "observation"],
+                         out_key="high_action" if tuned_high else "setpoint", reward_key="option_reward",
+                         alarm_keys=[("low", "alarm")], horizon=100, **high_fit)
+    # the tuned deep high level acts on [-1, 1]^2 (its critic's action input then has the
+    # scale of its state input), mapped onto the field
+    scaled_high = [FunctionBlock(_state_scaler(f, env.omega_max), ["observation"], ["high_obs"], name="scale"), high,
+                   FunctionBlock(lambda a: f / 2 * (a + 1.0), ["high_action"], ["setpoint"], name="unscale")]
+    # the tuned deep low level likewise: (dtheta / pi, distance / F) in, a turning rate in
+    # [-1, 1] out, times omega_max
+    low_in, low_out, low_reach = ((["low_obs"], "low_action", reach / f) if tuned_low else
+                                  ([("err", "dtheta"), ("err", "distance")], "action", reach))
+    low = LearningBlock("low", low_agent, in_keys=low_in, out_key=low_out, reward_key="low_reward",
+                        termination=lambda obs: obs[..., 1] <= low_reach, horizon=100, **low_fit)
+    scaled_low = [
+        FunctionBlock(lambda dtheta, distance: torch.cat([dtheta / math.pi, distance / f], -1),
+                      [("err", "dtheta"), ("err", "distance")], ["low_obs"], name="low_scale"), low,
+        FunctionBlock(lambda a: env.omega_max * a, ["low_action"], ["action"], name="low_unscale")]
     return ControlGraph([
         RewardAccumulator("option_reward", in_key="reward", reset_keys=[("low", "alarm")], gamma=0.99,
                           mode="option" if tuned_high else args.accumulator_mode),
-        *([scale] if tuned_high else []),
-        high,
+        *(scaled_high if tuned_high else [high]),
         FunctionBlock(heading_and_distance, ["setpoint", "observation"], ["err"], name="f1"),
         FunctionBlock(torch.cos, [("err", "dtheta")], ["low_reward"], name="f2"),
-        low,
+        *(scaled_low if tuned_low else [low]),
     ], env=env)
 
 

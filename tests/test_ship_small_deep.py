@@ -60,6 +60,19 @@ def test_deep_high_level_reads_the_scaled_state_and_option_discounted_rewards():
     assert torch.allclose(scaled, expected)
 
 
+def test_deep_low_level_reads_scaled_errors_and_acts_on_the_unit_interval():
+    env, graph = _graph("H_GPOMDP_SAC")
+    low = graph.block("low")
+    assert type(low.agent).__name__ == "BatchedTorchRLAgent" and low.agent.algo == "SAC"
+    assert [tuple(k) for k in low.inputs] == [("low_obs",)] and tuple(low.agent.high) == (1.0,)
+    assert graph.block("option_reward").mode == "episode"  # the paper's GPOMDP high level (gamma 1)
+    dtheta, distance = torch.tensor([[math.pi / 2], [-math.pi]]), torch.tensor([[75.0], [0.2]])
+    scaled = graph.block("low_scale")._call(dtheta, distance)
+    assert torch.allclose(scaled, torch.tensor([[0.5, 0.5], [-1.0, 0.2 / 150]]))
+    assert torch.allclose(graph.block("low_unscale")._call(torch.tensor([[1.0], [-0.5]])),
+                          torch.tensor([[env.omega_max], [-0.5 * env.omega_max]]))
+
+
 def test_paper_graph_is_unchanged_by_the_deep_settings():
     _, graph = _graph("H_GPOMDP_PGPE")
     assert [tuple(k) for k in graph.block("high").inputs] == [("observation",)]
