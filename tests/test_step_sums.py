@@ -3,10 +3,14 @@ segment in flight."""
 
 from __future__ import annotations
 
+import copy
+
+import pytest
 import torch
 from tensordict import TensorDict
 
 from hcgl_torch.agents import GPOMDP, AdaptiveStep, DiagonalGaussianPolicy, Tiles
+from hcgl_torch.agents.state import Layout
 from hcgl_torch.agents.step_sums import StepSums
 from hcgl_torch.rng import RunRNG
 
@@ -97,3 +101,56 @@ def test_gpomdp_keeps_each_runs_steps_only_and_frees_them_at_its_fit() -> None:
     agent.fit(torch.arange(R) == 0)  # the long segment, still in flight, counts in the next batch
     assert agent.state['sums'].rows_in_use == 0 and agent.state['sums'].capacity == 1
 
+
+
+@pytest.mark.parametrize("estimator", ["correct", "2018"])
+def test_gpomdp_in_the_fixed_layout_updates_as_in_the_growing_one(estimator: str) -> None:
+    """The same stores through both layouts (gathered rows and pool rows; every element with
+    where and the tagged table) give the same updates, before and after a fit that drops some
+    runs' batches (stale table rows), and the fixed layout's statistics converted back are the
+    growing layout's (one segment stays in flight across the fits)."""
+    R, E = 3, 4
+    tiles = Tiles(1, [3, 3, 4], [0.0, 0.0, -torch.pi], [150.0, 150.0, torch.pi])
+    grow = GPOMDP(DiagonalGaussianPolicy(tiles, std_init=0.1, action_dim=1), AdaptiveStep(1e-2), runs=R, gamma=0.9,
+                  estimator=estimator, dtype=F64)
+    grow.setup(3, 1, E, RunRNG(torch.arange(R)))
+    fixed, layout = copy.deepcopy(grow), Layout(slots=40, steps=24)
+    st = {**fixed.relayout(fixed._open(), layout), "overflow": torch.zeros((), dtype=torch.bool)}
+    fixed.layout = layout
+    gen = torch.Generator().manual_seed(3)
+
+    def stores(n: int) -> None:
+        for _ in range(n):
+            mask = torch.rand(R, E, generator=gen) < 0.7
+            mask[0, 0] = True  # run 0's first element: one segment, never ended
+            last = (torch.rand(R, E, generator=gen) < 0.3) & ~(torch.arange(E) == 0)
+            obs = torch.rand(R, E, 3, generator=gen, dtype=F64) * torch.tensor([150.0, 150.0, 6.0]) - 3.0
+            tr = {"observation": obs, "action": torch.randn(R, E, 1, generator=gen, dtype=F64) * 0.1,
+                  "reward": -torch.rand(R, E, generator=gen, dtype=F64), "last": last}
+            grow.store(TensorDict(tr, batch_size=[R, E]), mask)
+            fixed.store_s(st, tr, mask)
+
+    def fit(runs: list[bool]) -> None:
+        run_mask = torch.tensor(runs)
+        new = fixed.update_s(st, run_mask)
+        st.update(W=new["W"], std=new["std"])
+        fixed.after_fit_s(st, run_mask)
+        grow.fit(run_mask)
+        torch.testing.assert_close(new["W"], grow.policy.weights.data, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(new["std"], grow.policy.std.data, rtol=1e-12, atol=1e-12)
+
+    stores(14)
+    fit([True, False, True])
+    stores(8)  # the dropped runs write over their stale rows
+    fit([True, True, True])
+    stores(2)
+    assert not torch.equal(st["W"][0], st["W"][2]) and not bool(st["overflow"])
+    back = fixed.relayout({k: v for k, v in st.items() if k not in ("W", "std", "overflow")}, Layout())
+    want = grow.state
+    assert back.keys() == want.keys() and int(want["t"][0]) == 24
+    for k in ("used", "segments", "t"):
+        assert torch.equal(back[k], want[k]), k
+    runs = torch.arange(R)
+    for got, exp in zip(back["sums"].dense(runs, 24), want["sums"].dense(runs, 24), strict=True):
+        torch.testing.assert_close(got, exp, rtol=1e-12, atol=1e-12)
+    assert back["sums"].rows_in_use == want["sums"].rows_in_use
