@@ -1,10 +1,12 @@
 """REINFORCE and eNAC: the update against hand-computed values and numpy (lstsq, pinv) on
 scripted batches, segments with E > 1 elements, batched runs == separate runs, dtypes,
-learning on a toy task and a real graph on the Runner."""
+learning on a toy task and a real graph on the Runner in every compile mode."""
 
 from __future__ import annotations
 
+import os
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +25,7 @@ from hcgl_torch.agents import (
     LearningRate,
     PolynomialBasis,
 )
+from hcgl_torch.masked.agents import StateAgentAdapter, masked_agent
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 from tests.agent_toys import F64, PointMass, drive, script, transition
 
@@ -83,8 +86,8 @@ def test_update_matches_hand_computed_values(name: str) -> None:
     agent = AGENTS[name](policy, LearningRate(1.0), gamma=0.5, dtype=F64)
     agent.setup(1, 1, 1, RunRNG(seeds_for_runs(0, 1)))
     play_episodes(agent, HAND)
-    np.testing.assert_allclose(agent._seg_score[0, :3].numpy(), [[2, 3], [3, 0], [0, -1]])
-    np.testing.assert_allclose(agent._seg_j[0, :3].numpy(), [1, 4, -3])
+    np.testing.assert_allclose(agent.state["seg_score"][0, :3].numpy(), [[2, 3], [3, 0], [0, -1]])
+    np.testing.assert_allclose(agent.state["seg_j"][0, :3].numpy(), [1, 4, -3])
     info = agent.fit(torch.tensor([True]))
     np.testing.assert_allclose(policy.get_flat()[0].numpy(), [0.0, 1.0] + np.array(EXPECTED[name]), rtol=1e-12)
     assert info["episodes"].tolist() == [3.0] and info["J_mean"].tolist() == [2 / 3]
@@ -123,9 +126,9 @@ def test_a_float_step_is_adaptive_and_masked_runs_hold() -> None:
     np.testing.assert_allclose(delta[0].numpy(), 0.1 * np.array(EXPECTED["reinforce"]) / np.linalg.norm(
         EXPECTED["reinforce"]), rtol=1e-12)  # step norm sqrt(0.01)
     assert torch.equal(delta[1], torch.zeros(2, dtype=F64)) and torch.isnan(info["grad_norm"][1])
-    assert info["episodes"].tolist() == [3.0, 0.0] and agent._count.tolist() == [0, 3]
+    assert info["episodes"].tolist() == [3.0, 0.0] and agent.state["count"].tolist() == [0, 3]
     agent.clear(torch.tensor([False, True]))
-    assert agent._count.tolist() == [0, 0]
+    assert agent.state["count"].tolist() == [0, 0]
 
 
 # ---------------------------------------------------------------------------- segments, E > 1
@@ -294,8 +297,58 @@ def test_refused_where_they_cannot_run(name: str) -> None:
     with pytest.raises(GraphError, match=rf"block '{name}': {AGENTS[name].__name__} was built with "
                                          r"dtype=torch.float32, the environment runs in torch.float64"):
         flat_ship(name, 2, 1, torch.float64, agent_dtype=torch.float32)
-    env, graph, _ = flat_ship(name, 2, 1, torch.float32)
-    with pytest.raises(NotImplementedError, match=rf"block\(s\) '{name}' run their agent on the host"):
-        Runner(env, graph, compile="aot")  # one exported graph: no host calls (compile="eager"/"dynamo" run them)
+    env, graph, agent = flat_ship(name, 2, 1, torch.float32)
+    agent.fit_partial = True  # cutting in-flight segments at a fit: the Runner's event-driven path only
+    with pytest.raises(NotImplementedError, match=rf"block '{name}': the masked engine does not support "
+                                                  rf"{AGENTS[name].__name__}\(fit_partial=True\)"):
+        Runner(env, graph, compile="eager")
     with pytest.raises(ValueError, match="action_dim 2 != policy's 1"):
         AGENTS[name](DiagonalGaussianPolicy(Identity(1)), 0.1).setup(1, 2, 1, RunRNG(seeds_for_runs(0, 1)))
+
+
+# ---------------------------------------------------------------------------- every compile mode
+def play_modes(name: str, compile: str | None, R: int = 3, E: int = 2) -> tuple[list, Runner, REINFORCE | ENAC]:
+    """Flat ship small: learn (runs at their own pace, segments in flight at fits with E = 2),
+    evaluate, learn again."""
+    env, graph, agent = flat_ship(name, R, E, torch.float32)
+    runner = Runner(env, graph, seed=2, compile=compile)
+    stats = [runner.learn(10), runner.evaluate(2, log=False), runner.learn(5)]
+    return stats, runner, agent
+
+
+def assert_same_play(a: tuple, b: tuple, name: str, tol: float) -> None:
+    (sa, ra, xa), (sb, rb, xb) = a, b
+    for x, y in zip(sa, sb):
+        assert torch.equal(x.episodes, y.episodes) and torch.equal(x.steps, y.steps)
+        torch.testing.assert_close(x.J, y.J, rtol=tol, atol=tol)
+    assert ra.total_cycles == rb.total_cycles
+    ba, bb = ra.graph.block(name), rb.graph.block(name)
+    assert torch.equal(ba.n_fits, bb.n_fits) and ba.n_fits.min() >= 5
+    assert torch.equal(ba._rng.counter, bb._rng.counter)
+    for p, q in ((xa.policy.weights, xb.policy.weights), (xa.policy.std, xb.policy.std)):
+        torch.testing.assert_close(p, q, rtol=tol, atol=tol)
+    assert torch.equal(xa.state["count"], xb.state["count"]) and torch.equal(xa.state["steps"], xb.state["steps"])
+    assert not torch.equal(xb.policy.std, torch.full_like(xb.policy.std, float(torch.tensor(0.1))))  # it learned
+
+
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_the_masked_cycle_equals_the_runner(name: str) -> None:
+    """compile="eager": the agent's own methods in the fixed layout (N + 1 slots, no host
+    sync) give compile=None's episodes, fits, random counters and parameters."""
+    ref, masked = play_modes(name, None), play_modes(name, "eager")
+    assert type(masked_agent(masked[2], 2, 60, 4)) is StateAgentAdapter  # not called on the host
+    assert masked[2].state["seg_j"].shape[1] < ref[2].state["seg_j"].shape[1]  # it ran in the fixed layout
+    assert_same_play(ref, masked, name, 1e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_the_aot_cycle_equals_eager(name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """compile="aot" (an AOTInductor package, eNAC's pinv inside it) plays as compile="eager"."""
+    monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
+    eager = play_modes(name, "eager")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # an eager fallback would make this test vacuous
+        aot = play_modes(name, "aot")
+    assert aot[1]._aot.compiled >= 1 and os.listdir(tmp_path)
+    assert_same_play(eager, aot, name, 1e-4)

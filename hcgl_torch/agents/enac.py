@@ -14,8 +14,11 @@ or collinear scores (a singular Fisher matrix) still has one; singular values up
 MushroomRL's optional critic features (``psi_i = [S_i, phi_c(s_i0)]``) are not ported: the
 critic is the constant 1.
 
-A run's least squares is the one it would solve alone: the base class hands the estimator
-the runs with the same segment count as one batch of equal-sized matrices, never padded.
+A run's least squares is the one it would solve alone: on the Runner the base class hands the
+estimator the runs with the same segment count as one batch of equal-sized matrices, never
+padded; in the masked engine's fixed layout every run's ``N + 1`` slots, the unused ones as
+zero rows of ``Psi`` and ``J`` (the same minimum-norm solution, to float rounding: a zero row
+changes no singular value), with no host sync.
 """
 
 from __future__ import annotations
@@ -50,7 +53,8 @@ class ENAC(EpisodicPolicyGradient):
         tensor([[2., 3.]], dtype=torch.float64)
     """
 
-    def estimate(self, score: Tensor, ret: Tensor) -> Tensor:
-        psi = torch.cat([score, torch.ones_like(score[..., :1])], -1)  # [S_i, 1]
+    def estimate(self, score: Tensor, ret: Tensor, valid: Tensor | None = None) -> Tensor:
+        one = torch.ones_like(score[..., :1]) if valid is None else valid.unsqueeze(-1).to(score.dtype)
+        psi = torch.cat([score, one], -1)  # [S_i, 1]; zero rows on unused slots
         w_v = torch.linalg.pinv(psi, rtol=RCOND) @ ret.unsqueeze(-1)  # [k, d + 1, 1]
         return w_v[:, :-1, 0]

@@ -20,45 +20,55 @@ flight at a fit. A sub-episode restarted before it ended (``start_episode`` on a
 with stored steps) still counts as a segment.
 
 Memory: per element the running ``S`` and ``J``; per run its batch's ``(S_i, J_i)``, ``d + 1``
-numbers per segment (slots grown by doubling). A fit reads only the fitting runs' slots,
-and its reductions run in float64 (``J`` is accumulated in float64 in every dtype).
+numbers per segment, in the slots of the :class:`~hcgl_torch.agents.state.Layout` (grown by
+doubling on the Runner, ``N + 1`` fixed ones in the masked engine). A fit reads only the
+fitting runs' slots on the Runner (grouped by segment count, never padded: a run's numbers
+are those it gets alone); in the fixed layout, without a host sync, the fitting runs' rows
+where at most :data:`~hcgl_torch.agents.state.FIT_ROWS` fit, every run's otherwise, the
+unused slots zero. Its reductions run in float64 (``J`` is accumulated in float64 in every dtype).
 
 :class:`EpisodicPolicyGradient` is the bookkeeping shared with eNAC
-(:mod:`hcgl_torch.agents.enac`): an estimator of the segment scores and returns is all a
-subclass writes.
+(:mod:`hcgl_torch.agents.enac`), written once as a
+:class:`~hcgl_torch.agents.state.StateAgent`: an estimator of the segment scores and returns
+is all a subclass writes, and it runs on every engine (``Runner(compile=None | "eager" |
+"dynamo" | "aot")``).
 """
 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
-from torch import Tensor
+from torch import Tensor, nn
 
-from hcgl_torch.agents.base import Agent
-from hcgl_torch.agents.black_box import as_mask, grow_slots, transition_reward
 from hcgl_torch.agents.policies import DiagonalGaussianPolicy
+from hcgl_torch.agents.state import FIT_ROWS, StateAgent, grow_slots, pick_rows, put_rows, put_slots, run_if
+from hcgl_torch.agents.step_sums import elements
 from hcgl_torch.agents.steps import StepRule, as_step
 from hcgl_torch.rng import RunRNG
 
 F64 = torch.float64
 
 
-class EpisodicPolicyGradient(Agent):
+class EpisodicPolicyGradient(StateAgent):
     """A likelihood-ratio policy gradient from whole segments ``(S_i, J_i)``: the base of
     :class:`REINFORCE` and :class:`~hcgl_torch.agents.enac.ENAC`.
 
     Subclasses define :meth:`estimate`; this class keeps the segments and applies the step.
+    Its statistics (``st``): per element the running ``score [R E, d]``, ``ret`` and ``disc``
+    ``[R, E]`` (float64) and ``steps``; per run ``count`` and the batch's ``seg_score`` and
+    ``seg_j`` (slots of the :class:`~hcgl_torch.agents.state.Layout`).
 
     :param policy: the Gaussian policy whose ``[W, std]`` is learned.
     :param step: step rule, or a float ``eps`` for :class:`~hcgl_torch.agents.steps.AdaptiveStep`.
     :param runs: R, number of independent runs.
     :param gamma: the agent's discount for ``J``.
-    :param fit_partial: cut in-flight segments at a fit (see :mod:`hcgl_torch.agents.reinforce`).
+    :param fit_partial: cut in-flight segments at a fit (see :mod:`hcgl_torch.agents.reinforce`;
+        the Runner only).
     :param dtype: dtype of the parameters and scores (default: the environment's, float32 until
         the control graph sets it, :meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`).
     """
 
     transition_keys = ("observation", "action", "reward", "last")
+    slot_keys = ("seg_score", "seg_j")
 
     def __init__(
         self,
@@ -77,86 +87,81 @@ class EpisodicPolicyGradient(Agent):
         self.policy = policy
         self.step = as_step(step)
         self.fit_partial = bool(fit_partial)
-        self._cap = 0  # segment slots per run; 0: not set up
 
     # ------------------------------------------------------------------ set-up
     def _rebuild(self, dtype: torch.dtype) -> None:
         self.policy.build(self.runs, dtype)
 
+    def param_keys(self) -> dict[str, nn.Parameter]:
+        return {"W": self.policy.weights, "std": self.policy.std}
+
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
-        super().setup(obs_dim, action_dim, envs, rng)
         if action_dim != self.policy.action_dim:
             raise ValueError(f"{type(self).__name__}: action_dim {action_dim} != policy's {self.policy.action_dim}")
-        R, E, d, dev = self.runs, envs, self.policy.n_params, self.policy.weights.device
-        self._score = torch.zeros(R, E, d, dtype=self.dtype, device=dev)  # S of each element's segment
-        self._ret = torch.zeros(R, E, dtype=F64, device=dev)  # J so far
-        self._disc = torch.ones(R, E, dtype=F64, device=dev)  # gamma^t of the next step
-        self._steps = torch.zeros(R, E, dtype=torch.int64, device=dev)  # steps stored in the segment
-        self._cap = max(8, 2 * E)
-        self._seg_score = torch.zeros(R, self._cap, d, dtype=self.dtype, device=dev)
-        self._seg_j = torch.zeros(R, self._cap, dtype=F64, device=dev)
-        self._count = torch.zeros(R, dtype=torch.int64, device=dev)  # segments in each run's batch
+        super().setup(obs_dim, action_dim, envs, rng)
 
-    def clear(self, runs: Tensor | None = None) -> None:
-        if not self._cap:
+    def init_state(self, envs: int) -> dict[str, Tensor]:
+        R, E, d, dev, cap = self.runs, envs, self.policy.n_params, self.policy.weights.device, max(8, 2 * envs)
+        return {"score": torch.zeros(R * E, d, dtype=self.dtype, device=dev),  # S of each element's segment
+                "ret": torch.zeros(R, E, dtype=F64, device=dev),  # J so far
+                "disc": torch.ones(R, E, dtype=F64, device=dev),  # gamma^t of the next step
+                "steps": torch.zeros(R, E, dtype=torch.int64, device=dev),  # steps stored in the segment
+                "count": torch.zeros(R, dtype=torch.int64, device=dev),  # segments in each run's batch
+                "seg_score": torch.zeros(R, cap, d, dtype=self.dtype, device=dev),
+                "seg_j": torch.zeros(R, cap, dtype=F64, device=dev)}
+
+    # ------------------------------------------------------------------ the agent, over st
+    def start_s(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> None:
+        self._end(st, mask & (st["steps"] > 0))  # a segment restarted before it ended still counts
+
+    def act_s(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
+        return self.policy.sample(obs, rng, self.deterministic, mask.any(1), weights=st["W"], std=st["std"])
+
+    def store_s(self, st: dict, tr: dict, mask: Tensor) -> None:
+        # grad log pi only for the elements that stored on the Runner (few of them, under a gating alarm)
+        at = elements(self.layout, mask)
+        if at.empty:
             return
-        if runs is None:
-            runs = torch.ones(self.runs, dtype=torch.bool, device=self._count.device)
-        runs = runs.reshape(self.runs).to(torch.bool).to(self._count.device)
-        self._count.masked_fill_(runs, 0)
-        self._restart(runs.unsqueeze(1).expand_as(self._steps))
+        g = self.policy.grad_log_prob(at.take(tr["observation"]), at.take(tr["action"]), runs=at.runs,
+                                      weights=st["W"], std=st["std"]).reshape(-1, self.policy.n_params)
+        at.put(st, "score", at.get(st["score"]) + g.to(self.dtype))
+        r = tr["reward"].reshape(mask.shape).to(F64)
+        st["ret"] = torch.where(mask, st["ret"] + st["disc"] * r, st["ret"])
+        st["disc"] = torch.where(mask, st["disc"] * self.gamma, st["disc"])
+        st["steps"] = st["steps"] + mask.to(torch.int64)
+        self._end(st, mask & tr["last"].reshape(mask.shape).to(torch.bool))
 
-    # ------------------------------------------------------------------ protocol
-    def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
-        active = None if mask is None else RunRNG.active_from(mask, self.runs)
-        return self.policy.sample(obs, self.rng, self.deterministic, active)
+    def update_s(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        """Step the runs in ``run_mask`` that hold a segment. Diagnostics (the growing layout)
+        ``[R]``: ``episodes`` (segments in the batch, 0 for runs not in the mask), ``grad_norm``
+        and ``J_mean`` (NaN for runs that did not update)."""
+        R, do = self.runs, run_mask & (st["count"] > 0)
+        grad, j_mean = self._gradient_fixed(st, do) if self.layout.fixed else self._gradient_rows(st, do)
+        grad = grad.to(self.dtype)
+        W, std, step = st["W"], st["std"], self.step(grad)
+        n_w, due, w = W[0].numel(), do.unsqueeze(-1), W.reshape(R, -1)
+        # each parameter on its own, not sliced out of one result (AOTInductor: wrong views; see GPOMDP)
+        out = {"W": torch.where(due, w + step[:, :n_w], w).reshape(W.shape).to(W.dtype),
+               "std": torch.where(due, std + step[:, n_w:], std).to(std.dtype)}
+        if not self.layout.fixed:
+            n, nan = st["count"].to(F64), torch.full((R,), torch.nan, dtype=F64)
+            out.update({"info/episodes": torch.where(run_mask, n, torch.zeros_like(n)),
+                        "info/grad_norm": torch.where(do, grad.to(F64).norm(dim=-1), nan), "info/J_mean": j_mean})
+        return out
 
-    def start_episode(self, obs: Tensor, mask: Tensor) -> None:
-        mask = as_mask(mask, self.runs, self.envs)
-        self._close(mask & (self._steps > 0))
+    def after_fit_s(self, st: dict, run_mask: Tensor) -> None:
+        st["count"] = st["count"].masked_fill(run_mask, 0)
 
-    def store(self, transition: TensorDict, mask: Tensor) -> None:
-        R, E = self.runs, self.envs
-        mask = as_mask(mask, R, E)
-        # grad log pi only for the elements that stored (few of them, under a gating alarm)
-        rows = mask.reshape(-1).nonzero().squeeze(-1)
-        if rows.numel() == 0:
-            return
-        pick = lambda key: transition[key].reshape(R * E, 1, -1).index_select(0, rows)  # noqa: E731
-        run = torch.div(rows, E, rounding_mode="floor")
-        g = self.policy.grad_log_prob(pick("observation"), pick("action"), runs=run)[:, 0]
-        self._score.view(R * E, -1).index_add_(0, rows, g.to(self.dtype))
-        r = transition_reward(transition, R, E).to(F64)
-        self._ret = torch.where(mask, self._ret + self._disc * r, self._ret)
-        self._disc = torch.where(mask, self._disc * self.gamma, self._disc)
-        self._steps = self._steps + mask.to(torch.int64)
-        self._close(mask & as_mask(transition["last"], R, E))
+    def clear_s(self, st: dict, runs: Tensor) -> None:
+        st["count"] = st["count"].masked_fill(runs, 0)
+        self._restart(st, runs.unsqueeze(1).expand_as(st["steps"]))
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
-        """Step the runs in ``run_mask`` that hold a segment, then forget their batches.
-
-        Diagnostics ``[R]``: ``episodes`` (segments in the batch, 0 for runs not in the mask),
-        ``grad_norm`` and ``J_mean`` (NaN for runs that did not update)."""
-        R = self.runs
-        run_mask = run_mask.reshape(R).to(torch.bool).to(self._count.device)
-        if self.fit_partial:
-            self._close(run_mask.unsqueeze(1) & (self._steps > 0))
-        n = self._count.to(F64)
-        do = run_mask & (self._count > 0)
-        rows = do.nonzero().squeeze(-1)  # one host sync; only these runs' slots are read
-        grad = torch.zeros(R, self.policy.n_params, dtype=F64, device=n.device)
-        j_mean = torch.full((R,), torch.nan, dtype=F64, device=n.device)
-        for group, score, ret in self._batches(rows):
-            runs = rows.index_select(0, group)
-            grad.index_copy_(0, runs, self.estimate(score, ret))
-            j_mean.index_copy_(0, runs, ret.mean(1))
-        grad = grad.to(self.dtype)
-        self.policy.set_flat(self.policy.get_flat() + self.step(grad), do)
-        nan = torch.full_like(j_mean, torch.nan)
-        info = {"episodes": torch.where(run_mask, n, torch.zeros_like(n)),
-                "grad_norm": torch.where(do, grad.to(F64).norm(dim=-1), nan), "J_mean": j_mean}
-        self._count.masked_fill_(run_mask, 0)
-        return info
+        if self.fit_partial:  # cut segments: the head goes to this batch
+            st = self._open()
+            self._end(st, run_mask.reshape(self.runs, 1).to(torch.bool) & (st["steps"] > 0))
+            self._close(st)
+        return super().fit(run_mask)
 
     def gradient(self, runs: Tensor | None = None) -> Tensor:
         """The estimate of the segments ended so far ``[R, d]`` (float64, zero for a run
@@ -164,60 +169,110 @@ class EpisodicPolicyGradient(Agent):
 
         :param runs: optional run indices ``[n]``; the estimate of those runs only, ``[n, d]``.
         """
-        if runs is None:
-            runs = torch.arange(self.runs, device=self._count.device)
-        out = torch.zeros(runs.numel(), self.policy.n_params, dtype=F64, device=runs.device)
-        for group, score, ret in self._batches(runs):
+        runs = torch.arange(self.runs) if runs is None else runs
+        out = torch.zeros(runs.numel(), self.policy.n_params, dtype=F64)
+        for group, score, ret in self._batches(self.state, runs):
             out[group] = self.estimate(score, ret)
         return out
 
-    def estimate(self, score: Tensor, ret: Tensor) -> Tensor:  # pragma: no cover - abstract
+    def estimate(self, score: Tensor, ret: Tensor, valid: Tensor | None = None) -> Tensor:  # pragma: no cover
         """The update direction ``[k, d]`` (float64) of k runs from the scores ``score [k, N, d]``
-        and returns ``ret [k, N]`` (float64) of their N segments each (N >= 1)."""
+        and returns ``ret [k, N]`` (float64) of their segments. ``valid [k, N]``: the slots
+        that hold one, the others zero (``None``: every slot; the Runner's batches are never
+        padded). Every run given has a segment."""
         raise NotImplementedError
 
     def parameter_norm(self) -> Tensor:
         return self.policy.get_flat().norm(dim=-1)
 
     # ------------------------------------------------------------------ helpers
-    def _batches(self, rows: Tensor) -> list[tuple[Tensor, Tensor, Tensor]]:
-        """The segments of the runs ``rows`` with at least one, as ``(group, score, ret)`` per
-        segment count N: ``group`` the positions in ``rows`` of the runs with N segments,
-        ``score [k, N, d]`` and ``ret [k, N]`` in float64. Never padded, so a run's numbers
-        are those it would get alone (one count with E = 1 and fits on episode counts)."""
-        n = self._count.index_select(0, rows)
+    def _batches(self, st: dict, rows: Tensor) -> list[tuple[Tensor, Tensor, Tensor]]:
+        """Growing layout: the segments of the runs ``rows`` with at least one, as ``(group,
+        score, ret)`` per segment count N: ``group`` the positions in ``rows`` of the runs with N
+        segments, ``score [k, N, d]`` and ``ret [k, N]`` in float64. Never padded, so a run's
+        numbers are those it would get alone (one count with E = 1 and fits on episode counts)."""
+        n = st["count"].index_select(0, rows)
         out = []
         for count in n.unique().tolist():
             if count:
                 group = (n == count).nonzero().squeeze(-1)
                 runs = rows.index_select(0, group)
-                out.append((group, self._seg_score.index_select(0, runs)[:, :count].to(F64),
-                            self._seg_j.index_select(0, runs)[:, :count]))
+                out.append((group, st["seg_score"].index_select(0, runs)[:, :count].to(F64),
+                            st["seg_j"].index_select(0, runs)[:, :count]))
         return out
 
-    def _close(self, end: Tensor) -> None:
-        """Append the segments of the elements in ``end [R, E]`` to their runs' batches and
-        restart them (several elements of a run take consecutive slots, lowest index first)."""
-        r_idx, e_idx = end.nonzero(as_tuple=True)
-        if r_idx.numel() == 0:
-            return
-        slot = (self._count.unsqueeze(1) + end.to(torch.int64).cumsum(1) - 1)[r_idx, e_idx]
-        need = int(slot.max()) + 1
-        if need > self._cap:
-            extra = max(need, 2 * self._cap) - self._cap
-            self._seg_score, self._seg_j = grow_slots(self._seg_score, extra), grow_slots(self._seg_j, extra)
-            self._cap += extra
-        self._seg_score[r_idx, slot] = self._score[r_idx, e_idx]
-        self._seg_j[r_idx, slot] = self._ret[r_idx, e_idx]
-        self._count = self._count + end.sum(1)
-        self._restart(end)
+    def _gradient_rows(self, st: dict, do: Tensor) -> tuple[Tensor, Tensor]:
+        """Growing layout: the estimate ``[R, d]`` of the runs in ``do`` (zero elsewhere) and their
+        mean return ``[R]`` (NaN elsewhere), on their used slots alone (one host sync)."""
+        rows = do.nonzero().squeeze(-1)
+        grad = torch.zeros(self.runs, self.policy.n_params, dtype=F64)
+        j_mean = torch.full((self.runs,), torch.nan, dtype=F64)
+        for group, score, ret in self._batches(st, rows):
+            runs = rows.index_select(0, group)
+            grad.index_copy_(0, runs, self.estimate(score, ret))
+            j_mean.index_copy_(0, runs, ret.mean(1))
+        return grad, j_mean
 
-    def _restart(self, mask: Tensor) -> None:
+    def _gradient_fixed(self, st: dict, do: Tensor) -> tuple[Tensor, None]:
+        """Fixed layout, no host sync: the estimate on the ``N + 1`` slots (the unused ones zero)
+        of the fitting runs' rows alone where at most :data:`~hcgl_torch.agents.state.FIT_ROWS`
+        fit, of every run otherwise."""
+        R, k, layout = self.runs, min(FIT_ROWS, self.runs), self.layout
+        reads = {key: layout.slots_of(st[key]) for key in self.slot_keys} | {"count": st["count"]}
+
+        def rows_of(sub: dict, do: Tensor) -> Tensor:
+            valid = (torch.arange(layout.slots + 1).unsqueeze(0) < sub["count"].unsqueeze(1)) & do.unsqueeze(1)
+            score = torch.where(valid.unsqueeze(-1), sub["seg_score"].to(F64), 0.0)
+            grad = self.estimate(score, torch.where(valid, sub["seg_j"], 0.0), valid)
+            return torch.where(do.unsqueeze(-1), grad, 0.0)
+
+        def every(reads: dict, do: Tensor) -> Tensor:
+            return rows_of(reads, do)
+
+        def few(reads: dict, do: Tensor) -> Tensor:
+            pick, rows = pick_rows(do, k, R)
+            sub = {key: v.index_select(0, rows) for key, v in reads.items()}
+            grad = rows_of(sub, do.index_select(0, rows) & (pick < R))
+            return put_rows(torch.zeros(R, self.policy.n_params, dtype=F64), pick, grad)
+
+        return run_if(do.sum() > k, every, few, (reads, do)), None
+
+    def _end(self, st: dict, end: Tensor) -> None:
+        """Append the segments of the elements in ``end [R, E]`` to their runs' batches and
+        restart them (several elements of a run take consecutive slots, lowest index first):
+        growing the slots on the host in the growing layout; in the fixed one, a write past
+        slot ``N - 1`` sets ``st["overflow"]``."""
+        R, E = end.shape
+        pos = st["count"].unsqueeze(1) + end.to(torch.int64).cumsum(1) - 1
+        values = {"seg_score": st["score"].reshape(R, E, -1), "seg_j": st["ret"]}
+        if self.layout.fixed:
+            slots = self.layout.slots
+            st["overflow"] = st["overflow"] | (end & (pos >= slots)).any()
+            slot = torch.where(end, pos.clamp(max=slots - 1), slots)  # slot N: discarded
+            # not in place: the reset pass (a cond branch, which may not write its inputs) ends segments too
+            for key, v in values.items():
+                st[key] = put_slots(st[key], slot, end, v)
+        else:
+            r_idx, e_idx = end.nonzero(as_tuple=True)
+            if r_idx.numel() == 0:
+                return
+            slot = pos[r_idx, e_idx]
+            need, cap = int(slot.max()) + 1, st["seg_j"].shape[1]
+            if need > cap:
+                for key in self.slot_keys:
+                    st[key] = grow_slots(st[key], max(need, 2 * cap) - cap)
+            for key, v in values.items():
+                st[key][r_idx, slot] = v[r_idx, e_idx]
+        st["count"] = st["count"] + end.sum(1)
+        self._restart(st, end)
+
+    @staticmethod
+    def _restart(st: dict, mask: Tensor) -> None:
         """Start the segments of the elements in ``mask [R, E]`` afresh."""
-        self._score.masked_fill_(mask.unsqueeze(-1), 0.0)
-        self._ret.masked_fill_(mask, 0.0)
-        self._disc.masked_fill_(mask, 1.0)
-        self._steps.masked_fill_(mask, 0)
+        st["score"] = st["score"].masked_fill(mask.reshape(-1, 1), 0.0)
+        st["ret"] = st["ret"].masked_fill(mask, 0.0)
+        st["disc"] = st["disc"].masked_fill(mask, 1.0)
+        st["steps"] = st["steps"].masked_fill(mask, 0)
 
 
 class REINFORCE(EpisodicPolicyGradient):
@@ -241,9 +296,10 @@ class REINFORCE(EpisodicPolicyGradient):
         torch.Size([2, 2])
     """
 
-    def estimate(self, score: Tensor, ret: Tensor) -> Tensor:
+    def estimate(self, score: Tensor, ret: Tensor, valid: Tensor | None = None) -> Tensor:
         s2 = score.square()
         j = ret.unsqueeze(-1)
         baseline = (s2 * j).sum(1) / s2.sum(1)
         baseline = torch.where(torch.isfinite(baseline), baseline, torch.zeros_like(baseline))
-        return (score * (j - baseline.unsqueeze(1))).mean(1)
+        terms = score * (j - baseline.unsqueeze(1))  # zero on unused slots
+        return terms.mean(1) if valid is None else terms.sum(1) / valid.sum(1, keepdim=True).clamp(min=1)
