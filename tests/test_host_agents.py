@@ -12,6 +12,7 @@ import torch
 
 from envs import ShipSteering
 from hcgl_torch.agents import REINFORCE
+from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.policies import DiagonalGaussianPolicy
 from hcgl_torch.blocks import LearningBlock
 from hcgl_torch.graph import ControlGraph
@@ -21,16 +22,49 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import ship_steering_small as small  # noqa: E402
 
 
+class HostREINFORCE(Agent):
+    """A user's agent that is not in the one agent form (here REINFORCE behind plain
+    delegation): the compiled path calls it on the host."""
+
+    def __init__(self, runs: int) -> None:
+        super().__init__(runs)
+        self.inner = REINFORCE(DiagonalGaussianPolicy(small.ship_tiles(), std_init=0.5), 1e-2, runs=runs)
+        self.transition_keys = self.inner.transition_keys
+
+    def adopt_dtype(self, dtype: torch.dtype) -> None:
+        self.inner.adopt_dtype(dtype)
+        self.dtype = dtype
+
+    def setup(self, obs_dim: int, action_dim: int, envs: int, rng) -> None:  # noqa: ANN001
+        super().setup(obs_dim, action_dim, envs, rng)
+        self.inner.setup(obs_dim, action_dim, envs, rng)
+
+    def start_episode(self, obs, mask) -> None:  # noqa: ANN001
+        self.inner.start_episode(obs, mask)
+
+    def act(self, obs, mask=None):  # noqa: ANN001, ANN201
+        return self.inner.act(obs, mask)
+
+    def store(self, transition, mask) -> None:  # noqa: ANN001
+        self.inner.store(transition, mask)
+
+    def fit(self, run_mask):  # noqa: ANN001, ANN201
+        return self.inner.fit(run_mask)
+
+    def clear(self, runs=None) -> None:  # noqa: ANN001
+        self.inner.clear(runs)
+
+
 def flat_reinforce(compile: str | None, R: int = 2, E: int = 3) -> Runner:
     env = ShipSteering(small=True, batch_size=[R, E], seed=0)
-    agent = REINFORCE(DiagonalGaussianPolicy(small.ship_tiles(), std_init=0.5), 1e-2, runs=R)
+    agent = HostREINFORCE(R)
     graph = ControlGraph([LearningBlock("flat", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
                          env=env)
     return Runner(env, graph, seed=4, compile=compile)
 
 
 def test_a_host_agent_on_the_masked_cycle_gives_the_event_driven_numbers():
-    """REINFORCE (no masked form) on compile="eager": the same episodes, cycles, fits, random
+    """A host-side agent on compile="eager": the same episodes, cycles, fits, random
     counters and learned weights as compile=None."""
     ref, host = flat_reinforce(None), flat_reinforce("eager")
     a = [ref.learn(12), ref.evaluate(3, log=False)]
@@ -42,8 +76,9 @@ def test_a_host_agent_on_the_masked_cycle_gives_the_event_driven_numbers():
     x, y = ref.graph.block("flat"), host.graph.block("flat")
     assert torch.equal(x.n_fits, y.n_fits) and x.n_fits.min() >= 2
     assert torch.equal(x._rng.counter, y._rng.counter)
-    torch.testing.assert_close(x.agent.policy.weights, y.agent.policy.weights, rtol=1e-5, atol=1e-7)
-    assert not torch.equal(x.agent.policy.weights, torch.zeros_like(x.agent.policy.weights))  # it learned
+    wx, wy = x.agent.inner.policy.weights, y.agent.inner.policy.weights
+    torch.testing.assert_close(wx, wy, rtol=1e-5, atol=1e-7)
+    assert not torch.equal(wx, torch.zeros_like(wx))  # it learned
 
 
 def test_a_deep_low_level_under_a_compiled_high_level_runs_the_same():

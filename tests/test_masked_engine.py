@@ -214,15 +214,10 @@ def test_a_users_black_box_agent_runs_on_the_masked_engine_as_on_the_runner():
 
 
 def test_unsupported_graphs_and_calls_are_refused():
-    from hcgl_torch.agents import REINFORCE
-    from hcgl_torch.agents.policies import DiagonalGaussianPolicy
+    from tests.test_host_agents import flat_reinforce
 
-    env = ShipSteering(small=True, batch_size=[2, 2], seed=0)
-    agent = REINFORCE(DiagonalGaussianPolicy(small.ship_tiles(), std_init=0.5), 1e-3, runs=2)
-    graph = ControlGraph([LearningBlock("custom", agent, ["observation"], "action", "reward", episodes_per_fit=4)],
-                         env=env)
-    with pytest.raises(NotImplementedError, match="block\\(s\\) 'custom' run their agent on the host"):
-        MaskedRunner(env, graph)  # compile="aot": one exported graph, no host calls
+    with pytest.raises(NotImplementedError, match="block\\(s\\) 'flat' run their agent on the host"):
+        flat_reinforce("aot")  # one exported graph, no host calls
     runner = ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
     with pytest.raises(NotImplementedError, match="before_epoch"):
         runner.run_epochs([0, 1], 2, 1, before_epoch=lambda epoch, graph, runs: None)

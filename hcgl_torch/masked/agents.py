@@ -29,7 +29,6 @@ from hcgl_torch.agents.state import (
     START_DRAWS,
     Layout,
     StateAgent,
-    fit_slots,
     normal_where,
     pick_rows,
     put_rows,
@@ -42,21 +41,16 @@ from hcgl_torch.rng import CounterRNG, RunRNG
 __all__ = ["FIT_ROWS", "START_DRAWS", "HostAgentAdapter", "MaskedAgent", "StateAgentAdapter", "masked_agent",
            "normal_where", "pick_rows", "put_rows", "put_slots", "run_if"]
 
-_fit_to = fit_slots
-
-
 class MaskedAgent:
-    """One agent's masked protocol for an engine call (``envs`` elements per run).
+    """An agent's protocol in the masked engine for one engine call (``envs`` elements per run):
+    the calls :class:`~hcgl_torch.masked.learning.MaskedLearning` makes on the state dict ``st``
+    the engine keeps in the block's graph state.
 
-    :param agent: the agent; its attributes are read by :meth:`enter` and written back by
-        :meth:`exit`, so between engine calls it is the usual agent.
+    :param agent: the agent; between engine calls it is the usual agent.
     :param envs: E.
     :param steps: the longest segment a sub-episode can have (GPOMDP's ``T``).
     :param segments: the most sub-episodes a fit batch can hold (``N``).
     """
-
-    #: the agent's attributes taken as they are, and those padded to a number of slots
-    _keys: tuple[str, ...] = ()
 
     def __init__(self, agent: Agent, envs: int, steps: int, segments: int) -> None:
         self.agent, self.runs, self.envs = agent, agent.runs, int(envs)
@@ -64,12 +58,8 @@ class MaskedAgent:
         if getattr(agent, "fit_partial", False):
             raise NotImplementedError(f"the masked engine does not support {type(agent).__name__}(fit_partial=True)")
 
-    def _padded(self) -> dict[str, int]:
-        """Attributes with a slot dim (dim 1) and the slots they get in the engine."""
-        return {}
-
     def _params(self) -> dict[str, Tensor]:
-        """The learned parameters (``nn.Parameter`` s of the agent), by state key."""
+        """The learned parameters (``nn.Parameter`` s of the agent) held in ``st``, by key."""
         raise NotImplementedError
 
     def buffers(self) -> tuple[str, ...]:
@@ -77,54 +67,29 @@ class MaskedAgent:
         :meth:`start` or :meth:`act`): the engine keeps them out of its reset pass."""
         return ()
 
-    #: the state entries a fit's update writes (small: the learned parameters)
-    _fit_writes: tuple[str, ...] = ()
-
-    def fit(self, st: dict, run_mask: Tensor) -> None:
-        """Fit the runs in ``run_mask [R]``. The update (:meth:`_update`) is computed only on
-        cycles where some run is due; then :meth:`_after_fit` drops the due runs' batches."""
-        def unchanged(st: dict, run_mask: Tensor) -> dict[str, Tensor]:
-            return {k: st[k].clone() for k in self._fit_writes}
-
-        def update(st: dict, run_mask: Tensor) -> dict[str, Tensor]:
-            return {k: v.contiguous() for k, v in self._update(st, run_mask).items()}
-
-        st.update(run_if(run_mask.any(), update, unchanged, (st, run_mask)))
-        self._after_fit(st, run_mask)
-
-    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
-        """The new values of :attr:`_fit_writes` (the due runs updated, the others unchanged),
-        a pure function of ``st``."""
-        raise NotImplementedError
-
-    def _after_fit(self, st: dict, run_mask: Tensor) -> None:
-        """Drop the batches of the runs that fitted."""
-        raise NotImplementedError
-
     def enter(self) -> dict[str, Tensor]:
-        """The agent's statistics and parameters as the engine's state dict; the slot
-        buffers (:meth:`_padded`) as ``[R (N + 1), ...]`` rows (:func:`put_slots`)."""
-        a = self.agent
-        st = {k: getattr(a, k) for k in self._keys}
-        for k, n in self._padded().items():
-            buf = _fit_to(getattr(a, k), n)
-            st[k] = buf.reshape(-1, *buf.shape[2:])
-        st.update({k: p.detach().clone() for k, p in self._params().items()})
-        st["overflow"] = torch.zeros((), dtype=torch.bool)
-        return st
+        """The agent's part of the engine's state (with an ``overflow`` flag)."""
+        raise NotImplementedError
 
     def exit(self, st: dict[str, Tensor]) -> None:
-        """Write the state back into the agent (the event-driven agent's layout)."""
-        for k in self._keys:
-            setattr(self.agent, k, st[k])
-        for k in self._padded():
-            setattr(self.agent, k, self.slots_of(st[k]))
-        for k, p in self._params().items():
-            p.data.copy_(st[k])
+        """Hand ``st`` back to the agent."""
+        raise NotImplementedError
 
-    def slots_of(self, buf: Tensor) -> Tensor:
-        """A slot buffer's ``[R, N + 1, ...]`` view (or ``[n, N + 1, ...]`` of n runs' rows)."""
-        return buf.reshape(-1, self.slots + 1, *buf.shape[1:])
+    def start(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> None:
+        raise NotImplementedError
+
+    def act(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> Tensor:
+        raise NotImplementedError
+
+    def store(self, st: dict, tr: dict, mask: Tensor) -> None:
+        raise NotImplementedError
+
+    def fit(self, st: dict, run_mask: Tensor) -> dict[str, Tensor] | None:
+        """Fit the runs in ``run_mask [R]``; diagnostics for the block's log, or ``None``."""
+        raise NotImplementedError
+
+    def clear(self, st: dict, runs: Tensor) -> None:
+        raise NotImplementedError
 
 
 class StateAgentAdapter(MaskedAgent):
@@ -169,11 +134,17 @@ class StateAgentAdapter(MaskedAgent):
     def store(self, st: dict, tr: dict, mask: Tensor) -> None:
         self.agent.store_s(st, tr, mask)
 
-    def _update(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
-        new = self.agent.update_s(st, run_mask)
-        return {k: new[k] for k in self._fit_writes}
+    def fit(self, st: dict, run_mask: Tensor) -> None:
+        """The agent's update, computed only on cycles where some run is due (:func:`run_if`),
+        then :meth:`~hcgl_torch.agents.state.StateAgent.after_fit_s`."""
+        def unchanged(st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+            return {k: st[k].clone() for k in self._fit_writes}
 
-    def _after_fit(self, st: dict, run_mask: Tensor) -> None:
+        def update(st: dict, run_mask: Tensor) -> dict[str, Tensor]:
+            new = self.agent.update_s(st, run_mask)
+            return {k: new[k].contiguous() for k in self._fit_writes}
+
+        st.update(run_if(run_mask.any(), update, unchanged, (st, run_mask)))
         self.agent.after_fit_s(st, run_mask)
 
     def clear(self, st: dict, runs: Tensor) -> None:
