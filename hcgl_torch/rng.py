@@ -183,7 +183,9 @@ class RunRNG:
     def integers(self, high: int | Tensor, shape: tuple[int, ...], active: Tensor | None = None) -> Tensor:
         """Integers uniform in [0, high) of ``shape`` (``high`` may broadcast)."""
         u = self.uniform(shape, active, dtype=torch.float64)
-        high_t = torch.as_tensor(high, dtype=torch.float64)
+        if not isinstance(high, Tensor):  # no tensor made of it: traced, it would be a constant in a branch graph
+            return torch.floor(u * high).clamp(max=high - 1).to(torch.int64)
+        high_t = high.to(torch.float64)
         return torch.minimum(torch.floor(u * high_t), high_t - 1).to(torch.int64)
 
 

@@ -76,3 +76,21 @@ def test_the_compiled_package_computes_the_eager_numbers(tmp_path):
     package = torch._inductor.aoti_load_package(str(tmp_path / "nested.pt2"))
     for x, y in CASES:
         assert torch.equal(package(x, y), Nested()(x, y))
+
+
+class Twice(torch.nn.Module):
+    """A constant read in an outer branch and again in its nested cond: the outer branch's
+    graph then reads it through two get_attr nodes (ship big Ghavamzadeh's cycle did)."""
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        def outer_then(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            inner = run_if(y.sum() > 0, lambda a, b: a * TABLE + b, lambda a, b: a - b, (x + TABLE, y))
+            return inner * TABLE
+
+        return run_if(x.sum() > 0, outer_then, lambda a, b: a.clone(), (x, y))
+
+
+def test_a_constant_read_twice_in_a_branch_exports():
+    run = torch.export.export(Twice(), CASES[1], strict=False).module()
+    for x, y in CASES:
+        assert torch.equal(run(x, y), Twice()(x, y))

@@ -74,6 +74,7 @@ def _as_inputs(gm: torch.fx.GraphModule, lifted: list[Tensor]) -> None:
         with graph.inserting_after(last):
             last = graph.placeholder(f"lifted_{j}")
         inputs.append(last)
+    done = set()  # several get_attr nodes may read one attribute: delete it after all of them
     for node in list(graph.nodes):
         if node.op != "get_attr":
             continue
@@ -82,6 +83,8 @@ def _as_inputs(gm: torch.fx.GraphModule, lifted: list[Tensor]) -> None:
             j = next(i for i, t in enumerate(lifted) if t is value)
             node.replace_all_uses_with(inputs[j])
             graph.erase_node(node)
-            delattr(gm, node.target)
+            done.add(node.target)
+    for target in done:
+        delattr(gm, target)
     graph.lint()
     gm.recompile()
