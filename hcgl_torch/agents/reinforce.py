@@ -226,16 +226,13 @@ class EpisodicPolicyGradient(StateAgent):
             grad = self.estimate(score, torch.where(valid, sub["seg_j"], 0.0), valid)
             return torch.where(do.unsqueeze(-1), grad, 0.0)
 
-        def every(reads: dict, do: Tensor) -> Tensor:
-            return rows_of(reads, do)
-
         def few(reads: dict, do: Tensor) -> Tensor:
             pick, rows = pick_rows(do, k, R)
             sub = {key: v.index_select(0, rows) for key, v in reads.items()}
             grad = rows_of(sub, do.index_select(0, rows) & (pick < R))
             return put_rows(torch.zeros(R, self.policy.n_params, dtype=F64), pick, grad)
 
-        return run_if(do.sum() > k, every, few, (reads, do)), None
+        return run_if(do.sum() > k, rows_of, few, (reads, do)), None  # rows_of: every run's rows
 
     def _end(self, st: dict, end: Tensor) -> None:
         """Append the segments of the elements in ``end [R, E]`` to their runs' batches and
