@@ -26,6 +26,8 @@ reads and writes goes through two small objects chosen by the layout:
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import torch
 from torch import Tensor
 
@@ -72,10 +74,18 @@ class Every:
 
     def __init__(self, mask: Tensor) -> None:
         self.mask, self.flat = mask, mask.reshape(-1)
-        self.run = torch.arange(mask.shape[0]).repeat_interleave(mask.shape[1])  # each element's run
+        self._keep = {1: self.flat}
+
+    @cached_property
+    def run(self) -> Tensor:
+        """Each element's run (only a store needs it: not computed for a segment end)."""
+        return torch.arange(self.mask.shape[0]).repeat_interleave(self.mask.shape[1])
 
     def keep(self, x: Tensor) -> Tensor:
-        return self.flat.reshape(-1, *([1] * (x.dim() - 1)))
+        """The mask broadcast over a flat ``[R E, ...]`` entry like ``x``."""
+        if x.dim() not in self._keep:
+            self._keep[x.dim()] = self.flat.reshape(-1, *([1] * (x.dim() - 1)))
+        return self._keep[x.dim()]
 
     def take(self, x: Tensor) -> Tensor:
         return x
