@@ -84,8 +84,8 @@ class MaskedCycle:
         elif torch.compiler.is_compiling():
             # torch.export (the AOT path): dense operands and outputs, AOTInductor's cond mixed
             # up a permuted view's layout; dynamo refuses the operands that copy makes alias
-            if torch.compiler.is_dynamo_compiling():
-                part = torch.cond(reset.any(), self._reset_part, _copy_of, (part, reset))
+            if torch.compiler.is_dynamo_compiling():  # dense outputs: a held view (a latched observation)
+                part = torch.cond(reset.any(), self._dense_reset_part, _dense_copy_of, (part, reset))
             else:
                 part = traced_cond(reset.any(), self._dense_reset_part, _copy_of, (_dense(part), reset))
         elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
@@ -178,6 +178,12 @@ class MaskedCycle:
 def _dense(d: dict) -> dict:
     """A nested dict of tensors with its non-contiguous tensors replaced by contiguous copies."""
     return {k: _dense(v) if isinstance(v, dict) else v.contiguous() for k, v in d.items()}
+
+
+def _dense_copy_of(d: dict, reset: Tensor | None = None) -> dict:
+    """A copy of a nested dict of tensors as new contiguous tensors (the other branch's layout)."""
+    return {k: _dense_copy_of(v) if isinstance(v, dict) else v.clone(memory_format=torch.contiguous_format)
+            for k, v in d.items()}
 
 
 def _copy_of(d: dict, reset: Tensor | None = None, clone: bool = True) -> dict:
