@@ -143,7 +143,7 @@ class RecipeParser(OneLineErrors):
         ns.finished = False
         if ns.resume is not None:
             self._take_saved_options(ns, given)
-        names = self.settings if ns.setting == "all" else [s for s in ns.setting.split(",") if s]
+        names = self.all_settings if ns.setting == "all" else [s for s in ns.setting.split(",") if s]
         unknown = [s for s in names if s not in self.settings]
         if unknown or not names or len(set(names)) != len(names):
             self.error(f"--setting {ns.setting}: expected one of {', '.join(self.settings)}, several of them "
@@ -335,6 +335,7 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
     p = RecipeParser(prog=Path(script).name, description=short_description(description), epilog=epilog,
                      formatter_class=HelpFormatter)
     p.settings = list(settings)
+    p.all_settings = list(settings)  # what --setting all runs (a recipe may leave some out)
     p.experiment = experiment
     p.add_argument("--setting", default=default_setting, metavar="SETTING",
                    help=f"which agent/graph to run: {', '.join(settings)}; several separated by commas, or all "

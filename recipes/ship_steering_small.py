@@ -81,6 +81,7 @@ def make_parser() -> argparse.ArgumentParser:
     for dest in ("accumulator_mode", "low_agent", "high_agent"):
         parser.scope(dest, lambda a: a.setting == "H_GPOMDP_PGPE", hierarchical)
     parser.scope("pgpe_step", lambda a: a.setting == "PGPE", "--setting PGPE")
+    parser.all_settings = [s for s in SETTINGS if s not in DEEP_SETTINGS]  # --setting all: the paper's
     parser.masked_support(lambda a: "its deep agents run on the Runner only" if a.setting in DEEP_SETTINGS or (
         a.setting == "H_GPOMDP_PGPE" and (a.low_agent != "pgpe" or a.high_agent != "gpomdp")) else None)
     return parser

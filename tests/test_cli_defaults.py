@@ -70,16 +70,14 @@ def test_shards_get_the_experiments_engine_and_one_worker_each(tmp_path, monkeyp
     assert ns.workers == 2 and ns.engine == "auto"
     jobs, shards = shard_jobs(ns, ["--setting", "all", "--runs", "20", "--out", str(tmp_path)], parser,
                               tmp_path / "shards")
-    deep = importlib.import_module("ship_steering_small").DEEP_SETTINGS
-    assert len(jobs) == 2 * len(parser.settings) and set(shards) == set(parser.settings)
+    assert len(jobs) == 2 * 5 and set(shards) == set(parser.all_settings)
     for argv, _, _ in jobs:
         value = {name: argv[len(argv) - 1 - argv[::-1].index(name) + 1] for name in
                  ("--engine", "--async-epochs", "--workers", "--runs", "--setting")}
-        engine, k = ("runner", 0) if value["--setting"] in deep else ("masked", 25)
-        assert value["--engine"] == engine and value["--async-epochs"] == str(k)
+        assert value["--engine"] == "masked" and value["--async-epochs"] == "25"
         assert value["--workers"] == "1" and value["--runs"] == "10"
         shard = parser.parse_args(argv)  # what the shard process parses: no further split
-        assert (shard.engine, shard.async_epochs, shard.workers) == (engine, k, 1)
+        assert (shard.engine, shard.async_epochs, shard.workers) == ("masked", 25, 1)
 
     _, ns = parse("ship_steering_small", ["--low-agent", "sb3-sac", "--runs", "20"], 2, monkeypatch)
     assert ns.engine == "runner"

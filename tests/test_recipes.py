@@ -276,8 +276,7 @@ def only_run_dir_named(out: Path, prefix: str) -> Path:
 
 def test_setting_lists_and_all():
     small = importlib.import_module("ship_steering_small").make_parser()
-    assert small.parse_args(["--setting", "all"]).settings == ["H_GPOMDP_PGPE", "H_SAC_PGPE", "H_GPOMDP_SAC", "GPOMDP",
-                                                                "PGPE", "REPS", "RWR"]
+    assert small.parse_args(["--setting", "all"]).settings == ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
     args = small.parse_args(["--setting", "PGPE,H_GPOMDP_PGPE"])
     assert args.settings == ["PGPE", "H_GPOMDP_PGPE"] and args.envs is None  # each setting's own default
     assert small.parse_args(["--setting", "REPS"]).setting == "REPS"

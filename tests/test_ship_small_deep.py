@@ -91,3 +91,9 @@ def test_deep_settings_refuse_what_does_not_apply(argv, message, capsys, tmp_pat
             small.main(["--setting", setting, *argv, "--out", str(tmp_path / "never")])
         assert exc.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def test_setting_all_runs_the_papers_settings_and_a_list_may_name_a_deep_one():
+    parser = small.make_parser()
+    assert parser.parse_args(["--setting", "all"]).settings == ["H_GPOMDP_PGPE", "GPOMDP", "PGPE", "REPS", "RWR"]
+    assert parser.parse_args(["--setting", "H_SAC_PGPE,PGPE"]).settings == ["H_SAC_PGPE", "PGPE"]
