@@ -118,7 +118,7 @@ def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch, skip_idle_resets):
         assert (aot._aot.compiled, aot._aot.loaded_from_disk) == ((1, 0) if attempt == 0 else (0, 1))
         # written in place (GPOMDP's table, PGPE's buffers; without the cond every entry the
         # cycle changes, e.g. the episode returns): not outputs of the package
-        in_place = {"_tab", "_buf_theta", "_buf_origin_mu", "_buf_origin_sigma"}
+        in_place = {"tab", "_buf_theta", "_buf_origin_mu", "_buf_origin_sigma"}
         assert in_place | (set() if skip_idle_resets else {"ret", "theta"}) <= set(aot._aot.kept)
         assert ("ret" in aot._aot.kept) != skip_idle_resets
     assert len(list(tmp_path.glob("cycle-*.pt2"))) == 1

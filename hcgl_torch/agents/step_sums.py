@@ -26,8 +26,6 @@ reads and writes goes through two small objects chosen by the layout:
 
 from __future__ import annotations
 
-from functools import cached_property
-
 import torch
 from torch import Tensor
 
@@ -74,12 +72,15 @@ class Every:
 
     def __init__(self, mask: Tensor) -> None:
         self.mask, self.flat = mask, mask.reshape(-1)
-        self._keep = {1: self.flat}
+        self._keep, self._run = {1: self.flat}, None
 
-    @cached_property
+    @property
     def run(self) -> Tensor:
-        """Each element's run (only a store needs it: not computed for a segment end)."""
-        return torch.arange(self.mask.shape[0]).repeat_interleave(self.mask.shape[1])
+        """Each element's run (only a store needs it: not computed for a segment end). Not a
+        ``functools.cached_property``: dynamo refuses its lock."""
+        if self._run is None:
+            self._run = torch.arange(self.mask.shape[0]).repeat_interleave(self.mask.shape[1])
+        return self._run
 
     def keep(self, x: Tensor) -> Tensor:
         """The mask broadcast over a flat ``[R E, ...]`` entry like ``x``."""
