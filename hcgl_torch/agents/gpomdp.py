@@ -7,10 +7,9 @@ the segment start): ``rho_it = gamma^t r_it``, ``G_it = sum_{k<=t} grad log pi(a
 ``estimator="correct"``: ``grad = (1/N) sum_i sum_t G_it (rho_it - b_t)``, accumulated online
 per run and step index as ``A_t = sum_i rho_it G_it^2``, ``B_t = sum_i G_it^2``,
 ``C_t = sum_i G_it`` and ``P = sum_it G_it rho_it``, so that
-``grad = (P - sum_t (A_t / B_t) C_t) / N``. Memory: ``3 d`` numbers per (run, step index)
-that the run's current batch reached (:mod:`~hcgl_torch.agents.step_sums`: ``3 d sum_r T_r``
-on the Runner, ``T_r`` the longest segment of run r's batch; a ``[R, T, 3 d + 1]`` table in
-the masked engine), plus ``3 n T d`` at a fit of n runs.
+``grad = (P - sum_t (A_t / B_t) C_t) / N``. Memory (:mod:`~hcgl_torch.agents.step_sums`):
+``3 d`` numbers per (run, step index) that the run's batch reached on the Runner, a
+``[R, T, 3 d + 1]`` table in the masked engine, plus ``3 n T d`` at a fit of n runs.
 
 ``estimator="2018"``: the estimator the original executed (a missing array copy made every
 stored partial score alias the final one): ``grad = (1/N) sum_i G_{i,T_i} sum_t (rho_it - b_t)``;
@@ -42,9 +41,9 @@ from hcgl_torch.agents.steps import StepRule, as_step
 from hcgl_torch.rng import RunRNG
 
 ESTIMATORS = ("correct", "2018")
-#: per element: the running score G (kept as [R E, d] rows), the step index in the segment,
-#: the discount and sum_t rho_t of the segment
-ELEMENT_KEYS = ("g", "t", "disc", "s")
+#: per element, and its value at a segment start: the running score G (kept as [R E, d] rows),
+#: the step index in the segment, the discount and sum_t rho_t of the segment
+RESTART = {"g": 0.0, "t": 0, "disc": 1.0, "s": 0.0}
 #: the 2018 estimator's per-segment records (G_T, sum rho, T)
 SEGMENT_KEYS = ("seg_g", "seg_s", "seg_t")
 
@@ -215,7 +214,7 @@ class GPOMDP(StateAgent):
     def clear_s(self, st: dict, runs: Tensor) -> None:
         at = elements(self.layout, runs.unsqueeze(1).expand(self.runs, self.envs))
         if not at.empty:
-            for k, v in zip(ELEMENT_KEYS, (0.0, 0, 1.0, 0.0)):
+            for k, v in RESTART.items():
                 at.fill(st, k, v)
         self._drop_batches(st, runs)
 
@@ -238,7 +237,7 @@ class GPOMDP(StateAgent):
         if not self.correct:  # keep (G_T, sum rho, T) per segment
             self._record(st, end)
         st["segments"] = st["segments"] + end.sum(1)
-        for k, v in zip(ELEMENT_KEYS, (0.0, 0, 1.0, 0.0)):
+        for k, v in RESTART.items():
             at.fill(st, k, v)
 
     def _record(self, st: dict, end: Tensor) -> None:

@@ -1,27 +1,21 @@
 """GPOMDP's statistics in the two layouts of :class:`~hcgl_torch.agents.state.Layout`: one interface.
 
-The agent (:class:`~hcgl_torch.agents.gpomdp.GPOMDP`) writes its formulas once; what it
-reads and writes goes through two small objects chosen by the layout:
+:class:`~hcgl_torch.agents.gpomdp.GPOMDP` writes its formulas once; what it reads and writes
+goes through two small objects chosen by the layout:
 
 * the **elements** a store or a segment end touches (:func:`elements`): in the growing layout
-  their rows, gathered (``nonzero``) and written back by index; in the fixed one every
-  element, written with ``torch.where`` (no host sync);
-* the **per-step sums** ``A_t, B_t, C_t`` of each run's batch (:func:`step_sums`):
-
-  - ``Layout(steps=None)``: :class:`StepSums`, pool rows ``[M, d]`` (one pool per sum) found
-    through a table ``rows [R, T]`` (0: no row; pool row 0 stays zero). A store takes rows for
-    the (run, step) pairs that have none, a fit hands the fitting runs' rows back (zeroed).
-    The pool holds ``sum_r used_r`` rows, not ``R max_r used_r``: a dense ``[R, T, d]`` array
-    must be as long as the longest segment of any run, and with E > 1 some run always has a
-    segment in flight (ship big Ghavamzadeh, d = 751, horizon 5000: gigabytes per array).
-    Values are added with the same ``index_put_`` in the same order as into a dense array.
-  - ``Layout(steps=T)``: one table ``tab [R, T, k d + 1]`` of columns ``[A_t | B_t | C_t | tag]``,
-    written in place. Row (r, t) is in run r's batch iff its tag is the run's generation
-    ``gen[r]``; a fit or a clear advances the generation (no pass over T x d numbers; a
-    functional update copied the 50 x 5000 x 403 table of flat ship small every cycle). A fit
-    reads the first :data:`SHORT_STEPS` step indices when every fitting run's batch is that
-    short, and only the fitting runs' rows when at most
-    :data:`~hcgl_torch.agents.state.FIT_ROWS` fit.
+  their rows, gathered (``nonzero``) and written by index; in the fixed one every element,
+  written with ``torch.where`` (no host sync);
+* the **per-step sums** ``A_t, B_t, C_t`` of each run's batch (:func:`step_sums`). Growing:
+  :class:`StepSums`, pool rows for the (run, step) pairs each batch reached, handed back at
+  its fit: ``sum_r used_r`` rows, not ``R max_r used_r`` (with E > 1 some run always has a
+  segment in flight: a dense ``[R, T, d]`` array of ship big Ghavamzadeh, d = 751, horizon
+  5000, was gigabytes). Fixed: one table ``tab [R, T, k d + 1]`` of columns
+  ``[A_t | B_t | C_t | tag]`` written in place; row (r, t) is in run r's batch iff its tag is
+  the run's generation ``gen[r]``, which a fit or clear advances (a functional update copied
+  the 50 x 5000 x 403 table of flat ship small every cycle). A fit reads the first
+  :data:`SHORT_STEPS` step indices when every fitting run's batch is that short, and only the
+  fitting runs' rows when at most :data:`~hcgl_torch.agents.state.FIT_ROWS` fit.
 """
 
 from __future__ import annotations
@@ -76,8 +70,7 @@ class Every:
 
     @property
     def run(self) -> Tensor:
-        """Each element's run (only a store needs it: not computed for a segment end). Not a
-        ``functools.cached_property``: dynamo refuses its lock."""
+        """Each element's run, made where a store needs it (not a ``cached_property``: dynamo refuses its lock)."""
         if self._run is None:
             self._run = torch.arange(self.mask.shape[0]).repeat_interleave(self.mask.shape[1])
         return self._run
@@ -227,7 +220,9 @@ def step_sums(layout: Layout, runs: int, d: int, k: int) -> RowSums | TableSums:
 
 # ---------------------------------------------------------------------- the growing layout's pool rows
 class StepSums:
-    """``k`` sums of ``d`` numbers per (run, step index), stored as pool rows.
+    """``k`` sums of ``d`` numbers per (run, step index), stored as pool rows ``[M, d]`` (one pool
+    per sum) found through a table ``rows [R, T]`` (0: no row; pool row 0 stays zero). Values are
+    added with the same ``index_put_`` in the same order as into a dense array: the same bits.
 
     :param runs: R.
     :param d: numbers per sum and step.
