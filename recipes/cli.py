@@ -110,6 +110,7 @@ class RecipeParser(OneLineErrors):
         super().__init__(*args, allow_abbrev=False, **kwargs)
         self.scopes: dict[str, tuple[Callable[[argparse.Namespace], bool], str]] = {}
         self.masked_refusal: Callable[[argparse.Namespace], str | None] | None = None
+        self.masked_slower: Callable[[argparse.Namespace], str | None] | None = None
 
     def scope(self, dest: str, applies: Callable[[argparse.Namespace], bool], where: str) -> None:
         """Refuse a non-default value of option ``dest`` when ``applies(args)`` is False;
@@ -117,18 +118,21 @@ class RecipeParser(OneLineErrors):
         the value must apply to one of them, and only those get it."""
         self.scopes[dest] = (applies, where)
 
-    def masked_support(self, refusal: Callable[[argparse.Namespace], str | None]) -> None:
+    def masked_support(self, refusal: Callable[[argparse.Namespace], str | None], *,
+                       slower: Callable[[argparse.Namespace], str | None] | None = None) -> None:
         """Say which settings the masked engine runs: ``refusal(args)`` (per setting) names
         what it cannot run, or ``None``. ``--engine masked`` is refused there before any folder
         or shard exists (the engine's own check comes only once the graph is built, inside
         each shard), and ``--engine auto`` picks the masked engine elsewhere
-        (``cli_defaults.auto_engine``; a recipe that never calls this runs on the Runner)."""
-        self.masked_refusal = refusal
+        (``cli_defaults.auto_engine``; a recipe that never calls this runs on the Runner),
+        except where ``slower(args)`` names why the masked engine, though it runs the setting,
+        is the slower one there (``--engine masked`` still runs it)."""
+        self.masked_refusal, self.masked_slower = refusal, slower
 
     def resolved(self, ns: argparse.Namespace, setting: str) -> tuple[str, int]:
         """The engine and ``--async-epochs`` that ``auto`` gives ``setting``."""
         one = self.for_setting(ns, setting)
-        engine = auto_engine(one, self.masked_refusal)
+        engine = auto_engine(one, self.masked_refusal, self.masked_slower)
         k = self.fast_async_epochs
         return engine, auto_async_epochs(one, engine, k(one) if callable(k) else k)
 

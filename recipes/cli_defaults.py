@@ -43,13 +43,15 @@ def cores() -> int:
         return os.cpu_count() or 1
 
 
-def auto_engine(ns: argparse.Namespace, refusal: Callable[[argparse.Namespace], str | None] | None) -> str:
+def auto_engine(ns: argparse.Namespace, refusal: Callable[[argparse.Namespace], str | None] | None,
+                slower: Callable[[argparse.Namespace], str | None] | None = None) -> str:
     """``--engine`` for one setting (``ns`` holds it): the given one, else the masked engine
     where ``refusal`` (the recipe's, ``None``: the recipe never runs masked) names nothing it
-    cannot run, the run is compiled and has at least :data:`MASKED_MIN_RUNS` runs."""
+    cannot run and ``slower`` (the recipe's) nothing that makes it the slower engine, the run
+    is compiled and has at least :data:`MASKED_MIN_RUNS` runs."""
     if ns.engine != "auto":
         return ns.engine
-    if refusal is None or not ns.compile or ns.runs < MASKED_MIN_RUNS or refusal(ns):
+    if refusal is None or not ns.compile or ns.runs < MASKED_MIN_RUNS or refusal(ns) or (slower and slower(ns)):
         return "runner"
     return "masked"
 

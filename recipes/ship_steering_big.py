@@ -36,7 +36,11 @@ def make_parser() -> argparse.ArgumentParser:
                         help="the env's and agents' float dtype (default per setting: float64 for ghavamzadeh, "
                              "whose low levels read tiles, as the original; float32 for H_GPOMDP_PGPE)")
     parser.scope("heading", lambda a: a.setting == "ghavamzadeh", "--setting ghavamzadeh")
-    parser.masked_support(lambda a: None)  # both graphs run on the masked engine (--engine auto picks it)
+    # both graphs run on the masked engine; Ghavamzadeh's is slower there: masking computes both
+    # GPOMDP chains for every element every cycle, each with a [runs, 5000, 2 d + 1] table
+    # (10 runs: ~2x the Runner's CPU per epoch, ~115 MB of tables per run), so auto keeps it on the Runner
+    parser.masked_support(lambda a: None, slower=lambda a: "its selector's chains" if a.setting == "ghavamzadeh"
+                          else None)
     # ghavamzadeh's epsilon schedule is a before_epoch hook, which the masked engine cannot run
     # with async epochs: its runs go in step there
     parser.fast_async_epochs = lambda a: 0 if a.setting == "ghavamzadeh" else 10
