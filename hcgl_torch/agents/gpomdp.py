@@ -157,8 +157,7 @@ class GPOMDP(StateAgent):
         g = self.policy.grad_log_prob(at.take(tr["observation"]), at.take(tr["action"]), runs=at.runs,
                                       weights=st["W"], std=st["std"]).reshape(-1, d)
         r = at.take(tr["reward"]).reshape(-1).to(self.dtype)
-        G = at.get(st["g"]) + g  # G_t of each stored element
-        at.put(st, "g", G)
+        G = at.put(st, "g", at.get(st["g"]) + g)  # G_t of each stored element
         t, disc = at.get(st["t"]), at.get(st["disc"])
         rho = disc * r
         G2, r2 = G * G, rho.reshape(-1, 1)

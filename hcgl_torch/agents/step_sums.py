@@ -46,8 +46,9 @@ class Gathered:
     def get(self, x: Tensor) -> Tensor:
         return x.index_select(0, self.rows)
 
-    def put(self, st: dict, key: str, value: Tensor) -> None:
+    def put(self, st: dict, key: str, value: Tensor) -> Tensor:
         st[key].index_copy_(0, self.rows, value)
+        return value
 
     def fill(self, st: dict, key: str, value: float) -> None:
         st[key].index_fill_(0, self.rows, value)
@@ -87,8 +88,10 @@ class Every:
     def get(self, x: Tensor) -> Tensor:
         return x
 
-    def put(self, st: dict, key: str, value: Tensor) -> None:
+    def put(self, st: dict, key: str, value: Tensor) -> Tensor:
+        """Write ``value`` where the mask is set; the entry as written."""
         st[key] = torch.where(self.keep(value), value, st[key])
+        return st[key]
 
     def fill(self, st: dict, key: str, value: float) -> None:
         st[key] = st[key].masked_fill(self.keep(st[key]), value)
@@ -168,6 +171,7 @@ class TableSums:
         place: the stale rows first become zeros of the current batch (every element's row:
         for those that store nothing that changes no value a fit reads)."""
         st["overflow"] = st["overflow"] | (at.flat & (t >= self.steps)).any()
+        columns = [torch.where(at.keep(c), c, 0.0) for c in columns]
         d, tab, run, t = self.d, st["tab"], at.run, t.clamp(max=self.steps - 1)
         tag = st["gen"].index_select(0, run)
         row = tab[run, t]
@@ -177,8 +181,7 @@ class TableSums:
         tab.index_put_((run, t, torch.full_like(t, len(columns) * d)), tag)
         span = torch.arange(d)
         for i, c in enumerate(columns):
-            tab.index_put_((run.unsqueeze(1), t.unsqueeze(1), span + i * d), torch.where(at.keep(c), c, 0.0),
-                           accumulate=True)
+            tab.index_put_((run.unsqueeze(1), t.unsqueeze(1), span + i * d), c, accumulate=True)
 
     def gradient(self, st: dict, run_mask: Tensor, do: Tensor, rows_gradient) -> Tensor:  # noqa: ANN001
         """As :meth:`RowSums.gradient` (``live [n, length, 1]``: the rows of the batches): on the
