@@ -35,10 +35,10 @@ sys.path.insert(0, str(ROOT))
 import ship_steering_big as big  # noqa: E402
 import ship_steering_small as small  # noqa: E402
 
-import hcgl_torch.masked.aot as aot_module  # noqa: E402
+import hcgl_torch.engine.aot as aot_module  # noqa: E402
 from envs import ShipSteering  # noqa: E402
 from hcgl_torch.compiling import maybe_compile  # noqa: E402
-from hcgl_torch.masked.aot import INDUCTOR_CONFIGS, SCALAR_CONFIGS, AOTCycle  # noqa: E402
+from hcgl_torch.engine.aot import INDUCTOR_CONFIGS, SCALAR_CONFIGS, AOTCycle  # noqa: E402
 from hcgl_torch.runner import Runner  # noqa: E402
 
 #: --against -> inductor options of the other AOT package

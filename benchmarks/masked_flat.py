@@ -32,7 +32,7 @@ import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
 from hcgl_torch.agents.state import START_DRAWS  # noqa: E402
-from hcgl_torch.masked import engine  # noqa: E402
+from hcgl_torch.engine import engine  # noqa: E402
 from hcgl_torch.runner import Runner  # noqa: E402
 
 

@@ -206,7 +206,7 @@ class BatchedEnv(EnvBase):
 
     # ------------------------------------------------------------------ masked engine API
     def pure_state(self) -> dict[str, Tensor]:
-        """The state as a dict of tensors, for the masked engine (:mod:`hcgl_torch.masked`),
+        """The state as a dict of tensors, for the masked engine (:mod:`hcgl_torch.engine`),
         which steps it with :meth:`pure_step` / :meth:`pure_reset` and hands it back with
         :meth:`load_pure_state`. The run seeds are in it too (read, never written), so that a
         compiled cycle takes them as an input rather than baking them in."""

@@ -1,7 +1,7 @@
 """The episode bookkeeping of a control cycle, written once for both engines.
 
 The event-driven :class:`~hcgl_torch.runner.Runner` and the masked engine's traced cycle
-(:mod:`hcgl_torch.masked.cycle`) call these on ``[R, E]`` masks (R runs, E elements per run):
+(:mod:`hcgl_torch.engine.cycle`) call these on ``[R, E]`` masks (R runs, E elements per run):
 which episodes end and are counted, the sums they add to their run, and which elements start
 the run's next episodes (``docs/semantics.md``, "Episodes and quotas"). Both are pure tensor
 functions without host syncs, so the masked engine traces them as they are; the Runner skips

@@ -261,7 +261,7 @@ class ControlGraph(TensorDictSequential):
                    any_first: bool, all_live: bool, reset_only: bool, masked: bool = False,
                    learning: Tensor | None = None) -> None:
         """:meth:`run_pass` without the action check (host syncs stay out of a compiled pass);
-        ``masked``: the masked engine's pass (:mod:`hcgl_torch.masked`); ``learning``: a bool
+        ``masked``: the masked engine's pass (:mod:`hcgl_torch.engine`); ``learning``: a bool
         ``[*batch]`` mask that replaces the :meth:`set_learning` flag for this pass."""
         batch = frame.batch_size
         if any_first:

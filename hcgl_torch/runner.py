@@ -9,11 +9,11 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
+from hcgl_torch.engine.masked_path import MaskedEngine
 from hcgl_torch.env_attrs import env_attribute
 from hcgl_torch.episodes import EpisodeStats, Phase, add_ended, episode_starts
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import LEARNING, LIVE, Frame
-from hcgl_torch.masked.engine import MaskedEngine
 from hcgl_torch.run_logging import learn_snapshot, log_eval, log_fits, log_learn
 
 DONE = ("done",)
@@ -69,7 +69,7 @@ class Runner(MaskedEngine):
         the whole cycle as one masked, sync-free function compiled ahead of time
         (AOTInductor) or with ``torch.compile``; ``"eager"``: that masked cycle uncompiled
         (debugging). The same semantics and random numbers, results to float rounding; see
-        :class:`~hcgl_torch.masked.engine.MaskedEngine` for what it runs (and refuses, with a
+        :class:`~hcgl_torch.engine.masked_path.MaskedEngine` for what it runs (and refuses, with a
         clear error, at construction) and for ``slack`` and ``skip_idle_resets``, its options.
 
     Attributes

@@ -373,7 +373,7 @@ def base_parser(description: str, settings: list[str], epochs: int, episodes: in
                         "else 0)")
     p.add_argument("--engine", choices=["auto", "runner", "masked"], default="auto",
                    help="runner: the event-driven Runner; masked: the whole cycle as one compiled, sync-free "
-                        "function (hcgl_torch.masked; GPOMDP/PGPE/RWR/REPS graphs); auto: masked where the "
+                        "function (hcgl_torch.engine; GPOMDP/PGPE/RWR/REPS graphs); auto: masked where the "
                         f"setting's graph runs on it, compiled, with --runs {MASKED_MIN_RUNS} or more, else runner")
     p.add_argument("--masked-compile", choices=["aot", "dynamo"], default="aot",
                    help="--engine masked: compile the cycle ahead of time with AOTInductor (faster per cycle; "

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch.utils._pytree import tree_flatten
 
-from hcgl_torch.masked.aot import AOTCycle, agrees
+from hcgl_torch.engine.aot import AOTCycle, agrees
 
 
 def test_agrees_compares_every_chunk() -> None:

@@ -17,7 +17,6 @@ from hcgl_torch import ControlGraph, LearningBlock
 from hcgl_torch.agents import GPOMDP, PGPE, AdaptiveStep, DiagonalGaussianPolicy, GaussianDiagonalDistribution
 from hcgl_torch.agents.policies import DeterministicPolicy
 from hcgl_torch.blocks import GraphError
-from hcgl_torch.masked import MaskedRunner
 from hcgl_torch.runner import Runner
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
@@ -100,7 +99,7 @@ def play(runner: Runner) -> list:
     """A few learning episodes with fits in between, then an evaluation; returns the states
     the masked engine's cycles saw (the Runner's graph state for the Runner)."""
     states = []
-    if isinstance(runner, MaskedRunner):
+    if runner.compile is not None:
         cycle = runner._cycle_fn
 
         def spy(S: dict):  # noqa: ANN202
@@ -124,11 +123,10 @@ def play(runner: Runner) -> list:
 @pytest.mark.parametrize("name", list(GRAPHS))
 def test_paper_graphs_run_in_the_env_dtype(name, dtype):
     make, setting, masked = GRAPHS[name]
-    for cls in (Runner, MaskedRunner) if masked else (Runner,):
+    for compile in (None, "eager") if masked else (None,):
         torch.manual_seed(0)
         env, graph = make(setting, dtype)
-        kw = {"compile": False} if cls is MaskedRunner else {}
-        runner = cls(env, graph, seed=3, **kw)
+        runner = Runner(env, graph, seed=3, compile=compile)
         states = play(runner)
         assert any(int(b.n_fits.sum()) > 0 for b in graph.learning_blocks)
         for b in graph.learning_blocks:
@@ -136,7 +134,7 @@ def test_paper_graphs_run_in_the_env_dtype(name, dtype):
             assert all(p.dtype == dtype for p in b.agent.parameters()), (name, b.name)
         found = dtypes_in(runner, states)
         # float64 throughout; in float32 the float64 tensors are the returns and J sums
-        assert found == {torch.float64} if dtype == torch.float64 else dtype in found, (name, cls.__name__, found)
+        assert found == {torch.float64} if dtype == torch.float64 else dtype in found, (name, compile, found)
         assert env.state.dtype == dtype
 
 

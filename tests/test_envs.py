@@ -359,7 +359,6 @@ def test_flat_segway_state_write_quirk_in_the_recipe_graph(engine: str) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "recipes"))
     import segway
 
-    from hcgl_torch.masked import MaskedRunner
     from hcgl_torch.runner import Runner
 
     results = {}
@@ -369,7 +368,7 @@ def test_flat_segway_state_write_quirk_in_the_recipe_graph(engine: str) -> None:
         dist = graph.block("rwr").agent.distribution
         dist.mu.data[:] = torch.tensor([math.pi / 8, 0.0, 0.0, 0.0], dtype=F64)
         dist.sigma.data[:] = 0.0
-        runner = Runner(env, graph) if engine == "runner" else MaskedRunner(env, graph, compile=False)
+        runner = Runner(env, graph) if engine == "runner" else Runner(env, graph, compile="eager")
         results[quirk] = runner.evaluate(1, log=False)
     upright = -10.0 * (1 - 0.99**1500) / (1 - 0.99)
     assert results[True].L.tolist() == [1500.0, 1500.0]

@@ -1,4 +1,4 @@
-"""The masked engine (hcgl_torch.masked) against the event-driven Runner on ship small H."""
+"""The masked engine (hcgl_torch.engine) against the event-driven Runner on ship small H."""
 
 from __future__ import annotations
 
@@ -16,7 +16,6 @@ from hcgl_torch.agents.black_box import BlackBoxAgent
 from hcgl_torch.agents.policies import DeterministicPolicy
 from hcgl_torch.blocks import LearningBlock
 from hcgl_torch.graph import ControlGraph
-from hcgl_torch.masked import MaskedRunner
 from hcgl_torch.runner import Runner
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
@@ -58,7 +57,7 @@ def test_masked_eager_equals_runner(estimator, frozen, skip_idle_resets):
     only where an element starts and on every cycle; the learned parameters and statistics
     equal up to float rounding (zero-padded sums)."""
     ref = ship_small_h(Runner, 2, 3, estimator)
-    masked = ship_small_h(MaskedRunner, 2, 3, estimator, compile=False, skip_idle_resets=skip_idle_resets)
+    masked = ship_small_h(Runner, 2, 3, estimator, compile="eager", skip_idle_resets=skip_idle_resets)
     a, b = play(ref, frozen), play(masked, frozen)
     for sa, sb in zip(a[:3], b[:3]):
         assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)
@@ -79,7 +78,7 @@ def test_masked_compiled_agrees_with_eager():
     """The compiled cycle plays the same episodes as the eager one, parameters to float
     rounding: runs at their own pace (the per-element learning mask), then a learn call (its
     own compiled cycle, on the state keys the first one was specialised on)."""
-    eager, comp = (ship_small_h(MaskedRunner, 2, 3, "2018", compile=c) for c in (False, True))
+    eager, comp = (ship_small_h(Runner, 2, 3, "2018", compile=c) for c in ("eager", "dynamo"))
     a = [*eager.run_epochs([1, 2], 6, 3), eager.learn(8)]
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # an eager fallback would make this test vacuous
@@ -103,9 +102,9 @@ def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch, skip_idle_resets):
     tmp.mkdir()
     monkeypatch.setenv("TMPDIR", str(tmp))
     for attempt, seed in enumerate((5, 8)):
-        eager = ship_small_h(MaskedRunner, 2, 3, "2018", seed=seed, compile=False, skip_idle_resets=skip_idle_resets)
+        eager = ship_small_h(Runner, 2, 3, "2018", seed=seed, compile="eager", skip_idle_resets=skip_idle_resets)
         a = eager.run_epochs([1, 2], 6, 3)
-        aot = ship_small_h(MaskedRunner, 2, 3, "2018", seed=seed, compile="aot", skip_idle_resets=skip_idle_resets)
+        aot = ship_small_h(Runner, 2, 3, "2018", seed=seed, compile="aot", skip_idle_resets=skip_idle_resets)
         with warnings.catch_warnings():
             warnings.simplefilter("error", RuntimeWarning)  # a fallback would make this test vacuous
             b = aot.run_epochs([1, 2], 6, 3)
@@ -128,7 +127,7 @@ def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch, skip_idle_resets):
 def test_after_a_masked_call_the_runner_continues_identically():
     """A masked call hands every statistic back to the agents: mixing engines gives the numbers
     of the Runner alone (and a call with a per-cycle callback runs on the Runner's path)."""
-    ref, mixed = ship_small_h(Runner, 2, 2, "2018"), ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
+    ref, mixed = ship_small_h(Runner, 2, 2, "2018"), ship_small_h(Runner, 2, 2, "2018", compile="eager")
     ref.learn(6)
     mixed.learn(6)
     seen = []
@@ -158,7 +157,7 @@ def test_masked_black_box_equals_runner(setting, rounds):
     with runs at their own pace: the Runner's episodes, cycles, random streams and fits,
     parameters to float rounding."""
     ref = segway_h(Runner, setting, rounds=rounds)
-    masked = segway_h(MaskedRunner, setting, compile=False, rounds=rounds)
+    masked = segway_h(Runner, setting, compile="eager", rounds=rounds)
     a = [ref.learn(8), ref.evaluate(2, log=False), *ref.run_epochs([1, 2], 6, 3)]
     b = [masked.learn(8), masked.evaluate(2, log=False), *masked.run_epochs([1, 2], 6, 3)]
     assert len(a) == len(b) == 4
@@ -190,7 +189,7 @@ class MedianBlackBox(BlackBoxAgent):
 def test_a_users_black_box_agent_runs_on_the_masked_engine_as_on_the_runner():
     """An agent in the one agent form (here a BlackBoxAgent subclass with its own fit, and a
     PGPE subclass) runs on the masked engine with no masked version written for it."""
-    def run(cls: type, agent_cls: type) -> tuple:
+    def run(compile: str | None, agent_cls: type) -> tuple:
         env = ShipSteering(small=True, batch_size=[2, 2], seed=0)
         policy = DeterministicPolicy(small.ship_tiles())
         dist = GaussianDiagonalDistribution(torch.zeros(policy.n_params), 0.4)
@@ -198,7 +197,7 @@ def test_a_users_black_box_agent_runs_on_the_masked_engine_as_on_the_runner():
             agent_cls(policy, dist, runs=2)
         graph = ControlGraph([LearningBlock("user", agent, ["observation"], "action", "reward",
                                             episodes_per_fit=4)], env=env)
-        runner = cls(env, graph, seed=3, **({} if cls is Runner else {"compile": False}))
+        runner = Runner(env, graph, seed=3, compile=compile)
         stats = runner.learn(12)
         return stats, agent.distribution.mu.detach().clone(), graph.block("user").n_fits.clone()
 
@@ -206,7 +205,7 @@ def test_a_users_black_box_agent_runs_on_the_masked_engine_as_on_the_runner():
         pass
 
     for agent_cls in (MedianBlackBox, TunedPGPE):
-        (a, mu_a, fits_a), (b, mu_b, fits_b) = run(Runner, agent_cls), run(MaskedRunner, agent_cls)
+        (a, mu_a, fits_a), (b, mu_b, fits_b) = run(None, agent_cls), run("eager", agent_cls)
         assert torch.equal(a.episodes, b.episodes) and torch.equal(fits_a, fits_b) and fits_a.min() >= 2
         torch.testing.assert_close(a.J, b.J, rtol=1e-6, atol=1e-6)
         torch.testing.assert_close(mu_a, mu_b, rtol=1e-6, atol=1e-6)
@@ -218,7 +217,7 @@ def test_unsupported_graphs_and_calls_are_refused():
 
     with pytest.raises(NotImplementedError, match="block\\(s\\) 'flat' run their agent on the host"):
         flat_reinforce("aot")  # one exported graph, no host calls
-    runner = ship_small_h(MaskedRunner, 2, 2, "2018", compile=False)
+    runner = ship_small_h(Runner, 2, 2, "2018", compile="eager")
     with pytest.raises(NotImplementedError, match="before_epoch"):
         runner.run_epochs([0, 1], 2, 1, before_epoch=lambda epoch, graph, runs: None)
 
@@ -237,7 +236,7 @@ def test_masked_run_epochs_equals_runner(tmp_path, estimator):
     Same per-epoch stats, cycles, random streams, learned parameters and logged scalars as
     the Runner's ``run_epochs`` (runs in different phases on the same cycles)."""
     ref = ship_small_h(Runner, 2, 3, estimator, log_dir=tmp_path / "ref")
-    masked = ship_small_h(MaskedRunner, 2, 3, estimator, compile=False, log_dir=tmp_path / "masked")
+    masked = ship_small_h(Runner, 2, 3, estimator, compile="eager", log_dir=tmp_path / "masked")
     a, b = ref.run_epochs([0, 1, 2, 3], 8, 3), masked.run_epochs([0, 1, 2, 3], 8, 3)
     assert len(a) == len(b) == 4
     for sa, sb in zip(a, b):
@@ -285,7 +284,7 @@ def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):
         env = ShipSteering(small=False, batch_size=[2, 2], seed=0)
         return cls(env, big.hierarchical_graph(env, 2, big.make_parser().parse_args([])), seed=1, **kw)
 
-    ref, masked = make(Runner), make(MaskedRunner, compile=False)
+    ref, masked = make(Runner), make(Runner, compile="eager")
     a, b = ref.learn(3), masked.learn(3)  # the third episode of each run starts in a partial reset
     assert torch.equal(a.steps, b.steps) and ref.total_cycles == masked.total_cycles
     torch.testing.assert_close(a.J, b.J, rtol=1e-5, atol=1e-5)
@@ -293,7 +292,7 @@ def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):
     assert ref.env.rng.counter.tolist() == [2, 2]  # the full reset's draw and the partial one's
     torch.testing.assert_close(ref.env.state, masked.env.state)
     monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
-    aot = make(MaskedRunner, compile="aot")
+    aot = make(Runner, compile="aot")
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # not the torch.compile fallback
         c = aot.learn(3)
@@ -306,7 +305,7 @@ def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):
 def masked_toy(name: str, n: int, R: int = 3, E: int = 4) -> tuple:
     """A toy agent (``tests.agent_toys.AGENTS[name]``), its masked protocol for E elements, a
     generator seeded with ``n`` and a ``[R, E]`` mask of ``n`` random elements."""
-    from hcgl_torch.masked.agents import masked_agent
+    from hcgl_torch.engine.agents import masked_agent
     from tests.agent_toys import AGENTS
 
     agent = AGENTS[name](R)
@@ -321,7 +320,7 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
     """Where no element starts nothing is drawn; where at most START_DRAWS do, only their
     parameters are (their rows of the full draw); otherwise all are: the same theta and
     counters either way, eagerly and as exported conds, also inside another cond's branch."""
-    from hcgl_torch.masked.agents import START_DRAWS, normal_where
+    from hcgl_torch.engine.agents import START_DRAWS, normal_where
     from hcgl_torch.rng import CounterRNG
 
     R, E = 3, 4
@@ -449,7 +448,7 @@ def test_masked_flat_gpomdp_equals_runner(monkeypatch, estimator, fit_rows, shor
 
     monkeypatch.setattr(step_sums, "FIT_ROWS", fit_rows)
     monkeypatch.setattr(step_sums, "SHORT_STEPS", short_steps)
-    ref, masked = flat_gpomdp(Runner, estimator), flat_gpomdp(MaskedRunner, estimator, compile=False)
+    ref, masked = flat_gpomdp(Runner, estimator), flat_gpomdp(Runner, estimator, compile="eager")
     a = [ref.learn(9), ref.evaluate(2, log=False), ref.learn(4)]
     b = [masked.learn(9), masked.evaluate(2, log=False), masked.learn(4)]
     for sa, sb in zip(a, b):

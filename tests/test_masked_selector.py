@@ -14,7 +14,6 @@ from envs.base import BatchedEnv
 from hcgl_torch import ControlGraph, FunctionBlock, LearningBlock, SampleHold, Selector
 from hcgl_torch.agents import GPOMDP, AdaptiveStep, DiagonalGaussianPolicy, Identity
 from hcgl_torch.blocks.base import GraphError
-from hcgl_torch.masked import MaskedRunner
 from hcgl_torch.runner import Runner
 
 HORIZON = 12
@@ -129,16 +128,16 @@ def test_masked_selector_equals_runner(skip_idle_resets):
     """Eager masked cycle = Runner: J, L, episodes, cycles, every graph state entry (the chains'
     held outputs and actions, their step counters, activation flags, the alarms the latch
     saw), each chain's fits, fit counters and stored returns, parameters and streams."""
-    assert_same(play(make(Runner)), play(make(MaskedRunner, compile=False, skip_idle_resets=skip_idle_resets)))
+    assert_same(play(make(Runner)), play(make(Runner, compile="eager", skip_idle_resets=skip_idle_resets)))
 
 
 @pytest.mark.slow
 def test_masked_selector_compiled_equals_eager():
     """torch.compile'd masked cycle (dynamo, minutes: one graph per call's variant) = eager masked cycle."""
-    want = play(make(MaskedRunner, compile=False))
+    want = play(make(Runner, compile="eager"))
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # an eager fallback would make this test vacuous
-        got = play(make(MaskedRunner, compile="dynamo"))
+        got = play(make(Runner, compile="dynamo"))
     assert_same(want, got)
 
 
@@ -146,15 +145,15 @@ def test_masked_selector_compiled_equals_eager():
 def test_masked_selector_aot_equals_eager(tmp_path, monkeypatch):
     """The ahead-of-time compiled cycle (a package, ~1 min to build) = eager masked cycle."""
     monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
-    aot = make(MaskedRunner, compile="aot")
-    assert_same(play(make(MaskedRunner, compile=False)), play(aot))
+    aot = make(Runner, compile="aot")
+    assert_same(play(make(Runner, compile="eager")), play(aot))
     assert aot._aot.compiled >= 1
 
 
 def test_masked_selector_bad_index_names_the_selector():
     env = Counter((1, 2))
     graph = selector_graph(env, 1, index=lambda obs: (obs[..., 0] >= 4).long() * 5)  # 5 from x = 4 on
-    runner = MaskedRunner(env, graph, compile=False)
+    runner = Runner(env, graph, compile="eager")
     with pytest.raises(GraphError, match="selector 'mux'.*outside \\[0, 2\\)"):
         runner.learn(2)
     assert "bad_index" not in runner.state["blocks"]["mux"]  # the engine's flag left with it

@@ -11,7 +11,6 @@ import torch
 
 from hcgl_torch import ControlGraph, FunctionBlock, LearningBlock, RewardAccumulator, Selector
 from hcgl_torch.agents import QLambda, q_lambda
-from hcgl_torch.masked import MaskedRunner
 from hcgl_torch.runner import Runner
 from tests.test_masked_selector import Counter, assert_same, gpomdp, leaves
 
@@ -49,7 +48,7 @@ def test_masked_q_lambda_equals_runner(rule, rows, monkeypatch):
     (1, 2) rows the fits of 1, 2 and more elements take each of the three row paths."""
     monkeypatch.setattr(q_lambda, "FEW_ROWS", rows[0])
     monkeypatch.setattr(q_lambda, "MORE_ROWS", rows[1])
-    a, b = outcome(flat(Runner, rule), *CALLS), outcome(flat(MaskedRunner, rule, compile=False), *CALLS)
+    a, b = outcome(flat(Runner, rule), *CALLS), outcome(flat(Runner, rule, compile="eager"), *CALLS)
     assert_same(a, b)
     # (the reference rule's traces happen to be cut at every episode's last fit here; Q holds what they spread)
     assert a[-1]["q"].abs().sum() > 0 and (rule == "reference" or a[-1]["traces"].abs().sum() > 0)
@@ -81,7 +80,7 @@ def test_a_callbacks_masked_form_runs_where_the_runner_calls_it():
         return r.learn(6, callback=Schedule(r.graph.block("q").agent, 2))
 
     a, b = (outcome(r, learn, *CALLS[1:]) for r in (flat(Runner, "reference"),
-                                                   flat(MaskedRunner, "reference", compile=False)))
+                                                   flat(Runner, "reference", compile="eager")))
     assert_same(a, b)
     assert torch.equal(a[0]["epsilon"], 0.4 / (1.0 + a[0]["episodes"].double()))
 
@@ -119,7 +118,7 @@ def two_level(runner: Runner) -> list:
 
 
 def test_ghavamzadeh_like_graph_masked_equals_runner():
-    a, b = two_level(ghavamzadeh_like(Runner)), two_level(ghavamzadeh_like(MaskedRunner, compile=False))
+    a, b = two_level(ghavamzadeh_like(Runner)), two_level(ghavamzadeh_like(Runner, compile="eager"))
     assert_same(a, b)
     assert all(int(a[-1][f"{n}/n_fits"].min()) > 0 for n in "qab")  # every level learned
 
@@ -127,19 +126,19 @@ def test_ghavamzadeh_like_graph_masked_equals_runner():
 @pytest.mark.slow
 def test_ghavamzadeh_like_graph_compiled_equals_eager():
     """torch.compile (dynamo; minutes: the cycle's nested conds, one graph per call's variant)."""
-    want = two_level(ghavamzadeh_like(MaskedRunner, compile=False))
+    want = two_level(ghavamzadeh_like(Runner, compile="eager"))
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # an eager fallback would make this test vacuous
-        got = two_level(ghavamzadeh_like(MaskedRunner, compile="dynamo"))
+        got = two_level(ghavamzadeh_like(Runner, compile="dynamo"))
     assert_same(want, got)
 
 
 @pytest.mark.slow
 def test_ghavamzadeh_like_graph_aot_equals_eager(tmp_path, monkeypatch):
     monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
-    aot = ghavamzadeh_like(MaskedRunner, compile="aot")
+    aot = ghavamzadeh_like(Runner, compile="aot")
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         got = two_level(aot)
-    assert_same(two_level(ghavamzadeh_like(MaskedRunner, compile=False)), got)
+    assert_same(two_level(ghavamzadeh_like(Runner, compile="eager")), got)
     assert aot._aot.compiled >= 1

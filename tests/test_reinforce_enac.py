@@ -25,7 +25,7 @@ from hcgl_torch.agents import (
     LearningRate,
     PolynomialBasis,
 )
-from hcgl_torch.masked.agents import StateAgentAdapter, masked_agent
+from hcgl_torch.engine.agents import StateAgentAdapter, masked_agent
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 from tests.agent_toys import F64, PointMass, drive, script, transition
 

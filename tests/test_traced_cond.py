@@ -1,12 +1,12 @@
 """traced_cond: ``torch.cond`` traced by ``torch.export`` without dynamo, and the package
-build of :mod:`hcgl_torch.masked.aot_build`."""
+build of :mod:`hcgl_torch.engine.aot_build`."""
 
 import pytest
 import torch
 from torch._dynamo.utils import counters
 
-from hcgl_torch.masked.agents import run_if  # traced_cond under torch.export, a host branch eagerly
-from hcgl_torch.masked.aot_build import compile_package
+from hcgl_torch.engine.agents import run_if  # traced_cond under torch.export, a host branch eagerly
+from hcgl_torch.engine.aot_build import compile_package
 
 #: a constant the branches close over (as an agent's table would be)
 TABLE = torch.tensor([1.0, 2.0, 3.0, 4.0])

@@ -185,11 +185,11 @@ class StateAgent(Agent):
 # ---------------------------------------------------------------------- helpers
 def run_if(pred: Tensor, then: Callable, otherwise: Callable, operands: tuple) -> object:
     """``then(*operands)`` if ``pred`` (a bool tensor) holds, else ``otherwise(*operands)``:
-    :func:`~hcgl_torch.masked.traced_cond.traced_cond` when compiled (``torch.export``; under
+    :func:`~hcgl_torch.engine.traced_cond.traced_cond` when compiled (``torch.export``; under
     ``torch.compile`` it is ``torch.cond``; both branches return new tensors of the same
     layout), a host branch eagerly."""
     if torch.compiler.is_compiling():
-        from hcgl_torch.masked.traced_cond import traced_cond
+        from hcgl_torch.engine.traced_cond import traced_cond
 
         return traced_cond(pred, then, otherwise, operands)
     return then(*operands) if bool(pred) else otherwise(*operands)

@@ -221,7 +221,7 @@ class LearningBlock(Block):
         return x.reshape(self._runs, -1, *x.shape[self._nb:])
 
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
-        if cycle.masked:  # the masked engine's evaluation (hcgl_torch.masked.learning)
+        if cycle.masked:  # the masked engine's evaluation (hcgl_torch.engine.learning)
             self.__dict__["_masked"].compute(frame, state, cycle)
             return
         batch = frame.batch_size

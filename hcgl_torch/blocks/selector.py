@@ -24,7 +24,7 @@ class Selector(Block):
     state and outputs and emit alarm False. A chain's first activation since the episode
     start uses reset semantics (learning blocks start a sub-episode, store nothing).
 
-    In the masked engine (:mod:`hcgl_torch.masked`) every chain is computed for every
+    In the masked engine (:mod:`hcgl_torch.engine`) every chain is computed for every
     element on every cycle, with the selection as its ``live`` mask, so a chain's blocks
     keep (hold) everything where it is not selected; an index outside the range sets the
     state's ``bad_index`` flag (which the engine adds and reads) instead of raising at once.
