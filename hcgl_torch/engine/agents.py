@@ -1,6 +1,6 @@
 """Masked agents: an agent's protocol in the masked engine, without host syncs or growth.
 
-The masked engine (:mod:`hcgl_torch.masked.engine`) keeps every tensor an agent updates in
+The masked engine (:mod:`hcgl_torch.engine.masked_path`) keeps every tensor an agent updates in
 its own state dict ``st`` and calls the agent on the whole ``[R, E]`` batch every cycle, with
 masks where the Runner gathers rows (``nonzero``) or skips calls (``mask.any()``).
 
@@ -43,7 +43,7 @@ __all__ = ["FIT_ROWS", "START_DRAWS", "HostAgentAdapter", "MaskedAgent", "StateA
 
 class MaskedAgent:
     """An agent's protocol in the masked engine for one engine call (``envs`` elements per run):
-    the calls :class:`~hcgl_torch.masked.learning.MaskedLearning` makes on the state dict ``st``
+    the calls :class:`~hcgl_torch.engine.learning.MaskedLearning` makes on the state dict ``st``
     the engine keeps in the block's graph state.
 
     :param agent: the agent; between engine calls it is the usual agent.

@@ -3,7 +3,7 @@
 ``torch.compile`` (dynamo) runs the compiled cycle behind two layers of Python: the guard
 checks on the ~85 state tensors and the engine's Python attributes, and inductor's generated
 Python wrapper, which allocates the ~250 buffers and calls the kernels one by one. Both are
-per-call costs of the same size as the kernels at ship small H's batch (``docs/masked_engine.md``).
+per-call costs of the same size as the kernels at ship small H's batch (``docs/engine.md``).
 AOTInductor compiles the same graph into a shared library whose C++ wrapper does that work;
 the call is one C++ entry point on the flat list of state tensors.
 
@@ -44,7 +44,7 @@ import torch
 from torch import Tensor
 from torch.utils._pytree import tree_flatten, tree_flatten_with_path, tree_unflatten
 
-from hcgl_torch.masked.aot_build import compile_package, no_stack_traces
+from hcgl_torch.engine.aot_build import compile_package, no_stack_traces
 
 #: ``force_pointwise_cat``: AOTInductor returned the outputs that a concatenation's inputs
 #: were computed into (views of the concatenated buffer) with the strides of a contiguous
@@ -52,7 +52,7 @@ from hcgl_torch.masked.aot_build import compile_package, no_stack_traces
 #: pointwise cat computes its inputs into buffers of their own.
 #: Scalar kernels (``"cpp.simdlen": 0``) are faster per cycle (the cycle's loops run over
 #: per-run dims shorter than a vector), but 100-run ship small H recipes with them ended with
-#: more unconverged runs, for a reason not found: not the default (``docs/masked_engine.md``,
+#: more unconverged runs, for a reason not found: not the default (``docs/engine.md``,
 #: "Kernels").
 #: ``cpp.enable_loop_tail_vec`` off: a vectorised loop's remainder runs the scalar kernel instead
 #: of a third, masked-vector variant of it: less code to compile, and a faster cycle at these

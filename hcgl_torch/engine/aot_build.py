@@ -1,4 +1,4 @@
-"""Building an AOTInductor package in less wall-clock time (:mod:`hcgl_torch.masked.aot`).
+"""Building an AOTInductor package in less wall-clock time (:mod:`hcgl_torch.engine.aot`).
 
 Two costs that do not change the package's code:
 

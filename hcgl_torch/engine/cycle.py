@@ -1,4 +1,4 @@
-"""The masked engine's control cycle: what :class:`~hcgl_torch.masked.engine.MaskedRunner`
+"""The masked engine's control cycle: what :class:`~hcgl_torch.engine.masked_path.MaskedEngine`
 traces and compiles, one cycle of every element as a pure function of its state ``S``.
 
 In order: the env steps with the current action; the graph pass (every block on every
@@ -6,7 +6,7 @@ element, masked); the episode bookkeeping (returns, lengths, which elements star
 episode, which runs' phase ended and which move on to their next phase); the partial reset
 of the starting elements and the reset pass on them (behind ``torch.cond`` when
 ``skip_idle_resets``, masked on every cycle otherwise). The host loop that calls it, and
-reads its flags, is :mod:`hcgl_torch.masked.engine`.
+reads its flags, is :mod:`hcgl_torch.engine.masked_path`.
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ import torch
 from torch import Tensor
 
 from hcgl_torch.blocks.selector import Selector
+from hcgl_torch.engine.aot import tensor_leaves
+from hcgl_torch.engine.traced_cond import traced_cond
 from hcgl_torch.episodes import add_ended, episode_starts
 from hcgl_torch.keys import Frame
-from hcgl_torch.masked.aot import tensor_leaves
-from hcgl_torch.masked.traced_cond import traced_cond
 
 #: a run's sums over its current phase, and their dtypes
 SUMS = {"counts": torch.int64, "sum_j": torch.float64, "sum_l": torch.float64, "steps": torch.int64,
@@ -26,7 +26,7 @@ SUMS = {"counts": torch.int64, "sum_j": torch.float64, "sum_l": torch.float64, "
 
 
 class MaskedCycle:
-    """:class:`~hcgl_torch.masked.engine.MaskedRunner`'s traced cycle (a base class of it:
+    """:class:`~hcgl_torch.engine.masked_path.MaskedEngine`'s traced cycle (a base class of it:
     it reads the runner's ``env``, ``graph``, ``runs``, ``gamma``, ``rounds``,
     ``skip_idle_resets``, ``_batch``, ``_multi_phase`` and ``_hook``)."""
 
@@ -105,7 +105,7 @@ class MaskedCycle:
 
     def _without_buffers(self, graph_state: dict) -> tuple[dict, dict[str, tuple[list, dict[str, Tensor]]]]:
         """``graph_state`` without the learning blocks' agent buffers
-        (:meth:`~hcgl_torch.masked.agents.MaskedAgent.buffers`; new dicts on their path, the
+        (:meth:`~hcgl_torch.engine.agents.MaskedAgent.buffers`; new dicts on their path, the
         others shared) and, by block name, the agent state's key order and those buffers."""
         out = dict(graph_state)
         blocks = out["blocks"] = dict(out["blocks"])

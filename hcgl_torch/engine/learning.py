@@ -2,7 +2,7 @@
 
 :meth:`MaskedLearning.compute` is :meth:`hcgl_torch.blocks.learning.LearningBlock.compute`
 with its skips (``bool(mask.any())``) removed and the agent calls replaced by the masked
-agent's (:mod:`hcgl_torch.masked.agents`). The order within the evaluation is the same:
+agent's (:mod:`hcgl_torch.engine.agents`). The order within the evaluation is the same:
 store, fit the runs that are due, log returns, start sub-episodes, act. The block's fit
 counters and its random stream's counters live in the block's graph state while an engine
 call runs (:meth:`enter` / :meth:`exit`).
@@ -15,8 +15,8 @@ from torch import Tensor
 
 from hcgl_torch.blocks.base import Cycle
 from hcgl_torch.blocks.learning import LearningBlock
+from hcgl_torch.engine.agents import MaskedAgent
 from hcgl_torch.keys import Frame, flat_cat, where
-from hcgl_torch.masked.agents import MaskedAgent
 from hcgl_torch.rng import CounterRNG
 
 COUNTERS = ("n_fits", "since_fit", "returns_sum", "returns_count")

@@ -7,13 +7,13 @@ cycle asks the host 5-8 times which elements act, fit, end or reset, and runs on
 parts, as ~540 small eager ops. Here every event is a mask: one cycle (env step, graph
 pass, episode bookkeeping, masked partial reset, reset pass) touches every element with
 ``torch.where`` / scatters into fixed-size buffers and has no host sync, so it compiles
-into one call (ahead of time with AOTInductor, :mod:`hcgl_torch.masked.aot`, or with
+into one call (ahead of time with AOTInductor, :mod:`hcgl_torch.engine.aot`, or with
 ``torch.compile``). The host reads one small flag tensor per cycle (all runs done, a bad
 action, a full buffer, a run moved on to its next phase). The branches left are
-data-dependent inside the compiled code (:func:`~hcgl_torch.masked.agents.run_if`): fits and
+data-dependent inside the compiled code (:func:`~hcgl_torch.engine.agents.run_if`): fits and
 draws run only where some run or element needs them, and with ``skip_idle_resets`` the
 partial reset and the reset pass only on cycles where some element starts an episode.
-``docs/masked_engine.md`` is the design document.
+``docs/engine.md`` is the design document.
 
 What is the same as the Runner: the order within a cycle and within each learning block
 (store, fit the due runs, start sub-episodes, act), the episode rules (elements take their
@@ -49,14 +49,14 @@ from hcgl_torch.blocks.base import GraphError
 from hcgl_torch.blocks.learning import LearningBlock
 from hcgl_torch.blocks.selector import Selector
 from hcgl_torch.compiling import keep_freed_memory, maybe_compile
+from hcgl_torch.engine.agents import masked_agent
+from hcgl_torch.engine.aot import AOTCycle
+from hcgl_torch.engine.cycle import SUMS, MaskedCycle
+from hcgl_torch.engine.learning import MaskedLearning
 from hcgl_torch.env_attrs import env_attribute
 from hcgl_torch.episodes import EpisodeStats, Phase
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import key_str
-from hcgl_torch.masked.agents import masked_agent
-from hcgl_torch.masked.aot import AOTCycle
-from hcgl_torch.masked.cycle import SUMS, MaskedCycle
-from hcgl_torch.masked.learning import MaskedLearning
 
 
 class MaskedEngine(MaskedCycle):
@@ -67,7 +67,7 @@ class MaskedEngine(MaskedCycle):
     The Runner's options of this path (keyword-only):
 
     compile:
-        ``"aot"``: compile the cycle ahead of time with AOTInductor (:mod:`hcgl_torch.masked.aot`;
+        ``"aot"``: compile the cycle ahead of time with AOTInductor (:mod:`hcgl_torch.engine.aot`;
         one package per variant, kept on disk, ~1-2 min to compile each; block, agent and env
         attributes other than the learning and frozen flags are fixed at a runner's first
         call); ``"dynamo"``: ``torch.compile`` (one graph per variant, guarded; slower per
@@ -82,12 +82,12 @@ class MaskedEngine(MaskedCycle):
         Segway's 1500-step episodes), or on every cycle, masked (``False``: where most
         cycles start some, e.g. ship small's 250-500 elements with ~95-step episodes; then
         the ahead-of-time compiled cycle also computes its state into the input buffers,
-        :attr:`AOTCycle.write_in_place <hcgl_torch.masked.aot.AOTCycle.write_in_place>`,
+        :attr:`AOTCycle.write_in_place <hcgl_torch.engine.aot.AOTCycle.write_in_place>`,
         which behind the cond would add a copy per entry). The same numbers either way.
     """
 
     #: the ahead-of-time compiled cycle computes its state into the input buffers
-    #: (:attr:`AOTCycle.write_in_place <hcgl_torch.masked.aot.AOTCycle.write_in_place>`);
+    #: (:attr:`AOTCycle.write_in_place <hcgl_torch.engine.aot.AOTCycle.write_in_place>`);
     #: ``None``: where the reset pass is not behind a cond (``skip_idle_resets=False``)
     write_in_place: bool | None = None
 
@@ -148,7 +148,7 @@ class MaskedEngine(MaskedCycle):
         phase's episodes started, the fit counters and partial batches dropped, before the
         reset pass); on the host, after that cycle, their sums are filed, ``on_end`` called
         (it sees the blocks' counters and the agents' parameters, not their fit statistics:
-        :meth:`~hcgl_torch.masked.learning.MaskedLearning.lend`) and their logged returns
+        :meth:`~hcgl_torch.engine.learning.MaskedLearning.lend`) and their logged returns
         zeroed. ``on_start`` is only called for phase 0 (the Runner refuses ``before_epoch``
         hooks on this path).
 

@@ -2,7 +2,7 @@
 
 Outside ``torch.compile``, ``torch.cond`` runs dynamo on its branches to check them and to
 lift the tensors they close over into operands; ``torch.export`` then traces the branches a
-second time: most of the masked cycle's export time (``docs/masked_engine.md``, "Branches").
+second time: most of the masked cycle's export time (``docs/engine.md``, "Branches").
 :func:`traced_cond` traces each branch once, with the export's own tracer (``make_fx``), and
 lifts the tensors the branches close over (the agents' constant tables, e.g.
 :class:`~hcgl_torch.rng.RunRNG`'s index hashes) into operands itself: AOTInductor's
