@@ -85,7 +85,7 @@ def test_bad_values_are_one_line_with_exit_code_2_and_no_folder(tmp_path, argv, 
 @pytest.mark.parametrize("module,argv", [
     ("ship_steering_small", ["--low-agent", "sb3-sac", "--engine", "masked"]),
     ("ship_steering_small", ["--low-agent", "sb3-sac", "--engine", "masked", "--workers", "2", "--runs", "2"]),
-    ("ship_steering_big", ["--setting", "all", "--engine", "masked"]),
+    ("ship_steering_small", ["--setting", "H_SAC_PGPE", "--engine", "masked"]),
 ])
 def test_a_graph_the_masked_engine_cannot_run_is_refused_before_any_shard(tmp_path, module, argv, capsys):
     err = refused(module, [*argv, "--out", str(tmp_path / "out")], capsys)
