@@ -161,12 +161,6 @@ class HostAgentAdapter(MaskedAgent):
     Its random stream is the block's: the counters the engine holds are handed to the
     agent's :class:`~hcgl_torch.rng.RunRNG` for the call and read back after it."""
 
-    host = True
-
-    def __init__(self, agent: Agent, envs: int, steps: int, segments: int) -> None:  # noqa: D107
-        super().__init__(agent, envs, steps, segments)
-        self.envs = int(envs)
-
     def _params(self) -> dict[str, Tensor]:
         return {}  # the agent keeps its parameters (and everything else) itself
 
