@@ -7,7 +7,8 @@ setpoint, held until the PGPE low level's sub-episode ends) and the flat GPOMDP,
 REPS and RWR baselines on a 5x5x8 tiling. H_SAC_PGPE is the same graph with a TorchRL SAC
 high level (run-stacked over the runs) reading the state scaled to [-1, 1], its reward the
 option's return discounted from the option start (semi-Markov: gamma ** option length);
-H_GPOMDP_SAC keeps the paper's high level over a TorchRL SAC low level.
+H_GPOMDP_SAC keeps the paper's high level over a TorchRL SAC low level; H_SAC_SAC has both
+deep levels, each with its mix's defaults.
 """
 
 # ruff: noqa: E402  (the command line is parsed before the slow imports, so --help answers at once)
@@ -17,9 +18,10 @@ import argparse
 
 from cli import base_parser
 
-SETTINGS = ["H_GPOMDP_PGPE", "H_SAC_PGPE", "H_GPOMDP_SAC", "GPOMDP", "PGPE", "REPS", "RWR"]
+SETTINGS = ["H_GPOMDP_PGPE", "H_SAC_PGPE", "H_GPOMDP_SAC", "H_SAC_SAC", "GPOMDP", "PGPE", "REPS", "RWR"]
 # the tuned deep mixes: setting -> (high agent, low agent) of hierarchical_graph
-DEEP_SETTINGS = {"H_SAC_PGPE": ("torchrl-sac", "pgpe"), "H_GPOMDP_SAC": ("gpomdp", "torchrl-sac")}
+DEEP_SETTINGS = {"H_SAC_PGPE": ("torchrl-sac", "pgpe"), "H_GPOMDP_SAC": ("gpomdp", "torchrl-sac"),
+                 "H_SAC_SAC": ("torchrl-sac", "torchrl-sac")}
 # their deep levels' options: one gradient step per stored transition, on all R runs' stacked
 # nets at once (a fit of any run costs a step of all R): small nets keep it cheap; the low level
 # acts on every env step, so it explores at random for its first 100 cycles (E = 10)
@@ -32,7 +34,8 @@ J_RANGE = (-100.0, 0.0)
 # too many sub-episodes drawn under stale parameters (-60.9 against the published -59.8); the
 # flat settings run the original's sequential protocol (E = 1): at E = 5 a black-box fit
 # batch mixes samples of older distributions, and PGPE ends 4.5 below the published -66.0
-DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "H_SAC_PGPE": 10, "H_GPOMDP_SAC": 10, "GPOMDP": 1, "PGPE": 1, "REPS": 1, "RWR": 1}
+DEFAULT_ENVS = {"H_GPOMDP_PGPE": 10, "H_SAC_PGPE": 10, "H_GPOMDP_SAC": 10, "H_SAC_SAC": 10,
+                "GPOMDP": 1, "PGPE": 1, "REPS": 1, "RWR": 1}
 # the tiled settings run in float64 as the original: in float32 the start heading pi/2, rounded
 # down, lies in another heading tile (docs/results.md, "Float64 and E = 1 for the tiled settings")
 FLOAT64_SETTINGS = ("GPOMDP", "PGPE", "REPS", "RWR")
