@@ -6,7 +6,10 @@ H_GPOMDP_PGPE: the small-field hierarchy scaled to the 1000 m field. ghavamzadeh
 tabular Q(lambda) high level picks one of 8 options (4 straight, 4 diagonal moves of 100 m);
 a selector runs the straight or the diagonal GPOMDP low level, which sees the ship in the
 option's local frame (a sample-and-hold latches the option's origin, a rototranslation maps
-the state).
+the state). ghavamzadeh_dqn: the same options and low levels under a TorchRL DQN high
+level (run-stacked over the runs) reading the state scaled to [-1, 1], its reward the
+option's return discounted from the option start (semi-Markov: gamma ** option length),
+epsilon on Q(lambda)'s schedule.
 """
 
 # ruff: noqa: E402  (the command line is parsed before the slow imports, so --help answers at once)
@@ -16,7 +19,8 @@ import argparse
 
 from cli import base_parser
 
-SETTINGS = ["H_GPOMDP_PGPE", "ghavamzadeh"]
+SETTINGS = ["H_GPOMDP_PGPE", "ghavamzadeh", "ghavamzadeh_dqn"]
+GHAVAMZADEH = ("ghavamzadeh", "ghavamzadeh_dqn")
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -33,17 +37,19 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--heading", choices=["original", "fixed"], default="original",
                         help="ghavamzadeh low-level heading error: the original's stale convention or fixed")
     parser.add_argument("--dtype", choices=["float32", "float64"], default=None,
-                        help="the env's and agents' float dtype (default per setting: float64 for ghavamzadeh, "
-                             "whose low levels read tiles, as the original; float32 for H_GPOMDP_PGPE)")
-    parser.scope("heading", lambda a: a.setting == "ghavamzadeh", "--setting ghavamzadeh")
+                        help="the env's and agents' float dtype (default per setting: float64 for the ghavamzadeh "
+                             "settings, whose low levels read tiles, as the original; float32 for H_GPOMDP_PGPE)")
+    parser.scope("heading", lambda a: a.setting in GHAVAMZADEH, "--setting ghavamzadeh or ghavamzadeh_dqn")
+    parser.scope("accumulator_mode", lambda a: a.setting != "ghavamzadeh_dqn",
+                 "--setting H_GPOMDP_PGPE or ghavamzadeh (ghavamzadeh_dqn's is the option mode)")
     # both graphs run on the masked engine; Ghavamzadeh's is slower there: masking computes both
     # GPOMDP chains for every element every cycle, each with a [runs, 5000, 2 d + 1] table
     # (10 runs: ~2x the Runner's CPU per epoch, ~115 MB of tables per run), so auto keeps it on the Runner
-    parser.masked_support(lambda a: None, slower=lambda a: "its selector's chains" if a.setting == "ghavamzadeh"
-                          else None)
+    parser.masked_support(lambda a: "its deep agents run on the Runner only" if a.setting == "ghavamzadeh_dqn"
+                          else None, slower=lambda a: "its selector's chains" if a.setting == "ghavamzadeh" else None)
     # ghavamzadeh's epsilon schedule is a before_epoch hook, which the masked engine cannot run
     # with async epochs: its runs go in step there
-    parser.fast_async_epochs = lambda a: 0 if a.setting == "ghavamzadeh" else 10
+    parser.fast_async_epochs = lambda a: 0 if a.setting in GHAVAMZADEH else 10
     return parser
 
 
@@ -70,6 +76,11 @@ from hcgl_torch import ControlGraph, FunctionBlock, LearningBlock, RewardAccumul
 from hcgl_torch.agents import GPOMDP, AdaptiveStep, DiagonalGaussianPolicy, QLambda, Tiles
 
 LOW_ALARMS = [("straight", "alarm"), ("diagonal", "alarm")]
+# ghavamzadeh_dqn's high level: one gradient step per option on all R runs' stacked nets (small
+# nets and batch keep it cheap); random options for its first 1000; the option reward is scaled
+# by DQN_REWARD_SCALE, so its Q values (the +-100 gate and border terms) are O(1) for the nets
+TUNED_DQN = {"hidden": (64, 64), "batch_size": 128, "learning_starts": 1000, "buffer_size": 100_000}
+DQN_REWARD_SCALE = 0.01
 
 
 def hierarchical_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
@@ -150,15 +161,61 @@ def ghavamzadeh_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
     high = LearningBlock("high", QLambda(400, 8, alpha=0.08, lambda_=0.9, runs=runs, gamma=1.0, epsilon=0.1),
                          in_keys=["grid"], out_key="option", reward_key="option_reward", alarm_keys=LOW_ALARMS,
                          horizon=env.horizon, steps_per_fit=1)
-    straight = low_level("straight", (140.0, 75.0), runs, args)
-    diagonal = low_level("diagonal", (140.0, 140.0), runs, args)
-    return ControlGraph([
+    return options_graph(env, runs, args, [
         FunctionBlock(grid_state, ["observation"], ["grid"], name="grid"),
         FunctionBlock(option_bonus, ["reward"], ["bonus_reward"], name="bonus"),
         # gamma 1: df stays 1, so the two accumulator modes give identical rewards (docs/results.md)
         RewardAccumulator("option_reward", in_key="bonus_reward", reset_keys=LOW_ALARMS, gamma=1.0,
                           mode=args.accumulator_mode),
         high,
+    ])
+
+
+def ghavamzadeh_dqn_graph(env: ShipSteering, runs: int, args) -> ControlGraph:
+    """§4.4's options and low levels under a DQN high level (:func:`scheduled_dqn`): it reads
+    the state scaled to [-1, 1]; its reward is the option's bonus return discounted by 0.99
+    from the option start (what its ``gamma ** duration`` targets assume), times
+    :data:`DQN_REWARD_SCALE`."""
+    high = LearningBlock("high", scheduled_dqn(runs, seed=getattr(args, "seed", 0), **TUNED_DQN),
+                         in_keys=["high_obs"], out_key="option", reward_key="option_reward", alarm_keys=LOW_ALARMS,
+                         horizon=env.horizon, steps_per_fit=1)
+    return options_graph(env, runs, args, [
+        FunctionBlock(small_field.state_scaler(env.field_size, env.omega_max), ["observation"], ["high_obs"],
+                      name="scale"),
+        FunctionBlock(lambda reward: DQN_REWARD_SCALE * option_bonus(reward), ["reward"], ["bonus_reward"],
+                      name="bonus"),
+        RewardAccumulator("option_reward", in_key="bonus_reward", reset_keys=LOW_ALARMS, gamma=0.99, mode="option"),
+        high,
+    ])
+
+
+def scheduled_dqn(runs: int, *, seed: int = 0, **options):  # noqa: ANN201
+    """A TorchRL DQN over 8 options (run-stacked, gamma 0.99) whose exploration rate is set
+    per run from outside, as Q(lambda)'s (:class:`EpsilonSchedule` writes ``scheduled_epsilon``).
+
+    :param runs: R.
+    :param seed: the agent's stream offset.
+    :param options: the TorchRL agent's (hidden, batch_size, learning_starts, buffer_size, ...).
+    """
+    from hcgl_torch.agents.torchrl_batched import BatchedTorchRLAgent
+
+    class ScheduledDQN(BatchedTorchRLAgent):
+        def epsilon(self) -> torch.Tensor:
+            return self.scheduled_epsilon.to(torch.float64)
+
+    agent = ScheduledDQN("DQN", runs=runs, gamma=0.99, n_actions=8, seed=seed, **options)
+    agent.scheduled_epsilon = torch.full((runs,), 0.1, dtype=torch.float64)
+    return agent
+
+
+def options_graph(env: ShipSteering, runs: int, args, head: list) -> ControlGraph:
+    """``head`` (the blocks up to the high level, whose ``option`` picks one of 8 options),
+    then §4.4's option machinery: the latched origin, the local frame, the selector over the
+    straight and diagonal chains."""
+    straight = low_level("straight", (140.0, 75.0), runs, args)
+    diagonal = low_level("diagonal", (140.0, 140.0), runs, args)
+    return ControlGraph([
+        *head,
         SampleHold("origin", [("observation",)], ["origin"], alarm_keys=LOW_ALARMS),
         FunctionBlock(rototranslation, ["observation", "origin", "option"], ["local"], name="rototranslation"),
         FunctionBlock(lambda option: (option[..., 0] >= 4).long(), ["option"], ["chain"], name="which"),
@@ -203,7 +260,9 @@ class EpsilonSchedule:
     __call__ = on_cycle
 
     def _apply(self) -> None:
-        self.q.epsilon = self._epsilon(self.decaying, self.base, self.in_epoch)
+        # Q(lambda)'s epsilon is settable; scheduled_dqn's DQN reads scheduled_epsilon
+        attribute = "scheduled_epsilon" if hasattr(self.q, "scheduled_epsilon") else "epsilon"
+        setattr(self.q, attribute, self._epsilon(self.decaying, self.base, self.in_epoch))
 
     def _epsilon(self, decaying: torch.Tensor, base: torch.Tensor, in_epoch: torch.Tensor) -> torch.Tensor:
         episodes = torch.where(decaying, base + torch.clamp(in_epoch, max=self.per_epoch), 0)
@@ -229,15 +288,17 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
 
     env = ShipSteering(small=False, batch_size=[args.runs, args.envs], seed=args.seed,
-                       dtype=env_dtype(args, ("ghavamzadeh",)), compile_step=compile_env_step(args))
+                       dtype=env_dtype(args, GHAVAMZADEH), compile_step=compile_env_step(args))
     schedule = None
-    if args.setting == "ghavamzadeh":
-        graph = ghavamzadeh_graph(env, args.runs, args)
+    if args.setting in GHAVAMZADEH:
+        build = ghavamzadeh_dqn_graph if args.setting == "ghavamzadeh_dqn" else ghavamzadeh_graph
+        graph = build(env, args.runs, args)
         schedule = EpsilonSchedule(args.runs, args.episodes)
     else:
         graph = hierarchical_graph(env, args.runs, args)
+    accumulator = "option" if args.setting == "ghavamzadeh_dqn" else args.accumulator_mode
     config = config_from_args("ship_big", args, dtype=args.dtype, gpomdp_estimator=args.gpomdp_estimator,
-                              accumulator_mode=args.accumulator_mode, heading=args.heading)
+                              accumulator_mode=accumulator, heading=args.heading)
     run_experiment(parser, args, config, env, graph, before_epoch=schedule.before_epoch if schedule else None,
                    learn_callback=schedule, trajectories=draw_trajectories,
                    j_range=J_RANGE)

@@ -183,7 +183,7 @@ def hierarchical_graph(env: ShipSteering, runs: int, args, high_eps: float = 10.
                          alarm_keys=[("low", "alarm")], horizon=100, **high_fit)
     # the tuned deep high level acts on [-1, 1]^2 (its critic's action input then has the
     # scale of its state input), mapped onto the field
-    scaled_high = [FunctionBlock(_state_scaler(f, env.omega_max), ["observation"], ["high_obs"], name="scale"), high,
+    scaled_high = [FunctionBlock(state_scaler(f, env.omega_max), ["observation"], ["high_obs"], name="scale"), high,
                    FunctionBlock(lambda a: f / 2 * (a + 1.0), ["high_action"], ["setpoint"], name="unscale")]
     # the tuned deep low level likewise: (dtheta / pi, distance / F) in, a turning rate in
     # [-1, 1] out, times omega_max
@@ -205,7 +205,7 @@ def hierarchical_graph(env: ShipSteering, runs: int, args, high_eps: float = 10.
     ], env=env)
 
 
-def _state_scaler(field: float, omega_max: float):  # noqa: ANN202
+def state_scaler(field: float, omega_max: float):  # noqa: ANN202
     """``observation -> [2x/F - 1, 2y/F - 1, theta/pi, omega/omega_max]``: the field's box on [-1, 1]."""
     center = torch.tensor([field / 2, field / 2, 0.0, 0.0])
     half = torch.tensor([field / 2, field / 2, math.pi, omega_max])
