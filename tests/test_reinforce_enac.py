@@ -86,8 +86,8 @@ def test_update_matches_hand_computed_values(name: str) -> None:
     agent = AGENTS[name](policy, LearningRate(1.0), gamma=0.5, dtype=F64)
     agent.setup(1, 1, 1, RunRNG(seeds_for_runs(0, 1)))
     play_episodes(agent, HAND)
-    np.testing.assert_allclose(agent.state["seg_score"][0, :3].numpy(), [[2, 3], [3, 0], [0, -1]])
-    np.testing.assert_allclose(agent.state["seg_j"][0, :3].numpy(), [1, 4, -3])
+    np.testing.assert_allclose(agent.state["_buf_score"][0, :3].numpy(), [[2, 3], [3, 0], [0, -1]])
+    np.testing.assert_allclose(agent.state["_buf_j"][0, :3].numpy(), [1, 4, -3])
     info = agent.fit(torch.tensor([True]))
     np.testing.assert_allclose(policy.get_flat()[0].numpy(), [0.0, 1.0] + np.array(EXPECTED[name]), rtol=1e-12)
     assert info["episodes"].tolist() == [3.0] and info["J_mean"].tolist() == [2 / 3]
@@ -126,9 +126,9 @@ def test_a_float_step_is_adaptive_and_masked_runs_hold() -> None:
     np.testing.assert_allclose(delta[0].numpy(), 0.1 * np.array(EXPECTED["reinforce"]) / np.linalg.norm(
         EXPECTED["reinforce"]), rtol=1e-12)  # step norm sqrt(0.01)
     assert torch.equal(delta[1], torch.zeros(2, dtype=F64)) and torch.isnan(info["grad_norm"][1])
-    assert info["episodes"].tolist() == [3.0, 0.0] and agent.state["count"].tolist() == [0, 3]
+    assert info["episodes"].tolist() == [3.0, 0.0] and agent.state["_count"].tolist() == [0, 3]
     agent.clear(torch.tensor([False, True]))
-    assert agent.state["count"].tolist() == [0, 0]
+    assert agent.state["_count"].tolist() == [0, 0]
 
 
 # ---------------------------------------------------------------------------- segments, E > 1
@@ -327,7 +327,7 @@ def assert_same_play(a: tuple, b: tuple, name: str, tol: float) -> None:
     assert torch.equal(ba._rng.counter, bb._rng.counter)
     for p, q in ((xa.policy.weights, xb.policy.weights), (xa.policy.std, xb.policy.std)):
         torch.testing.assert_close(p, q, rtol=tol, atol=tol)
-    assert torch.equal(xa.state["count"], xb.state["count"]) and torch.equal(xa.state["steps"], xb.state["steps"])
+    assert torch.equal(xa.state["_count"], xb.state["_count"]) and torch.equal(xa.state["_steps"], xb.state["_steps"])
     assert not torch.equal(xb.policy.std, torch.full_like(xb.policy.std, float(torch.tensor(0.1))))  # it learned
 
 
@@ -337,7 +337,7 @@ def test_the_masked_cycle_equals_the_runner(name: str) -> None:
     sync) give compile=None's episodes, fits, random counters and parameters."""
     ref, masked = play_modes(name, None), play_modes(name, "eager")
     assert type(masked_agent(masked[2], 2, 60, 4)) is StateAgentAdapter  # not called on the host
-    assert masked[2].state["seg_j"].shape[1] < ref[2].state["seg_j"].shape[1]  # it ran in the fixed layout
+    assert masked[2].state["_buf_j"].shape[1] < ref[2].state["_buf_j"].shape[1]  # it ran in the fixed layout
     assert_same_play(ref, masked, name, 1e-5)
 
 

@@ -40,12 +40,10 @@ class Agent(nn.Module, ABC):
     ``transition_keys`` names the transition entries :meth:`store` reads (default: all of
     :data:`TRANSITION_KEYS`); the learning block builds and tracks only those.
 
-    Parameters
-    ----------
-    runs:
-        R, the number of independent runs whose parameters this agent holds.
-    gamma:
-        the agent's own discount in its induced environment.
+    :param runs: R, the number of independent runs whose parameters this agent holds.
+    :param gamma: the agent's own discount in its induced environment.
+    :param dtype: the dtype of its parameters (``None``: the environment's, float32 until the
+        control graph sets it, :meth:`adopt_dtype`).
     """
 
     transition_keys: tuple[str, ...] = TRANSITION_KEYS
@@ -54,10 +52,11 @@ class Agent(nn.Module, ABC):
     #: the dtype a caller asked for (``None``: the environment's, see :meth:`adopt_dtype`)
     dtype_given: torch.dtype | None = None
 
-    def __init__(self, runs: int = 1, gamma: float = 1.0) -> None:
+    def __init__(self, runs: int = 1, gamma: float = 1.0, dtype: torch.dtype | None = None) -> None:
         super().__init__()
         self.runs = int(runs)
         self.gamma = float(gamma)
+        self.dtype_given, self.dtype = dtype, dtype or torch.float32
         self.deterministic = False  # True: act with the mean (no exploration noise)
         self.obs_dim: int | None = None
         self.action_dim: int | None = None

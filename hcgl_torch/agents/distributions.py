@@ -46,25 +46,28 @@ def weighted_mle(theta: Tensor, weights: Tensor) -> tuple[Tensor, Tensor, Tensor
     return mu, var.sqrt(), z
 
 
-def guarded_mle(theta: Tensor, weights: Tensor, old_mu: Tensor, old_sigma: Tensor
-                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """:func:`weighted_mle` in float64 with the update's guards: where ``Z`` is not positive
-    (a single effective sample) or ``sigma`` not finite the old ``sigma`` stays, where ``mu``
-    is not finite the old ``mu``.
+def guarded_mle(theta: Tensor, weights: Tensor, old_mu: Tensor, old_sigma: Tensor, do: Tensor | None = None
+                ) -> tuple[Tensor, Tensor, Tensor]:
+    """The weighted MLE update: :func:`weighted_mle` in float64 with its guards. Runs outside
+    ``do`` or with no positive weight keep both parameters; where ``Z`` is not positive (a
+    single effective sample; NaN in the original) or ``sigma`` not finite the old ``sigma``
+    stays, where ``mu`` is not finite the old ``mu``.
 
     :param theta: samples ``[R, N, d]``.
     :param weights: weights ``[R, N]`` (zero for empty slots).
     :param old_mu: the current ``mu [R, d]``.
     :param old_sigma: the current ``sigma [R, d]``.
-    :return: ``mu``, ``sigma`` (float64, ``[R, d]``), ``Z [R]`` and which runs have a positive
-        weight (``[R]``; the others should keep both parameters).
+    :param do: the runs to update ``[R]`` (default all).
+    :return: the new ``mu`` and ``sigma`` (in the old ones' dtypes) and ``Z [R]``.
     """
     w = weights.to(torch.float64)
     mu, sigma, z = weighted_mle(theta.to(torch.float64), w)
     sigma_ok = (z > 0).unsqueeze(-1) & torch.isfinite(sigma)
     sigma = torch.where(sigma_ok, sigma, old_sigma.to(torch.float64))
     mu = torch.where(torch.isfinite(mu), mu, old_mu.to(torch.float64))
-    return mu, sigma, z, w.sum(-1) > 0
+    ok = w.sum(-1) > 0
+    ok = (ok if do is None else ok & do).unsqueeze(-1)
+    return torch.where(ok, mu.to(old_mu.dtype), old_mu), torch.where(ok, sigma.to(old_sigma.dtype), old_sigma), z
 
 
 def init_tensor(value) -> Tensor:  # noqa: ANN001
@@ -72,6 +75,16 @@ def init_tensor(value) -> Tensor:  # noqa: ANN001
     so that building the parameters in float64 keeps the given values exactly (in float32 the
     rounding is that of a float32 tensor made from them)."""
     return value if isinstance(value, Tensor) else torch.as_tensor(value, dtype=torch.float64)
+
+
+def per_run(value: Tensor, runs: int, shape: tuple[int, ...], name: str) -> Tensor:
+    """An init value as ``[R, *shape]``: given per run (``[R, *shape]``), or one value for every
+    run (``shape``, flat, or a scalar for every entry)."""
+    if value.dim() == len(shape) + 1:
+        if value.shape[0] != runs:
+            raise ValueError(f"{name}: leading dim {value.shape[0]} is not the run count {runs}")
+        return value.reshape(runs, *shape).clone()
+    return value.reshape(() if value.numel() == 1 else shape).expand(runs, *shape).clone()
 
 
 class GaussianDiagonalDistribution(nn.Module):
@@ -93,17 +106,8 @@ class GaussianDiagonalDistribution(nn.Module):
 
     def build(self, runs: int, dtype: torch.dtype = torch.float32) -> None:
         """(Re)allocate ``mu, sigma [R, d]`` from the init values (called by the agent)."""
-
-        def per_run(v: Tensor) -> Tensor:
-            v = v.to(dtype)
-            if v.dim() == 2:
-                if v.shape[0] != runs:
-                    raise ValueError(f"distribution init has {v.shape[0]} runs, agent has {runs}")
-                return v.clone()
-            return v.reshape(-1).expand(runs, self.dim).clone()
-
-        self.mu = nn.Parameter(per_run(self._mu_init), requires_grad=False)
-        self.sigma = nn.Parameter(per_run(self._sigma_init), requires_grad=False)
+        self.mu = nn.Parameter(per_run(self._mu_init.to(dtype), runs, (self.dim,), "mu"), requires_grad=False)
+        self.sigma = nn.Parameter(per_run(self._sigma_init.to(dtype), runs, (self.dim,), "sigma"), requires_grad=False)
         self.runs = int(runs)
 
     # ------------------------------------------------------------------ draws
@@ -130,52 +134,19 @@ class GaussianDiagonalDistribution(nn.Module):
         return gaussian_grad_log_prob(theta, self.mu, self.sigma)
 
     # ------------------------------------------------------------------ parameters
-    def get_flat(self, rows: Tensor | None = None) -> Tensor:
-        """``[mu, sigma]`` ``[R, 2d]`` (of the runs ``rows`` only: ``[k, 2d]``)."""
-        if rows is not None:
-            return torch.cat([self.mu.detach()[rows], self.sigma.detach()[rows]], dim=-1)
+    def get_flat(self) -> Tensor:
+        """``[mu, sigma]`` ``[R, 2d]``."""
         return torch.cat([self.mu.detach(), self.sigma.detach()], dim=-1).clone()
 
-    def set_flat(self, flat: Tensor, run_mask: Tensor | None = None, rows: Tensor | None = None) -> None:
-        """Set ``[mu, sigma]`` of the runs in ``run_mask`` from ``flat [R, 2d]``, or of the runs
-        ``rows [k]`` from ``flat [k, 2d]``."""
-        self._assign(flat[:, : self.dim], flat[:, self.dim :], run_mask, rows)
+    def mle(self, theta: Tensor, weights: Tensor, run_mask: Tensor | None = None) -> Tensor:
+        """The weighted MLE update (:func:`guarded_mle`) of the runs in ``run_mask`` (default all).
 
-    def _assign(self, mu: Tensor, sigma: Tensor, run_mask: Tensor | None, rows: Tensor | None = None) -> None:
-        mu, sigma = mu.to(self.mu.dtype), sigma.to(self.sigma.dtype)
-        if rows is not None:
-            if run_mask is not None:  # ``run_mask [k]`` then selects among the rows
-                m = run_mask.reshape(-1, 1).to(self.mu.device)
-                mu = torch.where(m, mu, self.mu.data[rows])
-                sigma = torch.where(m, sigma, self.sigma.data[rows])
-            self.mu.data[rows] = mu
-            self.sigma.data[rows] = sigma
-            return
-        if run_mask is not None:
-            m = run_mask.reshape(-1, 1).to(self.mu.device)
-            mu = torch.where(m, mu, self.mu.data)
-            sigma = torch.where(m, sigma, self.sigma.data)
+        :param theta: samples ``[R, N, d]``.
+        :param weights: weights ``[R, N]`` (zero for empty slots).
+        :param run_mask: runs to update ``[R]``.
+        :return: ``Z [R]``.
+        """
+        mu, sigma, z = guarded_mle(theta, weights, self.mu.data, self.sigma.data, run_mask)
         self.mu.data.copy_(mu)
         self.sigma.data.copy_(sigma)
-
-    def mle(self, theta: Tensor, weights: Tensor, run_mask: Tensor | None = None,
-            rows: Tensor | None = None) -> Tensor:
-        """Weighted MLE update (see :func:`weighted_mle`), computed in float64.
-
-        Runs outside ``run_mask`` or with no positive weight keep their parameters; where the
-        normaliser ``Z`` is not positive (a single effective sample; NaN in the original) the run
-        keeps its ``sigma`` and only ``mu`` moves.
-
-        :param theta: samples ``[R, N, d]`` (``[k, N, d]`` with ``rows``).
-        :param weights: weights ``[R, N]`` (zero for empty slots).
-        :param run_mask: runs to update ``[R]`` (default all).
-        :param rows: update only these runs ``[k]``; ``theta`` and ``weights`` hold their rows.
-        :return: ``Z [R]`` (``[k]``).
-        """
-        old_mu, old_sigma = (self.mu.data, self.sigma.data) if rows is None else (self.mu.data[rows],
-                                                                                  self.sigma.data[rows])
-        mu, sigma, z, ok = guarded_mle(theta, weights, old_mu, old_sigma)
-        if run_mask is not None:
-            ok = ok & run_mask.to(ok.device)
-        self._assign(mu, sigma, ok, rows)
         return z

@@ -8,7 +8,7 @@ from torch import Tensor
 from hcgl_torch.agents.black_box import BlackBoxAgent, masked_mean
 from hcgl_torch.agents.distributions import GaussianDiagonalDistribution, gaussian_grad_log_prob
 from hcgl_torch.agents.policies import ParametricPolicy
-from hcgl_torch.agents.steps import StepRule, as_step
+from hcgl_torch.agents.steps import StepRule, as_step, stepped
 
 
 class PGPE(BlackBoxAgent):
@@ -46,7 +46,6 @@ class PGPE(BlackBoxAgent):
         self.step = as_step(step)
 
     def _fit_rows(self, sub: dict[str, Tensor], valid: Tensor, do: Tensor) -> dict[str, Tensor]:
-        d = self.distribution.dim
         mu, sigma = sub["mu"].to(torch.float64), sub["sigma"].to(torch.float64)
         vd = valid.unsqueeze(-1)
         origin_mu = torch.where(vd, sub["_buf_origin_mu"].to(torch.float64), mu.unsqueeze(1))  # [k, C, d]
@@ -57,9 +56,7 @@ class PGPE(BlackBoxAgent):
         baseline = masked_mean(jj * g2, valid) / masked_mean(g2, valid)
         baseline = torch.where(torch.isfinite(baseline), baseline, torch.zeros_like(baseline))
         grad = masked_mean(g * (jj - baseline.unsqueeze(1)), valid)
-        due = do.unsqueeze(-1)
-        grad = torch.where(due, grad, torch.zeros_like(grad))  # the others' 0/0 must not reach the step rule
-        step = self.step(grad)
-        return {"mu": torch.where(due, mu + step[:, :d], mu).to(sub["mu"].dtype),
-                "sigma": torch.where(due, sigma + step[:, d:], sigma).to(sub["sigma"].dtype),
+        grad = torch.where(do.unsqueeze(-1), grad, 0.0)  # the others' 0/0 must not reach the step rule
+        new = stepped({"mu": mu, "sigma": sigma}, self.step(grad), do)
+        return {"mu": new["mu"].to(sub["mu"].dtype), "sigma": new["sigma"].to(sub["sigma"].dtype),
                 "grad_norm": grad.norm(dim=-1)}

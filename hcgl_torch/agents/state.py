@@ -53,6 +53,10 @@ class Layout(NamedTuple):
         """Fixed shapes (the masked engine): no host sync, no growth."""
         return self.slots is not None
 
+    def valid(self, count: Tensor, do: Tensor) -> Tensor:
+        """Fixed layout: ``[R, N + 1]``, the slots below ``count [R]`` of the runs in ``do [R]``."""
+        return (torch.arange(self.slots + 1).unsqueeze(0) < count.unsqueeze(1)) & do.unsqueeze(1)
+
     def slots_of(self, buf: Tensor) -> Tensor:
         """A slot buffer's ``[R, C, ...]`` view (in the fixed layout from its ``[R (N + 1), ...]`` rows)."""
         return buf.reshape(-1, self.slots + 1, *buf.shape[1:]) if self.fixed else buf
@@ -75,9 +79,11 @@ class StateAgent(Agent):
     buffer_keys: tuple[str, ...] = ()
     #: the layout the ``*_s`` methods see ``st`` in
     layout: Layout = GROWING
+    #: a fit first calls :meth:`cut_s` (the Runner only: the masked engine refuses it)
+    fit_partial: bool = False
 
-    def __init__(self, runs: int = 1, gamma: float = 1.0) -> None:
-        super().__init__(runs, gamma)
+    def __init__(self, runs: int = 1, gamma: float = 1.0, dtype: torch.dtype | None = None) -> None:
+        super().__init__(runs, gamma, dtype)
         self.state: dict[str, Tensor] = {}
 
     # ------------------------------------------------------------------ to override
@@ -114,6 +120,10 @@ class StateAgent(Agent):
         """Drop what the runs in ``runs [R]`` stored since their last fit."""
         raise NotImplementedError
 
+    def cut_s(self, st: dict, run_mask: Tensor) -> None:
+        """With :attr:`fit_partial`, before a fit: the in-flight sub-episodes of the runs in
+        ``run_mask`` join this batch as they are and continue afresh (default: nothing)."""
+
     def relayout(self, st: dict, layout: Layout) -> dict[str, Tensor]:
         """``st`` in ``layout``: to a fixed one, the slot buffers padded or cut to ``N + 1``
         slots (the cut tail must be unused) as rows; to the growing one, back to ``[R, C, ...]``."""
@@ -121,7 +131,8 @@ class StateAgent(Agent):
         for k in self.slot_keys:
             buf = self.layout.slots_of(st[k])
             if layout.fixed:
-                buf = fit_slots(buf, layout.slots + 1)
+                n, have = layout.slots + 1, buf.shape[1]
+                buf = grow_slots(buf, n - have) if have < n else buf[:, :n].clone()
                 buf = buf.reshape(-1, *buf.shape[2:])
             out[k] = buf
         return out
@@ -139,30 +150,33 @@ class StateAgent(Agent):
     def _close(self, st: dict) -> None:
         self.state = {k: st[k] for k in self.state}
 
+    def _call(self, method: Callable, *args: object) -> object:
+        """``method(st, *args)`` on the state opened with the parameters, the state kept after."""
+        st = self._open()
+        out = method(st, *args)
+        self._close(st)
+        return out
+
     def _mask(self, mask: Tensor) -> Tensor:
         return mask.reshape(self.runs, self.envs).to(torch.bool)
 
     def start_episode(self, obs: Tensor, mask: Tensor) -> None:
-        st = self._open()
-        self.start_s(st, obs, self._mask(mask), self.rng)
-        self._close(st)
+        self._call(self.start_s, obs, self._mask(mask), self.rng)
 
     def act(self, obs: Tensor, mask: Tensor | None = None) -> Tensor:
-        if mask is None:
-            mask = torch.ones(self.runs, self.envs, dtype=torch.bool)
-        st = self._open()
-        out = self.act_s(st, obs, self._mask(mask), self.rng)
-        self._close(st)
-        return out
+        mask = torch.ones(self.runs, self.envs, dtype=torch.bool) if mask is None else self._mask(mask)
+        return self._call(self.act_s, obs, mask, self.rng)
 
     def store(self, transition, mask: Tensor) -> None:  # noqa: ANN001
-        st = self._open()
-        self.store_s(st, {k: transition[k] for k in self.transition_keys}, self._mask(mask))
-        self._close(st)
+        self._call(self.store_s, {k: transition[k] for k in self.transition_keys}, self._mask(mask))
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
+        """Update the runs in ``run_mask`` (:meth:`update_s` where one is due). Diagnostics are
+        ``[R]``: NaN for runs that did not update."""
         run_mask = run_mask.reshape(self.runs).to(torch.bool)
         st, info = self._open(), {}
+        if self.fit_partial:
+            self.cut_s(st, run_mask)
         if bool(run_mask.any()):
             new = self.update_s(st, run_mask)
             for k, p in self.param_keys().items():
@@ -177,9 +191,7 @@ class StateAgent(Agent):
         if not self.state:
             return
         runs = torch.ones(self.runs, dtype=torch.bool) if runs is None else runs.reshape(self.runs).to(torch.bool)
-        st = self._open()
-        self.clear_s(st, runs)
-        self._close(st)
+        self._call(self.clear_s, runs)
 
 
 # ---------------------------------------------------------------------- helpers
@@ -198,13 +210,6 @@ def run_if(pred: Tensor, then: Callable, otherwise: Callable, operands: tuple) -
 def grow_slots(buf: Tensor, extra: int) -> Tensor:
     """``buf [R, C, ...]`` with ``extra`` zero slots appended along dim 1."""
     return torch.cat([buf, buf.new_zeros(buf.shape[0], extra, *buf.shape[2:])], 1)
-
-
-def fit_slots(buf: Tensor, slots: int) -> Tensor:
-    """``buf [R, C, ...]`` with exactly ``slots`` slots along dim 1 (zero-padded; the
-    dropped tail must be unused)."""
-    have = buf.shape[1]
-    return grow_slots(buf, slots - have) if have < slots else buf[:, :slots].clone()
 
 
 def pick_rows(mask: Tensor, k: int, n: int) -> tuple[Tensor, Tensor]:
@@ -235,6 +240,58 @@ def put_slots(buf: Tensor, slot: Tensor, write: Tensor, values: Tensor, in_place
     keep = write.reshape(R * E, *([1] * (buf.dim() - 1)))
     vals = torch.where(keep, values.reshape(R * E, *buf.shape[1:]), 0).to(buf.dtype)
     return buf.index_put_((rows,), vals) if in_place else buf.index_put((rows,), vals)
+
+
+def append_slots(st: dict, layout: Layout, end: Tensor, count: str, values: dict[str, Tensor], *,
+                 in_place: bool = False) -> bool:
+    """Append ``values`` (``[R, E, ...]`` entries) of the elements in ``end [R, E]`` to their runs'
+    slot buffers ``st[key]`` from slot ``st[count]`` on (several elements of a run take
+    consecutive slots, lowest index first) and add them to ``st[count]``. Growing layout: written by
+    index, the buffers grown on the host (at least doubled); ``False`` where no element ends.
+    Fixed: :func:`put_slots` (``in_place`` only for buffers that ``store_s`` alone writes: the
+    reset pass runs in a cond branch, which may not write its inputs); a write past slot
+    ``N - 1`` sets ``st["overflow"]``."""
+    if not layout.fixed:
+        r_idx, e_idx = end.nonzero(as_tuple=True)
+        if r_idx.numel() == 0:
+            return False
+    pos = st[count].unsqueeze(1) + end.to(torch.int64).cumsum(1) - 1
+    if layout.fixed:
+        slots = layout.slots
+        st["overflow"] = st["overflow"] | (end & (pos >= slots)).any()
+        slot = torch.where(end, pos.clamp(max=slots - 1), slots)  # slot N: discarded
+        for key, v in values.items():
+            st[key] = put_slots(st[key], slot, end, v, in_place=in_place)
+    else:
+        slot = pos[r_idx, e_idx]
+        need, cap = int(slot.max()) + 1, st[next(iter(values))].shape[1]
+        if need > cap:
+            for key in values:
+                st[key] = grow_slots(st[key], max(need, 2 * cap) - cap)
+        for key, v in values.items():
+            st[key][r_idx, slot] = v[r_idx, e_idx].to(st[key].dtype)
+    st[count] = st[count] + end.sum(1)
+    return True
+
+
+def fit_rows(run_mask: Tensor, reads: dict[str, Tensor], fn: Callable) -> dict[str, Tensor]:
+    """``fn(sub, due)`` for the runs in ``run_mask [R]`` without a host sync: on their rows alone
+    where at most :data:`FIT_ROWS` are set (most fit cycles, once runs go at their own pace),
+    on every run's otherwise (a fit computes over ``[rows, N + 1, ...]``). ``sub`` holds the
+    entries ``[R, ...]`` of ``reads`` on those rows, ``due`` which of them are in ``run_mask``;
+    ``fn`` returns ``[rows, ...]`` entries. The runs not computed keep the entry of the same name
+    in ``reads`` (zero where there is none)."""
+    R = run_mask.shape[0]
+    k = min(FIT_ROWS, R)
+
+    def few(reads: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        pick, rows = pick_rows(run_mask, k, R)
+        sub = {key: v.index_select(0, rows) for key, v in reads.items()}
+        out = fn(sub, run_mask.index_select(0, rows) & (pick < R))
+        return {key: put_rows(reads[key] if key in reads else v.new_zeros(R, *v.shape[1:]), pick, v)
+                for key, v in out.items()}
+
+    return run_if(run_mask.sum() > k, fn, few, (reads, run_mask))
 
 
 def normal_where(base: Tensor, loc: Tensor, scale: Tensor, mask: Tensor, rng: RunRNG, shape: tuple[int, int, int],

@@ -49,3 +49,15 @@ class LearningRate(StepRule):
 def as_step(step: StepRule | float) -> StepRule:
     """A step rule from a rule or a float (``float`` -> :class:`AdaptiveStep`)."""
     return step if isinstance(step, StepRule) else AdaptiveStep(float(step))
+
+
+def stepped(params: dict[str, Tensor], step: Tensor, due: Tensor) -> dict[str, Tensor]:
+    """Each parameter ``[R, ...]`` of ``params`` moved by its columns of ``step [R, n]`` (in
+    order, row-major) where ``due [R]``; the others unchanged. Each one on its own, not sliced
+    out of one concatenated result: AOTInductor returned such slices as wrong views."""
+    out, at, due = {}, 0, due.unsqueeze(-1)
+    for key, p in params.items():
+        flat, n = p.reshape(p.shape[0], -1), p[0].numel()
+        out[key] = torch.where(due, flat + step[:, at:at + n], flat).reshape(p.shape)
+        at += n
+    return out
