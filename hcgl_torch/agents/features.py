@@ -180,8 +180,6 @@ class Features(FeatureMap):
 
     def __init__(self, *maps: FeatureMap) -> None:
         super().__init__()
-        if len(maps) == 1 and isinstance(maps[0], (list, tuple)):
-            maps = tuple(maps[0])
         self.maps = nn.ModuleList(maps)
         self.n_features = sum(m.n_features for m in maps)
 

@@ -14,22 +14,13 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from hcgl_torch.agents.distributions import init_tensor
+from hcgl_torch.agents.distributions import init_tensor, per_run
 from hcgl_torch.agents.features import FeatureMap, as_features, linear_on_features
 from hcgl_torch.rng import RunRNG
 
 _LOG_2PI = 1.8378770664093453
 
 ArrayLike = Tensor | Sequence[float] | float
-
-
-def _per_run(value: Tensor, runs: int, shape: tuple[int, ...], name: str) -> Tensor:
-    """Broadcast an init value of ``shape`` (or ``[R, *shape]``, or flat) to ``[R, *shape]``."""
-    if value.dim() == len(shape) + 1:
-        if value.shape[0] != runs:
-            raise ValueError(f"{name}: leading dim {value.shape[0]} is not the run count {runs}")
-        return value.reshape(runs, *shape).clone()
-    return value.reshape(shape).expand(runs, *shape).clone()
 
 
 class ParametricPolicy(nn.Module):
@@ -104,13 +95,9 @@ class LinearPolicy(ParametricPolicy):
         if self._weights_init is None:
             w = torch.zeros(runs, *shape, dtype=dtype)
         else:
-            w = _per_run(self._weights_init.to(dtype), runs, shape, "weights_init")
+            w = per_run(self._weights_init.to(dtype), runs, shape, "weights_init")
         self.weights = nn.Parameter(w, requires_grad=False)
         self.runs = int(runs)
-
-    def _linear(self, w: Tensor, obs: Tensor) -> Tensor:
-        """``w [R, (E,) A, F]`` times ``phi(obs) [R, E, F]`` -> ``[R, E, A]``."""
-        return self.features.linear(w, obs)
 
     def _theta_weights(self, theta: Tensor) -> Tensor:
         if theta.shape[-1] != self.n_params:
@@ -144,7 +131,7 @@ class DeterministicPolicy(LinearPolicy):
     """
 
     def act_with(self, theta: Tensor, obs: Tensor) -> Tensor:
-        return self._linear(self._theta_weights(theta), obs)
+        return self.features.linear(self._theta_weights(theta), obs)
 
 
 class DeterministicControlPolicy(LinearPolicy):
@@ -158,7 +145,7 @@ class DeterministicControlPolicy(LinearPolicy):
     """
 
     def act_with(self, theta: Tensor, obs: Tensor) -> Tensor:
-        return self._linear(self._theta_weights(theta).abs(), obs)
+        return self.features.linear(self._theta_weights(theta).abs(), obs)
 
 
 class DiagonalGaussianPolicy(LinearPolicy):
@@ -182,20 +169,17 @@ class DiagonalGaussianPolicy(LinearPolicy):
         action_dim: int | None = None,
         weights_init: ArrayLike | None = None,
     ) -> None:
-        std0 = init_tensor(std_init)
-        if action_dim is None:
-            if mean_init is not None:
-                action_dim = torch.as_tensor(mean_init).shape[-1] if torch.as_tensor(mean_init).dim() else 1
-            else:
-                action_dim = std0.shape[-1] if std0.dim() else 1
-        self._std_init = std0
+        self._std_init = init_tensor(std_init)
+        m = None if mean_init is None else init_tensor(mean_init)
+        if action_dim is None:  # from the mean's or the std's size
+            given = self._std_init if m is None else m
+            action_dim = given.shape[-1] if given.dim() else 1
         feats = as_features(features)
-        if mean_init is not None:
+        if m is not None:
             if weights_init is not None:
                 raise ValueError("DiagonalGaussianPolicy: give mean_init or weights_init, not both")
             if feats.n_features != 1:
                 raise ValueError("DiagonalGaussianPolicy: mean_init needs a single (constant) feature")
-            m = init_tensor(mean_init)
             weights_init = m.reshape(int(action_dim), 1) if m.dim() <= 1 else m.unsqueeze(-1)
         super().__init__(feats, int(action_dim), weights_init)
 
@@ -205,16 +189,12 @@ class DiagonalGaussianPolicy(LinearPolicy):
 
     def build(self, runs: int, dtype: torch.dtype = torch.float32) -> None:
         super().build(runs, dtype)
-        std0 = self._std_init.to(dtype)
-        shape = (self.action_dim,)
-        std = (
-            std0.expand(runs, *shape).clone() if std0.dim() == 0 else _per_run(std0, runs, shape, "std_init")
-        )
+        std = per_run(self._std_init.to(dtype), runs, (self.action_dim,), "std_init")
         self.std = nn.Parameter(std, requires_grad=False)
 
     def mean(self, obs: Tensor, weights: Tensor | None = None) -> Tensor:
         """Mean action ``[R, E, A]`` (with ``weights`` instead of the policy's own, if given)."""
-        return self._linear(self.weights if weights is None else weights, obs)
+        return self.features.linear(self.weights if weights is None else weights, obs)
 
     def act(self, obs: Tensor) -> Tensor:
         return self.mean(obs)
