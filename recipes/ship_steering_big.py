@@ -45,6 +45,7 @@ def make_parser() -> argparse.ArgumentParser:
     # both graphs run on the masked engine; Ghavamzadeh's is slower there: masking computes both
     # GPOMDP chains for every element every cycle, each with a [runs, 5000, 2 d + 1] table
     # (10 runs: ~2x the Runner's CPU per epoch, ~115 MB of tables per run), so auto keeps it on the Runner
+    parser.all_settings = ["H_GPOMDP_PGPE", "ghavamzadeh"]  # --setting all: the paper's
     parser.masked_support(lambda a: "its deep agents run on the Runner only" if a.setting == "ghavamzadeh_dqn"
                           else None, slower=lambda a: "its selector's chains" if a.setting == "ghavamzadeh" else None)
     # ghavamzadeh's epsilon schedule is a before_epoch hook, which the masked engine cannot run

@@ -73,6 +73,25 @@ def test_deep_low_level_reads_scaled_errors_and_acts_on_the_unit_interval():
                           torch.tensor([[env.omega_max], [-0.5 * env.omega_max]]))
 
 
+def test_deep_high_and_low_levels_are_the_two_tuned_mixes_levels():
+    from hcgl_torch import Runner
+
+    env, graph = _graph("H_SAC_SAC")
+    high, low = graph.block("high"), graph.block("low")
+    assert (high.agent.algo, low.agent.algo) == ("SAC", "SAC")
+    assert [tuple(k) for k in high.inputs] == [("high_obs",)] and [tuple(k) for k in low.inputs] == [("low_obs",)]
+    assert (tuple(high.agent.low), tuple(high.agent.high)) == ((-1.0, -1.0), (1.0, 1.0))
+    assert (tuple(low.agent.low), tuple(low.agent.high)) == ((-1.0,), (1.0,))
+    assert graph.block("option_reward").mode == "option"
+    assert (high.agent.hidden, low.agent.hidden) == ((64, 64), (64, 64))
+    assert (high.agent.learning_starts, low.agent.learning_starts) == (100, 1000)
+    Runner(env, graph, seed=0).learn(1)
+    assert high.agent.stream.salt != low.agent.stream.salt  # the two levels draw from their own streams
+    high_n, low_n = high.agent.num_timesteps, low.agent.num_timesteps
+    # one high transition per option, one low transition per env step of it
+    assert bool((high_n > 0).all() & (low_n >= high_n).all()) and int(low_n.sum()) > int(high_n.sum())
+
+
 def test_paper_graph_is_unchanged_by_the_deep_settings():
     _, graph = _graph("H_GPOMDP_PGPE")
     assert [tuple(k) for k in graph.block("high").inputs] == [("observation",)]
