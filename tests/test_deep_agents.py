@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from hcgl_torch import Runner
 from hcgl_torch.agents.deep_common import action_bounds, scale_action, unscale_action
@@ -23,6 +24,7 @@ from hcgl_torch.agents.deep_seeding import GlobalStreams
 from hcgl_torch.agents.sb3 import SB3Agent
 from hcgl_torch.agents.torchrl_agents import TorchRLAgent
 from hcgl_torch.agents.torchrl_batched import BATCHED
+from hcgl_torch.rng import RunRNG, seeds_for_runs
 from tests.deep_toys import (
     CASES,
     HIGH,
@@ -218,6 +220,54 @@ def test_batched_runs_equal_separate_runs(case):
     else:  # run-stacked parameters: to float rounding (tests/test_torchrl_batched.py)
         assert torch.allclose(batched[1:], alone, rtol=1e-5, atol=1e-5)
     assert torch.equal(batched, returns(2, 0))  # same seed => same numbers
+
+
+def _hand_transitions(runs: int, envs: int, step: int, discrete: bool) -> TensorDict:
+    g = torch.Generator().manual_seed(step)
+    obs = torch.rand(runs, envs, 1, generator=g)
+    action = torch.randint(0, 3, (runs, envs, 1), generator=g).float() if discrete else (
+        LOW + (HIGH - LOW) * torch.rand(runs, envs, 1, generator=g))
+    return TensorDict(observation=obs, action=action, reward=torch.rand(runs, envs, generator=g),
+                      next_observation=torch.rand(runs, envs, 1, generator=g),
+                      absorbing=torch.rand(runs, envs, generator=g) < 0.1,
+                      last=torch.rand(runs, envs, generator=g) < 0.2,
+                      duration=torch.randint(1, 4, (runs, envs), generator=g), batch_size=(runs, envs))
+
+
+@pytest.mark.parametrize("case", ["torchrl-sac", "torchrl-td3", "torchrl-dqn"])
+def test_unaligned_fits_equal_separate_runs(case):
+    """Runs that store different numbers of transitions and fit at different cycles: the
+    rounds where only some runs take a gradient step are computed on a copy of just those
+    runs (RunSubsets); each run still equals a one-run agent fed its own rows."""
+    runs, envs, salt = 3, 2, 77
+    kw = {"learning_starts": 3, "batch_size": 8, "hidden": (8, 8)}
+    kw |= {"policy_delay": 2} if case.endswith("td3") else {}
+    batched = make_agent(case, runs, **kw)
+    batched.setup(1, 1, envs, RunRNG(seeds_for_runs(0, runs), salt=salt))
+    alone = []
+    for r in range(runs):
+        agent = make_agent(case, 1, **kw)
+        agent.setup(1, 1, envs, RunRNG(seeds_for_runs(r, 1), salt=salt))
+        alone.append(agent)
+    g = torch.Generator().manual_seed(5)
+    diag = []
+    for step in range(12):
+        t = _hand_transitions(runs, envs, step, batched.discrete)
+        mask = torch.rand(runs, envs, generator=g) < 0.7
+        fit = torch.rand(runs, generator=g) < 0.6
+        batched.store(t, mask)
+        out = batched.fit(fit)
+        for r, agent in enumerate(alone):
+            agent.store(t[r:r + 1], mask[r:r + 1])
+            one = agent.fit(fit[r:r + 1])
+            for key, v in one.items():
+                diag.append((out[key][r].item(), v[0].item()))
+    assert batched.subsets.cache, "no round had only some runs active"
+    for r, agent in enumerate(alone):
+        assert torch.allclose(run_params(batched, r), run_params(agent, 0), rtol=1e-4, atol=1e-5), f"run {r}"
+        assert torch.equal(batched.n_updates[r:r + 1], agent.n_updates)
+    got, want = torch.tensor(diag).T
+    assert got.isnan().equal(want.isnan()) and torch.allclose(got.nan_to_num(), want.nan_to_num(), rtol=1e-4, atol=1e-5)
 
 
 def test_sb3_tensorboard_tags_under_the_block_name(tmp_path):

@@ -35,6 +35,7 @@ from hcgl_torch.agents.torchrl_batched_losses import RunLosses, build_dqn, build
 from hcgl_torch.agents.torchrl_batched_ppo import RunRollouts, ppo_fit
 from hcgl_torch.agents.torchrl_replay import RunReplay
 from hcgl_torch.agents.torchrl_run_optim import RunAdam, soft_update
+from hcgl_torch.agents.torchrl_subset import RunSubsets
 from hcgl_torch.rng import RunRNG, hash32
 
 BATCHED = ("SAC", "TD3", "DQN", "PPO")
@@ -116,21 +117,12 @@ class BatchedTorchRLAgent(TorchRLAgent):
             return
         Agent.setup(self, obs_dim, action_dim, envs, rng)
         self.stream = agent_stream(rng, self.seed_offset)
-        common = {"hidden": self.hidden, "runs": self.runs, "device": self.device, "rng": self.stream,
-                  "gamma": self.gamma, "loss_kwargs": self.loss_kwargs}
-        if self.algo == "SAC":
-            self.nets = build_sac(obs_dim, self.action_dim, self.low, self.high, alpha_init=self.alpha_init, **common)
-        elif self.algo == "TD3":
-            self.nets = build_td3(obs_dim, self.action_dim, self.low, self.high, **common)
-        elif self.algo == "DQN":
-            self.nets = build_dqn(obs_dim, self.n_actions, **common)
-        else:
-            self.nets = build_ppo(obs_dim, self.action_dim, self.n_actions, self.low, self.high,
-                                  gae_lambda=self.gae_lambda, clip_epsilon=self.clip_epsilon,
-                                  entropy_coeff=self.entropy_coeff, critic_coeff=self.critic_coeff, **common)
+        self.nets = self._build_nets(self.runs, self.stream)
+        if self.algo == "PPO":
             self.rollouts = RunRollouts(self.runs)
             self.emitted = EmittedActions(self.runs, envs)
         self.optim = RunAdam(self.nets.groups, self.runs, self.lr)
+        self.subsets = RunSubsets(self._build_nets, self.lr)
         self.replay = None if self.algo == "PPO" else RunReplay(
             self.runs, self.buffer_size, obs_dim, self.action_dim, discrete=self.discrete, device=self.device)
         if not self.discrete:
@@ -142,6 +134,20 @@ class BatchedTorchRLAgent(TorchRLAgent):
         if self._pending_state is not None:
             state, self._pending_state = self._pending_state, None
             self.set_extra_state(state)
+
+    def _build_nets(self, runs: int, rng: RunRNG) -> RunLosses:
+        """The algorithm's networks and TorchRL loss for ``runs`` runs, initialised from ``rng``."""
+        common = {"hidden": self.hidden, "runs": runs, "device": self.device, "rng": rng,
+                  "gamma": self.gamma, "loss_kwargs": self.loss_kwargs}
+        if self.algo == "SAC":
+            return build_sac(self.obs_dim, self.action_dim, self.low, self.high, alpha_init=self.alpha_init, **common)
+        if self.algo == "TD3":
+            return build_td3(self.obs_dim, self.action_dim, self.low, self.high, **common)
+        if self.algo == "DQN":
+            return build_dqn(self.obs_dim, self.n_actions, **common)
+        return build_ppo(self.obs_dim, self.action_dim, self.n_actions, self.low, self.high,
+                         gae_lambda=self.gae_lambda, clip_epsilon=self.clip_epsilon,
+                         entropy_coeff=self.entropy_coeff, critic_coeff=self.critic_coeff, **common)
 
     def clear(self, runs: Tensor | None = None) -> None:
         which = torch.ones(self.runs, dtype=torch.bool) if runs is None else runs.reshape(self.runs).cpu()
@@ -193,8 +199,13 @@ class BatchedTorchRLAgent(TorchRLAgent):
         noise = noise.to(self.device)
         if self.algo == "TD3":
             noise = noise * (self.exploration_noise * self.half_range)
+        td = TensorDict(observation=x, noise=noise, batch_size=[r_, e])
         with torch.no_grad(), set_exploration_type(mode):
-            out = self.nets.policy(TensorDict(observation=x, noise=noise, batch_size=[r_, e]))["action"]
+            if self.algo == "SAC":  # the actor's draw without the log-probability it would also score
+                dist = self.nets.policy.get_dist(td)
+                out = dist.sample() if explore else dist.deterministic_sample
+            else:
+                out = self.nets.policy(td)["action"]
         if bool(warm.any()):  # before learning_starts: uniform over the action box
             u = self.stream.uniform((r_, e, a), active & warm).to(self.device)
             out = torch.where(warm.to(self.device)[:, None, None], self.low_t + u * (self.high_t - self.low_t), out)
@@ -276,30 +287,55 @@ class BatchedTorchRLAgent(TorchRLAgent):
         return out
 
     def _update(self, active: Tensor, update_index: Tensor) -> dict[str, Tensor]:
-        """One gradient step of the runs in ``active``; their per-run diagnostics ``[R]``."""
-        r_, b, st = self.runs, self.batch_size, self.stream
-        dev = self.device
+        """One gradient step of the runs in ``active``; their per-run diagnostics ``[R]``.
+
+        Every run's random numbers are drawn for all R (only the active runs' streams move);
+        when only k < R runs are active, the step is computed on a k-run copy of their
+        networks and optimiser (:class:`~hcgl_torch.agents.torchrl_subset.RunSubsets`), so it
+        costs k runs' work, not R."""
+        r_, b, st, dev = self.runs, self.batch_size, self.stream, self.device
         batch = self.replay.batch(self.replay.sample(b, st, active), self.discrete)
-        loss = self.nets.loss
-        mask = active.to(dev)
-        self.optim.zero_grad()
+        shape = (r_, b, self.action_dim)
         if self.algo == "SAC":
-            shape = (r_, b, self.action_dim)
-            batch.set("noise", st.normal(shape, active).to(dev))
-            batch.set(("next", "noise"), st.normal(shape, active).to(dev))
+            noise = {"noise": st.normal(shape, active), ("next", "noise"): st.normal(shape, active)}
+        elif self.algo == "TD3":
+            smooth = (st.normal(shape, active) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
+            noise = {"noise": torch.zeros(shape), ("next", "noise"): smooth.to(dev) * self.half_range}
+        else:
+            noise = {}
+        if bool(active.all()):
+            rows, nets, optim = None, self.nets, self.optim
+        else:
+            rows = active.nonzero().squeeze(1).to(dev)
+            nets, optim = self.subsets.enter(self.nets, self.optim, rows)
+            batch, update_index = batch[rows], update_index.to(dev)[rows]
+            noise = {k: v.to(dev)[rows] for k, v in noise.items()}
+        for key, v in noise.items():
+            batch.set(key, v.to(dev))
+        out = self._step(nets, optim, batch, update_index.to(dev))
+        if rows is None:
+            return out
+        self.subsets.leave(self.nets, self.optim, rows)
+        rows = rows.cpu()
+        return {k: torch.zeros(r_, dtype=v.dtype).index_copy_(0, rows, v) for k, v in out.items()}
+
+    def _step(self, nets: RunLosses, optim: RunAdam, batch: TensorDict, update_index: Tensor) -> dict[str, Tensor]:
+        """One gradient step of every run of ``nets`` (k runs, ``batch`` ``[k, B]`` with its noise
+        set); their per-run diagnostics ``[k]``."""
+        k = batch.shape[0]
+        loss = nets.loss
+        mask = torch.ones(k, dtype=torch.bool, device=self.device)
+        optim.zero_grad()
+        if self.algo == "SAC":
             loss_q, _ = loss.qvalue_v2_loss(batch)
             loss_pi, meta = loss.actor_loss(batch)
             loss_alpha = loss.alpha_loss(meta["log_prob"])
             per_run = {"loss_qvalue": loss_q.mean(1), "loss_actor": loss_pi.mean(1), "loss_alpha": loss_alpha.mean(1)}
             total = sum(torch.where(mask, v, 0.0).sum() for v in per_run.values())
             masks = {"actor": mask, "critic": mask, "alpha": mask}
-            diag = {"alpha": loss.log_alpha.detach().exp().reshape(r_), "entropy": -meta["log_prob"].mean(1)}
+            diag = {"alpha": loss.log_alpha.detach().exp().reshape(k), "entropy": -meta["log_prob"].mean(1)}
         elif self.algo == "TD3":
-            shape = (r_, b, self.action_dim)
-            smooth = (st.normal(shape, active).to(dev) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
-            batch.set("noise", torch.zeros(shape, device=dev))
-            batch.set(("next", "noise"), smooth * self.half_range)
-            actor_mask = mask & (update_index % self.policy_delay == 0).to(dev)
+            actor_mask = mask & (update_index % self.policy_delay == 0)
             with self._forked_rng():  # TD3Loss draws randn_like for its (zero) own smoothing noise
                 loss_q, _ = loss.value_loss(batch)
             loss_pi, _ = loss.actor_loss(batch)
@@ -314,8 +350,8 @@ class BatchedTorchRLAgent(TorchRLAgent):
             masks = {"q": mask}
             diag = {}
         total.backward()
-        self.optim.step(masks)
-        for group, pairs in self.nets.targets.items():
+        optim.step(masks)
+        for group, pairs in nets.targets.items():
             soft_update(pairs, self.tau, masks[group])
         return {k: v.detach().to(torch.float64).cpu() for k, v in {**per_run, **diag}.items()}
 

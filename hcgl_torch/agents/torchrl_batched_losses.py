@@ -151,7 +151,7 @@ def _sac_actor(obs_dim: int, action_dim: int, lo: Tensor, hi: Tensor, hidden, ru
         in_keys={"loc": "loc", "scale": "scale", "noise": "noise"},
         spec=Bounded(lo, hi, (action_dim,), device=device),
         distribution_class=NoiseTanhNormal,
-        distribution_kwargs={"low": lo, "high": hi},
+        distribution_kwargs={"low": lo, "high": hi, "transform": NoiseTanhNormal.transform(lo, hi)},
         return_log_prob=True,
         default_interaction_type=ExplorationType.RANDOM,
     )

@@ -20,8 +20,15 @@ import math
 
 import torch
 from torch import Tensor, nn
+from torch import distributions as D  # noqa: N812
 from torch.distributions.utils import _sum_rightmost
 from torchrl.modules import MLP, TanhNormal
+from torchrl.modules.distributions.continuous import (
+    SafeTanhTransform,
+    _PatchedAffineTransform,
+    _PatchedComposeTransform,
+)
+from torchrl.modules.distributions.utils import FasterTransformedDistribution
 
 from hcgl_torch.rng import RunRNG
 
@@ -87,9 +94,32 @@ class NoiseTanhNormal(TanhNormal):
     for the given standard-normal ``noise`` (same shape as ``loc``): reparameterised, scored
     exactly (the pre-tanh value is kept), and free of global-generator draws."""
 
-    def __init__(self, loc: Tensor, scale: Tensor, noise: Tensor, low=-1.0, high=1.0, **kwargs) -> None:  # noqa: ANN001
+    def __init__(self, loc: Tensor, scale: Tensor, noise: Tensor, low=-1.0, high=1.0,  # noqa: ANN001
+                 transform: D.Transform | None = None, **kwargs) -> None:
         self.noise = noise
-        super().__init__(loc, scale, low=low, high=high, **kwargs)
+        if transform is None or kwargs:
+            super().__init__(loc, scale, low=low, high=high, **kwargs)
+            return
+        # TanhNormal's fields with the actor's own transform (tanh, then onto [low, high]) and
+        # no argument checks: what TanhNormal(loc, scale, low=low, high=high) builds, without
+        # its per-call validation of the bounds and of loc and scale (they come from the network)
+        self.tanh_loc, self._event_dims, self.device, self.upscale = False, min(1, loc.ndim), loc.device, 5.0
+        self.low, self.high = low, high
+        self.non_trivial_max = self.non_trivial_min = True
+        self._t, self.loc, self.scale = transform, loc, scale
+        base = D.Normal(loc, scale, validate_args=False)
+        if self._event_dims > 0:
+            base = D.Independent(base, self._event_dims, validate_args=False)
+        FasterTransformedDistribution.__init__(self, base, transform, validate_args=False)
+
+    @staticmethod
+    def transform(low: Tensor, high: Tensor) -> D.Transform:
+        """TanhNormal's transform onto ``[low, high]`` (built once per actor, passed to every
+        distribution as ``transform``)."""
+        if not bool((high != 1.0).any() or (low != -1.0).any()):  # TanhNormal's case without the affine map
+            return SafeTanhTransform()
+        return _PatchedComposeTransform([SafeTanhTransform(), _PatchedAffineTransform(loc=(high + low) / 2,
+                                                                                       scale=(high - low) / 2)])
 
     def _preimage(self, sample_shape) -> Tensor:  # noqa: ANN001
         if tuple(sample_shape):
