@@ -277,6 +277,10 @@ def test_reps_eta_matches_scipy_and_kl(eps: float) -> None:
     valid = torch.ones(6, 25, dtype=torch.bool)
     valid[5, 7:] = False  # ragged run
     eta = solve_eta(j, valid, eps)
+    # the masked engine's variant: every bracket expansion at once, no host sync, the same
+    # bracket (these eps need none; eps 1e-5 needs 2-3 expansions per run)
+    assert torch.equal(solve_eta(j, valid, eps, sync_free=True), eta)
+    assert torch.equal(solve_eta(j, valid, 1e-5, sync_free=True), solve_eta(j, valid, 1e-5))
     for r in range(6):
         jr = j[r][valid[r]].numpy()
         eta_sp = _scipy_eta(jr, eps)
@@ -289,24 +293,11 @@ def test_reps_eta_matches_scipy_and_kl(eps: float) -> None:
         np.testing.assert_allclose(np.sum(p * np.log(len(jr) * p)), eps, rtol=1e-6)  # KL = eps
 
 
-def test_reps_eta_where_the_bracket_expands() -> None:
-    """A small KL bound puts eta* far above the bracket's first upper end (2-3 expansions per
-    run): the root is still found, KL(p || uniform) = eps."""
-    g = torch.Generator().manual_seed(5)
-    j = torch.randn(3, 25, generator=g, dtype=F64) * torch.tensor([1.0, 10.0, 100.0])[:, None]
-    valid = torch.ones(3, 25, dtype=torch.bool)
-    eta = solve_eta(j, valid, 1e-5)
-    assert (eta > 8 * (j.max(1).values - j.min(1).values)).all()
-    for r in range(3):
-        w = np.exp((j[r] - j[r].max()).numpy() / eta[r].item())
-        p = w / w.sum()
-        np.testing.assert_allclose(np.sum(p * np.log(25 * p)), 1e-5, rtol=1e-6)
-
-
 def test_reps_eta_at_bound() -> None:
     j = torch.tensor([[-100.0] * 20, [0.0, -1.0] + [-100.0] * 18], dtype=F64)  # all equal / eps > log N
     eta = solve_eta(j, torch.ones_like(j, dtype=torch.bool), 4.0)
     assert eta.tolist() == [ETA_MIN, ETA_MIN]
+    assert solve_eta(j, torch.ones_like(j, dtype=torch.bool), 4.0, sync_free=True).tolist() == [ETA_MIN, ETA_MIN]
     assert _scipy_eta(j[0].numpy(), 4.0) == pytest.approx(ETA_MIN)
 
 

@@ -49,11 +49,10 @@ def reps_dual(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
 
 
 def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, points: int = 255,
-              rounds: int = 8) -> Tensor:
+              rounds: int = 8, sync_free: bool = False) -> Tensor:
     """The minimiser ``eta* [R]`` (float64) of the REPS dual, batched over runs.
 
-    The root of the increasing ``g'`` on ``log eta`` is bracketed (its upper end the first of
-    ``hi, 8 hi, ...`` with ``g' >= 0``, all evaluated at once: no host sync), then the bracket is cut
+    The root of the increasing ``g'`` on ``log eta`` is bracketed, then the bracket is cut
     ``rounds`` times at ``points`` equally spaced interior points, all evaluated at once
     (255 points and 8 rounds shrink it by ``256^8 = 2^64``, float64 resolution, like 64
     bisection steps but in 8 batched evaluations instead of 64 small ones).
@@ -64,6 +63,8 @@ def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, po
     :param eta_min: lower bound of ``eta``.
     :param points: interior points per round.
     :param rounds: bracket cuts.
+    :param sync_free: evaluate all the bracket's expansions at once instead of expanding until
+        every run's root is bracketed (no host sync, for a compiled graph; the same bracket).
     """
     j = j.to(torch.float64)
     has = valid.any(1)
@@ -71,15 +72,25 @@ def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, po
     _, r = _centre(j, valid)
     n = valid.sum(1).to(torch.float64)
 
+    def grad(log_eta: Tensor) -> Tensor:
+        return _grad_r(log_eta.exp(), r, valid, n, eps)
+
     lo = torch.full(j.shape[:1], math.log(eta_min), dtype=torch.float64, device=j.device)
-    at_bound = _grad_r(lo.exp(), r, valid, n, eps) >= 0
+    at_bound = grad(lo) >= 0
     hi = torch.log((-r.amin(1)).clamp_min(1.0))  # r spans [min, 0]
-    # g' -> eps > 0 at infinity: hi, hi + log 8, ... (summed one by one), the first with g' >= 0
-    steps = torch.full((j.shape[0], EXPANSIONS), math.log(8.0), dtype=torch.float64, device=j.device)
-    cand = torch.cumsum(torch.cat([hi.unsqueeze(1), steps], 1), 1)  # [R, EXPANSIONS + 1]
-    ok = _grad_r(cand.exp(), r.unsqueeze(1), valid.unsqueeze(1), n.unsqueeze(1), eps) >= 0
-    ok = ok | (torch.arange(EXPANSIONS + 1, device=j.device) == EXPANSIONS)  # at most EXPANSIONS
-    hi = cand.gather(1, ok.to(torch.int8).argmax(1, keepdim=True)).squeeze(1)
+    if sync_free:  # hi, hi + log 8, ... summed in the loop's order; the first with g' >= 0
+        steps = torch.full((j.shape[0], EXPANSIONS), math.log(8.0), dtype=torch.float64, device=j.device)
+        cand = torch.cumsum(torch.cat([hi.unsqueeze(1), steps], 1), 1)  # [R, EXPANSIONS + 1]
+        ok = _grad_r(cand.exp(), r.unsqueeze(1), valid.unsqueeze(1), n.unsqueeze(1), eps) >= 0
+        last = torch.arange(EXPANSIONS + 1, device=j.device) == EXPANSIONS
+        ok = ok | last  # the loop stops after EXPANSIONS expansions either way
+        hi = cand.gather(1, ok.to(torch.int8).argmax(1, keepdim=True)).squeeze(1)
+    else:
+        for _ in range(EXPANSIONS):  # g' -> eps > 0 at infinity: expand until the root is bracketed
+            low_hi = grad(hi) < 0
+            if not bool(low_hi.any()):
+                break
+            hi = torch.where(low_hi, hi + math.log(8.0), hi)
     frac = torch.arange(1, points + 1, dtype=torch.float64, device=j.device) / (points + 1)
     rows = torch.arange(j.shape[0], device=j.device)
     r3, valid3, n2 = r.unsqueeze(1), valid.unsqueeze(1), n.unsqueeze(1)
@@ -125,6 +136,6 @@ class REPS(BlackBoxAgent):
     def _fit_rows(self, sub: dict[str, Tensor], valid: Tensor, do: Tensor) -> dict[str, Tensor]:
         j, j_max = self._returns(sub, valid, do)
         # [rows, 255, C] exponentials per bracket cut: a fixed-layout fit passes the fitting runs' rows alone
-        eta = torch.where(do, solve_eta(j, valid, self.eps), 1.0)
+        eta = torch.where(do, solve_eta(j, valid, self.eps, sync_free=self.layout.fixed), 1.0)
         w = torch.where(valid, torch.exp((j - j_max.unsqueeze(1)) / eta.unsqueeze(1)), torch.zeros_like(j))
         return {**self._mle(sub, w, do), "eta": eta}
