@@ -101,7 +101,6 @@ class GaussianDiagonalDistribution(nn.Module):
         self._mu_init = init_tensor(mu)
         self._sigma_init = init_tensor(sigma)
         self.dim = int(self._mu_init.shape[-1]) if self._mu_init.dim() else 1
-        self.runs = 0
         self.build(1)
 
     def build(self, runs: int, dtype: torch.dtype = torch.float32) -> None:

@@ -81,7 +81,6 @@ class LinearPolicy(ParametricPolicy):
         self.action_dim = int(action_dim)
         self.n_features = self.features.n_features
         self._weights_init = None if weights_init is None else init_tensor(weights_init)
-        self.runs = 0
         self.build(1)
 
     @property
@@ -114,12 +113,9 @@ class LinearPolicy(ParametricPolicy):
         """The learned parameters as one vector per run ``[R, n]``."""
         return self.weights.detach().reshape(self.runs, -1).clone()
 
-    def set_flat(self, flat: Tensor, run_mask: Tensor | None = None) -> None:
-        """Set the parameters of the runs in ``run_mask`` from ``flat [R, n]``."""
-        new = flat.reshape(self.weights.shape).to(self.weights.dtype)
-        if run_mask is not None:
-            new = torch.where(run_mask.reshape(-1, 1, 1), new, self.weights.data)
-        self.weights.data.copy_(new)
+    def set_flat(self, flat: Tensor) -> None:
+        """Set the parameters from ``flat [R, n]``."""
+        self.weights.data.copy_(flat.reshape(self.weights.shape))
 
 
 class DeterministicPolicy(LinearPolicy):
@@ -239,13 +235,10 @@ class DiagonalGaussianPolicy(LinearPolicy):
     def get_flat(self) -> Tensor:
         return torch.cat([self.weights.detach().reshape(self.runs, -1), self.std.detach()], dim=-1)
 
-    def set_flat(self, flat: Tensor, run_mask: Tensor | None = None) -> None:
+    def set_flat(self, flat: Tensor) -> None:
         n_w = self.action_dim * self.n_features
-        super().set_flat(flat[:, :n_w], run_mask)
-        new = flat[:, n_w:].to(self.std.dtype)
-        if run_mask is not None:
-            new = torch.where(run_mask.reshape(-1, 1), new, self.std.data)
-        self.std.data.copy_(new)
+        super().set_flat(flat[:, :n_w])
+        self.std.data.copy_(flat[:, n_w:])
 
 
 class EpsilonGreedy:
