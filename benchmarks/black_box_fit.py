@@ -64,7 +64,7 @@ def main() -> None:
     for kind in ("PGPE", "REPS", "RWR"):
         agent = filled_agent(kind, args.runs, args.envs, args.stored, args.backlog)
         ms = median_fit_ms(agent, fit_mask, args.repeats)
-        print(f"{kind:5s} d = {agent.distribution.dim}, capacity {agent._capacity}: one run's fit "
+        print(f"{kind:5s} d = {agent.distribution.dim}, capacity {agent.state['_buf_j'].shape[1]}: one run's fit "
               f"{ms:.2f} ms (median of {args.repeats})")
 
 
