@@ -36,6 +36,11 @@ from torchrl.objectives.sac import compute_rsample_log_prob
 from hcgl_torch.agents.torchrl_batched_nets import BoundedNoisyAction, NoiseTanhNormal, init_run_linears, run_mlp
 from hcgl_torch.rng import RunRNG
 
+#: the two Q-nets are evaluated one after the other (TorchRL's ``deactivate_vmap``), not vmapped:
+#: their run-stacked matmuls are already batched over runs, and vmapping them over the ensemble
+#: as well made a SAC step at R = 32 ~15% slower (one thread); the numbers are the same
+NO_VMAP = {"deactivate_vmap": True}
+
 
 class RunSACLoss(SACLoss):
     """``SACLoss`` (version 2, no value network) with one entropy coefficient per run:
@@ -99,7 +104,7 @@ def build_sac(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, 
     spec = actor.spec["action"]
     loss = RunSACLoss(actor, _q_nets(obs_dim, action_dim, hidden, runs, device, rng), num_qvalue_nets=2,
                       loss_function="l2", alpha_init=alpha_init, action_spec=spec, delay_qvalue=True,
-                      reduction="none", scalar_output_mode="exclude", **loss_kwargs)
+                      reduction="none", scalar_output_mode="exclude", **{**NO_VMAP, **loss_kwargs})
     loss.log_alpha = nn.Parameter(torch.full((runs, 1), math.log(alpha_init), device=device))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     groups = {"actor": _leaves(loss.actor_network_params, 0),
@@ -122,7 +127,7 @@ def build_td3(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, 
     loss = TD3Loss(actor, _q_nets(obs_dim, action_dim, hidden, runs, device, rng),
                    action_spec=Bounded(lo, hi, (action_dim,), device=device), num_qvalue_nets=2,
                    policy_noise=0.0, noise_clip=0.0, loss_function="l2", delay_actor=True, delay_qvalue=True,
-                   reduction="none", **loss_kwargs)
+                   reduction="none", **{**NO_VMAP, **loss_kwargs})
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     groups = {"actor": _leaves(loss.actor_network_params, 0), "critic": _leaves(loss.qvalue_network_params, 1)}
     targets = {"actor": _pairs(loss, "actor_network", 0) + _pairs(loss, "qvalue_network", 1)}
