@@ -154,3 +154,54 @@ def test_gpomdp_in_the_fixed_layout_updates_as_in_the_growing_one(estimator: str
     for got, exp in zip(back["sums"].dense(runs, 24), want["sums"].dense(runs, 24), strict=True):
         torch.testing.assert_close(got, exp, rtol=1e-12, atol=1e-12)
     assert back["sums"].rows_in_use == want["sums"].rows_in_use
+
+
+class DenseScores(GPOMDP):
+    """GPOMDP computing every score densely and drawing every element's noise (the reference)."""
+
+    _tiled = False
+
+    def act_s(self, st, obs, mask, rng):  # noqa: ANN001, ANN201
+        return self.policy.sample(obs, rng, self.deterministic, mask.any(1), weights=st["W"], std=st["std"])
+
+
+@pytest.mark.parametrize("estimator", ["correct", "2018"])
+def test_gpomdp_on_tiles_stores_entry_by_entry_as_densely_bitwise(estimator: str) -> None:
+    """The growing layout's sparse scores and sums (tiles) and its actions drawn for the acting
+    rows alone give the dense path's bits: states, actions, streams and updates, with weights
+    whose dense mean sum rounds by where its terms are, points outside the tilings and two
+    action dims."""
+    R, E, A = 3, 5, 2
+    tiles = Tiles(3, [5, 5, 10], [0.0, 0.0, -torch.pi], [150.0, 150.0, torch.pi], uniform=False)
+    gen = torch.Generator().manual_seed(4)
+    w0 = torch.randn(R, A, tiles.n_features, generator=gen, dtype=F64) * 0.1
+    agents = [cls(DiagonalGaussianPolicy(tiles, std_init=[0.05, 0.2]), AdaptiveStep(1e-2), runs=R, gamma=0.95,
+                  estimator=estimator, dtype=F64) for cls in (GPOMDP, DenseScores)]
+    for agent in agents:
+        agent.setup(3, A, E, RunRNG(torch.arange(R) + 7))
+        agent.policy.weights.data.copy_(w0)
+    for k in range(60):
+        mask = torch.rand(R, E, generator=gen) < 0.6
+        obs = torch.rand(R, E, 3, generator=gen, dtype=F64) * torch.tensor([170.0, 170.0, 7.0], dtype=F64)
+        obs = obs - torch.tensor([10.0, 10.0, 3.5], dtype=F64)
+        last = torch.rand(R, E, generator=gen) < 0.15
+        acts = [agent.act(obs, mask) for agent in agents]
+        assert torch.equal(acts[0][mask], acts[1][mask])
+        assert torch.equal(agents[0].rng.counter, agents[1].rng.counter)
+        tr = TensorDict(observation=obs, action=acts[1] + 0.0, reward=-torch.rand(R, E, generator=gen, dtype=F64),
+                        last=last, batch_size=[R, E])
+        for agent in agents:
+            agent.store(tr, mask)
+        if k in (25, 59):
+            for agent in agents:
+                agent.fit(torch.tensor([True, k == 59, True]))
+    got, want = agents[0].state, agents[1].state
+    for key in want:
+        if key == "sums":
+            used = int(want["used"].max())
+            for x, y in zip(got[key].dense(torch.arange(R), used), want[key].dense(torch.arange(R), used), strict=True):
+                assert torch.equal(x, y)
+        else:
+            assert torch.equal(got[key], want[key]), key
+    assert got["g"].count_nonzero() > 0 and not torch.equal(w0, agents[0].policy.weights.data)
+    assert torch.equal(agents[0].policy.get_flat(), agents[1].policy.get_flat())

@@ -34,9 +34,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from hcgl_torch.agents.features import Tiles
 from hcgl_torch.agents.policies import DiagonalGaussianPolicy
 from hcgl_torch.agents.state import Layout, StateAgent, grow_slots, normal_where, put_slots
-from hcgl_torch.agents.step_sums import elements, step_sums
+from hcgl_torch.agents.step_sums import Gathered, elements, step_sums
 from hcgl_torch.agents.steps import StepRule, as_step
 from hcgl_torch.rng import RunRNG
 
@@ -142,33 +143,99 @@ class GPOMDP(StateAgent):
         """The policy's actions; in the fixed layout only the ``mask`` elements' noise is drawn
         (the others' rows are the engine's to discard: for a Gaussian policy they are its mean)."""
         policy = self.policy
-        if self.layout.fixed and not self.deterministic and self._noise_shape is not None:
+        if not self.deterministic and self._noise_shape is not None:
+            if not self.layout.fixed:
+                return self._act_rows(st, obs, mask, rng)
             mu = policy.mean(obs, st["W"])
             # ship small H's high level emits on a few of its 500 elements per cycle; the float64
             # Box-Muller of every element's noise was ~10% of the cycle's time
             return normal_where(mu, mu, st["std"], mask, rng, self._noise_shape, self._index_hashes)
         return policy.sample(obs, rng, self.deterministic, mask.any(1), weights=st["W"], std=st["std"])
 
+    def _act_rows(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
+        """Growing layout: the means and noise of the ``mask`` elements' rows alone (the others'
+        rows are zero), the numbers of a draw for every element. A selector's chain emits on
+        a few of its elements (ship big Ghavamzadeh: ~1/6 of 2,500): the tile indices, means
+        and Box-Muller of all of them were ~1/5 of the cycle."""
+        R, E, A = self._noise_shape
+        flat = mask.reshape(-1).nonzero().squeeze(-1)
+        run, col = torch.div(flat, E, rounding_mode="floor"), flat % E
+        mu = self.policy.mean(obs.reshape(R * E, 1, -1).index_select(0, flat), st["W"].index_select(0, run))
+        mu = mu.reshape(-1, A)
+        z = rng.normal_at(self._noise_shape, run, col, mask.any(1), dtype=mu.dtype, index_hashes=self._index_hashes)
+        a = mu + st["std"].index_select(0, run) * z
+        return a.new_zeros(R * E, A).index_copy_(0, flat, a).reshape(R, E, A)
+
     def store_s(self, st: dict, tr: dict, mask: Tensor) -> None:
         at = elements(self.layout, mask)  # only the rows of elements that store (growing layout)
         if at.empty:
             return  # nothing stored (e.g. a reset pass)
-        d = self.policy.n_params
-        g = self.policy.grad_log_prob(at.take(tr["observation"]), at.take(tr["action"]), runs=at.runs,
-                                      weights=st["W"], std=st["std"]).reshape(-1, d)
         r = at.take(tr["reward"]).reshape(-1).to(self.dtype)
-        G = at.put(st, "g", at.get(st["g"]) + g)  # G_t of each stored element
         t, disc = at.get(st["t"]), at.get(st["disc"])
         rho = disc * r
-        G2, r2 = G * G, rho.reshape(-1, 1)
-        self._sums(self.layout).add(st, at, t, [r2 * G2, G2] + ([G] if self.correct else []))
-        if self.correct:
-            st["p"] = at.add_to_runs(st["p"], G * r2)
+        if not self.layout.fixed and self._tiled and tr["observation"].dtype == tr["action"].dtype == self.dtype:
+            self._store_entries(st, tr, at, t, rho)
+        else:
+            d = self.policy.n_params
+            g = self.policy.grad_log_prob(at.take(tr["observation"]), at.take(tr["action"]), runs=at.runs,
+                                          weights=st["W"], std=st["std"]).reshape(-1, d)
+            G = at.put(st, "g", at.get(st["g"]) + g)  # G_t of each stored element
+            G2, r2 = G * G, rho.reshape(-1, 1)
+            self._sums(self.layout).add(st, at, t, [r2 * G2, G2] + ([G] if self.correct else []))
+            if self.correct:
+                st["p"] = at.add_to_runs(st["p"], G * r2)
         at.put(st, "s", at.get(st["s"]) + rho)
         st["used"] = at.max_to_runs(st["used"], t + 1)
         at.put(st, "t", t + 1)
         at.put(st, "disc", disc * self.gamma)
         self._close_segments(st, mask & tr["last"].reshape(mask.shape))
+
+    @property
+    def _tiled(self) -> bool:
+        """A Gaussian policy on :class:`~hcgl_torch.agents.features.Tiles`: its scores are sparse."""
+        policy = self.policy
+        return type(policy.features) is Tiles and type(policy).grad_log_prob is DiagonalGaussianPolicy.grad_log_prob
+
+    def _store_entries(self, st: dict, tr: dict, at: Gathered, t: Tensor, rho: Tensor) -> None:
+        """:meth:`store_s`'s score and sums in the growing layout on tiles, entry by entry.
+
+        A score ``g`` has ``T A + A`` entries that can be non-zero (a tile per tiling, the std),
+        ``G`` those of the tiles its segment visited: ship big Ghavamzadeh's d = 751 columns,
+        computed densely, were ~1/3 of its cycle. The numbers are the dense ones: the same ops
+        on the same entries, the sums' ``index_put_`` in the same order, and the entries left
+        out are zeros whose adds change nothing (``G`` and the sums are never -0.0)."""
+        cols, g = self._score_entries(st, at.take(tr["observation"]), at.take(tr["action"]), at.runs)
+        rows = at.rows.unsqueeze(1)
+        st["g"].index_put_((rows, cols), st["g"][rows, cols] + g)
+        G = at.get(st["g"])
+        j, c = G.nonzero(as_tuple=True)  # row-major: each sum entry gets its adds in element order
+        Gv, r2 = G[j, c], rho.index_select(0, j)
+        G2 = Gv * Gv
+        self._sums(self.layout).add(st, at, t, [r2 * G2, G2] + ([Gv] if self.correct else []), (j, c))
+        if self.correct:
+            st["p"].index_put_((at.run.index_select(0, j), c), Gv * r2, accumulate=True)
+
+    def _score_entries(self, st: dict, obs: Tensor, action: Tensor, runs: Tensor) -> tuple[Tensor, Tensor]:
+        """The columns ``[n, T A + A]`` and values of :meth:`DiagonalGaussianPolicy.grad_log_prob`'s
+        entries that can be non-zero, for rows ``obs [n, 1, D]``, ``action [n, 1, A]`` of the
+        runs ``runs``. Its mean is the dense ``(w * phi).sum(-1)``: the bits of that sum depend on
+        where its three non-zero terms are, so it is summed over the same ``F`` places."""
+        policy, tiles = self.policy, self.policy.features
+        A, F, T = policy.action_dim, policy.n_features, tiles.n_tilings
+        w = st["W"].index_select(0, runs).unsqueeze(1)  # [n, 1, A, F]
+        std = st["std"].index_select(0, runs).unsqueeze(1)  # [n, 1, A]
+        idx, inside = tiles.indices(obs)  # [n, 1, T]
+        feature = (idx + torch.arange(T) * tiles.tiles_per_tiling).unsqueeze(-2).expand(*idx.shape[:2], A, T)
+        phi = inside.to(obs.dtype).unsqueeze(-2)  # [n, 1, 1, T]: phi at the tiles
+        picked = torch.gather(w, -1, feature) * phi
+        mu = torch.zeros(*picked.shape[:-1], F, dtype=picked.dtype).scatter_(-1, feature, picked).sum(-1)
+        delta = action - mu
+        g_w = (delta / std**2).unsqueeze(-1) * phi  # [n, 1, A, T]
+        g_std = delta**2 / std**3 - 1.0 / std
+        n = obs.shape[0]
+        cols = torch.cat([(feature + torch.arange(A).unsqueeze(-1) * F).reshape(n, A * T),
+                          (A * F + torch.arange(A)).expand(n, A)], 1)
+        return cols, torch.cat([g_w.reshape(n, A * T), g_std.reshape(n, A)], 1)
 
     def update_s(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         do = run_mask & (st["segments"] > 0)

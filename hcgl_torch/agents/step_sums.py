@@ -128,8 +128,10 @@ class RowSums:
     def dense(self, st: dict) -> list[Tensor]:
         return st["sums"].dense(torch.arange(self.runs), int(st["used"].max()))
 
-    def add(self, st: dict, at: Gathered, t: Tensor, columns: list[Tensor]) -> None:
-        st["sums"].add(at.run, t, columns)
+    def add(self, st: dict, at: Gathered, t: Tensor, columns: list[Tensor],
+            entries: tuple[Tensor, Tensor] | None = None) -> None:
+        """``columns`` ``[n, d]`` each, or with ``entries = (j, col)`` only those entries of them."""
+        st["sums"].add(at.run, t, columns, entries)
 
     def gradient(self, st: dict, run_mask: Tensor, do: Tensor, rows_gradient) -> Tensor:  # noqa: ANN001
         """The estimate ``[R, d]`` of the runs in ``do`` (zero elsewhere): ``rows_gradient(st, rows,
@@ -255,8 +257,11 @@ class StepSums:
         """Pool rows allocated (including the zero row)."""
         return self.pools[0].shape[0]
 
-    def add(self, run: Tensor, t: Tensor, values: list[Tensor]) -> None:
-        """Add ``values[i] [n, d]`` to sum i at the pairs ``(run [n], t [n])`` (repeats add up)."""
+    def add(self, run: Tensor, t: Tensor, values: list[Tensor], at: tuple[Tensor, Tensor] | None = None) -> None:
+        """Add ``values[i] [n, d]`` to sum i at the pairs ``(run [n], t [n])`` (repeats add up).
+
+        With ``at = (j [m], col [m])``, ``values[i] [m]`` are only the entries ``(j, col)`` of
+        those ``[n, d]`` arrays (the others zero): added in the same order, so the same bits."""
         self._reach(int(t.max()) + 1)
         row = self.rows[run, t]
         new = row == 0
@@ -265,8 +270,9 @@ class StepSums:
             pairs = torch.unique(key)
             self.rows.view(-1)[pairs] = self._take(pairs.numel())
             row = self.rows[run, t]
+        index = (row,) if at is None else (row.index_select(0, at[0]), at[1])
         for pool, v in zip(self.pools, values):
-            pool.index_put_((row,), v, accumulate=True)
+            pool.index_put_(index, v, accumulate=True)
 
     def dense(self, runs: Tensor, length: int) -> list[Tensor]:
         """The sums of ``runs [n]`` at step indices ``< length`` as ``[n, length, d]`` arrays
