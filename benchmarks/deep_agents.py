@@ -15,6 +15,9 @@ against 32 plain SB3 runs one after another (their time estimated as 32 x one ru
 >= 10x the total steps/s).
 
     python benchmarks/deep_agents.py [--steps 2000] [--runs 1 8 32] [--repeats 2] [--clock cpu]
+
+``--ship-small RUNS EPISODES`` times ship small H_GPOMDP_SAC's fits instead (its TorchRL SAC low
+level with 10 elements per run, whose runs fit unaligned: :func:`ship_small_fits`).
 """
 
 from __future__ import annotations
@@ -56,6 +59,50 @@ def graph_agent(spec: str, runs: int, steps: int, seed: int, hidden: tuple[int, 
     return lambda: runner.learn(max(1, steps // pendulum.EPISODE_STEPS))
 
 
+def ship_small_fits(runs: int, episodes: int) -> None:
+    """Ship small H_GPOMDP_SAC (``recipes/ship_steering_small.py``'s setting, its 10 elements
+    per run): the CPU time per cycle and per fit of its TorchRL SAC low level over
+    ``episodes`` learning episodes, and the share of gradient steps that only some runs take
+    (what the k-run copies of :class:`~hcgl_torch.agents.torchrl_subset.RunSubsets` save)."""
+    import ship_steering_small as ship
+
+    from envs.ship_steering import ShipSteering
+    from hcgl_torch import Runner
+    from hcgl_torch.agents.torchrl_batched import BatchedTorchRLAgent
+
+    args = ship.make_parser().parse_args(["--setting", "H_GPOMDP_SAC", "--runs", str(runs)])
+    env = ShipSteering(small=True, batch_size=[runs, args.envs], seed=0)
+    graph = ship.hierarchical_graph(env, runs, args)
+    counts = {"fits": 0, "fit_s": 0.0, "steps": 0, "run_steps": 0}
+    fit, update = BatchedTorchRLAgent.fit, BatchedTorchRLAgent._update
+
+    def timed_fit(agent, run_mask):  # noqa: ANN001, ANN202
+        c0 = time.process_time()
+        out = fit(agent, run_mask)
+        if out:
+            counts["fits"] += 1
+            counts["fit_s"] += time.process_time() - c0
+        return out
+
+    def counted_update(agent, active, index):  # noqa: ANN001, ANN202
+        counts["steps"] += 1
+        counts["run_steps"] += int(active.sum())
+        return update(agent, active, index)
+
+    BatchedTorchRLAgent.fit, BatchedTorchRLAgent._update = timed_fit, counted_update
+    runner = Runner(env, graph, seed=0)
+    c0 = time.process_time()
+    result = runner.learn(episodes)
+    cpu = time.process_time() - c0
+    BatchedTorchRLAgent.fit, BatchedTorchRLAgent._update = fit, update
+    cycles = runner.total_cycles
+    print(f"ship small H_GPOMDP_SAC, {runs} runs x {args.envs} elements, {episodes} learning episodes, "
+          f"one thread: {cpu:.2f} s CPU, {cycles} cycles ({cpu / cycles * 1e3:.1f} ms each), "
+          f"{counts['fits']} fits that stepped ({counts['fit_s'] / max(counts['fits'], 1) * 1e3:.1f} ms each), "
+          f"{counts['steps']} gradient steps, {counts['run_steps'] / max(counts['steps'] * runs, 1):.0%} of their "
+          f"run slots active; J {float(result.J.mean()):.2f}")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -68,7 +115,15 @@ def main(argv: list[str] | None = None) -> None:
                         help="the time the rates and ratios use: the process's CPU time or the wall clock")
     parser.add_argument("--skip", nargs="*", default=[], choices=["sb3", "sb3-sac", "torchrl-sac"],
                         help="configurations to leave out")
+    parser.add_argument("--ship-small", type=int, nargs=2, metavar=("RUNS", "EPISODES"),
+                        help="instead: time ship small H_GPOMDP_SAC's fits (its TorchRL SAC low level)")
     args = parser.parse_args(argv)
+    if args.ship_small:
+        import torch
+
+        torch.set_num_threads(args.threads)
+        ship_small_fits(*args.ship_small)
+        return
     if args.steps < 200 or args.steps % 200:
         parser.error(f"--steps {args.steps}: expected a positive multiple of 200 (Pendulum's episodes)")
 

@@ -13,7 +13,9 @@ them. Run r's numbers do not depend on the other runs:
 * losses are averaged over each run's own batch and summed over runs;
 * runs that do not update at a gradient step (not fitting, before ``learning_starts``, fewer
   gradient steps than others, TD3's delayed actor) keep their parameters, Adam moments, step
-  counts and targets.
+  counts and targets. A SAC / TD3 / DQN step that only k < R runs take is computed on a
+  k-run copy of those runs (:class:`~hcgl_torch.agents.torchrl_subset.RunSubsets`), so
+  unaligned fits cost k runs' work; TD3's delayed actor stays a mask.
 
 Replay: :class:`~hcgl_torch.agents.torchrl_replay.RunReplay` (``[R, capacity, ...]``, per-run
 cursors); PPO's rollouts: :mod:`~hcgl_torch.agents.torchrl_batched_ppo`. Semi-Markov
@@ -31,7 +33,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.deep_common import EmittedActions, check_algorithm
 from hcgl_torch.agents.torchrl_agents import ALGORITHMS, TorchRLAgent
-from hcgl_torch.agents.torchrl_batched_losses import RunLosses, build_dqn, build_ppo, build_sac, build_td3
+from hcgl_torch.agents.torchrl_batched_losses import (
+    RunLosses,
+    build_dqn,
+    build_ppo,
+    build_sac,
+    build_td3,
+    step_losses,
+)
 from hcgl_torch.agents.torchrl_batched_ppo import RunRollouts, ppo_fit
 from hcgl_torch.agents.torchrl_replay import RunReplay
 from hcgl_torch.agents.torchrl_run_optim import RunAdam, soft_update
@@ -322,41 +331,13 @@ class BatchedTorchRLAgent(TorchRLAgent):
     def _step(self, nets: RunLosses, optim: RunAdam, batch: TensorDict, update_index: Tensor) -> dict[str, Tensor]:
         """One gradient step of every run of ``nets`` (k runs, ``batch`` ``[k, B]`` with its noise
         set); their per-run diagnostics ``[k]``."""
-        k = batch.shape[0]
-        loss = nets.loss
-        mask = torch.ones(k, dtype=torch.bool, device=self.device)
         optim.zero_grad()
-        if self.algo == "SAC":
-            loss_q, _ = loss.qvalue_v2_loss(batch)
-            loss_pi, meta = loss.actor_loss(batch)
-            loss_alpha = loss.alpha_loss(meta["log_prob"])
-            per_run = {"loss_qvalue": loss_q.mean(1), "loss_actor": loss_pi.mean(1), "loss_alpha": loss_alpha.mean(1)}
-            total = sum(torch.where(mask, v, 0.0).sum() for v in per_run.values())
-            masks = {"actor": mask, "critic": mask, "alpha": mask}
-            diag = {"alpha": loss.log_alpha.detach().exp().reshape(k), "entropy": -meta["log_prob"].mean(1)}
-        elif self.algo == "TD3":
-            actor_mask = mask & (update_index % self.policy_delay == 0)
-            with self._forked_rng():  # TD3Loss draws randn_like for its (zero) own smoothing noise
-                loss_q, _ = loss.value_loss(batch)
-            loss_pi, _ = loss.actor_loss(batch)
-            per_run = {"loss_qvalue": loss_q.mean(1), "loss_actor": loss_pi.mean(1)}
-            total = torch.where(mask, per_run["loss_qvalue"], 0.0).sum() + torch.where(
-                actor_mask, per_run["loss_actor"], 0.0).sum()
-            masks = {"actor": actor_mask, "critic": mask}
-            diag = {}
-        else:
-            per_run = {"loss": loss(batch)["loss"].mean(1)}
-            total = torch.where(mask, per_run["loss"], 0.0).sum()
-            masks = {"q": mask}
-            diag = {}
+        total, per_run, masks, diag = step_losses(self.algo, nets.loss, batch, update_index, self.policy_delay)
         total.backward()
         optim.step(masks)
         for group, pairs in nets.targets.items():
             soft_update(pairs, self.tau, masks[group])
         return {k: v.detach().to(torch.float64).cpu() for k, v in {**per_run, **diag}.items()}
-
-    def _forked_rng(self):  # noqa: ANN202
-        return torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else [])
 
     # ------------------------------------------------------------------ state
     def _all_params(self) -> list[tuple[Tensor, int]]:
