@@ -11,7 +11,7 @@ from torch import Tensor
 
 from hcgl_torch.engine.masked_path import MaskedEngine
 from hcgl_torch.env_attrs import env_attribute
-from hcgl_torch.episodes import EpisodeStats, Phase, add_ended, episode_starts
+from hcgl_torch.episodes import SUMS, EpisodeStats, Phase, Plan, advance, call_stats, file_ended, start_runs
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import LEARNING, LIVE, Frame
 from hcgl_torch.run_logging import learn_snapshot, log_eval, log_fits, log_learn
@@ -209,125 +209,115 @@ class Runner(MaskedEngine):
         return self._event_run_phases(phases, callback, on_start, on_end)
 
     def _event_run_phases(self, phases: list[Phase], callback: Callback | None = None,
-                    on_start: Callable[[int, Tensor], None] | None = None,
-                    on_end: Callable[[int, Tensor], None] | None = None) -> list[EpisodeStats]:
+                          on_start: Callable[[int, Tensor], None] | None = None,
+                          on_end: Callable[[int, Tensor], None] | None = None) -> list[EpisodeStats]:
         """Every run goes through ``phases`` in order, each at its own pace (see
         :meth:`run_epochs`); returns each phase's per-run stats. All runs start phase 0
         together (full reset); a run whose phase ended is reset (all its elements), its
         partial fit batches dropped, and starts the next phase in the same cycle.
         ``on_start(p, runs)`` is called before the runs in ``runs`` start phase ``p``,
-        ``on_end(p, runs)`` right after their phase ``p`` ended."""
-        R = self.runs
-        if any(ph.episodes < 1 for ph in phases):
-            raise ValueError(f"every learn/evaluate call needs n_episodes >= 1, got {[ph.episodes for ph in phases]}")
-        P = len(phases)
-        everyone = torch.ones(R, dtype=torch.bool)
+        ``on_end(p, runs)`` right after their phase ``p`` ended. The bookkeeping is
+        :func:`~hcgl_torch.episodes.advance` with its host branches."""
+        plan = Plan.of(phases)
         if on_start is not None:
-            on_start(0, everyone)
+            on_start(0, torch.ones(self.runs, dtype=torch.bool))
         td = self._begin_call(phases[0].learning)
         batch = td.batch_size
-        dev = td.device
-        ones = torch.ones(batch, dtype=torch.bool, device=dev)
-        per_run = (R, -1)
-        E = batch.numel() // R
-        element = torch.arange(E, device=dev)
-        n_of = torch.tensor([ph.episodes for ph in phases] + [0], device=dev)  # [P + 1]: P = finished
-        learning_of = torch.tensor([ph.learning for ph in phases] + [False], device=dev)
-        phase = torch.zeros(R, dtype=torch.int64, device=dev)  # [R]: each run's current phase
-        target = n_of[phase]  # [R] episodes of the current phase
-        playing = element < target.unsqueeze(1)  # [R, E]: elements in an episode
-        started = playing.sum(1)  # [R] episodes started so far (each is counted when it ends)
-        counts = torch.zeros(R, dtype=torch.int64, device=dev)
-        sum_j = torch.zeros(R, dtype=torch.float64, device=dev)
-        sum_l = torch.zeros(R, dtype=torch.float64, device=dev)
-        steps = torch.zeros(R, dtype=torch.int64, device=dev)
-        busy = torch.zeros(R, dtype=torch.int64, device=dev)
-        out = {k: torch.zeros(P, R, dtype=torch.float64) for k in ("J", "L")}
-        out.update({k: torch.zeros(P, R, dtype=torch.int64) for k in ("episodes", "steps", "busy")})
-        all_live_cycles = 0
-        ended_before = 0  # episodes of finished phases (progress)
-        total = R * sum(ph.episodes for ph in phases)
-        ret = torch.zeros(batch, dtype=torch.float64, device=dev)
-        disc = torch.ones(batch, dtype=torch.float64, device=dev)
-        length = torch.zeros(batch, dtype=torch.int64, device=dev)
-        learning = phases[0].learning  # bool, or a [*batch] mask while runs are in different phases
-        learning_mask = torch.full(batch, learning, dtype=torch.bool, device=dev)  # for the callback
-        all_live = bool(playing.all())
-        live = ones if all_live else playing.reshape(batch)
+        ones = torch.ones(batch, dtype=torch.bool, device=td.device)
+        run = start_runs(plan, self.runs, batch, td.device)
+        blocks = self.graph.learning_blocks
+        phase, out = self._start_sums(phases)
+        all_live = bool(run["playing"].all())
+        live = ones if all_live else run["playing"].reshape(batch)
 
-        def report() -> None:
-            if self.progress is not None and self.total_cycles % self.progress_every == 0:
-                self.progress(ended_before + int(counts.sum()), total)
+        def drop(runs: Tensor) -> None:
+            for b in blocks:
+                b.drop_batches(None, runs)
 
         while True:
-            if all_live:
-                all_live_cycles += 1
-            else:
-                busy += playing.any(1)
             td, frame = self._cycle(td, live, all_live)
             self.total_cycles += 1
             if callback is not None:
                 cycle_td = frame.to_tensordict()
                 cycle_td.set(LIVE, live)
-                cycle_td.set(LEARNING, learning_mask)
+                cycle_td.set(LEARNING, run["learning"])
                 callback(cycle_td)
-            done = frame[DONE].reshape(batch)
-            ret = ret + disc * frame[REWARD_KEY].reshape(batch)
-            disc = disc * self.gamma
-            length = length + 1
-            if all_live:
-                steps += E
-            else:
-                steps += live.reshape(per_run).sum(1)
-            ended = done if all_live else done & live
-            if not bool(ended.any()):
-                # nothing is counted, started or reset: every run has an element in an episode
-                # (a run's last end moves it on at once), and stale values of idle elements are
-                # cleared when they start again
-                report()
-                continue
-            ended = ended.reshape(per_run)
-            sum_j, sum_l, counts = add_ended(ended, ret.reshape(per_run), length.reshape(per_run), sum_j, sum_l,
-                                             counts)
-            playing = playing & ~ended
-            start = episode_starts(ended, playing, (target - started).unsqueeze(1), self.rounds,
-                                   learning if isinstance(learning, bool) else learning.reshape(per_run))
-            started += start.sum(1)
-            playing = playing | start
-            reset = start
-            over = ~playing.any(1) & (phase < P)  # runs whose phase just ended
-            if bool(over.any()):
-                busy += all_live_cycles
-                all_live_cycles = 0
-                ended_before += int(counts[over].sum())
-                phase, learning, reset = self._next_phase(
-                    over, phase, P, out, (sum_j, sum_l, counts, steps, busy), on_start, on_end, learning_of, batch)
-                if phase is None:
-                    break
-                learning_mask = learning if isinstance(learning, Tensor) else \
-                    torch.full(batch, learning, dtype=torch.bool, device=dev)
-                target = n_of[phase]
-                new = over.unsqueeze(1) & (element < target.unsqueeze(1))
-                started = torch.where(over, new.sum(1), started)
-                playing = playing | new
-                reset = reset | start
-            all_live = bool(playing.all())
-            live = ones if all_live else playing.reshape(batch)
-            reset = reset.reshape(batch)
-            fresh = done | reset
-            ret = ret.masked_fill(fresh, 0.0)
-            disc = disc.masked_fill(fresh, 1.0)
-            length = length.masked_fill(fresh, 0)
-            if bool(reset.any()):
-                td = self._reset_done(td, reset)
-            report()
-        if self.progress is not None:
-            self.progress(total, total)
+            start = advance(run, frame[DONE].reshape(batch), frame[REWARD_KEY].reshape(batch), gamma=self.gamma,
+                            rounds=self.rounds, learning=self.graph.learning, drop=drop, all_live=all_live,
+                            host=True)
+            if start is not None:
+                if bool(run["moved"].any()):
+                    phase = self._moved_on(run, phase, out, plan, on_start, on_end, self.state["blocks"])
+                    if bool(run["finished"].all()):
+                        break
+                    self._set_phase_learning(run)
+                all_live = bool(run["playing"].all())
+                live = ones if all_live else run["playing"].reshape(batch)
+                reset = start.reshape(batch)
+                if bool(reset.any()):
+                    td = self._reset_done(td, reset)
+            self._report(run, out, False)
+        return self._end_call(out)
+
+    # ------------------------------------------------------------------ what both paths share
+    def _start_sums(self, phases: list[Phase]) -> tuple[Tensor, dict[str, Tensor]]:
+        """Each run's phase (all 0) and the call's per-phase sums (``[P, R]`` by
+        :data:`~hcgl_torch.episodes.SUMS` key), on the host."""
+        self._total_episodes = self.runs * sum(ph.episodes for ph in phases)
+        return (torch.zeros(self.runs, dtype=torch.int64),
+                {k: torch.zeros(len(phases), self.runs, dtype=dt) for k, dt in SUMS.items()})
+
+    def _moved_on(self, run: dict, phase: Tensor, out: dict, plan: Plan, on_start, on_end,  # noqa: ANN001
+                  states: dict, lent: Sequence = ()) -> Tensor:
+        """The host's part of a cycle in which some runs' phase ended (``run["moved"]``; the
+        cycle's :func:`~hcgl_torch.episodes.advance` did the rest): file their sums, call
+        ``on_end`` (with the blocks in ``lent`` lent their counters and parameters:
+        :meth:`~hcgl_torch.engine.learning.MaskedLearning.lend`) and ``on_start``, restart their
+        logged returns and set their next phase's episodes and learning flag. ``states``: the
+        blocks' graph states. Returns each run's phase."""
+        moved, phase = file_ended(run, out, phase)
+        if on_end is not None:
+            for m in lent:
+                m.lend(states[m.block.name])
+            try:
+                for p in (phase - 1)[moved].unique().tolist():
+                    on_end(p, moved & (phase - 1 == p))
+            finally:
+                for m in lent:
+                    m.take_back(states[m.block.name])
+        moving = moved & (phase < len(out["counts"]))
+        for p in phase[moving].unique().tolist():
+            if on_start is not None:
+                on_start(p, moving & (phase == p))
+        device = run["moved"].device
+        for b in self.graph.learning_blocks:
+            b.drop_returns(states.get(b.name), moving.to(device))
+        nxt = phase + 1  # past the last phase: the plan's "none" entries
+        moving = moving.to(device)
+        run["next_target"] = torch.where(moving, plan.episodes[nxt].to(device), run["next_target"])
+        run["next_learning"] = torch.where(moving, plan.learning[nxt].to(device), run["next_learning"])
+        return phase
+
+    def _set_phase_learning(self, run: dict) -> None:
+        """The graph's learning flag after runs moved on: a bool where every run still going
+        learns (or none does), else the per-element mask."""
+        flags = run["learning"].reshape(self.runs, -1)[:, 0]
+        going = flags[~run["finished"]]
+        uniform = bool((going == going[0]).all())
+        self.graph.set_learning(bool(going[0]) if uniform else run["learning"])
+
+    def _report(self, run: dict, out: dict, last: bool) -> None:
+        """Call :attr:`progress` (every ``progress_every`` cycles, and at the call's end)."""
+        if self.progress is not None and (last or self.total_cycles % self.progress_every == 0):
+            total = self._total_episodes
+            self.progress(total if last else int(out["counts"].sum()) + int(run["counts"].sum()), total)
+
+    def _end_call(self, out: dict) -> list[EpisodeStats]:
+        """The call's stats; the runner's step and cycle counters advance."""
+        self._report({}, out, True)
         self.total_steps += int(out["steps"].sum())
         self.run_cycles = self.run_cycles + out["busy"].sum(0)
-        n = out["episodes"].clamp(min=1).to(torch.float64)
-        return [EpisodeStats(J=out["J"][p] / n[p], L=out["L"][p] / n[p], episodes=out["episodes"][p],
-                             steps=out["steps"][p], busy_cycles=out["busy"][p]) for p in range(P)]
+        return call_stats(out)
 
     def _begin_call(self, learning: bool) -> TensorDictBase:
         """The start of a learn/evaluate call: set the learning flag, drop partial fit batches,
@@ -344,40 +334,6 @@ class Runner(MaskedEngine):
         graph.run_pass(frame, self.state, first=ones, last=~ones, live=ones)
         td.set(graph.action_key, frame[graph.action_key])
         return td
-
-    def _next_phase(self, over: Tensor, phase: Tensor, P: int, out: dict, sums: tuple,
-                    on_start: Callable[[int, Tensor], None] | None, on_end: Callable[[int, Tensor], None] | None,
-                    learning_of: Tensor, batch: torch.Size) -> tuple[Tensor | None, bool | Tensor, Tensor]:
-        """The runs in ``over`` finished their current phase: store its sums (and zero them),
-        move them on, drop their partial batches. Returns the new phases (``None`` when every
-        run is done), the learning flag or mask, and the elements to reset ``[R, E]``."""
-        rows = over.nonzero().squeeze(1)
-        done_phase = phase[rows]
-        for key, value in zip(("J", "L", "episodes", "steps", "busy"), sums):
-            out[key][done_phase.cpu(), rows.cpu()] = value[rows].to(out[key].dtype).cpu()
-            value.masked_fill_(over, 0)
-        for p in done_phase.unique().tolist():
-            if on_end is not None:
-                on_end(p, (over & (phase == p)).cpu())
-        phase = phase + over.to(torch.int64)
-        if bool((phase >= P).all()):
-            return None, False, over
-        moving = over & (phase < P)
-        for p in phase[moving].unique().tolist():
-            runs = moving & (phase == p)
-            if on_start is not None:
-                on_start(p, runs.cpu())
-            for block in self.graph.learning_blocks:
-                block.reset_counters(runs)
-        flags = learning_of[phase]
-        going = phase < P  # finished runs idle: their flag does not matter
-        per_element = (self.runs, batch.numel() // self.runs)
-        if bool((flags[going] == flags[going][0]).all()):
-            learning = bool(flags[going][0])
-        else:
-            learning = flags.unsqueeze(1).expand(per_element).reshape(batch)
-        self.graph.set_learning(learning)
-        return phase, learning, moving.unsqueeze(1).expand(per_element)
 
     def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool) -> tuple[TensorDictBase, Frame]:
         """Step the env with the current action, then run the graph pass on what it returned."""

@@ -320,7 +320,7 @@ def test_black_box_draws_the_starting_elements_as_the_full_draw(starts):
     """Where no element starts nothing is drawn; where at most START_DRAWS do, only their
     parameters are (their rows of the full draw); otherwise all are: the same theta and
     counters either way, eagerly and as exported conds, also inside another cond's branch."""
-    from hcgl_torch.engine.agents import START_DRAWS, normal_where
+    from hcgl_torch.agents.state import START_DRAWS, normal_where
     from hcgl_torch.rng import CounterRNG
 
     R, E = 3, 4

@@ -11,7 +11,11 @@ from torch import Tensor
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.blocks.base import Block, Cycle, GraphError
 from hcgl_torch.keys import Frame, NestedKey, as_key, flat_cat, key_str, where
-from hcgl_torch.rng import RunRNG, seeds_for_runs
+from hcgl_torch.rng import CounterRNG, RunRNG, seeds_for_runs
+
+#: a learning block's per-run fit and logging counters (buffers, in the graph state during a masked call)
+COUNTERS = {"n_fits": torch.int64, "since_fit": torch.int64, "returns_sum": torch.float64,
+            "returns_count": torch.int64}
 
 
 class LearningBlock(Block):
@@ -96,10 +100,8 @@ class LearningBlock(Block):
         self._tracks_steps = any(k in agent.transition_keys
                                  for k in ("observation", "action", "next_observation", "duration"))
         # per-run counters are buffers, so they travel with the graph's state_dict
-        self.register_buffer("n_fits", torch.zeros(agent.runs, dtype=torch.int64))
-        self.register_buffer("since_fit", torch.zeros(agent.runs, dtype=torch.int64))
-        self.register_buffer("returns_sum", torch.zeros(agent.runs, dtype=torch.float64))
-        self.register_buffer("returns_count", torch.zeros(agent.runs, dtype=torch.int64))
+        for k, dtype in COUNTERS.items():
+            self.register_buffer(k, torch.zeros(agent.runs, dtype=dtype))
         self._fit_log: dict[str, tuple[Tensor, Tensor]] = {}  # diagnostic -> (sum, count) per run, since popped
         # only a deep agent's fit diagnostics are kept (losses, entropy coefficient): the masked
         # engine's compiled fits of the other agents return none, and both engines log the same
@@ -176,10 +178,25 @@ class LearningBlock(Block):
             self.returns_count.zero_()
             self.agent.clear()
             return
-        runs = runs.reshape(self.runs)
-        for buf in (self.since_fit, self.returns_sum, self.returns_count):
-            buf.masked_fill_(runs, 0)
-        self.agent.clear(runs)
+        self.drop_batches(None, runs.reshape(self.runs))
+        self.drop_returns(None, runs.reshape(self.runs))
+
+    def drop_batches(self, state: dict, runs: Tensor) -> None:
+        """The runs in the bool ``[R]`` mask ``runs`` start their next phase within a call:
+        drop their partial fit batches. ``state``: the block's graph state (which holds the
+        counters and the agent's state during a masked call: traced there)."""
+        masked = "_masked" in self.__dict__
+        calls, st, _, counters = self._calls(state, masked)
+        counters["since_fit"] = counters["since_fit"].masked_fill(runs, 0)
+        if masked or bool(runs.any()):
+            calls.clear(st, runs)
+
+    def drop_returns(self, state: dict, runs: Tensor) -> None:
+        """Restart the logged sub-episode returns of the runs in ``runs`` (after the phase-end
+        hook read them; on the host)."""
+        counters = state if "_masked" in self.__dict__ else self._buffers
+        for k in ("returns_sum", "returns_count"):
+            counters[k] = counters[k].masked_fill(runs, 0)
 
     def _record_fit(self, info: dict | None) -> None:
         """Sum the diagnostics a deep agent's fit returned (``[R]`` tensors, NaN for the runs it
@@ -221,20 +238,21 @@ class LearningBlock(Block):
         return x.reshape(self._runs, -1, *x.shape[self._nb:])
 
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
-        if cycle.masked:  # the masked engine's evaluation (hcgl_torch.engine.learning)
-            self.__dict__["_masked"].compute(frame, state, cycle)
-            return
+        # one evaluation for both engines: where the event-driven path skips work on a host
+        # branch (``bool(mask.any())``), the masked one (``cycle.masked``: every element,
+        # no host sync) computes it under masks
+        masked = cycle.masked
         batch = frame.batch_size
-        if self.gated and not cycle.reset_only and "steps" in state and not bool(cycle.active.any()):
+        if not masked and self.gated and not cycle.reset_only and "steps" in state and not bool(cycle.active.any()):
             self._hold(frame, state, cycle)  # one host sync; most cycles of a level above another
             return
         self.__dict__["_nb"] = len(batch)  # not nn.Module.__setattr__ (slow) for a plain int
-        agent = self.agent
         obs = flat_cat([frame.read(k) for k in self.inputs], batch)
         if not self._bound:
             self._bind(obs)
         if "steps" not in state:
             self._init_state(state, obs, batch)
+        calls, st, rng, counters = self._calls(state, masked)
         view = self._runs_view
         active, first, last = cycle.active, cycle.first, cycle.last
         need_start = state["need_start"]
@@ -257,29 +275,45 @@ class LearningBlock(Block):
             local_abs, local_last = self.local_ends(obs, cont, steps, batch)
             sub_last = last | local_last
             ends = cont & sub_last
-            any_end = bool(ends.any())
+            any_end = masked or bool(ends.any())
             learning = cycle.learning
             if learning is not False:
                 # a mask: only the elements of learning runs store (and so only those runs fit)
                 stores, fits = (cont, ends) if learning is True else (cont & learning, ends & learning)
-                self._store(frame, state, obs, r, local_abs, sub_last, held, stores)
+                tr = self.transition_entries(frame, state, obs, r, local_abs, sub_last, held, view)
+                calls.store(st, tr, view(stores))
                 if any_end or self.steps_per_fit is not None:
-                    self._maybe_fit(view(stores), view(fits))
-            self._log_returns(state, r, cont, ends, any_end)
+                    self._fit(calls, st, counters, view(stores), view(fits), masked)
+            self._log_returns(state, counters, r, cont, ends, any_end)
             emit = start | (cont & ~last)
         restart = start if cycle.reset_only else start | ends
         # masked_fill, not torch.where with a Python scalar: one op instead of two
         state["ret"] = state["ret"].masked_fill(restart, 0.0)
         state["disc"] = state["disc"].masked_fill(restart, 1.0)
-        # one host sync: skip the agent entirely on cycles where no element needs an action
         action = state["action"]
-        if bool(emit.any()):
-            agent.start_episode(view(obs), view(start))
-            new_action = agent.act(view(obs), view(emit)).reshape(*batch, -1)
+        if masked or bool(emit.any()):  # the host skips the agent where no element needs an action
+            calls.start(st, view(obs), view(start), rng)
+            new_action = calls.act(st, view(obs), view(emit), rng).reshape(*batch, -1)
             action = where(emit, new_action.to(action.dtype), action)
-            if self.check_nan and bool(torch.isnan(action).any()):
+            if masked:  # the engine reads the flag after the cycle
+                state["rng"] = rng.counter
+                if self.check_nan:
+                    state["nan"] = state["nan"] | torch.isnan(action).any()
+            elif self.check_nan and bool(torch.isnan(action).any()):
                 raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
         self.finish(frame, state, obs, action, held, emit, steps, start, local_last)
+
+    def _calls(self, state: dict, masked: bool) -> tuple:
+        """What an evaluation calls the agent through, the agent's state, the random stream and
+        the dict holding the fit counters (:data:`COUNTERS`). On the masked engine: the agent's
+        masked protocol (:mod:`hcgl_torch.engine.agents`) over ``state["agent"]``, a stream on
+        the counters in ``state``, and ``state`` (where
+        :meth:`~hcgl_torch.engine.learning.MaskedLearning.enter` moved them); otherwise the
+        agent's own protocol and stream, and the block's buffers."""
+        if masked:
+            rng = CounterRNG(state["seeds"], self._rng.salt, state["rng"])
+            return self.__dict__["_masked"].agent, state["agent"], rng, state
+        return AgentCalls(self.agent), None, None, self._buffers
 
     def finish(self, frame: Frame, state: dict, obs: Tensor, action: Tensor, held: Tensor | None, emit: Tensor,
                steps: Tensor, start: Tensor, local_last: Tensor) -> None:
@@ -321,14 +355,6 @@ class LearningBlock(Block):
         frame.write(self.out_key, state["action"])
         frame.write(self.alarm_key, cycle.active)  # all False
 
-    def _store(self, frame: Frame, state: dict, obs: Tensor, r: Tensor, local_abs: Tensor | None,
-               sub_last: Tensor, held: Tensor | None, cont: Tensor) -> None:
-        """Hand the agent this cycle's transitions (only the entries it reads)."""
-        agent, view = self.agent, self._runs_view
-        entries = self.transition_entries(frame, state, obs, r, local_abs, sub_last, held, view)
-        transition = TensorDict(entries, batch_size=(agent.runs, obs.numel() // (obs.shape[-1] * agent.runs)))
-        agent.store(transition, view(cont))
-
     def transition_entries(self, frame: Frame, state: dict, obs: Tensor, r: Tensor, local_abs: Tensor | None,
                            sub_last: Tensor, held: Tensor | None, view: Callable[[Tensor], Tensor]) -> dict:
         """This cycle's transitions as ``[R, E, ...]`` tensors (``view`` reshapes a batch tensor),
@@ -355,43 +381,74 @@ class LearningBlock(Block):
         state["ret"] = torch.zeros(batch, dtype=torch.float64, device=dev)
         state["disc"] = torch.ones(batch, dtype=torch.float64, device=dev)
 
-    def _maybe_fit(self, cont: Tensor, ends: Tensor) -> None:
+    def _fit(self, calls: AgentCalls, st: dict | None, counters: dict, stores: Tensor, ends: Tensor,
+             masked: bool) -> None:
+        """Count toward each run's fit trigger; fit the due runs (frozen ones drop their batch)."""
         if self.episodes_per_fit is not None:
-            self.since_fit.add_(ends.sum(-1))
-            ready = self.since_fit >= self.episodes_per_fit
+            since = counters["since_fit"] + ends.sum(-1)
+            ready = since >= self.episodes_per_fit
         else:
-            self.since_fit.add_(cont.sum(-1))
-            ready = self.since_fit >= self.steps_per_fit
-        if bool(ready.any()):
+            since = counters["since_fit"] + stores.sum(-1)
+            ready = since >= self.steps_per_fit
+        if masked or bool(ready.any()):
             frozen = self.frozen
             if isinstance(frozen, Tensor):  # per run: the frozen runs drop their batch
                 fit, drop = ready & ~frozen, ready & frozen
-                if bool(fit.any()):
-                    self._record_fit(self.agent.fit(fit))
-                    self.n_fits.add_(fit.to(torch.int64))
-                if bool(drop.any()):
-                    self.agent.clear(drop)
-            elif not frozen:
-                self._record_fit(self.agent.fit(ready))
-                self.n_fits.add_(ready.to(torch.int64))
+            elif frozen:  # every run drops its batch
+                fit, drop = None, ready.any().expand_as(ready)
             else:
-                self.agent.clear()
-            self.since_fit.masked_fill_(ready, 0)
+                fit, drop = ready, None
+            if fit is not None and (masked or fit is ready or bool(fit.any())):
+                self._record_fit(calls.fit(st, fit))  # a compiled agent's fit returns no diagnostics
+                counters["n_fits"] = counters["n_fits"] + fit.to(torch.int64)
+            if drop is not None and (masked or bool(drop.any())):
+                calls.clear(st, drop)
+            since = since.masked_fill(ready, 0)
+        counters["since_fit"] = since
 
-    def _log_returns(self, state: dict, r: Tensor, cont: Tensor, ends: Tensor, any_end: bool) -> None:
+    def _log_returns(self, state: dict, counters: dict, r: Tensor, cont: Tensor, ends: Tensor, any_end: bool) -> None:
         disc = state["disc"]
         ret = torch.where(cont, state["ret"] + disc * r.to(torch.float64), state["ret"])
         if self.agent.gamma != 1.0:  # an undiscounted return keeps disc = 1
             state["disc"] = torch.where(cont, disc * self.agent.gamma, disc)
         state["ret"] = ret
-        if not any_end:
-            return
-        self.returns_sum.add_(self._runs_view(torch.where(ends, ret, 0.0)).sum(-1))
-        self.returns_count.add_(self._runs_view(ends).sum(-1))
+        if any_end:
+            counters["returns_sum"] = counters["returns_sum"] + self._runs_view(torch.where(ends, ret, 0.0)).sum(-1)
+            counters["returns_count"] = counters["returns_count"] + self._runs_view(ends).sum(-1)
 
     def describe(self) -> str:
         frozen = bool(self.frozen.any()) if isinstance(self.frozen, Tensor) else self.frozen
         return f"{type(self.agent).__name__} H={self.horizon}" + (" (frozen)" if frozen else "")
+
+
+class AgentCalls:
+    """The agent calls of a learning block's evaluation, ``start / act / store / fit / clear``
+    over an agent state ``st``, here the agent's own protocol (``st`` unused, the agent draws
+    from its own stream): the event-driven path. The masked engine's protocols
+    (:class:`~hcgl_torch.engine.agents.MaskedAgent`) take the same calls.
+
+    :param agent: the agent.
+    """
+
+    __slots__ = ("agent",)
+
+    def __init__(self, agent: Agent) -> None:
+        self.agent = agent
+
+    def start(self, st: dict | None, obs: Tensor, mask: Tensor, rng: object) -> None:
+        self.agent.start_episode(obs, mask)
+
+    def act(self, st: dict | None, obs: Tensor, mask: Tensor, rng: object) -> Tensor:
+        return self.agent.act(obs, mask)
+
+    def store(self, st: dict | None, tr: dict, mask: Tensor) -> None:
+        self.agent.store(TensorDict(tr, batch_size=mask.shape), mask)
+
+    def fit(self, st: dict | None, run_mask: Tensor) -> dict[str, Tensor] | None:
+        return self.agent.fit(run_mask)
+
+    def clear(self, st: dict | None, runs: Tensor) -> None:
+        self.agent.clear(runs)
 
 
 def _is_deep_agent(agent) -> bool:  # noqa: ANN001

@@ -20,31 +20,21 @@ the engine checks.
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
 from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
-from hcgl_torch.agents.state import (
-    FIT_ROWS,
-    START_DRAWS,
-    Layout,
-    StateAgent,
-    normal_where,
-    pick_rows,
-    put_rows,
-    put_slots,
-    run_if,
-)
+from hcgl_torch.agents.state import Layout, StateAgent, run_if
+from hcgl_torch.blocks.learning import AgentCalls
 from hcgl_torch.rng import CounterRNG, RunRNG
 
-# the helpers live with the agent form; re-exported for the engine's modules
-__all__ = ["FIT_ROWS", "START_DRAWS", "HostAgentAdapter", "MaskedAgent", "StateAgentAdapter", "masked_agent",
-           "normal_where", "pick_rows", "put_rows", "put_slots", "run_if"]
+__all__ = ["HostAgentAdapter", "MaskedAgent", "StateAgentAdapter", "masked_agent", "run_if"]
 
-class MaskedAgent:
+
+class MaskedAgent(AgentCalls):
     """An agent's protocol in the masked engine for one engine call (``envs`` elements per run):
-    the calls :class:`~hcgl_torch.engine.learning.MaskedLearning` makes on the state dict ``st``
-    the engine keeps in the block's graph state.
+    the calls of :class:`~hcgl_torch.blocks.learning.AgentCalls` (which the learning block's
+    evaluation makes) on the state dict ``st`` the engine keeps in the block's graph state,
+    and the state's hand-over.
 
     :param agent: the agent; between engine calls it is the usual agent.
     :param envs: E.
@@ -53,14 +43,15 @@ class MaskedAgent:
     """
 
     def __init__(self, agent: Agent, envs: int, steps: int, segments: int) -> None:
-        self.agent, self.runs, self.envs = agent, agent.runs, int(envs)
+        super().__init__(agent)
+        self.runs, self.envs = agent.runs, int(envs)
         self.steps, self.slots = int(steps), int(segments)
         if getattr(agent, "fit_partial", False):
             raise NotImplementedError(f"the masked engine does not support {type(agent).__name__}(fit_partial=True)")
 
     def _params(self) -> dict[str, Tensor]:
         """The learned parameters (``nn.Parameter`` s of the agent) held in ``st``, by key."""
-        raise NotImplementedError
+        return {}
 
     def buffers(self) -> tuple[str, ...]:
         """The state entries that only :meth:`store` and :meth:`fit` read or write (not
@@ -69,27 +60,10 @@ class MaskedAgent:
 
     def enter(self) -> dict[str, Tensor]:
         """The agent's part of the engine's state (with an ``overflow`` flag)."""
-        raise NotImplementedError
+        return {"overflow": torch.zeros((), dtype=torch.bool)}
 
     def exit(self, st: dict[str, Tensor]) -> None:
         """Hand ``st`` back to the agent."""
-        raise NotImplementedError
-
-    def start(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> None:
-        raise NotImplementedError
-
-    def act(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> Tensor:
-        raise NotImplementedError
-
-    def store(self, st: dict, tr: dict, mask: Tensor) -> None:
-        raise NotImplementedError
-
-    def fit(self, st: dict, run_mask: Tensor) -> dict[str, Tensor] | None:
-        """Fit the runs in ``run_mask [R]``; diagnostics for the block's log, or ``None``."""
-        raise NotImplementedError
-
-    def clear(self, st: dict, runs: Tensor) -> None:
-        raise NotImplementedError
 
 
 class StateAgentAdapter(MaskedAgent):
@@ -114,8 +88,7 @@ class StateAgentAdapter(MaskedAgent):
         st = a.relayout(a.state, self.layout)
         a.layout = self.layout
         st.update({k: p.detach().clone() for k, p in self._params().items()})
-        st["overflow"] = torch.zeros((), dtype=torch.bool)
-        return st
+        return {**st, **super().enter()}
 
     def exit(self, st: dict[str, Tensor]) -> None:
         a = self.agent
@@ -159,16 +132,8 @@ class HostAgentAdapter(MaskedAgent):
     segments. Ahead-of-time export takes one graph, so ``compile="aot"`` refuses it.
 
     Its random stream is the block's: the counters the engine holds are handed to the
-    agent's :class:`~hcgl_torch.rng.RunRNG` for the call and read back after it."""
-
-    def _params(self) -> dict[str, Tensor]:
-        return {}  # the agent keeps its parameters (and everything else) itself
-
-    def enter(self) -> dict[str, Tensor]:
-        return {"overflow": torch.zeros((), dtype=torch.bool)}
-
-    def exit(self, st: dict[str, Tensor]) -> None:
-        pass
+    agent's :class:`~hcgl_torch.rng.RunRNG` for the call and read back after it. Its
+    parameters and everything else stay in the agent."""
 
     def _lend_stream(self, rng: RunRNG) -> None:
         self.agent.rng.counter = rng.counter.clone()
@@ -178,7 +143,7 @@ class HostAgentAdapter(MaskedAgent):
     def start(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> None:
         if bool(mask.any()):
             self._lend_stream(rng)
-            self.agent.start_episode(obs, mask)
+            super().start(st, obs, mask, rng)
             rng.counter = self.agent.rng.counter.clone()
 
     @torch.compiler.disable
@@ -193,17 +158,17 @@ class HostAgentAdapter(MaskedAgent):
     @torch.compiler.disable
     def store(self, st: dict, tr: dict, mask: Tensor) -> None:
         if bool(mask.any()):
-            self.agent.store(TensorDict(tr, batch_size=mask.shape), mask)
+            super().store(st, tr, mask)
 
     @torch.compiler.disable
     def fit(self, st: dict, run_mask: Tensor) -> dict[str, Tensor] | None:
         """The agent's fit of the runs in ``run_mask``; its diagnostics, for the block's log."""
-        return self.agent.fit(run_mask) if bool(run_mask.any()) else None
+        return super().fit(st, run_mask) if bool(run_mask.any()) else None
 
     @torch.compiler.disable
     def clear(self, st: dict, runs: Tensor) -> None:
         if bool(runs.any()):
-            self.agent.clear(runs)
+            super().clear(st, runs)
 
 
 def masked_agent(agent: Agent, envs: int, steps: int, segments: int) -> MaskedAgent:

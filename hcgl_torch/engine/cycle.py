@@ -17,12 +17,8 @@ from torch import Tensor
 from hcgl_torch.blocks.selector import Selector
 from hcgl_torch.engine.aot import tensor_leaves
 from hcgl_torch.engine.traced_cond import traced_cond
-from hcgl_torch.episodes import add_ended, episode_starts
+from hcgl_torch.episodes import advance
 from hcgl_torch.keys import Frame
-
-#: a run's sums over its current phase, and their dtypes
-SUMS = {"counts": torch.int64, "sum_j": torch.float64, "sum_l": torch.float64, "steps": torch.int64,
-        "busy": torch.int64}
 
 
 class MaskedCycle:
@@ -35,7 +31,7 @@ class MaskedCycle:
         current action, the graph pass, the episode bookkeeping, the partial reset of the
         elements that start an episode and the reset pass on them. Returns the flags
         ``[all runs done, non-finite action, agent problem]``."""
-        env, graph, batch, R = self.env, self.graph, self._batch, self.runs
+        env, graph, batch = self.env, self.graph, self._batch
         run = S["run"]
         es, out = env.pure_step(S["env"], S["action"])
         frame = Frame(batch)
@@ -48,31 +44,11 @@ class MaskedCycle:
         graph._pass_body(frame, S["graph"], no, done, live, any_first=False, all_live=False, reset_only=False,
                          masked=True, learning=run["learning"] if self._multi_phase else None)
         bad = ~torch.isfinite(frame[graph.action_key]).all() if graph.check_finite else no.any()
-        # episode bookkeeping (the Runner's, as masks)
-        ret = run["ret"] + run["disc"] * out["reward"].reshape(batch).to(torch.float64)
-        length = run["length"] + 1
-        run["busy"] = run["busy"] + playing.any(1)
-        run["steps"] = run["steps"] + playing.sum(1)
-        ended = done.reshape(R, -1) & playing
-        run["sum_j"], run["sum_l"], run["counts"] = add_ended(ended, ret.reshape(R, -1), length.reshape(R, -1),
-                                                              run["sum_j"], run["sum_l"], run["counts"])
-        if self._hook is not None:  # the callback's masked form, where the Runner calls it
-            self._hook(S["hook"], run, S["graph"]["blocks"])
-        start = episode_starts(ended, playing & ~ended, (run["target"] - run["started"]).unsqueeze(1), self.rounds,
-                               run["learning"].reshape(ended.shape))
-        run["started"] = run["started"] + start.sum(1)
-        playing = (playing & ~ended) | start
-        over = ~playing.any(1) & ~run["finished"]  # runs whose phase just ended
-        self._end_phase(run, over)
-        if self._multi_phase:  # their next phase starts in this cycle's reset pass
-            new = self._move_on(S, over)
-            start, playing = start | new, playing | new
-        run["playing"] = playing
-        reset = start.reshape(batch)
-        fresh = done | reset
-        run["ret"] = ret.masked_fill(fresh, 0.0)
-        run["disc"] = (run["disc"] * self.gamma).masked_fill(fresh, 1.0)
-        run["length"] = length.masked_fill(fresh, 0)
+        hook = self._hook
+        reset = advance(run, done, out["reward"].reshape(batch), gamma=self.gamma, rounds=self.rounds,
+                        learning=run["learning"], moves=self._multi_phase, drop=lambda runs: self._drop(S, runs),
+                        ended_hook=None if hook is None else lambda: hook(S["hook"], run, S["graph"]["blocks"]))
+        reset = reset.reshape(batch)
         # the elements that start an episode: partial reset, then the reset pass on them; on
         # cycles where none does (most of them while episodes are long) both are skipped
         # the agents' fit buffers stay out: the reset pass neither reads nor writes them, and
@@ -101,7 +77,7 @@ class MaskedCycle:
         for b in graph.all_blocks:
             if isinstance(b, Selector):
                 broken = broken | S["graph"]["blocks"][b.name]["bad_index"]
-        return torch.stack([~playing.any(), bad, broken, over.any()])
+        return torch.stack([~run["playing"].any(), bad, broken, run["moved"].any()])
 
     def _without_buffers(self, graph_state: dict) -> tuple[dict, dict[str, tuple[list, dict[str, Tensor]]]]:
         """``graph_state`` without the learning blocks' agent buffers
@@ -116,34 +92,11 @@ class MaskedCycle:
             held[b.name] = (list(agent), {k: agent.pop(k) for k in b._masked.agent.buffers() if k in agent})
         return out, held
 
-    @staticmethod
-    def _end_phase(run: dict, over: Tensor) -> None:
-        """The runs in ``over [R]`` finished their phase: save their sums (``done_*``), zero
-        them, flag them (``moved``) and mark those without a next phase ``finished``."""
-        for k in SUMS:
-            run["done_" + k] = run[k]
-            run[k] = run[k].masked_fill(over, 0)
-        run["finished"] = run["finished"] | (over & (run["next_target"] == 0))
-        run["moved"] = over
-
-    def _move_on(self, S: dict, over: Tensor) -> Tensor:
-        """The runs in ``over [R]`` that have a next phase start its episodes (the elements
-        returned, ``[R, E]``) and drop their fit counters and partial batches (the Runner's
-        ``_next_phase``)."""
-        run = S["run"]
-        nxt = run["next_target"]
-        moving = over & (nxt > 0)
-        new = moving.unsqueeze(1) & (torch.arange(run["playing"].shape[1]).unsqueeze(0) < nxt.unsqueeze(1))
-        run["target"] = torch.where(moving, nxt, run["target"])
-        run["started"] = torch.where(over, new.sum(1), run["started"])
-        learning = run["learning"].reshape(new.shape)
-        run["learning"] = torch.where(moving.unsqueeze(1), run["next_learning"].unsqueeze(1),
-                                      learning).reshape(run["learning"].shape)
+    def _drop(self, S: dict, runs: Tensor) -> None:
+        """The runs in ``runs [R]`` moved on to their next phase: their learning blocks drop
+        their partial fit batches (before the reset pass, as on the event-driven path)."""
         for b in self.graph.learning_blocks:
-            st = S["graph"]["blocks"][b.name]
-            st["since_fit"] = st["since_fit"].masked_fill(moving, 0)
-            b._masked.agent.clear(st["agent"], moving)
-        return new
+            b.drop_batches(S["graph"]["blocks"][b.name], runs)
 
     def _reset_part(self, part: dict, reset: Tensor, distinct: bool = True, dense: bool = False) -> dict:
         """The partial reset of the ``reset`` elements and the reset pass on them, as a pure

@@ -1,40 +1,15 @@
-"""The masked engine: a whole control cycle as one sync-free function, compiled once.
+"""The masked path of the :class:`~hcgl_torch.runner.Runner` (``compile`` set): a whole control
+cycle as one sync-free function, compiled once.
 
-:class:`~hcgl_torch.runner.Runner` with ``compile`` set (:class:`MaskedEngine`, its compiled
-path) runs the same control cycle as with ``compile=None`` (``docs/semantics.md``) with another
-execution model. ``compile=None`` is event driven: each
-cycle asks the host 5-8 times which elements act, fit, end or reset, and runs only those
-parts, as ~540 small eager ops. Here every event is a mask: one cycle (env step, graph
-pass, episode bookkeeping, masked partial reset, reset pass) touches every element with
-``torch.where`` / scatters into fixed-size buffers and has no host sync, so it compiles
+``compile=None`` is event driven: each cycle asks the host which elements act, fit, end or
+reset and runs only those parts. Here every event is a mask: one cycle (env step, graph pass,
+the episode bookkeeping of :func:`~hcgl_torch.episodes.advance`, partial reset, reset pass;
+:mod:`hcgl_torch.engine.cycle`) touches every element and has no host sync, so it compiles
 into one call (ahead of time with AOTInductor, :mod:`hcgl_torch.engine.aot`, or with
 ``torch.compile``). The host reads one small flag tensor per cycle (all runs done, a bad
-action, a full buffer, a run moved on to its next phase). The branches left are
-data-dependent inside the compiled code (:func:`~hcgl_torch.engine.agents.run_if`): fits and
-draws run only where some run or element needs them, and with ``skip_idle_resets`` the
-partial reset and the reset pass only on cycles where some element starts an episode.
-``docs/engine.md`` is the design document.
-
-What is the same as the Runner: the order within a cycle and within each learning block
-(store, fit the due runs, start sub-episodes, act), the episode rules (elements take their
-run's episodes in turn, lowest index first; every started episode is counted), the random
-numbers (per-run counters advance iff the run draws), the results returned and logged. A
-run's numbers agree with the Runner's to float rounding per cycle (compiled kernels and
-zero-padded sums reduce in another order), so over a long run they drift apart the way two
-machines' would; compare runs within one engine.
-
-What it supports (refused with a clear error otherwise): envs with a pure step
-(``BatchedEnv._pure_transition``: ShipSteering, Segway); function and dynamical blocks and
-reward accumulators; learning blocks whose agent is in the one agent form
-(:class:`~hcgl_torch.agents.state.StateAgent`: PGPE, RWR, REPS) or GPOMDP (episode- or step-count fit
-triggers, frozen runs); :meth:`learn`, :meth:`evaluate` and :meth:`run_epochs` (runs at their
-own pace: a run moves on to its next phase inside the cycle; without ``before_epoch``
-hooks). A call with a per-cycle callback (e.g. recording trajectories) runs on the Runner's
-event-driven path, with the same semantics, unless the callback has a masked form
-(``masked_state`` and ``masked_step``: :meth:`MaskedEngine._masked_run_phases`), which runs
-inside the cycle. Learning rounds (``rounds=True``) follow the Runner's rule: a learning
-run's next round starts when none of its elements is in an episode. Not (yet): selectors,
-the other agents.
+action, an agent's problem, a run's phase ended). The same blocks, agents, rules and random
+streams as the event-driven path, the numbers to float rounding; what it runs and refuses:
+``docs/engine.md``, its design document.
 """
 
 from __future__ import annotations
@@ -51,10 +26,10 @@ from hcgl_torch.blocks.selector import Selector
 from hcgl_torch.compiling import keep_freed_memory, maybe_compile
 from hcgl_torch.engine.agents import masked_agent
 from hcgl_torch.engine.aot import AOTCycle
-from hcgl_torch.engine.cycle import SUMS, MaskedCycle
+from hcgl_torch.engine.cycle import MaskedCycle
 from hcgl_torch.engine.learning import MaskedLearning
 from hcgl_torch.env_attrs import env_attribute
-from hcgl_torch.episodes import EpisodeStats, Phase
+from hcgl_torch.episodes import EpisodeStats, Phase, Plan, start_runs
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import key_str
 
@@ -162,46 +137,29 @@ class MaskedEngine(MaskedCycle):
         hook = getattr(callback, "masked_step", None)
         if callback is not None and hook is None:  # it sees every cycle's data: the event-driven path has it
             return self._event_run_phases(phases, callback, on_start, on_end)
-        if any(ph.episodes < 1 for ph in phases):
-            raise ValueError(f"every learn/evaluate call needs n_episodes >= 1, got {[ph.episodes for ph in phases]}")
-        env, graph, R, P = self.env, self.graph, self.runs, len(phases)
+        plan = Plan.of(phases)
+        env, graph, R = self.env, self.graph, self.runs
         if on_start is not None:
             on_start(0, torch.ones(R, dtype=torch.bool))
         td = self._begin_call(phases[0].learning)  # the first pass creates the state (eagerly)
         batch = td.batch_size
-        E = batch.numel() // R
-        masked = self._enter(E)
+        masked = self._enter(batch.numel() // R)
         self._batch = batch
-        n_of = torch.tensor([ph.episodes for ph in phases] + [0, 0])  # [P + 2]: 0 = no next phase
-        learning_of = torch.tensor([ph.learning for ph in phases] + [False, False])
-        phase = torch.zeros(R, dtype=torch.int64)  # host side: each run's current phase
-        target = torch.full((R,), phases[0].episodes, dtype=torch.int64)
-        playing = torch.arange(E).unsqueeze(0) < target.unsqueeze(1)
-        f64, i64 = torch.float64, torch.int64
-        run = {"playing": playing, "started": playing.sum(1), "target": target,
-               "next_target": n_of[phase + 1], "finished": torch.zeros(R, dtype=torch.bool),
-               "moved": torch.zeros(R, dtype=torch.bool),
-               "ret": torch.zeros(batch, dtype=f64), "disc": torch.ones(batch, dtype=f64),
-               "length": torch.zeros(batch, dtype=i64)}
-        for k, dt in SUMS.items():  # distinct tensors: the compiled cycle is specialised on aliasing
-            run[k], run["done_" + k] = torch.zeros(R, dtype=dt), torch.zeros(R, dtype=dt)
+        run = start_runs(plan, R, batch)
+        phase, out = self._start_sums(phases)
         # several phases: runs move on inside the cycle and learning is a per-element mask;
         # one phase: neither, and the graph's flag, so that its compiled cycle leaves out the
         # stores and fits it skips. The keys are there either way: the compiled cycles' guards
         # read them.
-        self._multi_phase = P > 1
+        self._multi_phase = len(phases) > 1
         self._hook = hook
         self._call_variant = (*self._variant(), type(callback).__qualname__ if hook else None)
         if self._aot is not None:
             in_place = self.write_in_place
             self._aot.write_in_place = not self.skip_idle_resets if in_place is None else bool(in_place)
-        run["learning"] = torch.full(batch, phases[0].learning)
-        run["next_learning"] = learning_of[phase + 1]
         S = {"graph": self.state, "env": env.pure_state(), "action": td.get(graph.action_key), "run": run}
         if hook is not None:
             S["hook"] = callback.masked_state()
-        out = {k: torch.zeros(P, R, dtype=dt) for k, dt in SUMS.items()}
-        ended_before, total = 0, R * sum(ph.episodes for ph in phases)
         try:
             while True:
                 flags = self._cycle_fn(S)
@@ -210,55 +168,14 @@ class MaskedEngine(MaskedCycle):
                 if bad or broken:
                     self._raise(S, masked, bad)
                 if moved:
-                    phase, ended_before = self._moved_on(S, masked, phase, out, n_of, learning_of, on_end,
-                                                         ended_before)
-                if self.progress is not None and self.total_cycles % self.progress_every == 0:
-                    self.progress(ended_before + int(S["run"]["counts"].sum()), total)
+                    phase = self._moved_on(S["run"], phase, out, plan, on_start, on_end, S["graph"]["blocks"], masked)
+                self._report(S["run"], out, False)
                 if over:
                     break
         finally:
             self.state = S["graph"]  # the cycles rebind it
             self._exit(S, masked)
-        if self.progress is not None:
-            self.progress(total, total)
-        self.total_steps += int(out["steps"].sum())
-        self.run_cycles = self.run_cycles + out["busy"].sum(0)
-        n = out["counts"].clamp(min=1).to(f64)
-        return [EpisodeStats(J=out["sum_j"][p] / n[p], L=out["sum_l"][p] / n[p], episodes=out["counts"][p],
-                             steps=out["steps"][p], busy_cycles=out["busy"][p]) for p in range(P)]
-
-    def _moved_on(self, S: dict, masked: list[MaskedLearning], phase: Tensor, out: dict, n_of: Tensor,
-                  learning_of: Tensor, on_end, ended_before: int) -> tuple[Tensor, int]:  # noqa: ANN001
-        """The host's part of the runs that moved on to their next phase in the last cycle
-        (``S["run"]["moved"]``): file their sums, call ``on_end`` (with the blocks' counters
-        and the agents' parameters lent to them), zero their logged returns,
-        set their next phase's episodes and learning flag. Returns the phases and the episodes
-        of the finished phases."""
-        run = S["run"]
-        moved = run["moved"].clone()
-        rows = moved.nonzero().squeeze(1)
-        done = phase[rows]
-        for k in SUMS:
-            out[k][done, rows] = run["done_" + k][rows].to(out[k].dtype)
-        ended_before += int(run["done_counts"][rows].sum())
-        if on_end is not None:  # the blocks' counters and the agents' parameters are theirs meanwhile
-            for m in masked:
-                m.lend(S["graph"]["blocks"][m.block.name])
-            try:
-                for p in done.unique().tolist():
-                    on_end(p, moved & (phase == p))
-            finally:
-                for m in masked:
-                    m.take_back(S["graph"]["blocks"][m.block.name])
-        phase = phase + moved.to(torch.int64)
-        moving = moved & (phase < len(out["counts"]))
-        for m in masked:  # the rest of LearningBlock.reset_counters (the cycle did the fit counters)
-            st = S["graph"]["blocks"][m.block.name]
-            st["returns_sum"] = st["returns_sum"].masked_fill(moving, 0)
-            st["returns_count"] = st["returns_count"].masked_fill(moving, 0)
-        run["next_target"] = torch.where(moving, n_of[phase + 1], run["next_target"])
-        run["next_learning"] = torch.where(moving, learning_of[phase + 1], run["next_learning"])
-        return phase, ended_before
+        return self._end_call(out)
 
     def _enter(self, envs: int) -> list[MaskedLearning]:
         """Move every learning block's statistics into the graph state (fixed-size buffers)."""
