@@ -42,7 +42,8 @@ def make_parser() -> argparse.ArgumentParser:
     parser.scope("heading", lambda a: a.setting in GHAVAMZADEH, "--setting ghavamzadeh or ghavamzadeh_dqn")
     parser.scope("accumulator_mode", lambda a: a.setting != "ghavamzadeh_dqn",
                  "--setting H_GPOMDP_PGPE or ghavamzadeh (ghavamzadeh_dqn's is the option mode)")
-    # both graphs run on the masked engine; Ghavamzadeh's is slower there: masking computes both
+    # H's and Ghavamzadeh's graphs run on the masked engine (ghavamzadeh_dqn's DQN: the Runner
+    # only); Ghavamzadeh's is slower there: masking computes both
     # GPOMDP chains for every element every cycle, each with a [runs, 5000, 2 d + 1] table
     # (10 runs: ~2x the Runner's CPU per epoch, ~115 MB of tables per run), so auto keeps it on the Runner
     parser.all_settings = ["H_GPOMDP_PGPE", "ghavamzadeh"]  # --setting all: the paper's
