@@ -99,8 +99,8 @@ def test_epsilon_schedule_sets_the_dqn_epsilon():
 def test_ghavamzadeh_dqn_refuses_what_does_not_apply(argv, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exc:
         big.main(["--setting", "ghavamzadeh_dqn", *argv, "--out", str(tmp_path / "never")])
-    err = capsys.readouterr().err
-    assert exc.value.code == 2 and message in err and len(err.strip().splitlines()[-1]) > 0
+    last = capsys.readouterr().err.strip().splitlines()[-1]  # argparse's usage, then the one-line error
+    assert exc.value.code == 2 and last.startswith("ship_steering_big.py: error: " + argv[0]) and message in last
     assert not (tmp_path / "never").exists()
 
 
