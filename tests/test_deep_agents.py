@@ -234,16 +234,19 @@ def _hand_transitions(runs: int, envs: int, step: int, discrete: bool) -> Tensor
                       duration=torch.randint(1, 4, (runs, envs), generator=g), batch_size=(runs, envs))
 
 
-@pytest.mark.parametrize("case", ["torchrl-sac", "torchrl-td3", "torchrl-dqn"])
-def test_unaligned_fits_equal_separate_runs(case):
+@pytest.mark.parametrize(("case", "ladder"), [("torchrl-sac", 8), ("torchrl-td3", 8), ("torchrl-dqn", 8),
+                                             ("torchrl-sac", 2), ("torchrl-td3", 2)])
+def test_unaligned_fits_equal_separate_runs(case, ladder):
     """Runs that store different numbers of transitions and fit at different cycles: the
     rounds where only some runs take a gradient step are computed on a copy of just those
-    runs (RunSubsets); each run still equals a one-run agent fed its own rows."""
+    runs (RunSubsets; with ladder 2 of 3 runs, one active run is copied with an inactive one,
+    masked); each run still equals a one-run agent fed its own rows."""
     runs, envs, salt = 3, 2, 77
     kw = {"learning_starts": 3, "batch_size": 8, "hidden": (8, 8)}
     kw |= {"policy_delay": 2} if case.endswith("td3") else {}
     batched = make_agent(case, runs, **kw)
     batched.setup(1, 1, envs, RunRNG(seeds_for_runs(0, runs), salt=salt))
+    batched.subsets.ladder = ladder
     alone = []
     for r in range(runs):
         agent = make_agent(case, 1, **kw)
@@ -262,7 +265,7 @@ def test_unaligned_fits_equal_separate_runs(case):
             one = agent.fit(fit[r:r + 1])
             for key, v in one.items():
                 diag.append((out[key][r].item(), v[0].item()))
-    assert batched.subsets.cache, "no round had only some runs active"
+    assert set(batched.subsets.cache) == ({1, 2} if ladder == 8 else {2}), "no round had only some runs active"
     for r, agent in enumerate(alone):
         assert torch.allclose(run_params(batched, r), run_params(agent, 0), rtol=1e-4, atol=1e-5), f"run {r}"
         assert torch.equal(batched.n_updates[r:r + 1], agent.n_updates)

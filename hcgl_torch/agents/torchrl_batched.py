@@ -131,7 +131,7 @@ class BatchedTorchRLAgent(TorchRLAgent):
             self.rollouts = RunRollouts(self.runs)
             self.emitted = EmittedActions(self.runs, envs)
         self.optim = RunAdam(self.nets.groups, self.runs, self.lr)
-        self.subsets = RunSubsets(self._build_nets, self.lr)
+        self.subsets = RunSubsets(self._build_nets, self.lr, runs=self.runs)
         self.replay = None if self.algo == "PPO" else RunReplay(
             self.runs, self.buffer_size, obs_dim, self.action_dim, discrete=self.discrete, device=self.device)
         if not self.discrete:
@@ -299,9 +299,10 @@ class BatchedTorchRLAgent(TorchRLAgent):
         """One gradient step of the runs in ``active``; their per-run diagnostics ``[R]``.
 
         Every run's random numbers are drawn for all R (only the active runs' streams move);
-        when only k < R runs are active, the step is computed on a k-run copy of their
-        networks and optimiser (:class:`~hcgl_torch.agents.torchrl_subset.RunSubsets`), so it
-        costs k runs' work, not R."""
+        when only k < R runs are active, the step is computed on a copy of those runs'
+        networks and optimiser (:class:`~hcgl_torch.agents.torchrl_subset.RunSubsets`, its
+        size k rounded up to one of a few sizes, the extra runs masked), so it costs about k
+        runs' work, not R."""
         r_, b, st, dev = self.runs, self.batch_size, self.stream, self.device
         batch = self.replay.batch(self.replay.sample(b, st, active), self.discrete)
         shape = (r_, b, self.action_dim)
@@ -312,27 +313,28 @@ class BatchedTorchRLAgent(TorchRLAgent):
             noise = {"noise": torch.zeros(shape), ("next", "noise"): smooth.to(dev) * self.half_range}
         else:
             noise = {}
-        if bool(active.all()):
-            rows, nets, optim = None, self.nets, self.optim
-        else:
-            rows = active.nonzero().squeeze(1).to(dev)
+        rows = None if bool(active.all()) else self.subsets.rows(active)
+        nets, optim, mask = self.nets, self.optim, active.to(dev)
+        if rows is not None:
+            rows = rows.to(dev)
             nets, optim = self.subsets.enter(self.nets, self.optim, rows)
-            batch, update_index = batch[rows], update_index.to(dev)[rows]
+            batch, update_index, mask = batch[rows], update_index.to(dev)[rows], mask[rows]
             noise = {k: v.to(dev)[rows] for k, v in noise.items()}
         for key, v in noise.items():
             batch.set(key, v.to(dev))
-        out = self._step(nets, optim, batch, update_index.to(dev))
+        out = self._step(nets, optim, batch, update_index.to(dev), mask)
         if rows is None:
             return out
         self.subsets.leave(self.nets, self.optim, rows)
         rows = rows.cpu()
         return {k: torch.zeros(r_, dtype=v.dtype).index_copy_(0, rows, v) for k, v in out.items()}
 
-    def _step(self, nets: RunLosses, optim: RunAdam, batch: TensorDict, update_index: Tensor) -> dict[str, Tensor]:
-        """One gradient step of every run of ``nets`` (k runs, ``batch`` ``[k, B]`` with its noise
-        set); their per-run diagnostics ``[k]``."""
+    def _step(self, nets: RunLosses, optim: RunAdam, batch: TensorDict, update_index: Tensor,
+              mask: Tensor) -> dict[str, Tensor]:
+        """One gradient step of the runs in ``mask`` ``[k]`` of ``nets`` (``batch`` ``[k, B]``
+        with its noise set); the per-run diagnostics ``[k]`` (garbage where not ``mask``)."""
         optim.zero_grad()
-        total, per_run, masks, diag = step_losses(self.algo, nets.loss, batch, update_index, self.policy_delay)
+        total, per_run, masks, diag = step_losses(self.algo, nets.loss, batch, update_index, self.policy_delay, mask)
         total.backward()
         optim.step(masks)
         for group, pairs in nets.targets.items():

@@ -190,30 +190,31 @@ def build_ppo(obs_dim: int, action_dim: int, n_actions: int | None, low, high, *
     return RunLosses(loss, actor, groups)
 
 
-def step_losses(algo: str, loss: nn.Module, batch: TensorDictBase, update_index: Tensor,
-                policy_delay: int) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
-    """SAC's, TD3's or DQN's TorchRL loss for one gradient step of every run of ``batch``
-    (``[k, B]``, its noise entries set): the total to back-propagate (each run's batch mean,
-    summed over runs), the per-run losses ``[k]``, the optimiser group masks and the per-run
-    diagnostics (SAC: ``alpha``, ``entropy``). TD3's actor updates where ``update_index`` ``[k]``
-    is a multiple of ``policy_delay``."""
+def step_losses(algo: str, loss: nn.Module, batch: TensorDictBase, update_index: Tensor, policy_delay: int,
+                mask: Tensor) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
+    """SAC's, TD3's or DQN's TorchRL loss for one gradient step of the runs in ``mask`` (bool
+    ``[k]``) of ``batch`` (``[k, B]``, its noise entries set): the total to back-propagate
+    (each run's batch mean, summed over the runs in ``mask``), the per-run losses ``[k]``, the
+    optimiser group masks and the per-run diagnostics (SAC: ``alpha``, ``entropy``). TD3's
+    actor updates where ``update_index`` ``[k]`` is a multiple of ``policy_delay``."""
     k = batch.shape[0]
-    every = torch.ones(k, dtype=torch.bool, device=batch.device)
     if algo == "SAC":
         loss_q, _ = loss.qvalue_v2_loss(batch)
         loss_pi, meta = loss.actor_loss(batch)
         loss_alpha = loss.alpha_loss(meta["log_prob"])
         per_run = {"loss_qvalue": loss_q.mean(1), "loss_actor": loss_pi.mean(1), "loss_alpha": loss_alpha.mean(1)}
+        total = sum(torch.where(mask, v, 0.0).sum() for v in per_run.values())
         diag = {"alpha": loss.log_alpha.detach().exp().reshape(k), "entropy": -meta["log_prob"].mean(1)}
-        return sum(v.sum() for v in per_run.values()), per_run, {"actor": every, "critic": every, "alpha": every}, diag
+        return total, per_run, {"actor": mask, "critic": mask, "alpha": mask}, diag
     if algo == "TD3":
-        actor = every & (update_index % policy_delay == 0)
+        actor = mask & (update_index % policy_delay == 0)
         # TD3Loss draws randn_like for its own (zeroed) smoothing noise: keep the global generator as it was
         with torch.random.fork_rng(devices=[batch.device] if batch.device.type == "cuda" else []):
             loss_q, _ = loss.value_loss(batch)
         loss_pi, _ = loss.actor_loss(batch)
         per_run = {"loss_qvalue": loss_q.mean(1), "loss_actor": loss_pi.mean(1)}
-        total = per_run["loss_qvalue"].sum() + torch.where(actor, per_run["loss_actor"], 0.0).sum()
-        return total, per_run, {"actor": actor, "critic": every}, {}
+        total = torch.where(mask, per_run["loss_qvalue"], 0.0).sum() + torch.where(
+            actor, per_run["loss_actor"], 0.0).sum()
+        return total, per_run, {"actor": actor, "critic": mask}, {}
     per_run = {"loss": loss(batch)["loss"].mean(1)}
-    return per_run["loss"].sum(), per_run, {"q": every}, {}
+    return torch.where(mask, per_run["loss"], 0.0).sum(), per_run, {"q": mask}, {}

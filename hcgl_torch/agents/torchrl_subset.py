@@ -18,7 +18,9 @@ Examples:
     >>> build = lambda k, rng: build_dqn(2, 3, hidden=(8,), runs=k, device=torch.device("cpu"), rng=rng,
     ...                                  gamma=0.9, loss_kwargs={})
     >>> full = build(4, RunRNG(seeds_for_runs(0, 4)))
-    >>> subsets = RunSubsets(build, lr=1e-3)
+    >>> subsets = RunSubsets(build, lr=1e-3, runs=4)
+    >>> subsets.rows(torch.tensor([False, True, False, True])).tolist()
+    [1, 3]
     >>> adam = RunAdam(full.groups, 4, 1e-3)
     >>> nets, optim = subsets.enter(full, adam, torch.tensor([1, 3]))
     >>> p, _ = nets.groups["q"][0]
@@ -29,6 +31,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -46,12 +49,27 @@ class RunSubsets:
         initial weights are overwritten at every :meth:`enter`; ``rng`` is a throwaway stream,
         so building one never moves the agent's own streams).
     :param lr: the agent's Adam learning rate.
+    :param runs: R.
+    :param ladder: how many copy sizes are kept (their memory is at most ``(ladder + 1) / 2``
+        times the agent's networks and Adam state).
     """
 
-    def __init__(self, build: Callable[[int, RunRNG], RunLosses], lr: float) -> None:
-        self.build, self.lr = build, float(lr)
+    def __init__(self, build: Callable[[int, RunRNG], RunLosses], lr: float, *, runs: int, ladder: int = 8) -> None:
+        self.build, self.lr, self.runs, self.ladder = build, float(lr), int(runs), int(ladder)
         self.cache: dict[int, tuple[RunLosses, RunAdam]] = {}
         self.current: tuple[RunLosses, RunAdam] | None = None
+
+    def rows(self, active: Tensor) -> Tensor | None:
+        """The runs a step of the runs in ``active`` (bool ``[R]``) is computed on: the active
+        ones and, to round their count up to the next of ``ceil(R j / ladder)`` (j = 1 ..
+        ``ladder``; at most ``ladder`` copies are kept), the first inactive ones (masked in the
+        step); None where that is all R."""
+        k = int(active.sum())
+        size = next(s for s in (math.ceil(self.runs * j / self.ladder) for j in range(1, self.ladder + 1)) if s >= k)
+        if size >= self.runs:
+            return None
+        pad = (~active).nonzero().squeeze(1)[: size - k]
+        return torch.cat([active.nonzero().squeeze(1), pad]).sort().values
 
     def _get(self, k: int) -> tuple[RunLosses, RunAdam]:
         if k not in self.cache:
@@ -61,7 +79,7 @@ class RunSubsets:
 
     @torch.no_grad()
     def enter(self, full: RunLosses, optim: RunAdam, rows: Tensor) -> tuple[RunLosses, RunAdam]:
-        """Copy runs ``rows`` (int64 ``[k]``, increasing) of ``full`` and ``optim`` into the k-run
+        """Copy runs ``rows`` (int64 ``[k]``, increasing: :meth:`rows`) of ``full`` and ``optim`` into the k-run
         copy; returns it."""
         nets, sub_optim = self.current = self._get(int(rows.numel()))
         sub_optim.lr, sub_optim.betas, sub_optim.eps = optim.lr, optim.betas, optim.eps
