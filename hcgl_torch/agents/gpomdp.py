@@ -160,8 +160,13 @@ class GPOMDP(StateAgent):
         R, E, A = self._noise_shape
         flat = mask.reshape(-1).nonzero().squeeze(-1)
         run, col = torch.div(flat, E, rounding_mode="floor"), flat % E
-        mu = self.policy.mean(obs.reshape(R * E, 1, -1).index_select(0, flat), st["W"].index_select(0, run))
-        mu = mu.reshape(-1, A)
+        rows = obs.reshape(R * E, -1).index_select(0, flat)
+        if self._tiled:  # Tiles.linear's ops on the picked weights, without copying the runs' W rows
+            _, inside, w = self._tile_weights(st, rows, run)
+            w = w.to(torch.promote_types(w.dtype, rows.dtype))
+            mu = torch.where(inside.unsqueeze(1), w, 0.0).sum(-1)
+        else:
+            mu = self.policy.mean(rows.unsqueeze(1), st["W"].index_select(0, run)).reshape(-1, A)
         z = rng.normal_at(self._noise_shape, run, col, mask.any(1), dtype=mu.dtype, index_hashes=self._index_hashes)
         a = mu + st["std"].index_select(0, run) * z
         return a.new_zeros(R * E, A).index_copy_(0, flat, a).reshape(R, E, A)
@@ -215,27 +220,32 @@ class GPOMDP(StateAgent):
         if self.correct:
             st["p"].index_put_((at.run.index_select(0, j), c), Gv * r2, accumulate=True)
 
+    def _tile_weights(self, st: dict, obs: Tensor, runs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """For rows ``obs [n, D]`` of the runs ``runs [n]``: their tiles as columns of the flat
+        ``W [A F]`` ``[n, A, T]``, whether they are inside each tiling ``[n, T]``, and the weights there."""
+        policy, tiles = self.policy, self.policy.features
+        A, F, T = policy.action_dim, policy.n_features, tiles.n_tilings
+        idx, inside = tiles.indices(obs)
+        cols = (idx + torch.arange(T) * tiles.tiles_per_tiling).unsqueeze(1) + (torch.arange(A) * F).unsqueeze(-1)
+        return cols, inside, st["W"].reshape(self.runs, A * F)[runs.reshape(-1, 1, 1), cols]
+
     def _score_entries(self, st: dict, obs: Tensor, action: Tensor, runs: Tensor) -> tuple[Tensor, Tensor]:
         """The columns ``[n, T A + A]`` and values of :meth:`DiagonalGaussianPolicy.grad_log_prob`'s
         entries that can be non-zero, for rows ``obs [n, 1, D]``, ``action [n, 1, A]`` of the
         runs ``runs``. Its mean is the dense ``(w * phi).sum(-1)``: the bits of that sum depend on
         where its three non-zero terms are, so it is summed over the same ``F`` places."""
-        policy, tiles = self.policy, self.policy.features
-        A, F, T = policy.action_dim, policy.n_features, tiles.n_tilings
-        w = st["W"].index_select(0, runs).unsqueeze(1)  # [n, 1, A, F]
+        A, F, n = self.policy.action_dim, self.policy.n_features, obs.shape[0]
         std = st["std"].index_select(0, runs).unsqueeze(1)  # [n, 1, A]
-        idx, inside = tiles.indices(obs)  # [n, 1, T]
-        feature = (idx + torch.arange(T) * tiles.tiles_per_tiling).unsqueeze(-2).expand(*idx.shape[:2], A, T)
-        phi = inside.to(obs.dtype).unsqueeze(-2)  # [n, 1, 1, T]: phi at the tiles
-        picked = torch.gather(w, -1, feature) * phi
-        mu = torch.zeros(*picked.shape[:-1], F, dtype=picked.dtype).scatter_(-1, feature, picked).sum(-1)
+        cols, inside, w = self._tile_weights(st, obs.reshape(n, -1), runs)
+        phi = inside.to(obs.dtype).unsqueeze(1)  # [n, 1, T]: phi at the tiles
+        picked = (w * phi).reshape(n, -1)
+        cols = cols.reshape(n, -1)
+        mu = torch.zeros(n, A * F, dtype=picked.dtype).scatter_(1, cols, picked).view(n, 1, A, F).sum(-1)
         delta = action - mu
-        g_w = (delta / std**2).unsqueeze(-1) * phi  # [n, 1, A, T]
+        g_w = (delta / std**2).unsqueeze(-1) * phi.unsqueeze(1)  # [n, 1, A, T]
         g_std = delta**2 / std**3 - 1.0 / std
-        n = obs.shape[0]
-        cols = torch.cat([(feature + torch.arange(A).unsqueeze(-1) * F).reshape(n, A * T),
-                          (A * F + torch.arange(A)).expand(n, A)], 1)
-        return cols, torch.cat([g_w.reshape(n, A * T), g_std.reshape(n, A)], 1)
+        cols = torch.cat([cols, (A * F + torch.arange(A)).expand(n, A)], 1)
+        return cols, torch.cat([g_w.reshape(n, -1), g_std.reshape(n, A)], 1)
 
     def update_s(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         do = run_mask & (st["segments"] > 0)
