@@ -246,7 +246,8 @@ class LearningBlock(Block):
         if not masked and self.gated and not cycle.reset_only and "steps" in state and not bool(cycle.active.any()):
             self._hold(frame, state, cycle)  # one host sync; most cycles of a level above another
             return
-        self.__dict__["_nb"] = len(batch)  # not nn.Module.__setattr__ (slow) for a plain int
+        if self.__dict__.get("_nb") != len(batch):  # no store in a traced branch: set by an eager pass
+            self.__dict__["_nb"] = len(batch)  # not nn.Module.__setattr__ (slow) for a plain int
         obs = flat_cat([frame.read(k) for k in self.inputs], batch)
         if not self._bound:
             self._bind(obs)
