@@ -104,6 +104,9 @@ class RecipeParser(OneLineErrors):
     #: ``--async-epochs auto`` on the masked engine (``cli_defaults.auto_async_epochs``); or a
     #: function of the setting's arguments giving it
     fast_async_epochs: int | Callable[[argparse.Namespace], int] = 0
+    #: the same on the Runner, where a setting's cycle costs about the same however many of its
+    #: runs are live (per-cycle overhead), so that runs not waiting for the slowest saves time
+    runner_async_epochs: int | Callable[[argparse.Namespace], int] = 0
 
     def __init__(self, *args, **kwargs) -> None:
         # no abbreviations: run_in_workers rewrites options by their full names
@@ -133,8 +136,9 @@ class RecipeParser(OneLineErrors):
         """The engine and ``--async-epochs`` that ``auto`` gives ``setting``."""
         one = self.for_setting(ns, setting)
         engine = auto_engine(one, self.masked_refusal, self.masked_slower)
-        k = self.fast_async_epochs
-        return engine, auto_async_epochs(one, engine, k(one) if callable(k) else k)
+        k, runner_k = self.fast_async_epochs, self.runner_async_epochs
+        return engine, auto_async_epochs(one, engine, k(one) if callable(k) else k,
+                                         runner_k(one) if callable(runner_k) else runner_k)
 
     def parse_args(self, args=None, namespace=None):  # type: ignore[override]
         unset = object()

@@ -12,7 +12,8 @@ option            ``auto`` (the default)
                   its package to compile)
 ``--async-epochs`` the recipe's K with the masked engine and stochastic evaluation (runs
                   do not wait for the slowest; the numbers are those of the in-step
-                  protocol), 0 otherwise
+                  protocol); on the Runner the recipe's Runner K (0 unless a setting's
+                  cycle costs about the same at any number of live runs); 0 otherwise
 ``--workers``     one process per core, each with at least :data:`RUNS_PER_WORKER` runs,
                   a divisor of ``--runs`` (one compiled package per setting); 1 with
                   ``--resume``
@@ -56,13 +57,15 @@ def auto_engine(ns: argparse.Namespace, refusal: Callable[[argparse.Namespace], 
     return "masked"
 
 
-def auto_async_epochs(ns: argparse.Namespace, engine: str, recipe_k: int) -> int:
-    """``--async-epochs`` for one setting run on ``engine``: the given K, else ``recipe_k`` on
-    the masked engine with stochastic evaluation (where it saves cycles; deterministic
-    evaluation needs every run in step), else 0."""
+def auto_async_epochs(ns: argparse.Namespace, engine: str, recipe_k: int, runner_k: int = 0) -> int:
+    """``--async-epochs`` for one setting run on ``engine``: the given K, else with stochastic
+    evaluation (deterministic evaluation needs every run in step) ``recipe_k`` on the masked
+    engine and ``runner_k`` on the Runner, where they save cycles; else 0."""
     if ns.async_epochs is not None:
         return ns.async_epochs
-    return recipe_k if engine == "masked" and ns.evaluation == "stochastic" else 0
+    if ns.evaluation != "stochastic":
+        return 0
+    return recipe_k if engine == "masked" else runner_k
 
 
 def auto_workers(ns: argparse.Namespace) -> int:

@@ -52,6 +52,9 @@ def make_parser() -> argparse.ArgumentParser:
     # ghavamzadeh's epsilon schedule is a before_epoch hook, which the masked engine cannot run
     # with async epochs: its runs go in step there
     parser.fast_async_epochs = lambda a: 0 if a.setting in GHAVAMZADEH else 10
+    # on the Runner a Ghavamzadeh cycle costs about the same at 10 and 50 live runs
+    # (benchmarks/ghavamzadeh_cycle.py), so its runs do not wait for the slowest there
+    parser.runner_async_epochs = lambda a: 10 if a.setting == "ghavamzadeh" else 0
     return parser
 
 

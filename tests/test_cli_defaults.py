@@ -34,7 +34,9 @@ def parse(recipe: str, argv: list[str], cores: int, monkeypatch):  # noqa: ANN00
     ("ship_steering_small", ["--engine", "runner"], "runner", 0),
     ("ship_steering_small", ["--async-epochs", "5"], "masked", 5),
     ("ship_steering_big", [], "masked", 10),
-    ("ship_steering_big", ["--setting", "ghavamzadeh"], "runner", 0),  # masked runs it, slower (all chains)
+    ("ship_steering_big", ["--setting", "ghavamzadeh"], "runner", 10),  # masked runs it, slower (all chains)
+    ("ship_steering_big", ["--setting", "ghavamzadeh", "--evaluation", "deterministic"], "runner", 0),
+    ("ship_steering_big", ["--setting", "ghavamzadeh_dqn"], "runner", 0),
     ("ship_steering_big", ["--setting", "ghavamzadeh", "--engine", "masked"], "masked", 0),  # in step: an epoch hook
     ("segway", [], "masked", 0),  # its epochs have a hook (the high level unfreezes): every run in step
     ("segway", ["--setting", "REPS", "--runs", "4"], "runner", 0),
