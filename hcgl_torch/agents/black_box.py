@@ -186,15 +186,17 @@ class BlackBoxAgent(EpisodicAgent):
         """:meth:`_fit_rows` in the fixed layout, without host syncs, on the fitting runs' rows
         alone where few fit (:func:`~hcgl_torch.agents.state.fit_rows`; PGPE's gradient in float64)."""
         layout = self.layout
-        reads = {key: layout.slots_of(st[key]) for key in self.slot_keys}
-        reads.update(mu=st["mu"], sigma=st["sigma"], _count=st["_count"])
+        reads = {key: st[key] for key in ("mu", "sigma", "_count", *self.slot_keys)}
+
+        def slots(reads: dict) -> dict[str, Tensor]:
+            return {key: layout.slots_of(v) if key in self.slot_keys else v for key, v in reads.items()}
 
         def fit_of(sub: dict, run_mask: Tensor) -> dict[str, Tensor]:
             do = run_mask & (sub["_count"] > 0)
             new = self._fit_rows(sub, layout.valid(sub["_count"], do), do)
             return {"mu": new["mu"].contiguous(), "sigma": new["sigma"].contiguous()}
 
-        return fit_rows(run_mask, reads, fit_of)
+        return fit_rows(run_mask, reads, fit_of, slots)
 
 
 def masked_mean(x: Tensor, valid: Tensor) -> Tensor:

@@ -274,24 +274,29 @@ def append_slots(st: dict, layout: Layout, end: Tensor, count: str, values: dict
     return True
 
 
-def fit_rows(run_mask: Tensor, reads: dict[str, Tensor], fn: Callable) -> dict[str, Tensor]:
+def fit_rows(run_mask: Tensor, reads: dict[str, Tensor], fn: Callable, view: Callable | None = None
+             ) -> dict[str, Tensor]:
     """``fn(sub, due)`` for the runs in ``run_mask [R]`` without a host sync: on their rows alone
     where at most :data:`FIT_ROWS` are set (most fit cycles, once runs go at their own pace),
     on every run's otherwise (a fit computes over ``[rows, N + 1, ...]``). ``sub`` holds the
-    entries ``[R, ...]`` of ``reads`` on those rows, ``due`` which of them are in ``run_mask``;
-    ``fn`` returns ``[rows, ...]`` entries. The runs not computed keep the entry of the same name
-    in ``reads`` (zero where there is none)."""
+    entries ``[R, ...]`` of ``view(reads)`` on those rows (``view``, if given, is applied
+    inside the branches: dynamo failed on a cond over views of buffers written in place), ``due``
+    which of them are in ``run_mask``; ``fn`` returns ``[rows, ...]`` entries. The runs not
+    computed keep the entry of the same name in ``reads`` (zero where there is none)."""
     R = run_mask.shape[0]
     k = min(FIT_ROWS, R)
 
+    def every(reads: dict, run_mask: Tensor) -> dict[str, Tensor]:
+        return fn(view(reads) if view else reads, run_mask)
+
     def few(reads: dict, run_mask: Tensor) -> dict[str, Tensor]:
         pick, rows = pick_rows(run_mask, k, R)
-        sub = {key: v.index_select(0, rows) for key, v in reads.items()}
+        sub = {key: v.index_select(0, rows) for key, v in (view(reads) if view else reads).items()}
         out = fn(sub, run_mask.index_select(0, rows) & (pick < R))
         return {key: put_rows(reads[key] if key in reads else v.new_zeros(R, *v.shape[1:]), pick, v)
                 for key, v in out.items()}
 
-    return run_if(run_mask.sum() > k, fn, few, (reads, run_mask))
+    return run_if(run_mask.sum() > k, every, few, (reads, run_mask))
 
 
 def normal_where(base: Tensor, loc: Tensor, scale: Tensor, mask: Tensor, rng: RunRNG, shape: tuple[int, int, int],
