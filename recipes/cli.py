@@ -136,9 +136,10 @@ class RecipeParser(OneLineErrors):
         """The engine and ``--async-epochs`` that ``auto`` gives ``setting``."""
         one = self.for_setting(ns, setting)
         engine = auto_engine(one, self.masked_refusal, self.masked_slower)
-        k, runner_k = self.fast_async_epochs, self.runner_async_epochs
-        return engine, auto_async_epochs(one, engine, k(one) if callable(k) else k,
-                                         runner_k(one) if callable(runner_k) else runner_k)
+        def per_setting(k: int | Callable[[argparse.Namespace], int]) -> int:
+            return k(one) if callable(k) else k
+        return engine, auto_async_epochs(one, engine, per_setting(self.fast_async_epochs),
+                                         per_setting(self.runner_async_epochs))
 
     def parse_args(self, args=None, namespace=None):  # type: ignore[override]
         unset = object()
