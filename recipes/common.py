@@ -12,6 +12,7 @@ import multiprocessing
 import multiprocessing.forkserver
 import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -187,6 +188,9 @@ def _run_pool(recipe: str, jobs: list[tuple[list[str], Path, Path]], workers: in
     settings x 2 shards (``docs/performance.md``)."""
     ctx = pool_context(recipe)
     pending, running, done = list(jobs), [], {}
+    # a SIGTERM (kill, a job scheduler) would end this process and leave its shards running
+    # as orphans of the fork server: raise instead, so that the handler below stops them
+    previous = signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
         while pending or running:
             while pending and len(running) < workers:
@@ -204,11 +208,17 @@ def _run_pool(recipe: str, jobs: list[tuple[list[str], Path, Path]], workers: in
                 new = [p for p in out.iterdir() if p.is_dir() and p not in before]
                 if proc.exitcode == 0 and len(new) == 1:
                     done[log] = new[0]
-    except BaseException:  # e.g. Ctrl-C: stop the shards too
+    except BaseException:  # e.g. Ctrl-C or SIGTERM: stop the shards too
         for proc, _, _, _ in running:
             proc.terminate()
         raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return done
+
+
+def _exit_on_signal(signum: int, frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 POOL_PRELOAD = ("hcgl_torch", "envs", "envs.render", "scipy.stats", "torch.utils.tensorboard",
