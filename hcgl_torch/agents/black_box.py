@@ -25,17 +25,7 @@ from hcgl_torch.agents.policies import ParametricPolicy
 from hcgl_torch.agents.state import fit_rows, normal_where
 from hcgl_torch.rng import RunRNG
 
-__all__ = ["BlackBoxAgent", "as_mask", "masked_mean", "transition_reward"]
-
-
-def as_mask(mask: Tensor, runs: int, envs: int) -> Tensor:
-    """A bool ``[R, E]`` mask (accepts ``[R, E, 1]``)."""
-    return mask.reshape(runs, envs).to(torch.bool)
-
-
-def transition_reward(transition, runs: int, envs: int) -> Tensor:  # noqa: ANN001
-    """The reward of a transition as ``[R, E]`` (accepts ``[R, E]`` or ``[R, E, 1]``)."""
-    return transition["reward"].reshape(runs, envs)
+__all__ = ["BlackBoxAgent", "masked_mean"]
 
 
 class BlackBoxAgent(EpisodicAgent):

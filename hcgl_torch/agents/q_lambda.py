@@ -44,7 +44,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from hcgl_torch.agents.black_box import as_mask, transition_reward
 from hcgl_torch.agents.policies import EpsilonGreedy
 from hcgl_torch.agents.state import Layout, StateAgent, pick_rows, run_if
 from hcgl_torch.rng import RunRNG
@@ -96,13 +95,12 @@ class QLambda(StateAgent):
         q_init: float = 0.0,
         dtype: torch.dtype | None = None,
     ) -> None:
-        super().__init__(runs, gamma)
+        super().__init__(runs, gamma, dtype)
         if trace_rule not in TRACE_RULES:
             raise ValueError(f"QLambda: trace_rule must be one of {TRACE_RULES}, got {trace_rule!r}")
         self.n_states, self.n_actions = int(n_states), int(n_actions)
         self.alpha, self.lambda_ = float(alpha), float(lambda_)
         self.trace_rule = trace_rule
-        self.dtype_given, self.dtype = dtype, dtype or torch.float32
         self.policy = EpsilonGreedy(epsilon)
         self.q_init = float(q_init)
         self._rebuild(self.dtype)
@@ -238,14 +236,12 @@ class QLambda(StateAgent):
             st["decay_pending"] = torch.zeros_like(pending)
 
     def store_s(self, st: dict, tr: dict, mask: Tensor) -> None:
-        R, E = self.runs, self.envs
-        mask = as_mask(mask, R, E).to(self.q.device)
         s_next = _index(tr["next_observation"]).to(self.q.device)
         st["s"] = torch.where(mask, _index(tr["observation"]).to(self.q.device), st["s"])
         st["a"] = torch.where(mask, _index(tr["action"]).to(self.q.device), st["a"])
-        st["r"] = torch.where(mask, transition_reward(tr, R, E).to(self.dtype), st["r"])
+        st["r"] = torch.where(mask, tr["reward"].reshape(mask.shape).to(self.dtype), st["r"])
         st["s_next"] = torch.where(mask, s_next, st["s_next"])
-        st["absorbing"] = torch.where(mask, as_mask(tr["absorbing"], R, E), st["absorbing"])
+        st["absorbing"] = torch.where(mask, tr["absorbing"].reshape(mask.shape).to(torch.bool), st["absorbing"])
         # Q[r] changes only at run r's fits, so a* now is a* at the fit that uses this transition
         # (clamped: the other elements' observations may be anything)
         a_star = self._values(st["q"], s_next.clamp(0, self.n_states - 1)).argmax(-1)
@@ -325,14 +321,9 @@ class QLambda(StateAgent):
 
     def clear_s(self, st: dict, runs: Tensor) -> None:
         el = runs.reshape(self.runs, 1).to(st["has"].device).expand_as(st["has"])
-        if self.layout.fixed:
-            for k in ("has", "s", "a", "r", "s_next", "absorbing", "a_star", "decay_pending"):
-                st[k] = st[k].masked_fill(el, 0)
-            self._reset_traces(st, el)
-            return
         for k in ("has", "s", "a", "r", "s_next", "absorbing", "a_star", "decay_pending"):
-            st[k].masked_fill_(el, 0)
-        st["traces"].masked_fill_(el.reshape(*el.shape, 1, 1), 0.0)
+            st[k] = st[k].masked_fill(el, 0)
+        self._reset_traces(st, el)
 
     def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
         info = super().fit(run_mask)
