@@ -268,23 +268,23 @@ class Runner(MaskedEngine):
                 {k: torch.zeros(len(phases), self.runs, dtype=dt) for k, dt in SUMS.items()})
 
     def _moved_on(self, run: dict, phase: Tensor, out: dict, plan: Plan, on_start, on_end,  # noqa: ANN001
-                  states: dict, lent: Sequence = ()) -> Tensor:
+                  states: dict, lend: bool = False) -> Tensor:
         """The host's part of a cycle in which some runs' phase ended (``run["moved"]``; the
         cycle's :func:`~hcgl_torch.episodes.advance` did the rest): file their sums, call
-        ``on_end`` (with the blocks in ``lent`` lent their counters and parameters:
-        :meth:`~hcgl_torch.engine.learning.MaskedLearning.lend`) and ``on_start``, restart their
-        logged returns and set their next phase's episodes and learning flag. ``states``: the
-        blocks' graph states. Returns each run's phase."""
+        ``on_end`` (with ``lend``, on the masked path, the blocks lent their counters and
+        parameters: :meth:`~hcgl_torch.engine.masked_path.MaskedEngine._lend`) and
+        ``on_start``, restart their logged returns and set their next phase's episodes and
+        learning flag. ``states``: the blocks' graph states. Returns each run's phase."""
         moved, phase = file_ended(run, out, phase)
         if on_end is not None:
-            for m in lent:
-                m.lend(states[m.block.name])
+            if lend:
+                self._lend(states)
             try:
                 for p in (phase - 1)[moved].unique().tolist():
                     on_end(p, moved & (phase - 1 == p))
             finally:
-                for m in lent:
-                    m.take_back(states[m.block.name])
+                if lend:
+                    self._take_back(states)
         moving = moved & (phase < len(out["counts"]))
         for p in phase[moving].unique().tolist():
             if on_start is not None:

@@ -5,11 +5,11 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDict
 from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.blocks.base import Block, Cycle, GraphError
+from hcgl_torch.engine.agents import AgentCalls
 from hcgl_torch.keys import Frame, NestedKey, as_key, flat_cat, key_str, where
 from hcgl_torch.rng import CounterRNG, RunRNG, seeds_for_runs
 
@@ -105,18 +105,16 @@ class LearningBlock(Block):
         self._fit_log: dict[str, tuple[Tensor, Tensor]] = {}  # diagnostic -> (sum, count) per run, since popped
         # only a deep agent's fit diagnostics are kept (losses, entropy coefficient): the masked
         # engine's compiled fits of the other agents return none, and both engines log the same
-        # scalars for the graphs they share
-        self._logs_fits = _is_deep_agent(agent)
+        # scalars for the graphs they share (imported here: the deep agents' module imports gymnasium)
+        from hcgl_torch.agents.deep_common import DeepAgent
+
+        self._logs_fits = isinstance(agent, DeepAgent)
         self._bound = False
         self._dtype_set = False
-        self._runs = agent.runs  # plain int: the hot path skips the agent lookup of ``runs``
+        self.runs: int = agent.runs  # a plain int: the hot path skips the agent's lookup
         self.seed(0)
 
     # ------------------------------------------------------------------ set-up
-    @property
-    def runs(self) -> int:
-        return self.agent.runs
-
     @property
     def read_keys(self) -> list[tuple[str, ...]]:
         return [*self.inputs, self.reward_key]
@@ -169,17 +167,13 @@ class LearningBlock(Block):
             current = torch.full((self.runs,), bool(current), dtype=torch.bool)
         self.frozen = torch.where(runs.reshape(self.runs).to(current.device), bool(frozen), current)
 
-    def reset_counters(self, runs: Tensor | None = None) -> None:
-        """Drop partial fit batches and logging sums (a new learn/evaluate call starts), of
-        every run or only of the runs in the bool ``[R]`` mask ``runs``."""
-        if runs is None:
-            self.since_fit.zero_()
-            self.returns_sum.zero_()
-            self.returns_count.zero_()
-            self.agent.clear()
-            return
-        self.drop_batches(None, runs.reshape(self.runs))
-        self.drop_returns(None, runs.reshape(self.runs))
+    def reset_counters(self) -> None:
+        """Drop the partial fit batches and logging sums of every run (a new learn/evaluate call
+        starts)."""
+        self.since_fit.zero_()
+        self.returns_sum.zero_()
+        self.returns_count.zero_()
+        self.agent.clear()
 
     def drop_batches(self, state: dict, runs: Tensor) -> None:
         """The runs in the bool ``[R]`` mask ``runs`` start their next phase within a call:
@@ -202,7 +196,7 @@ class LearningBlock(Block):
         """Sum the diagnostics a deep agent's fit returned (``[R]`` tensors, NaN for the runs it
         did not update: losses, entropy coefficient) for :meth:`pop_fit_log`."""
         for key, value in (info or {}).items() if self._logs_fits else ():
-            if not isinstance(value, Tensor) or value.shape != (self._runs,):
+            if not isinstance(value, Tensor) or value.shape != (self.runs,):
                 continue
             value = value.detach().to(torch.float64)
             seen = ~torch.isnan(value)
@@ -223,19 +217,15 @@ class LearningBlock(Block):
     def pop_returns(self, runs: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Mean sub-episode return (own gamma) per run since the last call, and the counts
         (``[R]``); the sums restart for every run, or only for the runs in ``runs``."""
-        mean = self.returns_sum / self.returns_count.clamp(min=1)
-        counts = self.returns_count.clone()
-        if runs is None:
-            self.returns_sum.zero_()
-            self.returns_count.zero_()
-        else:
-            self.returns_sum.masked_fill_(runs.reshape(self.runs), 0)
-            self.returns_count.masked_fill_(runs.reshape(self.runs), 0)
+        mean, counts = self.returns_sum / self.returns_count.clamp(min=1), self.returns_count.clone()
+        drop = torch.ones(self.runs, dtype=torch.bool) if runs is None else runs.reshape(self.runs)
+        self.returns_sum.masked_fill_(drop, 0)  # in place: during a masked call too (a phase-end hook)
+        self.returns_count.masked_fill_(drop, 0)
         return mean, counts
 
     # ------------------------------------------------------------------ cycle
     def _runs_view(self, x: Tensor) -> Tensor:
-        return x.reshape(self._runs, -1, *x.shape[self._nb:])
+        return x.reshape(self.runs, -1, *x.shape[self._nb:])
 
     def compute(self, frame: Frame, state: dict, cycle: Cycle) -> None:
         # one evaluation for both engines: where the event-driven path skips work on a host
@@ -265,7 +255,7 @@ class LearningBlock(Block):
             emit = start
             steps = state["steps"]
         else:
-            r = self._reward(frame).reshape(batch)
+            r = frame.read(self.reward_key).reshape(batch)
             if cycle.any_first:
                 start, cont = first | (need_start & ~last), ~(first | need_start)
             else:
@@ -273,7 +263,10 @@ class LearningBlock(Block):
             if not (cycle.all_live and not self.gated):  # else every element is active
                 start, cont = active & start, active & cont
             steps = state["steps"] + cont.to(torch.int64)
-            local_abs, local_last = self.local_ends(obs, cont, steps, batch)
+            at_horizon = steps >= self.horizon
+            # the sub-episode ends by the termination predicate (None without one) or the horizon
+            local_abs = None if self.termination is None else self.termination(obs).reshape(batch).to(torch.bool)
+            local_last = cont & (at_horizon if local_abs is None else local_abs | at_horizon)
             sub_last = last | local_last
             ends = cont & sub_last
             any_end = masked or bool(ends.any())
@@ -309,11 +302,11 @@ class LearningBlock(Block):
         the dict holding the fit counters (:data:`COUNTERS`). On the masked engine: the agent's
         masked protocol (:mod:`hcgl_torch.engine.agents`) over ``state["agent"]``, a stream on
         the counters in ``state``, and ``state`` (where
-        :meth:`~hcgl_torch.engine.learning.MaskedLearning.enter` moved them); otherwise the
+        :meth:`~hcgl_torch.engine.masked_path.MaskedEngine._enter` moved them); otherwise the
         agent's own protocol and stream, and the block's buffers."""
         if masked:
             rng = CounterRNG(state["seeds"], self._rng.salt, state["rng"])
-            return self.__dict__["_masked"].agent, state["agent"], rng, state
+            return self.__dict__["_masked"], state["agent"], rng, state
         return AgentCalls(self.agent), None, None, self._buffers
 
     def finish(self, frame: Frame, state: dict, obs: Tensor, action: Tensor, held: Tensor | None, emit: Tensor,
@@ -329,28 +322,12 @@ class LearningBlock(Block):
         frame.write(self.out_key, action)
         frame.write(self.alarm_key, local_last)
 
-    def local_ends(self, obs: Tensor, cont: Tensor, steps: Tensor, batch: torch.Size) -> tuple[Tensor | None, Tensor]:
-        """The termination predicate's value (``None`` without one) and ``local_last``: the
-        continuing elements whose sub-episode ends by the predicate or the horizon."""
-        if self.termination is None:
-            return None, cont & (steps >= self.horizon)
-        local_abs = self.termination(obs).reshape(batch).to(torch.bool)
-        return local_abs, cont & (local_abs | (steps >= self.horizon))
-
-    def _reward(self, frame: Frame) -> Tensor:
-        try:
-            return frame.read(self.reward_key)
-        except KeyError as err:
-            raise GraphError(
-                f"block '{self.name}' could not read its reward key '{key_str(self.reward_key)}'") from err
-
     def _hold(self, frame: Frame, state: dict, cycle: Cycle) -> None:
         """A pass in which no element is active: what :meth:`compute` does then, without its
         ops. Nothing starts, continues, stores, fits or acts; the action is held, the alarm is
         False, and only the steps since the held action was emitted advance."""
-        for key in self.inputs:
+        for key in self.read_keys:
             frame.read(key)  # a missing input still fails here, not only on active passes
-        self._reward(frame)
         if self._tracks_steps:
             state["held_for"] = state["held_for"] + cycle.live.to(torch.int64)
         frame.write(self.out_key, state["action"])
@@ -420,40 +397,3 @@ class LearningBlock(Block):
     def describe(self) -> str:
         frozen = bool(self.frozen.any()) if isinstance(self.frozen, Tensor) else self.frozen
         return f"{type(self.agent).__name__} H={self.horizon}" + (" (frozen)" if frozen else "")
-
-
-class AgentCalls:
-    """The agent calls of a learning block's evaluation, ``start / act / store / fit / clear``
-    over an agent state ``st``, here the agent's own protocol (``st`` unused, the agent draws
-    from its own stream): the event-driven path. The masked engine's protocols
-    (:class:`~hcgl_torch.engine.agents.MaskedAgent`) take the same calls.
-
-    :param agent: the agent.
-    """
-
-    __slots__ = ("agent",)
-
-    def __init__(self, agent: Agent) -> None:
-        self.agent = agent
-
-    def start(self, st: dict | None, obs: Tensor, mask: Tensor, rng: object) -> None:
-        self.agent.start_episode(obs, mask)
-
-    def act(self, st: dict | None, obs: Tensor, mask: Tensor, rng: object) -> Tensor:
-        return self.agent.act(obs, mask)
-
-    def store(self, st: dict | None, tr: dict, mask: Tensor) -> None:
-        self.agent.store(TensorDict(tr, batch_size=mask.shape), mask)
-
-    def fit(self, st: dict | None, run_mask: Tensor) -> dict[str, Tensor] | None:
-        return self.agent.fit(run_mask)
-
-    def clear(self, st: dict | None, runs: Tensor) -> None:
-        self.agent.clear(runs)
-
-
-def _is_deep_agent(agent) -> bool:  # noqa: ANN001
-    """An SB3 or TorchRL agent (imported here: the deep agents' module imports gymnasium)."""
-    from hcgl_torch.agents.deep_common import DeepAgent
-
-    return isinstance(agent, DeepAgent)

@@ -1,16 +1,18 @@
-"""Masked agents: an agent's protocol in the masked engine, without host syncs or growth.
+"""The agent calls of a learning block's evaluation
+(:meth:`~hcgl_torch.blocks.learning.LearningBlock.compute`), in the forms of both paths.
 
-The masked engine (:mod:`hcgl_torch.engine.masked_path`) keeps every tensor an agent updates in
-its own state dict ``st`` and calls the agent on the whole ``[R, E]`` batch every cycle, with
-masks where the Runner gathers rows (``nonzero``) or skips calls (``mask.any()``).
-
-* An agent in the one agent form (:class:`~hcgl_torch.agents.state.StateAgent`: GPOMDP, PGPE,
-  RWR, REPS and their subclasses) runs as it is: :class:`StateAgentAdapter` calls its own methods
-  with its layout fixed (``N + 1`` slots per run, ``N`` the most segments a fit batch can hold;
-  GPOMDP's per-step sums a ``[R, T, k d + 1]`` table, ``T`` the block's horizon:
-  :mod:`~hcgl_torch.agents.step_sums`).
-* A fit is computed on cycles where some run is due (``torch.cond`` when compiled, a host
-  branch eagerly: :func:`run_if`) and applied where the run is due (``torch.where``).
+* :class:`AgentCalls`, the event-driven path: the agent's own protocol.
+* :class:`MaskedAgent`, the masked engine (:mod:`hcgl_torch.engine.masked_path`): every tensor
+  an agent updates is in its state dict ``st``, which the engine keeps, and the agent is called
+  on the whole ``[R, E]`` batch every cycle, with masks where the Runner gathers rows
+  (``nonzero``) or skips calls (``mask.any()``). An agent in the one agent form
+  (:class:`~hcgl_torch.agents.state.StateAgent`: GPOMDP, PGPE, RWR, REPS, REINFORCE, eNAC,
+  Q(lambda) and their subclasses) runs as it is: :class:`StateAgentAdapter` calls its own
+  methods with its layout fixed (``N + 1`` slots per run, ``N`` the most segments a fit batch
+  can hold; GPOMDP's per-step sums a ``[R, T, k d + 1]`` table, ``T`` the block's horizon:
+  :mod:`~hcgl_torch.agents.step_sums`); a fit is computed on cycles where some run is due
+  (:func:`run_if`: ``torch.cond`` when compiled, a host branch eagerly) and applied where the
+  run is due (``torch.where``). Any other agent runs on the host (:class:`HostAgentAdapter`).
 
 A run's numbers are those of the Runner up to float rounding (sums over more, zero-padded
 slots reduce in another order). A buffer that would overflow sets ``st["overflow"]``, which
@@ -20,21 +22,50 @@ the engine checks.
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
 from torch import Tensor
 
 from hcgl_torch.agents.base import Agent
 from hcgl_torch.agents.state import Layout, StateAgent, run_if
-from hcgl_torch.blocks.learning import AgentCalls
 from hcgl_torch.rng import CounterRNG, RunRNG
 
-__all__ = ["HostAgentAdapter", "MaskedAgent", "StateAgentAdapter", "masked_agent", "run_if"]
+__all__ = ["AgentCalls", "HostAgentAdapter", "MaskedAgent", "StateAgentAdapter", "masked_agent", "run_if"]
+
+
+class AgentCalls:
+    """The agent calls of a learning block's evaluation, ``start / act / store / fit / clear``
+    over an agent state ``st``, here the agent's own protocol (``st`` unused, the agent draws
+    from its own stream): the event-driven path. The masked engine's protocols
+    (:class:`MaskedAgent`) take the same calls.
+
+    :param agent: the agent.
+    """
+
+    __slots__ = ("agent",)
+
+    def __init__(self, agent: Agent) -> None:
+        self.agent = agent
+
+    def start(self, st: dict | None, obs: Tensor, mask: Tensor, rng: object) -> None:
+        self.agent.start_episode(obs, mask)
+
+    def act(self, st: dict | None, obs: Tensor, mask: Tensor, rng: object) -> Tensor:
+        return self.agent.act(obs, mask)
+
+    def store(self, st: dict | None, tr: dict, mask: Tensor) -> None:
+        self.agent.store(TensorDict(tr, batch_size=mask.shape), mask)
+
+    def fit(self, st: dict | None, run_mask: Tensor) -> dict[str, Tensor] | None:
+        return self.agent.fit(run_mask)
+
+    def clear(self, st: dict | None, runs: Tensor) -> None:
+        self.agent.clear(runs)
 
 
 class MaskedAgent(AgentCalls):
     """An agent's protocol in the masked engine for one engine call (``envs`` elements per run):
-    the calls of :class:`~hcgl_torch.blocks.learning.AgentCalls` (which the learning block's
-    evaluation makes) on the state dict ``st`` the engine keeps in the block's graph state,
-    and the state's hand-over.
+    the calls of :class:`AgentCalls` on the state dict ``st`` the engine keeps in the block's
+    graph state, and the state's hand-over.
 
     :param agent: the agent; between engine calls it is the usual agent.
     :param envs: E.
@@ -73,7 +104,6 @@ class StateAgentAdapter(MaskedAgent):
 
     def __init__(self, agent: StateAgent, envs: int, steps: int, segments: int) -> None:  # noqa: D107
         super().__init__(agent, envs, steps, segments)
-        self.records_origin = bool(getattr(agent, "records_origin", False))
         self._fit_writes = tuple(agent.param_keys())
         self.layout = Layout(slots=self.slots, steps=self.steps)
 

@@ -56,7 +56,7 @@ class MaskedCycle:
         graph_state, buffers = self._without_buffers(S["graph"])
         part = {"graph": graph_state, "env": es, "action": frame[graph.action_key]}
         if not self.skip_idle_resets:
-            part = self._reset_part(part, reset, distinct=False)
+            part = self._reset_part(part, reset)
         elif torch.compiler.is_compiling():
             # torch.export (the AOT path): dense operands and outputs, AOTInductor's cond mixed
             # up a permuted view's layout; dynamo refuses the operands that copy makes alias
@@ -65,7 +65,7 @@ class MaskedCycle:
             else:
                 part = traced_cond(reset.any(), self._dense_reset_part, _copy_of, (_dense(part), reset))
         elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
-            part = self._reset_part(part, reset, distinct=False)
+            part = self._reset_part(part, reset)
         for name, (order, held) in buffers.items():  # in their places: the state's structure is fixed
             st = part["graph"]["blocks"][name]
             st["agent"] = {k: held[k] if k in held else st["agent"][k] for k in order}
@@ -89,7 +89,7 @@ class MaskedCycle:
         for b in self.graph.learning_blocks:
             st = blocks[b.name] = dict(blocks[b.name])
             agent = st["agent"] = dict(st["agent"])
-            held[b.name] = (list(agent), {k: agent.pop(k) for k in b._masked.agent.buffers() if k in agent})
+            held[b.name] = (list(agent), {k: agent.pop(k) for k in b._masked.buffers() if k in agent})
         return out, held
 
     def _drop(self, S: dict, runs: Tensor) -> None:
@@ -98,12 +98,12 @@ class MaskedCycle:
         for b in self.graph.learning_blocks:
             b.drop_batches(S["graph"]["blocks"][b.name], runs)
 
-    def _reset_part(self, part: dict, reset: Tensor, distinct: bool = True, dense: bool = False) -> dict:
+    def _reset_part(self, part: dict, reset: Tensor, branch: bool = False) -> dict:
         """The partial reset of the ``reset`` elements and the reset pass on them, as a pure
-        function of ``part`` (graph state, env state, action): a branch of ``torch.cond``,
-        whose outputs must be new tensors, distinct from each other (``distinct``), and
-        contiguous where the other branch's are (``dense``)."""
-        inputs = [v for _, _, v in tensor_leaves(part)] if distinct else []
+        function of ``part`` (graph state, env state, action). ``branch``: a branch of
+        ``torch.cond``, whose outputs must be new tensors, distinct from each other, and
+        contiguous as the other branch's are."""
+        inputs = [v for _, _, v in tensor_leaves(part)] if branch else []
         part = _copy_of(part, None, clone=False)
         es, out0 = self.env.pure_reset(part["env"], reset)
         frame0 = Frame(self._batch)
@@ -113,19 +113,18 @@ class MaskedCycle:
         self.graph._pass_body(frame0, part["graph"], reset, no, reset, any_first=True, all_live=False, reset_only=True,
                               masked=True)
         part["env"], part["action"] = es, frame0[self.graph.action_key]
-        if distinct:
+        if branch:
             seen = list(inputs)
             for d, k, v in tensor_leaves(part):
-                if dense:
-                    v = d[k] = v.contiguous()  # the other branch clones its dense operands
+                v = d[k] = v.contiguous()  # the other branch clones its dense operands
                 if any(v is w for w in seen):
                     v = d[k] = v.clone()
                 seen.append(v)
         return part
 
     def _dense_reset_part(self, part: dict, reset: Tensor) -> dict:
-        """:meth:`_reset_part` with contiguous outputs: the torch.export path's branch."""
-        return self._reset_part(part, reset, dense=True)
+        """:meth:`_reset_part` as a branch of ``torch.cond`` (both compiled paths)."""
+        return self._reset_part(part, reset, branch=True)
 
 
 def _dense(d: dict) -> dict:

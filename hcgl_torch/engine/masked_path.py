@@ -21,13 +21,12 @@ from torch import Tensor
 
 from hcgl_torch.agents.state import StateAgent
 from hcgl_torch.blocks.base import GraphError
-from hcgl_torch.blocks.learning import LearningBlock
+from hcgl_torch.blocks.learning import COUNTERS, LearningBlock
 from hcgl_torch.blocks.selector import Selector
 from hcgl_torch.compiling import keep_freed_memory, maybe_compile
 from hcgl_torch.engine.agents import masked_agent
 from hcgl_torch.engine.aot import AOTCycle
 from hcgl_torch.engine.cycle import MaskedCycle
-from hcgl_torch.engine.learning import MaskedLearning
 from hcgl_torch.env_attrs import env_attribute
 from hcgl_torch.episodes import EpisodeStats, Phase, Plan, start_runs
 from hcgl_torch.graph import ControlGraph
@@ -123,7 +122,7 @@ class MaskedEngine(MaskedCycle):
         phase's episodes started, the fit counters and partial batches dropped, before the
         reset pass); on the host, after that cycle, their sums are filed, ``on_end`` called
         (it sees the blocks' counters and the agents' parameters, not their fit statistics:
-        :meth:`~hcgl_torch.engine.learning.MaskedLearning.lend`) and their logged returns
+        :meth:`_lend`) and their logged returns
         zeroed. ``on_start`` is only called for phase 0 (the Runner refuses ``before_epoch``
         hooks on this path).
 
@@ -143,7 +142,7 @@ class MaskedEngine(MaskedCycle):
             on_start(0, torch.ones(R, dtype=torch.bool))
         td = self._begin_call(phases[0].learning)  # the first pass creates the state (eagerly)
         batch = td.batch_size
-        masked = self._enter(batch.numel() // R)
+        entered = self._enter(batch.numel() // R)
         self._batch = batch
         run = start_runs(plan, R, batch)
         phase, out = self._start_sums(phases)
@@ -166,50 +165,88 @@ class MaskedEngine(MaskedCycle):
                 self.total_cycles += 1
                 over, bad, broken, moved = flags.tolist()
                 if bad or broken:
-                    self._raise(S, masked, bad)
+                    self._raise(S, bad)
                 if moved:
-                    phase = self._moved_on(S["run"], phase, out, plan, on_start, on_end, S["graph"]["blocks"], masked)
+                    phase = self._moved_on(S["run"], phase, out, plan, on_start, on_end, S["graph"]["blocks"],
+                                           lend=True)
                 self._report(S["run"], out, False)
                 if over:
                     break
         finally:
             self.state = S["graph"]  # the cycles rebind it
-            self._exit(S, masked)
+            self._exit(S, entered)
         return self._end_call(out)
 
-    def _enter(self, envs: int) -> list[MaskedLearning]:
-        """Move every learning block's statistics into the graph state (fixed-size buffers)."""
-        out = []
+    def _enter(self, envs: int) -> list[LearningBlock]:
+        """Move into every learning block's graph state its agent's statistics (in the masked
+        layout) and parameters, its fit counters and its stream's seeds and counters; its
+        masked agent (:func:`~hcgl_torch.engine.agents.masked_agent`) is ``block._masked``
+        for the call. Returns the blocks entered."""
+        entered = []
         for b in self.graph.learning_blocks:
             steps = min(b.horizon, int(env_attribute(self.env, "horizon", b.horizon)))
             trigger = b.episodes_per_fit if b.episodes_per_fit is not None else b.steps_per_fit
-            m = MaskedLearning(b, masked_agent(b.agent, envs, steps, trigger + envs + self.slack))
-            m.enter(self.state["blocks"][b.name])
-            out.append(m)
+            agent = masked_agent(b.agent, envs, steps, trigger + envs + self.slack)
+            st = self.state["blocks"][b.name]
+            st["agent"] = agent.enter()
+            st["rng"] = b._rng.counter.clone()
+            st["seeds"] = b._rng.seeds.clone()  # an input of the compiled cycle, not a constant in it
+            for k in COUNTERS:
+                st[k] = getattr(b, k).clone()
+            st["nan"] = torch.zeros((), dtype=torch.bool)
+            b.__dict__["_masked"] = agent
+            entered.append(b)
         for s in self._selectors():
             self.state["blocks"][s.name]["bad_index"] = torch.zeros((), dtype=torch.bool)
-        return out
+        return entered
 
     def _selectors(self) -> list[Selector]:
         return [b for b in self.graph.all_blocks if isinstance(b, Selector)]
 
-    def _exit(self, S: dict, masked: list[MaskedLearning]) -> None:
+    def _exit(self, S: dict, entered: list[LearningBlock]) -> None:
         """Hand the state back to the blocks, agents and env (also after an error)."""
-        for m in masked:
-            m.exit(S["graph"]["blocks"][m.block.name])
+        for b in entered:
+            st = S["graph"]["blocks"][b.name]
+            b.__dict__.pop("_masked").exit(st.pop("agent"))
+            b._rng.counter = st.pop("rng")
+            b._rng._keys = None  # its key cache belonged to the old counters
+            for k in COUNTERS:
+                getattr(b, k).copy_(st.pop(k))
+            for k in ("seeds", "nan"):
+                st.pop(k)
         for s in self._selectors():
             S["graph"]["blocks"][s.name].pop("bad_index", None)
         self.env.load_pure_state(S["env"])
 
-    def _raise(self, S: dict, masked: list[MaskedLearning], bad_action: bool) -> None:
+    def _lend(self, states: dict) -> None:
+        """Copy the fit counters and the agents' parameters from the blocks' graph ``states``
+        into the blocks and agents, for a host hook between cycles (what
+        :func:`~hcgl_torch.run_logging.learn_snapshot` reads); the agents' fit statistics stay
+        in the state (GPOMDP's per-step table alone is ``[R, horizon, 2 d + 1]``, which
+        :meth:`_exit` and :meth:`_enter` would convert)."""
+        for b in self.graph.learning_blocks:
+            for k in COUNTERS:
+                getattr(b, k).copy_(states[b.name][k])
+            for k, p in b._masked._params().items():
+                p.data.copy_(states[b.name]["agent"][k])
+
+    def _take_back(self, states: dict) -> None:
+        """Read what a hook may have changed since :meth:`_lend` (the counters, the parameters)."""
+        for b in self.graph.learning_blocks:
+            for k in COUNTERS:
+                states[b.name][k] = getattr(b, k).clone()
+            for k, p in b._masked._params().items():
+                states[b.name]["agent"][k] = p.detach().clone()
+
+    def _raise(self, S: dict, bad_action: bool) -> None:
         graph = self.graph
-        for m in masked:
-            st = S["graph"]["blocks"][m.block.name]
+        for b in graph.learning_blocks:
+            st = S["graph"]["blocks"][b.name]
             if bool(st["nan"]):
-                raise GraphError(f"block '{m.block.name}' produced a NaN action for key '{key_str(m.block.out_key)}'")
+                raise GraphError(f"block '{b.name}' produced a NaN action for key '{key_str(b.out_key)}'")
             if bool(st["agent"]["overflow"]):
-                raise RuntimeError(f"Runner(compile=...): block '{m.block.name}': a fit batch outgrew its "
-                                   f"{m.agent.slots} slots or a segment its {m.agent.steps} steps (raise slack=)")
+                raise RuntimeError(f"Runner(compile=...): block '{b.name}': a fit batch outgrew its "
+                                   f"{b._masked.slots} slots or a segment its {b._masked.steps} steps (raise slack=)")
         for s in self._selectors():
             if bool(S["graph"]["blocks"][s.name]["bad_index"]):
                 raise GraphError(f"selector '{s.name}': index key '{key_str(s.index_key)}' has a value outside "
