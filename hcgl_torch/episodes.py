@@ -2,10 +2,10 @@
 
 :func:`advance` is the cycle's bookkeeping after its graph pass, on the call's state
 :func:`start_runs` makes (``[R, E]`` masks and ``[R]`` sums: R runs, E elements per run):
-returns and lengths, which episodes end and what they add to their run's sums
-(:func:`add_ended`), which elements start the run's next episodes (:func:`episode_starts`),
-which runs' phase ends and which move on to their next phase (``docs/semantics.md``,
-"Episodes and quotas", "Runs on their own"). It is pure tensor code: the masked engine's
+returns and lengths, which episodes end and what they add to their run's sums, which
+elements start the run's next episodes (:func:`episode_starts`), which runs' phase ends and
+which move on to their next phase (``docs/semantics.md``, "Episodes and quotas", "Runs on
+their own"). It is pure tensor code: the masked engine's
 traced cycle (:mod:`hcgl_torch.engine.cycle`) runs it as it is; the event-driven
 :class:`~hcgl_torch.runner.Runner` passes ``host=True``, which skips on host branches what no
 element needs (most cycles no episode ends). On the host, after a cycle where some run's
@@ -45,14 +45,6 @@ class EpisodeStats:
     episodes: Tensor
     steps: Tensor
     busy_cycles: Tensor | None = None
-
-
-def add_ended(ended: Tensor, ret: Tensor, length: Tensor, sum_j: Tensor, sum_l: Tensor,
-              counts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The run sums ``sum_j``, ``sum_l``, ``counts`` ``[R]`` with the episodes ``ended [R, E]``
-    added: their discounted returns ``ret`` and lengths ``length`` (``[R, E]``)."""
-    return (sum_j + torch.where(ended, ret, 0.0).sum(1), sum_l + torch.where(ended, length, 0).sum(1),
-            counts + ended.sum(1))
 
 
 def episode_starts(ended: Tensor, still_playing: Tensor, left: Tensor, rounds: bool,
@@ -160,8 +152,9 @@ def advance(run: dict[str, Tensor], done: Tensor, reward: Tensor, *, gamma: floa
         run["ret"], run["disc"], run["length"] = ret, disc, length
         run["moved"] = torch.zeros_like(run["finished"])
         return None
-    run["sum_j"], run["sum_l"], run["counts"] = add_ended(ended, ret.reshape(R, E), length.reshape(R, E),
-                                                          run["sum_j"], run["sum_l"], run["counts"])
+    run["sum_j"] = run["sum_j"] + torch.where(ended, ret.reshape(R, E), 0.0).sum(1)
+    run["sum_l"] = run["sum_l"] + torch.where(ended, length.reshape(R, E), 0).sum(1)
+    run["counts"] = run["counts"] + ended.sum(1)
     if ended_hook is not None:
         ended_hook()
     still = playing & ~ended

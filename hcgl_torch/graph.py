@@ -114,7 +114,7 @@ class ControlGraph(TensorDictSequential):
         self.blocks = ordered
         self.all_blocks = everything
         self.learning_blocks: list[LearningBlock] = [b for b in everything if isinstance(b, LearningBlock)]
-        self.alarm_keys = self._collect_alarm_keys(everything)
+        self.alarm_keys = list(dict.fromkeys(k for b in everything for k in [*b.alarm_keys, *b.reset_keys]))
         self.check_finite = check_finite
         self.learning = False
         dtype = env_dtype(env)
@@ -202,15 +202,6 @@ class ControlGraph(TensorDictSequential):
             seen.add(nxt)
         hops = [f"'{cyc[i]}' reads {deps[cyc[i]][cyc[i + 1]]} from '{cyc[i + 1]}'" for i in range(len(cyc) - 1)]
         return "; ".join(hops) + " (break it with an alarm edge or last_action)"
-
-    @staticmethod
-    def _collect_alarm_keys(everything: list[Block]) -> list[tuple[str, ...]]:
-        keys: list[tuple[str, ...]] = []
-        for b in everything:
-            for k in [*b.alarm_keys, *b.reset_keys]:
-                if k not in keys:
-                    keys.append(k)
-        return keys
 
     # ------------------------------------------------------------------ passes
     def set_learning(self, learning: bool | Tensor) -> ControlGraph:
@@ -373,7 +364,6 @@ class ControlGraph(TensorDictSequential):
                 out.append((self._writer[k].name, b.name, key_str(k), "alarm"))
         out.append((self._writer[self.action_key].name, "env", key_str(self.action_key), "data"))
         return out
-
 
 
 # ---------------------------------------------------------------------- tensordict bridge

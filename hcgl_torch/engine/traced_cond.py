@@ -31,13 +31,9 @@ def traced_cond(pred: Tensor, then: Callable, otherwise: Callable, operands: tup
         return torch.cond(pred, then, otherwise, operands)
 
     flat, spec = tree_flatten(operands)
-    unique: list[Tensor] = []
-    where: list[int] = []
-    slot: dict[int, int] = {}
-    for x in flat:  # the HOP takes each tensor once (a graph has one placeholder per input)
-        where.append(slot.setdefault(id(x), len(unique)))
-        if where[-1] == len(unique):
-            unique.append(x)
+    unique = list({id(x): x for x in flat}.values())  # the HOP takes each tensor once (one placeholder each)
+    slot = {id(x): i for i, x in enumerate(unique)}
+    where = [slot[id(x)] for x in flat]
     out_specs = []
 
     def flat_branch(fn: Callable) -> Callable:
