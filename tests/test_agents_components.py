@@ -22,7 +22,7 @@ from hcgl_torch.agents import (
     PolynomialBasis,
     Tiles,
 )
-from hcgl_torch.agents.distributions import weighted_mle
+from hcgl_torch.agents.distributions import gaussian_grad_log_prob, guarded_mle, weighted_mle
 from hcgl_torch.agents.reps import ETA_MIN, reps_dual, solve_eta
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 
@@ -152,9 +152,6 @@ def test_gaussian_policy_init_and_grad_log_prob() -> None:
         lp = torch.distributions.Normal(mu, std.abs()).log_prob(act[:, e]).sum()
         (auto,) = torch.autograd.grad(lp, flat)
         torch.testing.assert_close(grads[:, e], auto)
-    lp = pol.log_prob(obs, act)
-    ref = torch.distributions.Normal(pol.mean(obs), pol.std.abs()[:, None]).log_prob(act).sum(-1)
-    torch.testing.assert_close(lp, ref)
 
 
 def test_deterministic_policies_bind_theta() -> None:
@@ -206,10 +203,9 @@ def test_distribution_sample_and_grad_log_prob() -> None:
     th = theta[:, :3]
     lp = torch.distributions.Normal(mu[:, None], sigma[:, None].abs()).log_prob(th).sum()
     gm, gs = torch.autograd.grad(lp, (mu, sigma))
-    g = dist.grad_log_prob(th)
+    g = gaussian_grad_log_prob(th, dist.mu, dist.sigma)
     torch.testing.assert_close(g[..., :2].sum(1), gm)
     torch.testing.assert_close(g[..., 2:].sum(1), gs)
-    torch.testing.assert_close(dist.log_prob(th).sum(), lp.detach())
 
 
 def test_weighted_mle_matches_numpy() -> None:
@@ -226,17 +222,16 @@ def test_weighted_mle_matches_numpy() -> None:
         sigma_np = np.sqrt(d.dot((t - mu_np) ** 2) / z)
         np.testing.assert_allclose(mu[r].numpy(), mu_np, rtol=1e-12)
         np.testing.assert_allclose(sigma[r].numpy(), sigma_np, rtol=1e-12)
-    dist = GaussianDiagonalDistribution(torch.zeros(4), torch.ones(4))
-    dist.build(3, torch.float32)
-    dist.mle(theta, w, torch.tensor([True, False, True]))
-    torch.testing.assert_close(dist.mu.data[0], mu[0].float())
-    torch.testing.assert_close(dist.sigma.data[2], sigma[2].float())
-    assert torch.equal(dist.mu.data[1], torch.zeros(4)) and torch.equal(dist.sigma.data[1], torch.ones(4))
+    old_mu, old_sigma = torch.zeros(3, 4), torch.ones(3, 4)
+    new_mu, new_sigma, _ = guarded_mle(theta, w, old_mu, old_sigma, torch.tensor([True, False, True]))
+    torch.testing.assert_close(new_mu[0], mu[0].float())
+    torch.testing.assert_close(new_sigma[2], sigma[2].float())
+    assert torch.equal(new_mu[1], torch.zeros(4)) and torch.equal(new_sigma[1], torch.ones(4))
     one_hot = torch.zeros(3, 30, dtype=F64)
     one_hot[:, 0] = 1.0  # Z = 0: mu moves, sigma is kept (NaN in the original)
-    dist.mle(theta, one_hot)
-    torch.testing.assert_close(dist.mu.data, theta[:, 0].float())
-    assert torch.isfinite(dist.sigma.data).all()
+    new_mu, new_sigma, _ = guarded_mle(theta, one_hot, new_mu, new_sigma)
+    torch.testing.assert_close(new_mu, theta[:, 0].float())
+    assert torch.isfinite(new_sigma).all()
 
 
 # ---------------------------------------------------------------------------- steps

@@ -7,8 +7,6 @@ from torch import Tensor, nn
 
 from hcgl_torch.rng import RunRNG
 
-_LOG_2PI = 1.8378770664093453
-
 
 def _expand(p: Tensor, theta: Tensor) -> Tensor:
     """``p [R, d]`` viewed to broadcast against ``theta [R, ..., d]`` (per-sample ``p`` as is)."""
@@ -119,33 +117,7 @@ class GaussianDiagonalDistribution(nn.Module):
         z = rng.normal((self.runs, envs, self.dim), active, dtype=mu.dtype)
         return mu.unsqueeze(1) + sigma.unsqueeze(1) * z.to(mu.device)
 
-    # ------------------------------------------------------------------ densities
-    def log_prob(self, theta: Tensor) -> Tensor:
-        """``log p(theta)`` ``[R, ...]`` for ``theta [R, ..., d]``."""
-        mu, sigma = _expand(self.mu, theta), _expand(self.sigma, theta)
-        return (-0.5 * _LOG_2PI - torch.log(sigma.abs()) - (theta - mu) ** 2 / (2 * sigma**2)).sum(-1)
-
-    def grad_log_prob(self, theta: Tensor) -> Tensor:
-        """``[d/dmu, d/dsigma] log p(theta)`` ``[R, ..., 2d]``.
-
-        ``d/dmu = (theta - mu) / sigma^2``; ``d/dsigma = (theta - mu)^2 / sigma^3 - 1 / sigma``.
-        """
-        return gaussian_grad_log_prob(theta, self.mu, self.sigma)
-
     # ------------------------------------------------------------------ parameters
     def get_flat(self) -> Tensor:
         """``[mu, sigma]`` ``[R, 2d]``."""
         return torch.cat([self.mu.detach(), self.sigma.detach()], dim=-1).clone()
-
-    def mle(self, theta: Tensor, weights: Tensor, run_mask: Tensor | None = None) -> Tensor:
-        """The weighted MLE update (:func:`guarded_mle`) of the runs in ``run_mask`` (default all).
-
-        :param theta: samples ``[R, N, d]``.
-        :param weights: weights ``[R, N]`` (zero for empty slots).
-        :param run_mask: runs to update ``[R]``.
-        :return: ``Z [R]``.
-        """
-        mu, sigma, z = guarded_mle(theta, weights, self.mu.data, self.sigma.data, run_mask)
-        self.mu.data.copy_(mu)
-        self.sigma.data.copy_(sigma)
-        return z

@@ -206,12 +206,6 @@ class DiagonalGaussianPolicy(LinearPolicy):
         z = rng.normal(tuple(mu.shape), active, dtype=mu.dtype).to(mu.device)
         return mu + (self.std if std is None else std).unsqueeze(1) * z
 
-    def log_prob(self, obs: Tensor, action: Tensor) -> Tensor:
-        """``log pi(a | s)`` ``[R, E]``."""
-        std = self.std.unsqueeze(1)
-        delta = action - self.mean(obs)
-        return (-0.5 * _LOG_2PI - torch.log(std.abs()) - delta**2 / (2 * std**2)).sum(-1)
-
     def grad_log_prob(self, obs: Tensor, action: Tensor, runs: Tensor | None = None,
                       weights: Tensor | None = None, std: Tensor | None = None) -> Tensor:
         """Closed-form ``d log pi / d [W, std]`` ``[R, E, A*F + A]``.

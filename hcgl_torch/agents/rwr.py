@@ -12,7 +12,7 @@ from hcgl_torch.agents.policies import ParametricPolicy
 
 class RWR(BlackBoxAgent):
     """Episodic RWR: weights ``d_i = exp(beta (J_i - max J))``, then the weighted MLE
-    (:meth:`~hcgl_torch.agents.distributions.GaussianDiagonalDistribution.mle`).
+    (:func:`~hcgl_torch.agents.distributions.guarded_mle`).
 
     :param policy: policy bound to each element's ``theta`` (``act_with``).
     :param distribution: Gaussian search distribution.
