@@ -326,6 +326,9 @@ def test_tiles_linear_equals_dense_product(n_tilings: int) -> None:
               torch.randn(2, 7, 2, tiles.n_features, generator=g, dtype=F64)):
         dense = ((w if w.dim() == 4 else w.unsqueeze(1)) * tiles(x).unsqueeze(-2)).sum(-1)
         torch.testing.assert_close(tiles.linear(w, x), dense, rtol=1e-12, atol=1e-12)
+    runs = torch.tensor([1, 0, 1])  # rows of the batch, each with its run's weights: the same bits
+    rows = x[runs, torch.tensor([2, 5, 6])].unsqueeze(1)
+    assert torch.equal(tiles.linear(w[:, 0], rows, runs), tiles.linear(w[:, 0].index_select(0, runs), rows))
     outside = torch.tensor([[[-50.0, -50.0, 0.0]]], dtype=F64)
     assert tiles.linear(torch.ones(1, 1, tiles.n_features, dtype=F64), outside).item() == 0.0
 

@@ -156,10 +156,14 @@ def test_gpomdp_in_the_fixed_layout_updates_as_in_the_growing_one(estimator: str
     assert back["sums"].rows_in_use == want["sums"].rows_in_use
 
 
+class DensePolicy(DiagonalGaussianPolicy):
+    """A Gaussian policy on tiles whose scores GPOMDP computes densely (:meth:`grad_log_prob`)."""
+
+    sparse_scores = False
+
+
 class DenseScores(GPOMDP):
     """GPOMDP computing every score densely and drawing every element's noise (the reference)."""
-
-    _tiled = False
 
     def act_s(self, st, obs, mask, rng):  # noqa: ANN001, ANN201
         return self.policy.sample(obs, rng, self.deterministic, mask.any(1), weights=st["W"], std=st["std"])
@@ -175,8 +179,9 @@ def test_gpomdp_on_tiles_stores_entry_by_entry_as_densely_bitwise(estimator: str
     tiles = Tiles(3, [5, 5, 10], [0.0, 0.0, -torch.pi], [150.0, 150.0, torch.pi], uniform=False)
     gen = torch.Generator().manual_seed(4)
     w0 = torch.randn(R, A, tiles.n_features, generator=gen, dtype=F64) * 0.1
-    agents = [cls(DiagonalGaussianPolicy(tiles, std_init=[0.05, 0.2]), AdaptiveStep(1e-2), runs=R, gamma=0.95,
-                  estimator=estimator, dtype=F64) for cls in (GPOMDP, DenseScores)]
+    agents = [cls(policy(tiles, std_init=[0.05, 0.2]), AdaptiveStep(1e-2), runs=R, gamma=0.95, estimator=estimator,
+                  dtype=F64) for cls, policy in ((GPOMDP, DiagonalGaussianPolicy), (DenseScores, DensePolicy))]
+    assert agents[0].policy.sparse_scores and not agents[1].policy.sparse_scores
     for agent in agents:
         agent.setup(3, A, E, RunRNG(torch.arange(R) + 7))
         agent.policy.weights.data.copy_(w0)

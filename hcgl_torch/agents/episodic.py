@@ -38,7 +38,7 @@ class EpisodicAgent(StateAgent):
         graph sets it, :meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`).
     """
 
-    #: :func:`~hcgl_torch.agents.state.put_slots` writes the slot buffers in place (only where
+    #: :func:`~hcgl_torch.agents.state.append_slots` writes the fixed slot buffers in place (only where
     #: ``store_s`` alone ends segments, not the masked reset pass's ``start_s``)
     slots_in_place = False
 

@@ -21,10 +21,11 @@ class FeatureMap(nn.Module):
     def forward(self, x: Tensor) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def linear(self, w: Tensor, x: Tensor) -> Tensor:
+    def linear(self, w: Tensor, x: Tensor, runs: Tensor | None = None) -> Tensor:
         """``w phi(x)``: weights ``w [R, A, F]`` or ``[R, E, A, F]`` times ``phi(x) [R, E, F]``
-        -> ``[R, E, A]``."""
-        return linear_on_features(w, self(x))
+        -> ``[R, E, A]``. With ``runs [n]`` (int64), ``x [n, E', obs_dim]`` are rows of the
+        batch and row i uses the weights ``w [R, A, F]`` of run ``runs[i]``."""
+        return linear_on_features(w if runs is None else w.index_select(0, runs), self(x))
 
 
 def linear_on_features(w: Tensor, phi: Tensor) -> Tensor:
@@ -151,17 +152,31 @@ class Tiles(FeatureMap):
         comp = torch.minimum(comp.clamp_min(0), c["n"] - 1).to(torch.int64)
         return (comp * c["mult"]).sum(-1), inside
 
-    def linear(self, w: Tensor, x: Tensor) -> Tensor:
-        """``w phi(x)`` by gathering the one active weight per tiling (the dense product would
-        multiply ``n_features`` numbers where only ``n_tilings`` are non-zero)."""
-        idx, inside = self.indices(x)  # [R, E, T]
+    def columns(self, x: Tensor, n_out: int) -> tuple[Tensor, Tensor]:
+        """The columns ``[..., n_out, n_tilings]`` of a flat ``[n_out * n_features]`` weight row
+        that multiply the tile of ``x [..., obs_dim]`` in each tiling, and whether ``x`` is
+        inside each tiling ``[..., n_tilings]``."""
+        idx, inside = self.indices(x)
         feature = idx + self._on(x.device)["offset"]
-        if w.dim() == 3:
-            w = w.unsqueeze(1)
-        lead = torch.broadcast_shapes(w.shape[:-2], feature.shape[:-1])
-        n_out = w.shape[-2]
-        picked = torch.gather(w.expand(*lead, *w.shape[-2:]), -1,
-                              feature.unsqueeze(-2).expand(*lead, n_out, self.n_tilings))
+        return feature.unsqueeze(-2) + (torch.arange(n_out, device=x.device) * self.n_features).unsqueeze(-1), inside
+
+    def linear(self, w: Tensor, x: Tensor, runs: Tensor | None = None) -> Tensor:
+        """``w phi(x)`` by gathering the one active weight per tiling (the dense product would
+        multiply ``n_features`` numbers where only ``n_tilings`` are non-zero); with ``runs``
+        (:meth:`FeatureMap.linear`) gathered from the runs' weights, no row of them copied (a
+        selector's chain acts on a few of ship big's 2,500 elements, F = 750)."""
+        if runs is not None:
+            cols, inside = self.columns(x, w.shape[-2])  # [n, E', A, T]
+            picked = w.reshape(w.shape[0], -1)[runs.reshape(-1, *[1] * (cols.dim() - 1)), cols]
+        else:
+            idx, inside = self.indices(x)  # [R, E, T]
+            feature = idx + self._on(x.device)["offset"]
+            if w.dim() == 3:
+                w = w.unsqueeze(1)
+            lead = torch.broadcast_shapes(w.shape[:-2], feature.shape[:-1])
+            n_out = w.shape[-2]
+            picked = torch.gather(w.expand(*lead, *w.shape[-2:]), -1,
+                                  feature.unsqueeze(-2).expand(*lead, n_out, self.n_tilings))
         picked = picked.to(torch.promote_types(w.dtype, x.dtype))
         return torch.where(inside.unsqueeze(-2), picked, 0.0).sum(-1)
 

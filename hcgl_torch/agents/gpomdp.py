@@ -34,11 +34,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from hcgl_torch.agents.features import Tiles
 from hcgl_torch.agents.policies import DiagonalGaussianPolicy
-from hcgl_torch.agents.state import Layout, StateAgent, grow_slots, normal_where, put_slots
+from hcgl_torch.agents.state import Layout, StateAgent, append_slots, normal_where
 from hcgl_torch.agents.step_sums import Gathered, elements, step_sums
-from hcgl_torch.agents.steps import StepRule, as_step
+from hcgl_torch.agents.steps import StepRule, as_step, stepped
 from hcgl_torch.rng import RunRNG
 
 ESTIMATORS = ("correct", "2018")
@@ -76,19 +75,17 @@ class GPOMDP(StateAgent):
         fit_partial: bool = False,
         dtype: torch.dtype | None = None,
     ) -> None:
-        super().__init__(runs, gamma)
+        super().__init__(runs, gamma, dtype)
         if estimator not in ESTIMATORS:
             raise ValueError(f"GPOMDP: estimator must be one of {ESTIMATORS}, got {estimator!r}")
-        self.dtype_given, dtype = dtype, dtype or torch.float32
-        policy.build(self.runs, dtype)
         self.policy = policy
+        self._rebuild(self.dtype)
         self.step = as_step(step)
         self.estimator = estimator
         self.correct = estimator == "correct"
         self._k = 3 if self.correct else 2  # per-step sums: A_t, B_t (, C_t)
         self.slot_keys = () if self.correct else SEGMENT_KEYS
         self.fit_partial = bool(fit_partial)
-        self.dtype = dtype
 
     # ------------------------------------------------------------------ set-up
     def _rebuild(self, dtype: torch.dtype) -> None:
@@ -160,13 +157,8 @@ class GPOMDP(StateAgent):
         R, E, A = self._noise_shape
         flat = mask.reshape(-1).nonzero().squeeze(-1)
         run, col = torch.div(flat, E, rounding_mode="floor"), flat % E
-        rows = obs.reshape(R * E, -1).index_select(0, flat)
-        if self._tiled:  # Tiles.linear's ops on the picked weights, without copying the runs' W rows
-            _, inside, w = self._tile_weights(st, rows, run)
-            w = w.to(torch.promote_types(w.dtype, rows.dtype))
-            mu = torch.where(inside.unsqueeze(1), w, 0.0).sum(-1)
-        else:
-            mu = self.policy.mean(rows.unsqueeze(1), st["W"].index_select(0, run)).reshape(-1, A)
+        rows = obs.reshape(R * E, 1, -1).index_select(0, flat)
+        mu = self.policy.mean(rows, st["W"], runs=run).reshape(-1, A)
         z = rng.normal_at(self._noise_shape, run, col, mask.any(1), dtype=mu.dtype, index_hashes=self._index_hashes)
         a = mu + st["std"].index_select(0, run) * z
         return a.new_zeros(R * E, A).index_copy_(0, flat, a).reshape(R, E, A)
@@ -178,7 +170,8 @@ class GPOMDP(StateAgent):
         r = at.take(tr["reward"]).reshape(-1).to(self.dtype)
         t, disc = at.get(st["t"]), at.get(st["disc"])
         rho = disc * r
-        if not self.layout.fixed and self._tiled and tr["observation"].dtype == tr["action"].dtype == self.dtype:
+        same_dtype = tr["observation"].dtype == tr["action"].dtype == self.dtype
+        if not self.layout.fixed and self.policy.sparse_scores and same_dtype:
             self._store_entries(st, tr, at, t, rho)
         else:
             d = self.policy.n_params
@@ -195,12 +188,6 @@ class GPOMDP(StateAgent):
         at.put(st, "disc", disc * self.gamma)
         self._close_segments(st, mask & tr["last"].reshape(mask.shape))
 
-    @property
-    def _tiled(self) -> bool:
-        """A Gaussian policy on :class:`~hcgl_torch.agents.features.Tiles`: its scores are sparse."""
-        policy = self.policy
-        return type(policy.features) is Tiles and type(policy).grad_log_prob is DiagonalGaussianPolicy.grad_log_prob
-
     def _store_entries(self, st: dict, tr: dict, at: Gathered, t: Tensor, rho: Tensor) -> None:
         """:meth:`store_s`'s score and sums in the growing layout on tiles, entry by entry.
 
@@ -209,7 +196,8 @@ class GPOMDP(StateAgent):
         computed densely, were ~1/3 of its cycle. The numbers are the dense ones: the same ops
         on the same entries, the sums' ``index_put_`` in the same order, and the entries left
         out are zeros whose adds change nothing (``G`` and the sums are never -0.0)."""
-        cols, g = self._score_entries(st, at.take(tr["observation"]), at.take(tr["action"]), at.runs)
+        cols, g = self.policy.score_entries(at.take(tr["observation"]), at.take(tr["action"]), at.runs, st["W"],
+                                            st["std"])
         rows = at.rows.unsqueeze(1)
         st["g"].index_put_((rows, cols), st["g"][rows, cols] + g)
         G = at.get(st["g"])
@@ -220,42 +208,10 @@ class GPOMDP(StateAgent):
         if self.correct:
             st["p"].index_put_((at.run.index_select(0, j), c), Gv * r2, accumulate=True)
 
-    def _tile_weights(self, st: dict, obs: Tensor, runs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """For rows ``obs [n, D]`` of the runs ``runs [n]``: their tiles as columns of the flat
-        ``W [A F]`` ``[n, A, T]``, whether they are inside each tiling ``[n, T]``, and the weights there."""
-        policy, tiles = self.policy, self.policy.features
-        A, F, T = policy.action_dim, policy.n_features, tiles.n_tilings
-        idx, inside = tiles.indices(obs)
-        cols = (idx + torch.arange(T) * tiles.tiles_per_tiling).unsqueeze(1) + (torch.arange(A) * F).unsqueeze(-1)
-        return cols, inside, st["W"].reshape(self.runs, A * F)[runs.reshape(-1, 1, 1), cols]
-
-    def _score_entries(self, st: dict, obs: Tensor, action: Tensor, runs: Tensor) -> tuple[Tensor, Tensor]:
-        """The columns ``[n, T A + A]`` and values of :meth:`DiagonalGaussianPolicy.grad_log_prob`'s
-        entries that can be non-zero, for rows ``obs [n, 1, D]``, ``action [n, 1, A]`` of the
-        runs ``runs``. Its mean is the dense ``(w * phi).sum(-1)``: the bits of that sum depend on
-        where its three non-zero terms are, so it is summed over the same ``F`` places."""
-        A, F, n = self.policy.action_dim, self.policy.n_features, obs.shape[0]
-        std = st["std"].index_select(0, runs).unsqueeze(1)  # [n, 1, A]
-        cols, inside, w = self._tile_weights(st, obs.reshape(n, -1), runs)
-        phi = inside.to(obs.dtype).unsqueeze(1)  # [n, 1, T]: phi at the tiles
-        picked = (w * phi).reshape(n, -1)
-        cols = cols.reshape(n, -1)
-        mu = torch.zeros(n, A * F, dtype=picked.dtype).scatter_(1, cols, picked).view(n, 1, A, F).sum(-1)
-        delta = action - mu
-        g_w = (delta / std**2).unsqueeze(-1) * phi.unsqueeze(1)  # [n, 1, A, T]
-        g_std = delta**2 / std**3 - 1.0 / std
-        cols = torch.cat([cols, (A * F + torch.arange(A)).expand(n, A)], 1)
-        return cols, torch.cat([g_w.reshape(n, -1), g_std.reshape(n, A)], 1)
-
     def update_s(self, st: dict, run_mask: Tensor) -> dict[str, Tensor]:
         do = run_mask & (st["segments"] > 0)
         grad = self._sums(self.layout).gradient(st, run_mask, do, self._rows_gradient)
-        W, std = st["W"], st["std"]
-        n_w, due, w, step = W[0].numel(), do.unsqueeze(-1), W.reshape(self.runs, -1), self.step(grad)
-        # each parameter updated on its own rather than sliced out of one concatenated result:
-        # AOTInductor returned such slices as wrong views (the same numbers)
-        out = {"W": torch.where(due, w + step[:, :n_w], w).reshape(W.shape).to(W.dtype),
-               "std": torch.where(due, std + step[:, n_w:], std).to(std.dtype)}
+        out = stepped({"W": st["W"], "std": st["std"]}, self.step(grad), do)
         if not self.layout.fixed:
             n = st["segments"].to(self.dtype)
             out.update({"info/segments": torch.where(run_mask, n, torch.zeros_like(n)),
@@ -294,12 +250,8 @@ class GPOMDP(StateAgent):
                 at.fill(st, k, v)
         self._drop_batches(st, runs)
 
-    def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
-        if self.fit_partial:  # cut segments restart
-            st = self._open()
-            self._close_segments(st, (st["t"] > 0).reshape(self.runs, -1) & run_mask.reshape(self.runs, 1))
-            self._close(st)
-        return super().fit(run_mask)
+    def cut_s(self, st: dict, run_mask: Tensor) -> None:
+        self._close_segments(st, (st["t"] > 0).reshape(self.runs, -1) & run_mask.reshape(self.runs, 1))
 
     def parameter_norm(self) -> Tensor:
         return self.policy.get_flat().norm(dim=-1)
@@ -310,33 +262,14 @@ class GPOMDP(StateAgent):
         at = elements(self.layout, end)
         if at.empty:
             return
-        if not self.correct:  # keep (G_T, sum rho, T) per segment
-            self._record(st, end)
-        st["segments"] = st["segments"] + end.sum(1)
+        if self.correct:
+            st["segments"] = st["segments"] + end.sum(1)
+        else:  # keep (G_T, sum rho, T) per segment; not in place: the masked reset pass closes segments too
+            R, E = end.shape
+            values = (st["g"].reshape(R, E, -1), st["s"].reshape(R, E), st["t"].reshape(R, E))
+            append_slots(st, self.layout, end, "segments", dict(zip(SEGMENT_KEYS, values)))
         for k, v in RESTART.items():
             at.fill(st, k, v)
-
-    def _record(self, st: dict, end: Tensor) -> None:
-        """Write ``(G, sum rho, t)`` of the elements in ``end`` at their runs' next segment slots."""
-        pos = st["segments"].unsqueeze(1) + torch.cumsum(end.to(torch.int64), 1) - 1
-        values = dict(zip(SEGMENT_KEYS, (st["g"], st["s"], st["t"])))
-        if self.layout.fixed:
-            slots = self.layout.slots
-            st["overflow"] = st["overflow"] | (end & (pos >= slots)).any()
-            slot = torch.where(end, pos.clamp(max=slots - 1), slots)  # slot N: discarded
-            # not in place: the reset pass (a torch.cond branch, which may not write into its
-            # inputs) closes segments too
-            for k, v in values.items():
-                st[k] = put_slots(st[k], slot, end, v)
-            return
-        cap, need = st["seg_s"].shape[1], int((st["segments"] + end.sum(1)).max())
-        if need > cap:
-            for k in SEGMENT_KEYS:
-                st[k] = grow_slots(st[k], max(need, 2 * cap, 8) - cap)
-        r_idx, e_idx = end.nonzero(as_tuple=True)
-        p, flat = pos[r_idx, e_idx], r_idx * end.shape[1] + e_idx
-        for k, v in values.items():
-            st[k][r_idx, p] = v[flat]
 
     def _drop_batches(self, st: dict, runs: Tensor) -> None:
         """Clear the batch statistics of the runs in ``runs [R]``."""

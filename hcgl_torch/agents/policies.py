@@ -15,10 +15,8 @@ import torch
 from torch import Tensor, nn
 
 from hcgl_torch.agents.distributions import init_tensor, per_run
-from hcgl_torch.agents.features import FeatureMap, as_features, linear_on_features
+from hcgl_torch.agents.features import FeatureMap, Tiles, as_features, linear_on_features
 from hcgl_torch.rng import RunRNG
-
-_LOG_2PI = 1.8378770664093453
 
 ArrayLike = Tensor | Sequence[float] | float
 
@@ -188,9 +186,10 @@ class DiagonalGaussianPolicy(LinearPolicy):
         std = per_run(self._std_init.to(dtype), runs, (self.action_dim,), "std_init")
         self.std = nn.Parameter(std, requires_grad=False)
 
-    def mean(self, obs: Tensor, weights: Tensor | None = None) -> Tensor:
-        """Mean action ``[R, E, A]`` (with ``weights`` instead of the policy's own, if given)."""
-        return self.features.linear(self.weights if weights is None else weights, obs)
+    def mean(self, obs: Tensor, weights: Tensor | None = None, runs: Tensor | None = None) -> Tensor:
+        """Mean action ``[R, E, A]`` (with ``weights`` instead of the policy's own, if given;
+        ``runs``: ``obs`` are rows of the batch, :meth:`~hcgl_torch.agents.features.FeatureMap.linear`)."""
+        return self.features.linear(self.weights if weights is None else weights, obs, runs)
 
     def act(self, obs: Tensor) -> Tensor:
         return self.mean(obs)
@@ -225,6 +224,33 @@ class DiagonalGaussianPolicy(LinearPolicy):
         g_w = (delta / std**2).unsqueeze(-1) * phi.unsqueeze(-2)
         g_std = delta**2 / std**3 - 1.0 / std
         return torch.cat([g_w.flatten(-2), g_std], dim=-1)
+
+    @property
+    def sparse_scores(self) -> bool:
+        """On :class:`~hcgl_torch.agents.features.Tiles` (and this class's :meth:`grad_log_prob`):
+        :meth:`score_entries` gives the scores by their entries that can be non-zero."""
+        return type(self.features) is Tiles and type(self).grad_log_prob is DiagonalGaussianPolicy.grad_log_prob
+
+    def score_entries(self, obs: Tensor, action: Tensor, runs: Tensor, weights: Tensor, std: Tensor
+                      ) -> tuple[Tensor, Tensor]:
+        """:meth:`grad_log_prob` on tiles (:attr:`sparse_scores`) by its entries that can be
+        non-zero (a tile per tiling, the std): their columns ``[n, T A + A]`` and values, for
+        rows ``obs [n, 1, D]``, ``action [n, 1, A]`` of the runs ``runs [n]``. The mean is the
+        dense ``(w * phi).sum(-1)``: the bits of that sum depend on where its non-zero terms
+        are, so it is summed over the same ``F`` places."""
+        A, F, n = self.action_dim, self.n_features, obs.shape[0]
+        std = std.index_select(0, runs).unsqueeze(1)  # [n, 1, A]
+        cols, inside = self.features.columns(obs.reshape(n, -1), A)  # [n, A, T]
+        w = weights.reshape(weights.shape[0], A * F)[runs.reshape(-1, 1, 1), cols]
+        phi = inside.to(obs.dtype).unsqueeze(1)  # [n, 1, T]: phi at the tiles
+        picked = (w * phi).reshape(n, -1)
+        cols = cols.reshape(n, -1)
+        mu = torch.zeros(n, A * F, dtype=picked.dtype).scatter_(1, cols, picked).view(n, 1, A, F).sum(-1)
+        delta = action - mu
+        g_w = (delta / std**2).unsqueeze(-1) * phi.unsqueeze(1)  # [n, 1, A, T]
+        g_std = delta**2 / std**3 - 1.0 / std
+        cols = torch.cat([cols, (A * F + torch.arange(A)).expand(n, A)], 1)
+        return cols, torch.cat([g_w.reshape(n, -1), g_std.reshape(n, A)], 1)
 
     def get_flat(self) -> Tensor:
         return torch.cat([self.weights.detach().reshape(self.runs, -1), self.std.detach()], dim=-1)

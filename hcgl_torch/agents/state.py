@@ -226,48 +226,43 @@ def put_rows(base: Tensor, pick: Tensor, values: Tensor) -> Tensor:
     return torch.cat([base, base.new_zeros(1, *base.shape[1:])]).index_copy(0, pick, values.to(base.dtype))[:n]
 
 
-def put_slots(buf: Tensor, slot: Tensor, write: Tensor, values: Tensor, in_place: bool = False) -> Tensor:
-    """``buf [R (N + 1), ...]`` (a run's N + 1 slots as consecutive rows) with ``values
-    [R, E, ...]`` of the elements in ``write [R, E]`` at their run's slot ``slot [R, E]``;
-    the others' slot is N, which gets zeros (the same for all of them: deterministic).
-
-    ``index_put`` on the rows rather than a ``scatter`` along a slot dim: AOTInductor
-    vectorised that scatter, and the values' computation fused into it, over the E
-    elements of a run (5 lanes of 8, with gathers along every feature). ``in_place``:
-    written into ``buf`` (which the engine then does not copy every cycle)."""
-    R, E = write.shape
-    rows = (torch.arange(R).unsqueeze(1) * (buf.shape[0] // R) + slot).reshape(-1)
-    keep = write.reshape(R * E, *([1] * (buf.dim() - 1)))
-    vals = torch.where(keep, values.reshape(R * E, *buf.shape[1:]), 0).to(buf.dtype)
-    return buf.index_put_((rows,), vals) if in_place else buf.index_put((rows,), vals)
-
-
 def append_slots(st: dict, layout: Layout, end: Tensor, count: str, values: dict[str, Tensor], *,
                  in_place: bool = False) -> bool:
     """Append ``values`` (``[R, E, ...]`` entries) of the elements in ``end [R, E]`` to their runs'
     slot buffers ``st[key]`` from slot ``st[count]`` on (several elements of a run take
     consecutive slots, lowest index first) and add them to ``st[count]``. Growing layout: written by
-    index, the buffers grown on the host (at least doubled); ``False`` where no element ends.
-    Fixed: :func:`put_slots` (``in_place`` only for buffers that ``store_s`` alone writes: the
-    reset pass runs in a cond branch, which may not write its inputs); a write past slot
-    ``N - 1`` sets ``st["overflow"]``."""
+    index, the buffers grown on the host (at least doubled, to at least 8 slots); ``False`` where
+    no element ends.
+    Fixed: the buffers ``[R (N + 1), ...]`` (a run's ``N + 1`` slots as consecutive rows) get
+    the values by ``index_put`` on those rows, the other elements' writes going to slot ``N`` as
+    zeros (the same for all of them: deterministic); a write past slot ``N - 1`` sets
+    ``st["overflow"]``. ``in_place``: written into the buffers (which the engine then does not
+    copy every cycle), only for buffers that ``store_s`` alone writes: the reset pass runs in a
+    cond branch, which may not write its inputs."""
     if not layout.fixed:
         r_idx, e_idx = end.nonzero(as_tuple=True)
         if r_idx.numel() == 0:
             return False
     pos = st[count].unsqueeze(1) + end.to(torch.int64).cumsum(1) - 1
     if layout.fixed:
-        slots = layout.slots
+        (R, E), slots = end.shape, layout.slots
         st["overflow"] = st["overflow"] | (end & (pos >= slots)).any()
         slot = torch.where(end, pos.clamp(max=slots - 1), slots)  # slot N: discarded
+        # rows rather than a scatter along a slot dim: AOTInductor vectorised that scatter, and
+        # the values' computation fused into it, over a run's E elements (5 lanes of 8, with
+        # gathers along every feature)
+        rows = (torch.arange(R).unsqueeze(1) * (slots + 1) + slot).reshape(-1)
         for key, v in values.items():
-            st[key] = put_slots(st[key], slot, end, v, in_place=in_place)
+            buf = st[key]
+            keep = end.reshape(R * E, *([1] * (buf.dim() - 1)))
+            v = torch.where(keep, v.reshape(R * E, *buf.shape[1:]), 0).to(buf.dtype)
+            st[key] = buf.index_put_((rows,), v) if in_place else buf.index_put((rows,), v)
     else:
         slot = pos[r_idx, e_idx]
         need, cap = int(slot.max()) + 1, st[next(iter(values))].shape[1]
         if need > cap:
             for key in values:
-                st[key] = grow_slots(st[key], max(need, 2 * cap) - cap)
+                st[key] = grow_slots(st[key], max(need, 2 * cap, 8) - cap)
         for key, v in values.items():
             st[key][r_idx, slot] = v[r_idx, e_idx].to(st[key].dtype)
     st[count] = st[count] + end.sum(1)
