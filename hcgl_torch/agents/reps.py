@@ -25,6 +25,8 @@ from hcgl_torch.agents.policies import ParametricPolicy
 ETA_MIN = 1.1920928955078125e-07
 #: the most times the bracket's upper end is multiplied by 8
 EXPANSIONS = 200
+#: interior points per cut of the bracket, and the cuts (:func:`solve_eta`)
+POINTS, ROUNDS = 255, 8
 
 
 def _centre(j: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
@@ -48,21 +50,17 @@ def reps_dual(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
     return eta * eps + eta * torch.log(w.sum(1) / valid.sum(1)) + j_max
 
 
-def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, points: int = 255,
-              rounds: int = 8, sync_free: bool = False) -> Tensor:
-    """The minimiser ``eta* [R]`` (float64) of the REPS dual, batched over runs.
+def solve_eta(j: Tensor, valid: Tensor, eps: float, sync_free: bool = False) -> Tensor:
+    """The minimiser ``eta* [R]`` (float64) of the REPS dual over ``eta >= ETA_MIN``, batched over runs.
 
     The root of the increasing ``g'`` on ``log eta`` is bracketed, then the bracket is cut
-    ``rounds`` times at ``points`` equally spaced interior points, all evaluated at once
+    :data:`ROUNDS` times at :data:`POINTS` equally spaced interior points, all evaluated at once
     (255 points and 8 rounds shrink it by ``256^8 = 2^64``, float64 resolution, like 64
     bisection steps but in 8 batched evaluations instead of 64 small ones).
 
     :param j: returns ``[R, N]``.
     :param valid: which slots hold a return ``[R, N]`` (runs with none get ``eta = 1``).
     :param eps: the KL bound.
-    :param eta_min: lower bound of ``eta``.
-    :param points: interior points per round.
-    :param rounds: bracket cuts.
     :param sync_free: evaluate all the bracket's expansions at once instead of expanding until
         every run's root is bracketed (no host sync, for a compiled graph; the same bracket).
     """
@@ -75,7 +73,7 @@ def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, po
     def grad(log_eta: Tensor) -> Tensor:
         return _grad_r(log_eta.exp(), r, valid, n, eps)
 
-    lo = torch.full(j.shape[:1], math.log(eta_min), dtype=torch.float64, device=j.device)
+    lo = torch.full(j.shape[:1], math.log(ETA_MIN), dtype=torch.float64, device=j.device)
     at_bound = grad(lo) >= 0
     hi = torch.log((-r.amin(1)).clamp_min(1.0))  # r spans [min, 0]
     if sync_free:  # hi, hi + log 8, ... summed in the loop's order; the first with g' >= 0
@@ -91,18 +89,18 @@ def solve_eta(j: Tensor, valid: Tensor, eps: float, eta_min: float = ETA_MIN, po
             if not bool(low_hi.any()):
                 break
             hi = torch.where(low_hi, hi + math.log(8.0), hi)
-    frac = torch.arange(1, points + 1, dtype=torch.float64, device=j.device) / (points + 1)
+    frac = torch.arange(1, POINTS + 1, dtype=torch.float64, device=j.device) / (POINTS + 1)
     rows = torch.arange(j.shape[0], device=j.device)
     r3, valid3, n2 = r.unsqueeze(1), valid.unsqueeze(1), n.unsqueeze(1)
-    for _ in range(rounds):
+    for _ in range(ROUNDS):
         pts = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * frac  # [R, P]
         nonneg = _grad_r(pts.exp(), r3, valid3, n2, eps) >= 0
         # first point with g' >= 0 (P if none): the root lies between it and the point before
-        first = torch.where(nonneg.any(1), nonneg.to(torch.int8).argmax(1), points)
+        first = torch.where(nonneg.any(1), nonneg.to(torch.int8).argmax(1), POINTS)
         new_lo = torch.where(first > 0, pts[rows, (first - 1).clamp(min=0)], lo)
-        hi = torch.where(first < points, pts[rows, first.clamp(max=points - 1)], hi)
+        hi = torch.where(first < POINTS, pts[rows, first.clamp(max=POINTS - 1)], hi)
         lo = new_lo
-    eta = torch.where(at_bound, torch.full_like(lo, eta_min), (0.5 * (lo + hi)).exp())
+    eta = torch.where(at_bound, torch.full_like(lo, ETA_MIN), (0.5 * (lo + hi)).exp())
     return torch.where(has, eta, torch.ones_like(eta))
 
 
