@@ -6,7 +6,7 @@ returns and lengths, which episodes end and what they add to their run's sums, w
 elements start the run's next episodes (:func:`episode_starts`), which runs' phase ends and
 which move on to their next phase (``docs/semantics.md``, "Episodes and quotas", "Runs on
 their own"). It is pure tensor code: the masked engine's
-traced cycle (:mod:`hcgl_torch.engine.cycle`) runs it as it is; the event-driven
+traced cycle (:meth:`~hcgl_torch.engine.masked_path.MaskedEngine._masked_cycle`) runs it as it is; the event-driven
 :class:`~hcgl_torch.runner.Runner` passes ``host=True``, which skips on host branches what no
 element needs (most cycles no episode ends). On the host, after a cycle where some run's
 phase ended, :func:`file_ended` files its sums and :func:`call_stats` makes the call's results.

@@ -225,15 +225,9 @@ class Runner(MaskedEngine):
         batch = td.batch_size
         ones = torch.ones(batch, dtype=torch.bool, device=td.device)
         run = start_runs(plan, self.runs, batch, td.device)
-        blocks = self.graph.learning_blocks
         phase, out = self._start_sums(phases)
         all_live = bool(run["playing"].all())
         live = ones if all_live else run["playing"].reshape(batch)
-
-        def drop(runs: Tensor) -> None:
-            for b in blocks:
-                b.drop_batches(None, runs)
-
         while True:
             td, frame = self._cycle(td, live, all_live)
             self.total_cycles += 1
@@ -243,8 +237,8 @@ class Runner(MaskedEngine):
                 cycle_td.set(LEARNING, run["learning"])
                 callback(cycle_td)
             start = advance(run, frame[DONE].reshape(batch), frame[REWARD_KEY].reshape(batch), gamma=self.gamma,
-                            rounds=self.rounds, learning=self.graph.learning, drop=drop, all_live=all_live,
-                            host=True)
+                            rounds=self.rounds, learning=self.graph.learning,
+                            drop=lambda runs: self._drop(self.state["blocks"], runs), all_live=all_live, host=True)
             if start is not None:
                 if bool(run["moved"].any()):
                     phase = self._moved_on(run, phase, out, plan, on_start, on_end, self.state["blocks"])
@@ -298,6 +292,12 @@ class Runner(MaskedEngine):
         run["next_learning"] = torch.where(moving, plan.learning[nxt].to(device), run["next_learning"])
         return phase
 
+    def _drop(self, states: dict, runs: Tensor) -> None:
+        """The runs in ``runs [R]`` moved on to their next phase: their learning blocks drop
+        their partial fit batches (before the reset pass). ``states``: the blocks' graph states."""
+        for b in self.graph.learning_blocks:
+            b.drop_batches(states.get(b.name), runs)
+
     def _set_phase_learning(self, run: dict) -> None:
         """The graph's learning flag after runs moved on: a bool where every run still going
         learns (or none does), else the per-element mask."""
@@ -340,7 +340,7 @@ class Runner(MaskedEngine):
         nxt = self.env.fast_step(td) if self.fast_env else self.env.step(td).get("next")
         frame = Frame.from_tensordict(nxt)
         done = frame[DONE].reshape(nxt.batch_size)
-        self.graph.run_pass(frame, self.state, first=self._no, last=done, live=live,
+        self.graph.run_pass(frame, self.state, first=torch.zeros_like(live), last=done, live=live,
                             any_first=False, all_live=all_live)
         nxt.set(self.graph.action_key, frame[self.graph.action_key])
         return nxt, frame
@@ -357,11 +357,3 @@ class Runner(MaskedEngine):
                             reset_only=True)
         td.set(self.graph.action_key, frame[self.graph.action_key])
         return td
-
-    @property
-    def _no(self) -> Tensor:
-        no = getattr(self, "_no_cache", None)
-        if no is None or no.shape != self.env.batch_size:
-            no = torch.zeros(self.env.batch_size, dtype=torch.bool)
-            self._no_cache = no
-        return no

@@ -1,25 +1,22 @@
 """The agent calls of a learning block's evaluation
-(:meth:`~hcgl_torch.blocks.learning.LearningBlock.compute`), in the forms of both paths.
+(:meth:`~hcgl_torch.blocks.learning.LearningBlock.compute`): :class:`AgentCalls` on the
+event-driven path (the agent's own protocol), :class:`MaskedAgent` on the masked one.
 
-* :class:`AgentCalls`, the event-driven path: the agent's own protocol.
-* :class:`MaskedAgent`, the masked engine (:mod:`hcgl_torch.engine.masked_path`): every tensor
-  an agent updates is in its state dict ``st``, which the engine keeps, and the agent is called
-  on the whole ``[R, E]`` batch every cycle, with masks where the Runner gathers rows
-  (``nonzero``) or skips calls (``mask.any()``). An agent in the one agent form
-  (:class:`~hcgl_torch.agents.state.StateAgent`: GPOMDP, PGPE, RWR, REPS, REINFORCE, eNAC,
-  Q(lambda) and their subclasses) runs as it is: :class:`StateAgentAdapter` calls its own
-  methods with its layout fixed (``N + 1`` slots per run, ``N`` the most segments a fit batch
-  can hold; GPOMDP's per-step sums a ``[R, T, k d + 1]`` table, ``T`` the block's horizon:
-  :mod:`~hcgl_torch.agents.step_sums`); a fit is computed on cycles where some run is due
-  (:func:`run_if`: ``torch.cond`` when compiled, a host branch eagerly) and applied where the
-  run is due (``torch.where``). Any other agent runs on the host (:class:`HostAgentAdapter`).
-
-A run's numbers are those of the Runner up to float rounding (sums over more, zero-padded
-slots reduce in another order). A buffer that would overflow sets ``st["overflow"]``, which
-the engine checks.
+The masked engine (:mod:`hcgl_torch.engine.masked_path`) keeps every tensor an agent updates in
+its own state dict ``st`` and calls the agent on the whole ``[R, E]`` batch every cycle, with
+masks where the Runner gathers rows (``nonzero``) or skips calls (``mask.any()``). An agent in
+the one agent form (:class:`~hcgl_torch.agents.state.StateAgent`) runs as it is
+(:class:`StateAgentAdapter`, with its layout fixed: ``N + 1`` slots per run, GPOMDP's per-step
+sums a ``[R, T, k d + 1]`` table); its fit is computed on cycles where some run is due
+(:func:`run_if`) and applied where the run is due (``torch.where``). Any other agent runs on
+the host (:class:`HostAgentAdapter`). A run's numbers are those of the Runner up to float
+rounding (sums over more, zero-padded slots reduce in another order). A buffer that would
+overflow sets ``st["overflow"]``, which the engine checks.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict
@@ -77,8 +74,6 @@ class MaskedAgent(AgentCalls):
         super().__init__(agent)
         self.runs, self.envs = agent.runs, int(envs)
         self.steps, self.slots = int(steps), int(segments)
-        if getattr(agent, "fit_partial", False):
-            raise NotImplementedError(f"the masked engine does not support {type(agent).__name__}(fit_partial=True)")
 
     def _params(self) -> dict[str, Tensor]:
         """The learned parameters (``nn.Parameter`` s of the agent) held in ``st``, by key."""
@@ -165,25 +160,24 @@ class HostAgentAdapter(MaskedAgent):
     agent's :class:`~hcgl_torch.rng.RunRNG` for the call and read back after it. Its
     parameters and everything else stay in the agent."""
 
-    def _lend_stream(self, rng: RunRNG) -> None:
+    def _on_stream(self, rng: CounterRNG, call: Callable, *args: object) -> object:
+        """``call(*args)`` with the engine's stream counters lent to the agent's stream, read back after."""
         self.agent.rng.counter = rng.counter.clone()
         self.agent.rng._keys = None  # its key cache belonged to other counters
+        out = call(*args)
+        rng.counter = self.agent.rng.counter.clone()
+        return out
 
     @torch.compiler.disable
     def start(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> None:
         if bool(mask.any()):
-            self._lend_stream(rng)
-            super().start(st, obs, mask, rng)
-            rng.counter = self.agent.rng.counter.clone()
+            self._on_stream(rng, self.agent.start_episode, obs, mask)
 
     @torch.compiler.disable
-    def act(self, st: dict, obs: Tensor, mask: Tensor, rng: RunRNG) -> Tensor:
-        self._lend_stream(rng)
-        action = self.agent.act(obs, mask) if bool(mask.any()) else None
-        rng.counter = self.agent.rng.counter.clone()
-        if action is None:  # nobody uses it: the Runner would not have asked
+    def act(self, st: dict, obs: Tensor, mask: Tensor, rng: CounterRNG) -> Tensor:
+        if not bool(mask.any()):  # nobody uses it: the Runner would not have asked
             return torch.zeros(*mask.shape, self.agent.action_dim, dtype=self.agent.dtype)
-        return action
+        return self._on_stream(rng, self.agent.act, obs, mask)
 
     @torch.compiler.disable
     def store(self, st: dict, tr: dict, mask: Tensor) -> None:

@@ -3,8 +3,8 @@ cycle as one sync-free function, compiled once.
 
 ``compile=None`` is event driven: each cycle asks the host which elements act, fit, end or
 reset and runs only those parts. Here every event is a mask: one cycle (env step, graph pass,
-the episode bookkeeping of :func:`~hcgl_torch.episodes.advance`, partial reset, reset pass;
-:mod:`hcgl_torch.engine.cycle`) touches every element and has no host sync, so it compiles
+the episode bookkeeping of :func:`~hcgl_torch.episodes.advance`, partial reset, reset pass:
+:meth:`MaskedEngine._masked_cycle`) touches every element and has no host sync, so it compiles
 into one call (ahead of time with AOTInductor, :mod:`hcgl_torch.engine.aot`, or with
 ``torch.compile``). The host reads one small flag tensor per cycle (all runs done, a bad
 action, an agent's problem, a run's phase ended). The same blocks, agents, rules and random
@@ -25,15 +25,15 @@ from hcgl_torch.blocks.learning import COUNTERS, LearningBlock
 from hcgl_torch.blocks.selector import Selector
 from hcgl_torch.compiling import keep_freed_memory, maybe_compile
 from hcgl_torch.engine.agents import masked_agent
-from hcgl_torch.engine.aot import AOTCycle
-from hcgl_torch.engine.cycle import MaskedCycle
+from hcgl_torch.engine.aot import AOTCycle, tensor_leaves
+from hcgl_torch.engine.traced_cond import traced_cond
 from hcgl_torch.env_attrs import env_attribute
-from hcgl_torch.episodes import EpisodeStats, Phase, Plan, start_runs
+from hcgl_torch.episodes import EpisodeStats, Phase, Plan, advance, start_runs
 from hcgl_torch.graph import ControlGraph
-from hcgl_torch.keys import key_str
+from hcgl_torch.keys import Frame, key_str
 
 
-class MaskedEngine(MaskedCycle):
+class MaskedEngine:
     """The compiled path of :class:`~hcgl_torch.runner.Runner` (``compile`` set): its learn /
     evaluate / run_epochs calls run the masked cycle. A base class of the Runner, so that
     both paths share one object's graph, env, counters and logging.
@@ -109,11 +109,9 @@ class MaskedEngine(MaskedCycle):
                 raise NotImplementedError(f"Runner(compile=...): block '{b.name}' ({type(b).__name__}) has no masked "
                                           "evaluation (function, dynamical, accumulator, selector and learning "
                                           "blocks do)")
-            if isinstance(b, LearningBlock):
-                try:
-                    masked_agent(b.agent, 1, 1, 1)
-                except NotImplementedError as e:
-                    raise NotImplementedError(f"Runner(compile=...): block '{b.name}': {e}") from None
+            if isinstance(b, LearningBlock) and getattr(b.agent, "fit_partial", False):
+                raise NotImplementedError(f"Runner(compile=...): block '{b.name}': the masked engine does not support "
+                                          f"{type(b.agent).__name__}(fit_partial=True)")
 
     # ------------------------------------------------------------------ calls
     def _masked_run_phases(self, phases: list[Phase], callback=None, on_start=None, on_end=None) -> list[EpisodeStats]:  # noqa: ANN001
@@ -122,9 +120,8 @@ class MaskedEngine(MaskedCycle):
         phase's episodes started, the fit counters and partial batches dropped, before the
         reset pass); on the host, after that cycle, their sums are filed, ``on_end`` called
         (it sees the blocks' counters and the agents' parameters, not their fit statistics:
-        :meth:`_lend`) and their logged returns
-        zeroed. ``on_start`` is only called for phase 0 (the Runner refuses ``before_epoch``
-        hooks on this path).
+        :meth:`_lend`) and their logged returns zeroed. ``on_start`` is only called for phase 0
+        (the Runner refuses ``before_epoch`` hooks on this path).
 
         A ``callback`` with a masked form runs inside the cycle: ``callback.masked_state()``
         (a dict of tensors, taken at the call's start) and ``callback.masked_step(hook, run,
@@ -142,7 +139,7 @@ class MaskedEngine(MaskedCycle):
             on_start(0, torch.ones(R, dtype=torch.bool))
         td = self._begin_call(phases[0].learning)  # the first pass creates the state (eagerly)
         batch = td.batch_size
-        entered = self._enter(batch.numel() // R)
+        self._enter(batch.numel() // R)
         self._batch = batch
         run = start_runs(plan, R, batch)
         phase, out = self._start_sums(phases)
@@ -174,15 +171,14 @@ class MaskedEngine(MaskedCycle):
                     break
         finally:
             self.state = S["graph"]  # the cycles rebind it
-            self._exit(S, entered)
+            self._exit(S)
         return self._end_call(out)
 
-    def _enter(self, envs: int) -> list[LearningBlock]:
+    def _enter(self, envs: int) -> None:
         """Move into every learning block's graph state its agent's statistics (in the masked
         layout) and parameters, its fit counters and its stream's seeds and counters; its
         masked agent (:func:`~hcgl_torch.engine.agents.masked_agent`) is ``block._masked``
-        for the call. Returns the blocks entered."""
-        entered = []
+        for the call."""
         for b in self.graph.learning_blocks:
             steps = min(b.horizon, int(env_attribute(self.env, "horizon", b.horizon)))
             trigger = b.episodes_per_fit if b.episodes_per_fit is not None else b.steps_per_fit
@@ -195,17 +191,15 @@ class MaskedEngine(MaskedCycle):
                 st[k] = getattr(b, k).clone()
             st["nan"] = torch.zeros((), dtype=torch.bool)
             b.__dict__["_masked"] = agent
-            entered.append(b)
         for s in self._selectors():
             self.state["blocks"][s.name]["bad_index"] = torch.zeros((), dtype=torch.bool)
-        return entered
 
     def _selectors(self) -> list[Selector]:
         return [b for b in self.graph.all_blocks if isinstance(b, Selector)]
 
-    def _exit(self, S: dict, entered: list[LearningBlock]) -> None:
+    def _exit(self, S: dict) -> None:
         """Hand the state back to the blocks, agents and env (also after an error)."""
-        for b in entered:
+        for b in self.graph.learning_blocks:
             st = S["graph"]["blocks"][b.name]
             b.__dict__.pop("_masked").exit(st.pop("agent"))
             b._rng.counter = st.pop("rng")
@@ -254,3 +248,116 @@ class MaskedEngine(MaskedCycle):
         if bad_action:
             writer = graph._writer[graph.action_key].name
             raise GraphError(f"block '{writer}' wrote a non-finite (NaN/inf) action to '{key_str(graph.action_key)}'")
+
+    # ------------------------------------------------------------------ the traced cycle
+    def _masked_cycle(self, S: dict) -> Tensor:
+        """One control cycle of every element (updates ``S`` in place): step the env with the
+        current action, the graph pass, the episode bookkeeping, the partial reset of the
+        elements that start an episode and the reset pass on them. Returns the flags
+        ``[all runs done, non-finite action, agent or selector problem, some run's phase ended]``."""
+        env, graph, batch = self.env, self.graph, self._batch
+        run = S["run"]
+        es, out = env.pure_step(S["env"], S["action"])
+        frame = Frame(batch)
+        for k, v in out.items():
+            frame[(k,)] = v
+        playing = run["playing"]
+        live = playing.reshape(batch)
+        done = out["done"].reshape(batch)
+        no = torch.zeros(batch, dtype=torch.bool)
+        graph._pass_body(frame, S["graph"], no, done, live, any_first=False, all_live=False, reset_only=False,
+                         masked=True, learning=run["learning"] if self._multi_phase else None)
+        bad = ~torch.isfinite(frame[graph.action_key]).all() if graph.check_finite else no.any()
+        hook = self._hook
+        reset = advance(run, done, out["reward"].reshape(batch), gamma=self.gamma, rounds=self.rounds,
+                        learning=run["learning"], moves=self._multi_phase,
+                        drop=lambda runs: self._drop(S["graph"]["blocks"], runs),
+                        ended_hook=None if hook is None else lambda: hook(S["hook"], run, S["graph"]["blocks"]))
+        reset = reset.reshape(batch)
+        # the elements that start an episode: partial reset, then the reset pass on them; on
+        # cycles where none does (most of them while episodes are long) both are skipped
+        # the agents' fit buffers stay out: the reset pass neither reads nor writes them, and
+        # both torch.cond branches would copy them every cycle
+        graph_state, buffers = self._without_buffers(S["graph"])
+        part = {"graph": graph_state, "env": es, "action": frame[graph.action_key]}
+        if not self.skip_idle_resets:
+            part = self._reset_part(part, reset)
+        elif torch.compiler.is_compiling():
+            # torch.export (the AOT path): dense operands and outputs, AOTInductor's cond mixed
+            # up a permuted view's layout; dynamo refuses the operands that copy makes alias
+            if torch.compiler.is_dynamo_compiling():  # dense outputs: a held view (a latched observation)
+                part = torch.cond(reset.any(), self._dense_reset_part, _dense_copy_of, (part, reset))
+            else:
+                part = traced_cond(reset.any(), self._dense_reset_part, _copy_of, (_dense(part), reset))
+        elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
+            part = self._reset_part(part, reset)
+        for name, (order, held) in buffers.items():  # in their places: the state's structure is fixed
+            st = part["graph"]["blocks"][name]
+            st["agent"] = {k: held[k] if k in held else st["agent"][k] for k in order}
+        S.update(part)
+        broken = no.any()
+        for b in graph.learning_blocks:
+            st = S["graph"]["blocks"][b.name]
+            broken = broken | st["nan"] | st["agent"]["overflow"]
+        for s in self._selectors():
+            broken = broken | S["graph"]["blocks"][s.name]["bad_index"]
+        return torch.stack([~run["playing"].any(), bad, broken, run["moved"].any()])
+
+    def _without_buffers(self, graph_state: dict) -> tuple[dict, dict[str, tuple[list, dict[str, Tensor]]]]:
+        """``graph_state`` without the learning blocks' agent buffers
+        (:meth:`~hcgl_torch.engine.agents.MaskedAgent.buffers`; new dicts on their path, the
+        others shared) and, by block name, the agent state's key order and those buffers."""
+        out = dict(graph_state)
+        blocks = out["blocks"] = dict(out["blocks"])
+        held: dict[str, tuple[list, dict[str, Tensor]]] = {}
+        for b in self.graph.learning_blocks:
+            st = blocks[b.name] = dict(blocks[b.name])
+            agent = st["agent"] = dict(st["agent"])
+            held[b.name] = (list(agent), {k: agent.pop(k) for k in b._masked.buffers() if k in agent})
+        return out, held
+
+    def _reset_part(self, part: dict, reset: Tensor, branch: bool = False) -> dict:
+        """The partial reset of the ``reset`` elements and the reset pass on them, as a pure
+        function of ``part`` (graph state, env state, action). ``branch``: a branch of
+        ``torch.cond``, whose outputs must be new tensors, distinct from each other, and
+        contiguous as the other branch's are."""
+        inputs = [v for _, _, v in tensor_leaves(part)] if branch else []
+        part = _copy_of(part, None, clone=False)
+        es, out0 = self.env.pure_reset(part["env"], reset)
+        frame0 = Frame(self._batch)
+        for k, v in out0.items():
+            frame0[(k,)] = v
+        no = torch.zeros_like(reset)
+        self.graph._pass_body(frame0, part["graph"], reset, no, reset, any_first=True, all_live=False, reset_only=True,
+                              masked=True)
+        part["env"], part["action"] = es, frame0[self.graph.action_key]
+        if branch:
+            seen = list(inputs)
+            for d, k, v in tensor_leaves(part):
+                v = d[k] = v.contiguous()  # the other branch clones its dense operands
+                if any(v is w for w in seen):
+                    v = d[k] = v.clone()
+                seen.append(v)
+        return part
+
+    def _dense_reset_part(self, part: dict, reset: Tensor) -> dict:
+        """:meth:`_reset_part` as a branch of ``torch.cond`` (both compiled paths)."""
+        return self._reset_part(part, reset, branch=True)
+
+
+def _dense(d: dict) -> dict:
+    """A nested dict of tensors with its non-contiguous tensors replaced by contiguous copies."""
+    return {k: _dense(v) if isinstance(v, dict) else v.contiguous() for k, v in d.items()}
+
+
+def _dense_copy_of(d: dict, reset: Tensor | None = None) -> dict:
+    """A copy of a nested dict of tensors as new contiguous tensors (the other branch's layout)."""
+    return {k: _dense_copy_of(v) if isinstance(v, dict) else v.clone(memory_format=torch.contiguous_format)
+            for k, v in d.items()}
+
+
+def _copy_of(d: dict, reset: Tensor | None = None, clone: bool = True) -> dict:
+    """A copy of a nested dict of tensors: new dicts, and new tensors if ``clone`` (a branch of
+    ``torch.cond`` may not return its inputs)."""
+    return {k: _copy_of(v, None, clone) if isinstance(v, dict) else (v.clone() if clone else v)
+            for k, v in d.items()}
