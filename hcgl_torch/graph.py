@@ -43,14 +43,6 @@ def _all_blocks(blocks: Iterable[Block]) -> list[Block]:
     return out
 
 
-def _writes(block: Block) -> list[tuple[str, ...]]:
-    keys = list(block.outputs)
-    if isinstance(block, Selector):
-        for inner in _all_blocks(block.inner_blocks):
-            keys.extend(inner.outputs)
-    return keys
-
-
 def _env_keys(env) -> list[tuple[str, ...]]:
     if env is None:
         return [as_key(OBSERVATION), as_key(REWARD), *(as_key(k) for k in DONE_KEYS)]
@@ -166,7 +158,7 @@ class ControlGraph(TensorDictSequential):
         self._writer = writer
 
     def _topological_order(self, blocks: list[Block]) -> list[Block]:
-        writes = {b.name: _writes(b) for b in blocks}
+        writes = {b.name: [k for x in _all_blocks([b]) for k in x.outputs] for b in blocks}  # a selector's chains' too
         deps: dict[str, dict[str, list[str]]] = {b.name: {} for b in blocks}
         for b in blocks:
             reads = b.read_keys
@@ -226,8 +218,7 @@ class ControlGraph(TensorDictSequential):
         ``first`` = episode start (reset semantics), ``last`` = the env episode ended this
         cycle, ``live`` = the element takes part (elsewhere every block holds). Block outputs
         and the graph state (under ``"hcgl"``) are written into ``td``."""
-        frame, states, prev = frame_state_from_td(td)
-        state = {"blocks": states, "prev_alarms": prev, "last_action": states.pop("__last_action__", None)}
+        frame, state = frame_state_from_td(td)
         self.run_pass(frame, state, first, last, live, any_first=True, all_live=False)
         write_back(td, frame, state, [k for b in self.all_blocks for k in b.outputs])
         return td
@@ -279,8 +270,7 @@ class ControlGraph(TensorDictSequential):
         if learning is None:
             learning = self.learning
         learning = learning if self.learning_blocks else False
-        p = Pass(frame, state["blocks"], prev, learning, any_first=any_first, all_live=all_live, reset_only=reset_only,
-                 masked=masked)
+        p = Pass(frame, state["blocks"], prev, learning, reset_only=reset_only, masked=masked)
         for block in self.blocks:
             block.run(p, first, last, live, any_first=any_first, all_live=all_live)
         for k in self.alarm_keys:
@@ -367,23 +357,22 @@ class ControlGraph(TensorDictSequential):
 
 
 # ---------------------------------------------------------------------- tensordict bridge
-def frame_state_from_td(td: TensorDictBase) -> tuple[Frame, dict, dict]:
+def frame_state_from_td(td: TensorDictBase) -> tuple[Frame, dict]:
     """Split a tensordict into a :class:`Frame` (its data) and the graph state it carries
-    (block states by name, previous alarms; the last action under ``"__last_action__"``)."""
+    (:meth:`ControlGraph.new_state`'s layout: block states by name, previous alarms, the last
+    action)."""
     frame = Frame.from_tensordict(td)
-    states: dict = {}
-    prev: dict = {}
+    state = {"blocks": {}, "prev_alarms": {}, "last_action": None}
     st = td.get(STATE, None)
     if st is not None:
         raw = st.to_dict()
         for name, bstate in raw.get("blocks", {}).items():
             if "held" in bstate:
                 bstate["held"] = {tuple(k.split(".")): v for k, v in bstate["held"].items()}
-            states[name] = bstate
-        prev = {tuple(k.split(".")): v for k, v in raw.get("prev_alarms", {}).items()}
-        if "last_action" in raw:
-            states["__last_action__"] = raw["last_action"]
-    return frame, states, prev
+            state["blocks"][name] = bstate
+        state["prev_alarms"] = {tuple(k.split(".")): v for k, v in raw.get("prev_alarms", {}).items()}
+        state["last_action"] = raw.get("last_action")
+    return frame, state
 
 
 def write_back(td: TensorDictBase, frame: Frame, state: dict, out_keys: list[tuple[str, ...]]) -> None:

@@ -38,10 +38,9 @@ class Pass:
     """What one graph pass shares between blocks.
 
     ``states``: block name -> state dict; ``prev_alarms``: alarm key -> bool ``[*batch]``
-    of the previous cycle; ``any_first`` / ``all_live``: Python-level facts about the masks
-    that let blocks skip work (no host sync needed); ``reset_only``: every live element is
-    at episode start (the runner's reset pass), so no transition can be stored; ``masked``:
-    the masked engine's pass (learning blocks compute every element, without host syncs).
+    of the previous cycle; ``reset_only``: every live element is at episode start (the
+    runner's reset pass), so no transition can be stored; ``masked``: the masked engine's
+    pass (learning blocks compute every element, without host syncs).
     """
 
     frame: Frame
@@ -49,8 +48,6 @@ class Pass:
     prev_alarms: dict[tuple[str, ...], Tensor]
     learning: bool | Tensor
     _: KW_ONLY
-    any_first: bool = True
-    all_live: bool = False
     reset_only: bool = False
     masked: bool = False
 
@@ -236,14 +233,13 @@ class Block(TensorDictModuleBase):
         """Evaluate this block alone on a tensordict carrying the runner's flags and state."""
         from hcgl_torch.graph import frame_state_from_td, write_back
 
-        frame, states, prev = frame_state_from_td(td)
-        last_action = states.pop("__last_action__", None)
+        frame, state = frame_state_from_td(td)
         for k in self.alarm_keys + self.reset_keys:
-            prev.setdefault(k, torch.zeros(td.batch_size, dtype=torch.bool, device=td.device))
-        p = Pass(frame, states, prev, learning=False)
+            state["prev_alarms"].setdefault(k, torch.zeros(td.batch_size, dtype=torch.bool, device=td.device))
+        p = Pass(frame, state["blocks"], state["prev_alarms"], learning=False)
         live = td.get(LIVE)
         self.run(p, td.get(FIRST) & live, td.get(LAST), live, any_first=True, all_live=False)
-        write_back(td, frame, {"blocks": states, "prev_alarms": prev, "last_action": last_action}, self.outputs)
+        write_back(td, frame, state, self.outputs)
         return td
 
 
