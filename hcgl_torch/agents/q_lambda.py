@@ -256,8 +256,7 @@ class QLambda(StateAgent):
         m = self._fitting(st, run_mask)
         n = m.sum(1)
         if self.layout.fixed:
-            q, td = _fit_rows(lambda rows, valid: self._update_rows(st, rows, valid), m.reshape(-1),
-                              self.runs, st["q"], n.dtype)
+            q, td = _fit_rows(lambda rows, valid: self._update_rows(st, rows, valid), m.reshape(-1))
         else:
             rows = m.reshape(-1).nonzero().squeeze(-1)  # elements holding a transition
             q, td = self._update_rows(st, rows, None)
@@ -333,27 +332,27 @@ class QLambda(StateAgent):
         return info
 
 
-def _fit_rows(update, m: Tensor, runs: int, q: Tensor, count_dtype: torch.dtype) -> tuple[Tensor, Tensor]:  # noqa: ANN001
+def _fit_rows(update, m: Tensor) -> tuple[Tensor, Tensor]:  # noqa: ANN001
     """``update(rows, valid)`` on the fitting elements ``m [n]`` only: at most :data:`FEW_ROWS`,
     at most :data:`MORE_ROWS` or all of them (a fixed-size gather each; the filler rows do not
     count). Eagerly a host branch, compiled a cond."""
     n = m.numel()
 
     def gather(k: int):  # noqa: ANN202
-        def branch(m: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+        def branch(m: Tensor) -> tuple[Tensor, Tensor]:
             pick, rows = pick_rows(m, k, n)
             new_q, td = update(rows, pick < n)
             return new_q.contiguous(), td.contiguous()
         return branch
 
-    def every(m: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+    def every(m: Tensor) -> tuple[Tensor, Tensor]:
         new_q, td = update(torch.arange(n), m)
         return new_q.contiguous(), td.contiguous()
 
     few, more = (gather(min(k, n)) for k in (FEW_ROWS, MORE_ROWS))
     count = m.sum()
 
-    def many(m: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
-        return run_if(count > MORE_ROWS, every, more, (m, q))
+    def many(m: Tensor) -> tuple[Tensor, Tensor]:
+        return run_if(count > MORE_ROWS, every, more, (m,))
 
-    return run_if(count > FEW_ROWS, many, few, (m, q))
+    return run_if(count > FEW_ROWS, many, few, (m,))
