@@ -224,12 +224,13 @@ class Runner(MaskedEngine):
         td = self._begin_call(phases[0].learning)
         batch = td.batch_size
         ones = torch.ones(batch, dtype=torch.bool, device=td.device)
+        no = ~ones
         run = start_runs(plan, self.runs, batch, td.device)
         phase, out = self._start_sums(phases)
         all_live = bool(run["playing"].all())
         live = ones if all_live else run["playing"].reshape(batch)
         while True:
-            td, frame = self._cycle(td, live, all_live)
+            td, frame = self._cycle(td, live, all_live, no=no)
             self.total_cycles += 1
             if callback is not None:
                 cycle_td = frame.to_tensordict()
@@ -335,12 +336,14 @@ class Runner(MaskedEngine):
         td.set(graph.action_key, frame[graph.action_key])
         return td
 
-    def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool) -> tuple[TensorDictBase, Frame]:
-        """Step the env with the current action, then run the graph pass on what it returned."""
+    def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool, no: Tensor | None = None
+               ) -> tuple[TensorDictBase, Frame]:
+        """Step the env with the current action, then run the graph pass on what it returned
+        (``no``: an all-False batch mask, the pass's ``first``, made once by the caller)."""
         nxt = self.env.fast_step(td) if self.fast_env else self.env.step(td).get("next")
         frame = Frame.from_tensordict(nxt)
         done = frame[DONE].reshape(nxt.batch_size)
-        self.graph.run_pass(frame, self.state, first=torch.zeros_like(live), last=done, live=live,
+        self.graph.run_pass(frame, self.state, first=torch.zeros_like(live) if no is None else no, last=done, live=live,
                             any_first=False, all_live=all_live)
         nxt.set(self.graph.action_key, frame[self.graph.action_key])
         return nxt, frame
