@@ -32,7 +32,7 @@ import ship_steering_small as small  # noqa: E402
 
 from envs import ShipSteering  # noqa: E402
 from hcgl_torch.agents.state import START_DRAWS  # noqa: E402
-from hcgl_torch.engine import engine  # noqa: E402
+from hcgl_torch.engine import masked_path  # noqa: E402
 from hcgl_torch.runner import Runner  # noqa: E402
 
 
@@ -45,7 +45,7 @@ def main() -> None:
     p.add_argument("--default-malloc", action="store_true", help="without keep_freed_memory")
     args = p.parse_args()
     if args.default_malloc:
-        engine.keep_freed_memory = lambda: False
+        masked_path.keep_freed_memory = lambda: False
     torch.set_num_threads(1)
     R, E = args.batch
     env = ShipSteering(small=True, batch_size=[R, E], seed=50)
