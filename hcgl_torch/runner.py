@@ -229,6 +229,10 @@ class Runner(MaskedEngine):
         phase, out = self._start_sums(phases)
         all_live = bool(run["playing"].all())
         live = ones if all_live else run["playing"].reshape(batch)
+
+        def drop(runs: Tensor) -> None:
+            self._drop(self.state["blocks"], runs)
+
         while True:
             td, frame = self._cycle(td, live, all_live, no=no)
             self.total_cycles += 1
@@ -238,8 +242,8 @@ class Runner(MaskedEngine):
                 cycle_td.set(LEARNING, run["learning"])
                 callback(cycle_td)
             start = advance(run, frame[DONE].reshape(batch), frame[REWARD_KEY].reshape(batch), gamma=self.gamma,
-                            rounds=self.rounds, learning=self.graph.learning,
-                            drop=lambda runs: self._drop(self.state["blocks"], runs), all_live=all_live, host=True)
+                            rounds=self.rounds, learning=self.graph.learning, drop=drop, all_live=all_live,
+                            host=True)
             if start is not None:
                 if bool(run["moved"].any()):
                     phase = self._moved_on(run, phase, out, plan, on_start, on_end, self.state["blocks"])

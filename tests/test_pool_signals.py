@@ -13,7 +13,7 @@ from pathlib import Path
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 
 SLEEPY = '''
-import os, sys, time
+import os, time
 def main(argv):
     open(argv[0], "w").write(str(os.getpid()))
     time.sleep(300)
