@@ -210,8 +210,12 @@ class BatchedTorchRLAgent(TorchRLAgent):
             noise = noise * (self.exploration_noise * self.half_range)
         td = TensorDict(observation=x, noise=noise, batch_size=[r_, e])
         with torch.no_grad(), set_exploration_type(mode):
-            if self.algo == "SAC":  # the actor's draw without the log-probability it would also score
-                dist = self.nets.policy.get_dist(td)
+            fused = self.nets.loss.fused_actor if self.algo == "SAC" else None
+            if fused is not None and explore:  # the actor's draw without the log-probability it would also score
+                out = fused.draw(td, self.nets.loss.actor_network_params, score=False)[0]
+            elif self.algo == "SAC":
+                dist = self.nets.policy.get_dist(td) if fused is None else fused.dist(
+                    td, self.nets.loss.actor_network_params)
                 out = dist.sample() if explore else dist.deterministic_sample
             else:
                 out = self.nets.policy(td)["action"]

@@ -34,6 +34,7 @@ from torchrl.objectives import ClipPPOLoss, DQNLoss, SACLoss, TD3Loss, ValueEsti
 from torchrl.objectives.sac import compute_rsample_log_prob
 
 from hcgl_torch.agents.torchrl_batched_nets import BoundedNoisyAction, NoiseTanhNormal, init_run_linears, run_mlp
+from hcgl_torch.agents.torchrl_fused import FusedTanhNormalActor, fused_q_ensemble
 from hcgl_torch.rng import RunRNG
 
 #: the two Q-nets are evaluated one after the other (TorchRL's ``deactivate_vmap``), not vmapped:
@@ -44,17 +45,46 @@ NO_VMAP = {"deactivate_vmap": True}
 
 class RunSACLoss(SACLoss):
     """``SACLoss`` (version 2, no value network) with one entropy coefficient per run:
-    ``log_alpha`` ``[R, 1]`` against losses ``[R, B]``."""
+    ``log_alpha`` ``[R, 1]`` against losses ``[R, B]``. Its run-stacked networks are evaluated
+    by :mod:`~hcgl_torch.agents.torchrl_fused` where they have the structure :func:`build_sac`
+    gives them (same numbers as TorchRL's module calls, without their dispatch)."""
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        super().__init__(*args, **kwargs)
+        self.fused_actor = FusedTanhNormalActor.of(self.actor_network)
+
+    def _make_vmap(self) -> None:
+        super()._make_vmap()
+        fused = fused_q_ensemble(self.qvalue_network, self.deactivate_vmap, stacked_input=False)
+        if fused is not None:
+            self._vmap_qnetworkN0 = fused
+
+    def actor_draw(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """The actor's reparameterised draw on ``tensordict`` (its ``noise``) and its log-probability."""
+        if self.fused_actor is not None:
+            return self.fused_actor.draw(tensordict, self.actor_network_params)
+        with set_exploration_type(ExplorationType.RANDOM), self.actor_network_params.to_module(
+            self.actor_network, preserve_module_state=False
+        ):
+            return compute_rsample_log_prob(self.actor_network.get_dist(tensordict))
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
+        # SACLoss.actor_loss with the actor drawn by actor_draw (no priority weights:
+        # the replay is uniform); its reduction is "none"
+        a_reparm, log_prob = self.actor_draw(tensordict)
+        td_q = tensordict.select(*self.qvalue_network.in_keys, strict=False)
+        td_q.set(self.tensor_keys.action, a_reparm)
+        td_q = self._vmap_qnetworkN0(td_q, self._cached_detached_qvalue_params)
+        min_q_logprob = td_q.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
+        loss_actor = self._reduce_loss(self._alpha * log_prob - min_q_logprob, tensordict=tensordict)
+        return loss_actor, {"log_prob": log_prob.detach()}
 
     def _compute_target_v2(self, tensordict: TensorDictBase) -> Tensor:
         tensordict = tensordict.clone(False)
         with torch.no_grad():
-            with set_exploration_type(ExplorationType.RANDOM), self.actor_network_params.to_module(
-                self.actor_network, preserve_module_state=False
-            ):
-                next_td = tensordict.get("next").copy()
-                next_action, next_log_prob = compute_rsample_log_prob(self.actor_network.get_dist(next_td))
-                next_td.set(self.tensor_keys.action, next_action)
+            next_td = tensordict.get("next").copy()
+            next_action, next_log_prob = self.actor_draw(next_td)
+            next_td.set(self.tensor_keys.action, next_action)
             q = self._vmap_qnetworkN0(next_td, self.target_qvalue_network_params).get(
                 self.tensor_keys.state_action_value
             )  # [num_q, R, B, 1]
