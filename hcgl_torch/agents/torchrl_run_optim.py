@@ -47,6 +47,7 @@ class RunAdam:
     def step(self, masks: dict[str, Tensor]) -> None:
         """One Adam step of the runs in ``masks[group]`` (bool ``[R]``) for each group."""
         b1, b2 = self.betas
+        every_run: list = []  # the groups every run of which steps: one _step_all for all of them
         for g, ps in self.groups.items():
             mask = masks[g]
             if not bool(mask.any()):
@@ -59,7 +60,7 @@ class RunAdam:
             bc2_sqrt = (1.0 - b2**safe).sqrt().to(torch.float32)
             live = [(p, dim, m, v) for (p, dim), (m, v) in zip(ps, self.moments[g]) if p.grad is not None]
             if every:
-                self._step_all(live, step_size, bc2_sqrt)
+                every_run += [(p, m, v, run_view(step_size, p, d), run_view(bc2_sqrt, p, d)) for p, d, m, v in live]
                 continue
             for p, dim, m, v in live:
                 grad = p.grad
@@ -72,23 +73,27 @@ class RunAdam:
                 m.copy_(torch.where(keep, new_m, m))
                 v.copy_(torch.where(keep, new_v, v))
                 p.copy_(torch.where(keep, new_p, p))
+        self._step_all(every_run)
 
-    def _step_all(self, live: list, step_size: Tensor, bc2_sqrt: Tensor) -> None:
-        """The same update for every run at once, with ``torch._foreach_*`` (what
-        ``torch.optim.Adam(foreach=True)`` uses): a few kernels per group instead of several per tensor."""
+    def _step_all(self, live: list) -> None:
+        """The same update for every run of ``live`` (``(param, exp_avg, exp_avg_sq, step size,
+        sqrt of the second bias correction)``, the last two shaped to the parameter) at once,
+        with ``torch._foreach_*`` (what ``torch.optim.Adam(foreach=True)`` uses; on the CPU each
+        is the per-tensor op, so the numbers do not depend on how the tensors are grouped): a
+        few calls for all the groups instead of several per tensor."""
         if not live:
             return
         b1, b2 = self.betas
-        params, ms, vs = [x[0] for x in live], [x[2] for x in live], [x[3] for x in live]
+        params, ms, vs, step_sizes, bc2s = (list(x) for x in zip(*live))
         grads = [p.grad for p in params]
         torch._foreach_lerp_(ms, grads, 1.0 - b1)
         torch._foreach_mul_(vs, b2)
         torch._foreach_addcmul_(vs, grads, grads, value=1.0 - b2)
         denom = torch._foreach_sqrt(vs)
-        torch._foreach_div_(denom, [run_view(bc2_sqrt, p, d) for p, d, _, _ in live])
+        torch._foreach_div_(denom, bc2s)
         torch._foreach_add_(denom, self.eps)
         update = torch._foreach_div(ms, denom)
-        torch._foreach_mul_(update, [run_view(step_size, p, d) for p, d, _, _ in live])
+        torch._foreach_mul_(update, step_sizes)
         torch._foreach_sub_(params, update)
 
     def state_dict(self) -> dict:
