@@ -244,6 +244,24 @@ def test_run_replay_rings_per_run_and_saves_the_used_slots():
     assert set(rows["reward"][1].tolist()) <= {1.0, 3.0, 3.5}
 
 
+@pytest.mark.parametrize("discrete", [False, True])
+def test_run_replay_extend_of_every_element_is_element_by_element(discrete):  # noqa: ANN001
+    """An extend in which every element stores (its shortcut) writes what storing the
+    elements one at a time does, wrapping the ring within one call included."""
+    whole, one_by_one = (RunReplay(2, capacity=5, obs_dim=2, action_dim=1, discrete=discrete) for _ in range(2))
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        t = {"observation": torch.randn(2, 3, 2, generator=g), "next_observation": torch.randn(2, 3, 2, generator=g),
+             "action": torch.randint(0, 3, (2, 3, 1), generator=g).float(), "reward": torch.randn(2, 3, generator=g),
+             "absorbing": torch.rand(2, 3, generator=g) < 0.5, "last": torch.rand(2, 3, generator=g) < 0.5,
+             "duration": torch.randint(1, 4, (2, 3), generator=g)}
+        whole.extend(t, torch.ones(2, 3, dtype=torch.bool))
+        for e in range(3):
+            one_by_one.extend(t, torch.arange(3).expand(2, 3) == e)
+    assert whole.size.tolist() == [5, 5] and whole.cursor.tolist() == one_by_one.cursor.tolist() == [4, 4]
+    assert all(torch.equal(whole.data[k], one_by_one.data[k]) for k in whole.data)
+
+
 def test_fit_diagnostics_reach_tensorboard_under_the_block_name(tmp_path):
     """fit() returns [R] tensors; the block logs their mean over runs and fits per epoch as
     ``<block>/fit/<name>``: losses, SAC's alpha and entropy, DQN's epsilon."""

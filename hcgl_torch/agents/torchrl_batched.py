@@ -288,19 +288,21 @@ class BatchedTorchRLAgent(TorchRLAgent):
             steps = torch.full_like(steps, self.gradient_steps)
         steps = torch.where(ready, steps, 0)
         self.since_fit = self.since_fit.masked_fill(fitting, 0)
-        sums: dict[str, Tensor] = {}
+        keys, sums = (), None  # the diagnostics' names and their per-run sums [K, R]
         for k in range(int(steps.max()) if self.runs else 0):
             active = steps > k
-            for key, v in self._update(active, self.n_updates + k + 1).items():
-                sums[key] = sums.get(key, torch.zeros(self.runs, dtype=torch.float64)) + torch.where(active, v, 0.0)
+            keys, v = self._update(active, self.n_updates + k + 1)
+            sums = (torch.zeros_like(v) if sums is None else sums) + torch.where(active, v, 0.0)
         self.n_updates = self.n_updates + steps
-        out = {key: torch.where(steps > 0, v / steps.clamp(min=1), float("nan")).float() for key, v in sums.items()}
+        out = {} if sums is None else dict(zip(keys, torch.where(
+            steps > 0, sums / steps.clamp(min=1), float("nan")).float().unbind(0)))
         if self.algo == "DQN":
             out["epsilon"] = torch.where(fitting, self.epsilon(), float("nan")).float()
         return out
 
-    def _update(self, active: Tensor, update_index: Tensor) -> dict[str, Tensor]:
-        """One gradient step of the runs in ``active``; their per-run diagnostics ``[R]``.
+    def _update(self, active: Tensor, update_index: Tensor) -> tuple[tuple[str, ...], Tensor]:
+        """One gradient step of the runs in ``active``; the names of its diagnostics and their
+        per-run values (float64 ``[K, R]``).
 
         Every run's random numbers are drawn for all R (only the active runs' streams move);
         when only k < R runs are active, the step is computed on a copy of those runs'
@@ -326,24 +328,25 @@ class BatchedTorchRLAgent(TorchRLAgent):
             noise = {k: v.to(dev)[rows] for k, v in noise.items()}
         for key, v in noise.items():
             batch.set(key, v.to(dev))
-        out = self._step(nets, optim, batch, update_index.to(dev), mask)
+        keys, out = self._step(nets, optim, batch, update_index.to(dev), mask)
         if rows is None:
-            return out
+            return keys, out
         self.subsets.leave(self.nets, self.optim, rows)
-        rows = rows.cpu()
-        return {k: torch.zeros(r_, dtype=v.dtype).index_copy_(0, rows, v) for k, v in out.items()}
+        return keys, torch.zeros(len(keys), r_, dtype=out.dtype).index_copy_(1, rows.cpu(), out)
 
     def _step(self, nets: RunLosses, optim: RunAdam, batch: TensorDict, update_index: Tensor,
-              mask: Tensor) -> dict[str, Tensor]:
+              mask: Tensor) -> tuple[tuple[str, ...], Tensor]:
         """One gradient step of the runs in ``mask`` ``[k]`` of ``nets`` (``batch`` ``[k, B]``
-        with its noise set); the per-run diagnostics ``[k]`` (garbage where not ``mask``)."""
+        with its noise set); the names of the per-run diagnostics and their values (float64
+        ``[K, k]``, garbage where not ``mask``)."""
         optim.zero_grad()
         total, per_run, masks, diag = step_losses(self.algo, nets.loss, batch, update_index, self.policy_delay, mask)
         total.backward()
         optim.step(masks)
         for group, pairs in nets.targets.items():
             soft_update(pairs, self.tau, masks[group])
-        return {k: v.detach().to(torch.float64).cpu() for k, v in {**per_run, **diag}.items()}
+        values = {**per_run, **diag}
+        return tuple(values), torch.stack([v.detach() for v in values.values()]).to(torch.float64).cpu()
 
     # ------------------------------------------------------------------ state
     def _all_params(self) -> list[tuple[Tensor, int]]:

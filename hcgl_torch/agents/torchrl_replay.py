@@ -51,6 +51,7 @@ class RunReplay:
         self.cursor = torch.zeros(self.runs, dtype=torch.int64, device=self.device)
         self.size = torch.zeros(self.runs, dtype=torch.int64, device=self.device)
         self.data: dict[str, Tensor] = self._empty(0)
+        self._rows: tuple[Tensor, Tensor] | None = None
 
     def _empty(self, n: int) -> dict[str, Tensor]:
         r, d = self.runs, self.device
@@ -82,25 +83,41 @@ class RunReplay:
         """Append the elements in ``mask`` ``[R, E]`` of ``transition`` (``[R, E, ...]`` entries
         named as :data:`FIELDS`; ``duration`` may be missing: 1), each run in element order."""
         mask = mask.to(device=self.device, dtype=torch.bool)
-        counts = mask.sum(1)
-        if not bool(counts.any()):
+        every = bool(mask.all())  # the common case (every element stores): no gather of the rows
+        counts = torch.full((self.runs,), mask.shape[1], dtype=torch.int64, device=self.device) if every \
+            else mask.sum(1)
+        if not (every or bool(counts.any())):
             return
         self._grow(int((self.size + counts).max()))
         # slot of the k-th stored element of run r: cursor[r] + k (mod capacity)
-        order = mask.to(torch.int64).cumsum(1) - 1
-        runs, elems = mask.nonzero(as_tuple=True)
-        slots = (self.cursor[runs] + order[runs, elems]) % self.capacity
+        if every:
+            runs, elems = self._all_rows(mask.shape[1])
+            slots = (self.cursor[:, None] + elems) % self.capacity
+        else:
+            order = mask.to(torch.int64).cumsum(1) - 1
+            runs, elems = mask.nonzero(as_tuple=True)
+            slots = (self.cursor[runs] + order[runs, elems]) % self.capacity
         for k in FIELDS:
             v = transition.get(k, None) if k == "duration" else transition[k]
             if v is None:
                 v = torch.ones(mask.shape, dtype=torch.int64)
-            v = v.to(self.device)[runs, elems]
+            v = v.to(self.device)
+            if not every:
+                v = v[runs, elems]
             if k == "action" and self.discrete:
                 v = v.round()
             store = self.data[k]
-            store[runs, slots] = v.reshape(store[runs, slots].shape).to(store.dtype)
+            store[runs, slots] = v.reshape(*slots.shape, *store.shape[2:]).to(store.dtype)
         self.cursor = (self.cursor + counts) % self.capacity
         self.size = torch.minimum(self.size + counts, torch.full_like(self.size, self.capacity))
+
+    def _all_rows(self, envs: int) -> tuple[Tensor, Tensor]:
+        """``(run index [R, 1], element index [1, E])``: the rows of an extend where every element stores."""
+        rows = self._rows
+        if rows is None or rows[1].shape[1] != envs:
+            rows = self._rows = (torch.arange(self.runs, device=self.device)[:, None],
+                                 torch.arange(envs, device=self.device)[None, :])
+        return rows
 
     def sample(self, batch_size: int, rng: RunRNG, active: Tensor | None = None) -> dict[str, Tensor]:
         """``batch_size`` uniform draws (with replacement) of each run's stored transitions:
