@@ -5,16 +5,19 @@ Every configuration learns ``--steps`` env steps per run with the same settings 
 ``recipes/pendulum.py --agent ...-sac`` (64-64 MLPs, lr 1e-3, batch 256, 100 warm-up steps, one
 gradient step per env step); only ``learn`` / ``runner.learn`` is timed (building the models
 is not). The configurations are measured in turn, ``--repeats`` times in rotated order (this
-VM's speed drifts between minutes), one torch thread. Each is timed by the wall clock and by
-the process's CPU time: with one thread the CPU seconds are the work done, which other jobs
-on a shared machine inflate far less than the wall clock (``--clock`` picks the one the
-rates and ratios use). The table shows each one's best and median time, env steps/s in total
-and per run, and the ratios the goals are about:
-each adapter at R = 1 against plain SB3 (goal <= 1.3x), and the TorchRL agent at R = 32
-against 32 plain SB3 runs one after another (their time estimated as 32 x one run's; goal
->= 10x the total steps/s).
+VM's speed drifts between minutes), one torch thread; with ``--chunk N`` each repeat builds
+every configuration and lets them learn N episodes each in turn until all are done, so that
+the load of other jobs, which on a busy shared machine drifts within seconds, falls on all of
+them alike (whole calls one after another then gave ratios 1.5x apart between repeats). Each
+is timed by the wall clock and by the process's CPU time: with one thread the CPU seconds are
+the work done, which other jobs on a shared machine inflate less than the wall clock
+(``--clock`` picks the one the rates and ratios use). The table shows each one's best and
+median time, env steps/s in total and per run, and the ratios the goals are about: each
+adapter at R = 1 against plain SB3 (goal <= 1.3x), and the TorchRL agent at R = 32 against 32
+plain SB3 runs one after another (their time estimated as 32 x one run's; goal >= 10x the
+total steps/s).
 
-    python benchmarks/deep_agents.py [--steps 2000] [--runs 1 8 32] [--repeats 2] [--clock cpu]
+    python benchmarks/deep_agents.py [--steps 2000] [--runs 1 8 32] [--repeats 2] [--clock cpu] [--chunk 1]
 
 ``--ship-small RUNS EPISODES`` times ship small H_GPOMDP_SAC's fits instead (its TorchRL SAC low
 level with 10 elements per run, whose runs fit unaligned: :func:`ship_small_fits`).
@@ -34,20 +37,26 @@ for path in (ROOT, ROOT / "recipes"):
         sys.path.insert(0, str(path))
 
 
+EPISODE_STEPS = 200  # Pendulum-v1's time limit
+
+
 def plain_sb3(steps: int, seed: int, hidden: tuple[int, ...]):  # noqa: ANN201
-    """A plain SB3 SAC on gymnasium Pendulum-v1 and the call that learns ``steps`` steps."""
+    """A plain SB3 SAC on gymnasium Pendulum-v1 (replay buffer for ``steps`` steps) and the
+    call that learns a number of episodes (continuing the same run on later calls)."""
     import gymnasium
     from stable_baselines3 import SAC
 
     model = SAC("MlpPolicy", gymnasium.make("Pendulum-v1"), learning_rate=1e-3, batch_size=256, learning_starts=100,
                 buffer_size=max(steps, 1000), gamma=0.99, tau=0.005, train_freq=1, gradient_steps=1,
                 policy_kwargs={"net_arch": list(hidden)}, seed=seed, device="cpu", verbose=0)
-    return lambda: model.learn(total_timesteps=steps)
+    # reset_num_timesteps=False: a later call continues the same run (its episode, its counts);
+    # the first call is learn(total_timesteps=...) from scratch either way
+    return lambda episodes: model.learn(total_timesteps=episodes * EPISODE_STEPS, reset_num_timesteps=False)
 
 
 def graph_agent(spec: str, runs: int, steps: int, seed: int, hidden: tuple[int, ...]):  # noqa: ANN201
-    """``recipes/pendulum.py``'s graph for ``spec`` over R = ``runs`` runs, and the call that
-    learns ``steps`` steps per run (whole episodes)."""
+    """``recipes/pendulum.py``'s graph for ``spec`` over R = ``runs`` runs that learn ``steps``
+    steps each, and the call that learns a number of episodes per run (``runner.learn``)."""
     import pendulum
 
     from envs.gym_runs import GymRunsEnv
@@ -56,7 +65,7 @@ def graph_agent(spec: str, runs: int, steps: int, seed: int, hidden: tuple[int, 
     env = GymRunsEnv("Pendulum-v1", runs=runs, envs=1, seed=seed)
     graph = pendulum.build_graph(env, spec, steps, hidden)
     runner = Runner(env, graph, seed=seed)
-    return lambda: runner.learn(max(1, steps // pendulum.EPISODE_STEPS))
+    return runner.learn
 
 
 def ship_small_fits(runs: int, episodes: int) -> None:
@@ -113,6 +122,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--hidden", type=int, nargs="+", default=[64, 64], help="hidden layer sizes")
     parser.add_argument("--clock", choices=["cpu", "wall"], default="cpu",
                         help="the time the rates and ratios use: the process's CPU time or the wall clock")
+    parser.add_argument("--chunk", type=int, default=0, metavar="EPISODES",
+                        help="interleave: build every configuration, then let each learn EPISODES episodes in "
+                             "turn until all are done (a run's work as in one call; other jobs' load then falls "
+                             "on all configurations alike); 0: one whole learn call after another")
     parser.add_argument("--skip", nargs="*", default=[], choices=["sb3", "sb3-sac", "torchrl-sac"],
                         help="configurations to leave out")
     parser.add_argument("--ship-small", type=int, nargs=2, metavar=("RUNS", "EPISODES"),
@@ -124,8 +137,10 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
         ship_small_fits(*args.ship_small)
         return
-    if args.steps < 200 or args.steps % 200:
+    if args.steps < EPISODE_STEPS or args.steps % EPISODE_STEPS:
         parser.error(f"--steps {args.steps}: expected a positive multiple of 200 (Pendulum's episodes)")
+    if args.chunk < 0:
+        parser.error(f"--chunk {args.chunk}: expected episodes >= 0")
 
     import torch
 
@@ -139,16 +154,24 @@ def main(argv: list[str] | None = None) -> None:
     configs = [c for c in configs if not any(c[0].startswith(skip[s]) for s in args.skip)]
     times: dict[str, list[float]] = {name: [] for name, _, _ in configs}
     walls: dict[str, list[float]] = {name: [] for name, _, _ in configs}
+    episodes = args.steps // EPISODE_STEPS
+    chunk = args.chunk or episodes
     for rep in range(args.repeats):
         order = configs[rep % len(configs):] + configs[:rep % len(configs)]
-        for name, _, make in order:
-            learn = make()
-            t0, c0 = time.perf_counter(), time.process_time()
-            learn()
-            walls[name].append(time.perf_counter() - t0)
-            times[name].append(time.process_time() - c0 if args.clock == "cpu" else walls[name][-1])
-            print(f"  repeat {rep + 1}: {name:22s} {walls[name][-1]:8.2f} s wall {times[name][-1]:8.2f} s "
-                  f"{args.clock}", file=sys.stderr, flush=True)
+        learners = [(name, make()) for name, _, make in order] if args.chunk else None
+        spent = {name: [0.0, 0.0] for name, _, _ in order}  # wall, cpu
+        for done in range(0, episodes, chunk):  # the configurations in turn, chunk episodes each
+            n = min(chunk, episodes - done)
+            for name, learn in learners or [(name, make()) for name, _, make in order]:
+                t0, c0 = time.perf_counter(), time.process_time()
+                learn(n)
+                spent[name][0] += time.perf_counter() - t0
+                spent[name][1] += time.process_time() - c0
+        for name, (wall, cpu) in spent.items():
+            walls[name].append(wall)
+            times[name].append(cpu if args.clock == "cpu" else wall)
+            print(f"  repeat {rep + 1}: {name:22s} {wall:8.2f} s wall {times[name][-1]:8.2f} s {args.clock}",
+                  file=sys.stderr, flush=True)
 
     print(f"SAC on Pendulum-v1, {args.steps} env steps per run, MLPs {'-'.join(map(str, hidden))}, "
           f"torch {torch.__version__}, {args.threads} thread(s), best and median of {args.repeats}; rates and "
@@ -161,8 +184,9 @@ def main(argv: list[str] | None = None) -> None:
         total = runs * args.steps / best
         if base is None:
             ratio = ""
-        elif runs == 1:
-            ratio = f"{best / base:.2f}x the time"
+        elif runs == 1:  # best against best, and the median of each repeat's own ratio
+            per_repeat = statistics.median(t / b for t, b in zip(times[name], times["plain SB3 learn"]))
+            ratio = f"{best / base:.2f}x the time (repeats: median {per_repeat:.2f}x)"
         else:  # against R plain runs one after another
             ratio = f"{total / (args.steps / base):.1f}x the steps/s of {runs} sequential"
         print(f"| {name} | {runs} | {best:.2f} | {med:.2f} | {min(walls[name]):.2f} | {total:,.0f} "
