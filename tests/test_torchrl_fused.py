@@ -1,4 +1,4 @@
-"""The fused network evaluators of the run-stacked SAC loss (:mod:`hcgl_torch.agents.torchrl_fused`)
+"""The fused network evaluators of the run-stacked SAC and TD3 losses (:mod:`hcgl_torch.agents.torchrl_fused`)
 give TorchRL's own numbers bitwise: the Q-ensemble against TorchRL's ensemble loop, the actor's
 draw and log-probability against ``actor.get_dist(td).rsample_and_log_prob()``, values and
 gradients, saturated tanh included; they follow parameters changed in place or loaded; a
@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.objectives.utils import _vmap_func
 
-from hcgl_torch.agents.torchrl_batched_losses import RunSACLoss, build_sac
+from hcgl_torch.agents.torchrl_batched_losses import RunSACLoss, build_sac, build_td3
 from hcgl_torch.agents.torchrl_fused import FusedQEnsemble, FusedTanhNormalActor, fused_q_ensemble, mlp_plan
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 
@@ -41,6 +41,9 @@ def _grads(out: torch.Tensor, inputs: list[torch.Tensor]) -> list[torch.Tensor]:
 def test_fused_q_ensemble_is_torchrls_loop_bitwise(runs):  # noqa: ANN001
     loss = _sac(runs).loss
     assert isinstance(loss._vmap_qnetworkN0, FusedQEnsemble)
+    td3 = build_td3(3, 2, np.full(2, -1.0), np.full(2, 1.0), hidden=(8,), runs=runs, device=torch.device("cpu"),
+                    rng=RunRNG(seeds_for_runs(0, runs)), gamma=0.9, loss_kwargs={})
+    assert isinstance(td3.loss._vmap_qvalue_network00, FusedQEnsemble)
     torchrl = _vmap_func(loss.qvalue_network, (None, 0), randomness=loss.vmap_randomness, pseudo_vmap=True)
     td = _batch(runs).select("observation", "action")
     action = td["action"].requires_grad_(True)
@@ -54,8 +57,9 @@ def test_fused_q_ensemble_is_torchrls_loop_bitwise(runs):  # noqa: ANN001
     fused00 = fused_q_ensemble(loss.qvalue_network, True, stacked_input=True)
     torchrl00 = _vmap_func(loss.qvalue_network, randomness=loss.vmap_randomness, pseudo_vmap=True)
     td2 = td.expand(2, *td.batch_size)
-    assert torch.equal(fused00(td2, loss.qvalue_network_params)["state_action_value"],
-                       torchrl00(td2, loss.qvalue_network_params)["state_action_value"])
+    ours, theirs = (f(td2, loss.qvalue_network_params)["state_action_value"] for f in (fused00, torchrl00))
+    assert torch.equal(ours, theirs)
+    assert all(torch.equal(a, b) for a, b in zip(_grads(ours, [action, *params]), _grads(theirs, [action, *params])))
 
 
 @pytest.mark.parametrize("bounds", [(-2.0, 2.0), (-1.0, 1.0)])

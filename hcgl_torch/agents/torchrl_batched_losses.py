@@ -94,6 +94,17 @@ class RunSACLoss(SACLoss):
             return self.value_estimator.value_estimate(tensordict).squeeze(-1)
 
 
+class RunTD3Loss(TD3Loss):
+    """``TD3Loss`` whose Q-ensemble is evaluated by :class:`~hcgl_torch.agents.torchrl_fused.FusedQEnsemble`
+    where it has :func:`build_td3`'s structure (same numbers as TorchRL's loop)."""
+
+    def _make_vmap(self) -> None:
+        super()._make_vmap()
+        fused = fused_q_ensemble(self.qvalue_network, self.deactivate_vmap, stacked_input=True)
+        if fused is not None:
+            self._vmap_qvalue_network00 = fused
+
+
 @dataclass
 class RunLosses:
     """One algorithm's pieces for R runs: ``loss``; ``policy`` (what acts: reads
@@ -154,7 +165,7 @@ def build_td3(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, 
         TensorDictModule(net, in_keys=["observation"], out_keys=["action_param"]),
         TensorDictModule(BoundedNoisyAction(lo, hi), in_keys=["action_param", "noise"], out_keys=["action"]),
     )
-    loss = TD3Loss(actor, _q_nets(obs_dim, action_dim, hidden, runs, device, rng),
+    loss = RunTD3Loss(actor, _q_nets(obs_dim, action_dim, hidden, runs, device, rng),
                    action_spec=Bounded(lo, hi, (action_dim,), device=device), num_qvalue_nets=2,
                    policy_noise=0.0, noise_clip=0.0, loss_function="l2", delay_actor=True, delay_qvalue=True,
                    reduction="none", **{**NO_VMAP, **loss_kwargs})

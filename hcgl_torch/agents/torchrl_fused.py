@@ -107,7 +107,8 @@ class FusedQEnsemble:
         x = xs[0] if len(xs) == 1 else torch.cat(xs, -1)
         q = params.batch_size[0]
         members = [dict(zip(self.keys, ws)) for ws in zip(*(params.get(k).unbind(0) for k in self.keys))]
-        outs = [run_plan(self.plan, w, x[i] if self.stacked else x) for i, w in enumerate(members)]
+        xs = x.unbind(0) if self.stacked else [x] * q
+        outs = [run_plan(self.plan, w, xi) for w, xi in zip(members, xs)]
         out = torch.stack(outs, 0)
         return TensorDict({self.out_key: out}, batch_size=[q, *out.shape[1:-1]])
 
