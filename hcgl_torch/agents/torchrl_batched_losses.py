@@ -157,7 +157,7 @@ def build_sac(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, 
 def build_td3(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, *, hidden, runs: int,  # noqa: ANN001
               device: torch.device, rng: RunRNG, gamma: float, loss_kwargs: dict) -> RunLosses:
     """TD3: a deterministic tanh policy plus its ``noise`` input (:class:`BoundedNoisyAction`),
-    two Q-nets, ``TD3Loss`` (target actor and target Q-nets)."""
+    two Q-nets, ``TD3Loss`` (:class:`RunTD3Loss`; target actor and target Q-nets)."""
     lo, hi = torch.as_tensor(low, device=device), torch.as_tensor(high, device=device)
     net = run_mlp(obs_dim, action_dim, hidden, runs, device)
     init_run_linears(net, rng)
@@ -166,9 +166,9 @@ def build_td3(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, 
         TensorDictModule(BoundedNoisyAction(lo, hi), in_keys=["action_param", "noise"], out_keys=["action"]),
     )
     loss = RunTD3Loss(actor, _q_nets(obs_dim, action_dim, hidden, runs, device, rng),
-                   action_spec=Bounded(lo, hi, (action_dim,), device=device), num_qvalue_nets=2,
-                   policy_noise=0.0, noise_clip=0.0, loss_function="l2", delay_actor=True, delay_qvalue=True,
-                   reduction="none", **{**NO_VMAP, **loss_kwargs})
+                      action_spec=Bounded(lo, hi, (action_dim,), device=device), num_qvalue_nets=2,
+                      policy_noise=0.0, noise_clip=0.0, loss_function="l2", delay_actor=True, delay_qvalue=True,
+                      reduction="none", **{**NO_VMAP, **loss_kwargs})
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     groups = {"actor": _leaves(loss.actor_network_params, 0), "critic": _leaves(loss.qvalue_network_params, 1)}
     targets = {"actor": _pairs(loss, "actor_network", 0) + _pairs(loss, "qvalue_network", 1)}

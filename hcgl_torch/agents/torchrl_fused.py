@@ -2,16 +2,18 @@
 
 A TorchRL loss calls its networks through ``TensorDictModule`` s with its parameters swapped in
 (``params.to_module(network)``) and evaluates its Q-ensemble with ``vmap`` or a Python loop over
-the ensemble (``deactivate_vmap``: unbind the parameters, swap each in, stack the outputs). On
-the small MLPs of these agents that dispatch costs several times the arithmetic (about 2 ms of
-a SAC gradient step at R = 1 on one thread). The callables here compute the same networks from
-the same parameter tensors with the same ops, so every number is bitwise the one of TorchRL's
-own path:
+the ensemble (``deactivate_vmap``: unbind the parameters, swap each in, stack the outputs),
+and ``torch.distributions`` builds and scores the actor's draw through its transform objects.
+On the small MLPs of these agents that dispatch costs more than the arithmetic (at R = 1 on
+one thread it was about a third of a SAC gradient step). The callables here compute the same
+networks from the same parameter tensors with the same ops in the same order, so every
+number, gradients included, is bitwise the one of TorchRL's own path:
 
-* :class:`FusedQEnsemble` -- the loss's ``[num_q, R, ...]`` Q-ensemble, its members' parameters
-  unbound and each member's run-stacked MLP called as plain ``baddbmm`` s;
+* :class:`FusedQEnsemble` -- the loss's ``[num_q, R, ...]`` Q-ensemble (SAC's and TD3's), its
+  members' parameters unbound and each member's run-stacked MLP called as plain ``baddbmm`` s;
 * :class:`FusedTanhNormalActor` -- the SAC actor's ``NoiseTanhNormal`` draw and its
-  log-probability, the MLP, ``NormalParamExtractor`` and distribution called directly.
+  log-probability (:func:`tanh_normal_draw`), the MLP and ``NormalParamExtractor`` called
+  directly.
 
 Both read the parameters through their keys on every call (the TensorDict the loss passes,
 or its ``actor_network_params``), so nothing of the parameters is cached: a loaded state, a
@@ -120,7 +122,8 @@ class _SafeTanh(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: Tensor) -> Tensor:  # noqa: ANN001
-        out = x.tanh().clamp(-(1.0 - torch.finfo(x.dtype).resolution), 1.0 - torch.finfo(x.dtype).resolution)
+        lim = 1.0 - torch.finfo(x.dtype).resolution
+        out = x.tanh().clamp(-lim, lim)
         ctx.save_for_backward(out)
         return out
 
