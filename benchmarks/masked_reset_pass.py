@@ -8,7 +8,9 @@ epochs 0-2 (untimed: it compiles or loads the packages and brings the runs to tr
 episode lengths), then alternates ``learn(20)`` calls between four configurations, each
 with its own package (compiled or loaded in an untimed ``learn(5)`` first). ``--big``: ship
 big H (``recipes/ship_steering_big.py``'s default setting, 50 x 50), one untimed ``learn(E)``
-instead of the epochs and ``learn(E)`` calls (one episode per element, ~2,000 cycles) timed:
+instead of the epochs and ``learn(4 E)`` calls timed (four episodes per element, so that
+episodes start all through the call, as in the recipe's 800-episode epochs; in a
+``learn(E)`` call every element plays one episode and no cycle after the first resets):
 
 * ``when-needed``: the reset pass behind ``torch.cond``, run only on cycles where some
   element starts an episode; the package returns the entries it changes (the default of
@@ -71,7 +73,7 @@ def main() -> None:
     else:
         graph = small.flat_graph(env, R, small.make_parser().parse_args(["--setting", args.setting]))
     runner = Runner(env, graph, seed=50, compile="aot")
-    episodes = E if args.big else 20
+    episodes = 4 * E if args.big else 20
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     if not args.big:
         runner.run_epochs(list(range(3)), 200, 50)
