@@ -27,7 +27,8 @@ def make_parser() -> argparse.ArgumentParser:
     """The recipe's command line; its defaults are the paper's settings."""
     parser = base_parser(__doc__, SETTINGS, epochs=50, episodes=800, eval_episodes=50,
                          default_setting="H_GPOMDP_PGPE", envs=50, rounds=False, experiment="ship_big", async_epochs=10,
-                         script="recipes/ship_steering_big.py")
+                         # 2,500 elements a shard: most cycles start an episode anyway
+                         masked_reset_pass="every-cycle", script="recipes/ship_steering_big.py")
     parser.add_argument("--gpomdp-estimator", choices=["2018", "correct"], default="2018",
                         help="GPOMDP gradient (H: the high level; ghavamzadeh: the low levels): "
                              "the original's executed estimator or the correct one")
