@@ -60,13 +60,19 @@ class RunLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(self.runs, self.out_features, device=device)) if bias else None
 
     def forward(self, x: Tensor) -> Tensor:
-        lead = x.shape[1:-1]
-        flat = x.reshape(x.shape[0], -1, self.in_features)
-        if self.bias is None:
-            y = torch.bmm(flat, self.weight.transpose(1, 2))
-        else:
-            y = torch.baddbmm(self.bias.unsqueeze(1), flat, self.weight.transpose(1, 2))
-        return y.reshape(x.shape[0], *lead, self.out_features)
+        return run_linear(x, self.weight, self.bias)
+
+
+def run_linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    """:class:`RunLinear`'s map on given weights: ``y[r] = x[r] @ weight[r].T + bias[r]`` for
+    ``x [R, *batch, in]``, ``weight [R, out, in]`` and ``bias [R, out]`` (or None)."""
+    lead = x.shape[1:-1]
+    flat = x.reshape(x.shape[0], -1, weight.shape[-1])
+    if bias is None:
+        y = torch.bmm(flat, weight.transpose(1, 2))
+    else:
+        y = torch.baddbmm(bias.unsqueeze(1), flat, weight.transpose(1, 2))
+    return y.reshape(x.shape[0], *lead, weight.shape[-2])
 
 
 def run_mlp(n_in: int, n_out: int, hidden: tuple[int, ...], runs: int, device: torch.device) -> MLP:

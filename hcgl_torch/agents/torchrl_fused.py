@@ -35,7 +35,7 @@ from torchrl.modules.distributions.continuous import (
     _PatchedComposeTransform,
 )
 
-from hcgl_torch.agents.torchrl_batched_nets import NoiseTanhNormal, RunLinear
+from hcgl_torch.agents.torchrl_batched_nets import NoiseTanhNormal, RunLinear, run_linear
 
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 LOG_2 = math.log(2.0)
@@ -63,21 +63,14 @@ def mlp_plan(mlp: nn.Module, prefix: tuple[str, ...]) -> list[tuple[str, tuple |
 
 
 def run_plan(plan: list, weights: dict, x: Tensor) -> Tensor:
-    """:class:`RunLinear`'s forward for every linear layer of ``plan``, its weight and bias
+    """:func:`run_linear` for every linear layer of ``plan``, its weight and bias
     ``weights[key]`` (``[R, out, in]``, ``[R, out]``), the other layers called as they are."""
     for kind, item in plan:
         if kind == "module":
             x = item(x)
             continue
         wkey, bkey = item
-        w = weights[wkey]
-        lead = x.shape[1:-1]
-        flat = x.reshape(x.shape[0], -1, w.shape[-1])
-        if bkey is None:
-            y = torch.bmm(flat, w.transpose(1, 2))
-        else:
-            y = torch.baddbmm(weights[bkey].unsqueeze(1), flat, w.transpose(1, 2))
-        x = y.reshape(x.shape[0], *lead, w.shape[-2])
+        x = run_linear(x, weights[wkey], None if bkey is None else weights[bkey])
     return x
 
 
