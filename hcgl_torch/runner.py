@@ -234,7 +234,7 @@ class Runner(MaskedEngine):
             self._drop(self.state["blocks"], runs)
 
         while True:
-            td, frame = self._cycle(td, live, all_live, no=no)
+            td, frame = self._cycle(td, live, all_live, no)
             self.total_cycles += 1
             if callback is not None:
                 cycle_td = frame.to_tensordict()
@@ -340,14 +340,13 @@ class Runner(MaskedEngine):
         td.set(graph.action_key, frame[graph.action_key])
         return td
 
-    def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool, no: Tensor | None = None
-               ) -> tuple[TensorDictBase, Frame]:
+    def _cycle(self, td: TensorDictBase, live: Tensor, all_live: bool, no: Tensor) -> tuple[TensorDictBase, Frame]:
         """Step the env with the current action, then run the graph pass on what it returned
         (``no``: an all-False batch mask, the pass's ``first``, made once by the caller)."""
         nxt = self.env.fast_step(td) if self.fast_env else self.env.step(td).get("next")
         frame = Frame.from_tensordict(nxt)
         done = frame[DONE].reshape(nxt.batch_size)
-        self.graph.run_pass(frame, self.state, first=torch.zeros_like(live) if no is None else no, last=done, live=live,
+        self.graph.run_pass(frame, self.state, first=no, last=done, live=live,
                             any_first=False, all_live=all_live)
         nxt.set(self.graph.action_key, frame[self.graph.action_key])
         return nxt, frame
