@@ -35,9 +35,8 @@ CALLS: collections.Counter = collections.Counter()
 CLOCK = time.thread_time  # the main thread: the package runs its kernels there (one thread)
 
 
-def timed(owner: object, name: str, label: str) -> None:
-    """Replace ``owner.name`` by a wrapper adding its CPU time to ``label``."""
-    fn = getattr(owner, name)
+def counting(fn, label: str):  # noqa: ANN001, ANN201
+    """``fn`` wrapped to add its CPU time and calls to ``label``."""
 
     def wrapper(*args: object, **kwargs: object) -> object:
         t0 = CLOCK()
@@ -47,27 +46,18 @@ def timed(owner: object, name: str, label: str) -> None:
             SECONDS[label] += CLOCK() - t0
             CALLS[label] += 1
 
-    setattr(owner, name, wrapper)
+    return wrapper
+
+
+def timed(owner: object, name: str, label: str) -> None:
+    """Replace ``owner.name`` by a wrapper adding its CPU time to ``label``."""
+    setattr(owner, name, counting(getattr(owner, name), label))
 
 
 def time_packages() -> None:
     """Every AOT package loaded from now on counts its calls as ``package``."""
     load = aot_module._load
-
-    def timed_load(path):  # noqa: ANN001, ANN202
-        run = load(path)
-
-        def call(inputs: list) -> list:
-            t0 = CLOCK()
-            try:
-                return run(inputs)
-            finally:
-                SECONDS["package"] += CLOCK() - t0
-                CALLS["package"] += 1
-
-        return call
-
-    aot_module._load = timed_load
+    aot_module._load = lambda path: counting(load(path), "package")
 
 
 def main() -> None:
