@@ -14,6 +14,12 @@ picks the cache folder); with ``aot`` the table also splits each cycle into the 
 own call (its C++ entry point, timed around it) and the rest (the engine's Python: binding
 the state's tensors, rebinding the returned ones, the host loop). ``--clock cpu`` times the
 process's CPU instead of wall time (steadier beside other jobs; one thread).
+
+``--materialize-outputs`` (compiled modes) stores every block output of the compiled cycle
+in a buffer of its own, which the toolkit does not do: inductor inlines a pointwise value
+used once into its consumer's loop, and on Ghavamzadeh's graph that recomputes each chain's
+reward (atan2, expm1, hypot of every element) for each of the 751 columns of GPOMDP's
+per-step sums. The flag measures what storing them changes, on every setting.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ import ship_steering_big as big  # noqa: E402
 import hcgl_torch.engine.aot as aot_module  # noqa: E402
 from envs import ShipSteering  # noqa: E402
 from hcgl_torch import Runner  # noqa: E402
+from hcgl_torch.blocks.base import Block  # noqa: E402
 
 #: seconds spent inside the AOT packages' entry points (see :func:`time_packages`)
 PACKAGE_SECONDS = [0.0]
@@ -58,6 +65,27 @@ def time_packages(clock) -> None:  # noqa: ANN001
         return timed
 
     aot_module._load = timed_load
+
+
+def materialize_outputs() -> None:
+    """Make every block write its outputs of a compiled masked cycle as buffers of their own
+    (inductor's ``as_strided`` lowering stores its input; the clone keeps a view of an input
+    out of a ``torch.cond`` branch's outputs, which AOTInductor refuses)."""
+    compute = Block._compute_checked
+
+    def stored(value):  # noqa: ANN001, ANN202
+        if isinstance(value, dict):
+            return {k: stored(v) for k, v in value.items()}
+        value = value.clone(memory_format=torch.contiguous_format)
+        return value.as_strided(value.shape, value.stride())
+
+    def compute_checked(self, frame, state, cycle) -> None:  # noqa: ANN001
+        compute(self, frame, state, cycle)
+        if cycle.masked and torch.compiler.is_compiling():
+            for key in self.outputs:
+                frame.write(key, stored(frame[key]))
+
+    Block._compute_checked = compute_checked
 
 
 def measure(setting: str, runs: int, envs: int, repeats: int, compile: str | None,
@@ -97,14 +125,19 @@ def main() -> None:
                    help="the Runner's compile mode (none: the event-driven path)")
     p.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                    help="cpu: the process's CPU time (steadier than wall time beside other jobs)")
+    p.add_argument("--materialize-outputs", action="store_true",
+                   help="compiled modes: store every block output in a buffer of its own (see above)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    if args.materialize_outputs:
+        materialize_outputs()
     compile = None if args.compile == "none" else args.compile
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     if compile == "aot":
         time_packages(clock)
     print(f"torch {torch.__version__}, {args.threads} thread(s), R x E = {args.runs} x {args.envs}, "
-          f"compile={compile}, {args.clock} clock, median of {args.repeats}")
+          f"compile={compile}, {args.clock} clock, median of {args.repeats}"
+          + (", block outputs stored" if args.materialize_outputs else ""))
     print(f"{'setting':>14} {'ms/cycle':>9} {'package':>8} {'rest':>6} {'env-steps/s':>12} {'live':>6}")
     for setting in args.settings:
         ms, rate, live, split = measure(setting, args.runs, args.envs, args.repeats, compile, clock)
