@@ -77,12 +77,17 @@ def test_masked_eager_equals_runner(estimator, frozen, skip_idle_resets):
 def test_masked_compiled_agrees_with_eager():
     """The compiled cycle plays the same episodes as the eager one, parameters to float
     rounding: runs at their own pace (the per-element learning mask), then a learn call (its
-    own compiled cycle, on the state keys the first one was specialised on)."""
+    own compiled cycle, on the state keys the first one was specialised on). Each call compiles
+    its cycle once: the first cycle's inputs have the later cycles' layouts and no aliases."""
+    from torch._dynamo.utils import counters
+
     eager, comp = (ship_small_h(Runner, 2, 3, "2018", compile=c) for c in ("eager", "dynamo"))
+    torch._dynamo.reset()
     a = [*eager.run_epochs([1, 2], 6, 3), eager.learn(8)]
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # an eager fallback would make this test vacuous
         b = [*comp.run_epochs([1, 2], 6, 3), comp.learn(8)]
+    assert counters["stats"]["unique_graphs"] == 2  # one per call (a learn call has its own variant)
     for sa, sb in zip(a, b):
         assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)
     assert eager.total_cycles == comp.total_cycles
@@ -90,7 +95,9 @@ def test_masked_compiled_agrees_with_eager():
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("skip_idle_resets", [True, False])
+# skip_idle_resets=False on AOT (the reset pass without its cond, every entry written in
+# place) is the ship big recipes' default: test_ship_big_h_random_starts_are_the_same runs it
+@pytest.mark.parametrize("skip_idle_resets", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_masked_aot_agrees_with_eager(tmp_path, monkeypatch, skip_idle_resets):
     """The ahead-of-time compiled cycle (AOTInductor) plays the same episodes as the eager
     one, parameters to float rounding, over runs at their own pace, with the state it writes
@@ -277,7 +284,8 @@ def test_recipe_runs_on_the_masked_engine(tmp_path, capsys):
 def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):
     """Ship big H: episodes start at random states, drawn in the masked partial reset from the
     env's per-run stream, as in the Runner's; the ahead-of-time compiled cycle plays the same
-    episodes (its export once failed on this graph: the reset branches' layouts differed)."""
+    episodes (its export once failed on this graph: the reset branches' layouts differed), with
+    the recipe's reset pass on every cycle and so every entry it changes written in place."""
     import ship_steering_big as big
 
     def make(cls: type, **kw: object) -> Runner:
@@ -292,10 +300,11 @@ def test_ship_big_h_random_starts_are_the_same(tmp_path, monkeypatch):
     assert ref.env.rng.counter.tolist() == [2, 2]  # the full reset's draw and the partial one's
     torch.testing.assert_close(ref.env.state, masked.env.state)
     monkeypatch.setenv("HCGL_AOT_CACHE", str(tmp_path))
-    aot = make(Runner, compile="aot")
+    aot = make(Runner, compile="aot", skip_idle_resets=False)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # not the torch.compile fallback
         c = aot.learn(3)
+    assert {"tab", "ret", "theta"} <= set(aot._aot.kept)  # written in place, not outputs of the package
     assert torch.equal(b.steps, c.steps) and aot.total_cycles == masked.total_cycles
     torch.testing.assert_close(b.J, c.J, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(aot.env.state, masked.env.state, rtol=1e-4, atol=1e-4)

@@ -33,6 +33,21 @@ from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import Frame, key_str
 
 
+def _distinct_dense(d: dict, seen: set[int] | None = None) -> dict:
+    """A nested dict of tensors as new dicts of contiguous tensors, none appearing twice (a
+    repeat is copied); tensors already so are kept, not copied."""
+    seen = set() if seen is None else seen
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            v = _distinct_dense(v, seen)
+        elif isinstance(v, Tensor):
+            v = v.clone() if id(v) in seen else v.contiguous()
+            seen.add(id(v))
+        out[k] = v
+    return out
+
+
 class MaskedEngine:
     """The compiled path of :class:`~hcgl_torch.runner.Runner` (``compile`` set): its learn /
     evaluate / run_epochs calls run the masked cycle. A base class of the Runner, so that
@@ -77,6 +92,11 @@ class MaskedEngine:
         # a host call may not sit in a torch.cond branch: with host blocks the reset pass runs masked
         self.skip_idle_resets = bool(skip_idle_resets) and not (host and compile == "dynamo")
         self._multi_phase = False  # set per call: runs move on to later phases inside the cycle
+        # torch.compile guards the inputs' layouts and aliasing, and the cycle returns new dense
+        # tensors: its first inputs are made so too (_distinct_dense), or the first call's layouts
+        # (a permuted view: an observation concatenated column-wise, latched; the action that is
+        # also a block's held output) compile the cycle a second time for every later cycle's
+        self._dense_inputs = compile == "dynamo"
         if compile != "eager":
             keep_freed_memory()  # the compiled cycle's outputs are new tensors every cycle
         self._cycle_fn: Callable = maybe_compile(self._masked_cycle, compile != "eager", reraise=(GraphError,),
@@ -156,6 +176,8 @@ class MaskedEngine:
         S = {"graph": self.state, "env": env.pure_state(), "action": td.get(graph.action_key), "run": run}
         if hook is not None:
             S["hook"] = callback.masked_state()
+        if self._dense_inputs:
+            S = _distinct_dense(S)
         try:
             while True:
                 flags = self._cycle_fn(S)
