@@ -53,6 +53,9 @@ TRACE_RULES = ("reference", "watkins")
 #: fit in a cycle (then at most :data:`MORE_ROWS`, then all)
 FEW_ROWS = 32
 MORE_ROWS = 256
+#: the per-element entries besides the traces and their dtypes (``None``: the agent's)
+ELEMENT_KEYS = {"decay_pending": torch.bool, "has": torch.bool, "s": torch.int64, "a": torch.int64, "r": None,
+                "s_next": torch.int64, "absorbing": torch.bool, "a_star": torch.int64}
 #: fixed layout: a trace scale below this (after ~6,700 decays by 0.9) would overflow ``1 / c``
 TINY_SCALE = 1e-280
 
@@ -140,17 +143,11 @@ class QLambda(StateAgent):
         super().setup(obs_dim, action_dim, envs, rng)
 
     def init_state(self, envs: int) -> dict[str, Tensor]:
-        R, E, dev, i64 = self.runs, envs, self.q.device, torch.int64
+        R, E, dev = self.runs, envs, self.q.device
         self._decay = torch.tensor(self.gamma * self.lambda_, dtype=self.dtype, device=dev)
-        return {"traces": torch.zeros(R, E, self.n_states, self.n_actions, dtype=self.dtype, device=dev),
-                "decay_pending": torch.zeros(R, E, dtype=torch.bool, device=dev),
-                "has": torch.zeros(R, E, dtype=torch.bool, device=dev),
-                "s": torch.zeros(R, E, dtype=i64, device=dev), "a": torch.zeros(R, E, dtype=i64, device=dev),
-                "r": torch.zeros(R, E, dtype=self.dtype, device=dev),
-                "s_next": torch.zeros(R, E, dtype=i64, device=dev),
-                "absorbing": torch.zeros(R, E, dtype=torch.bool, device=dev),
-                "a_star": torch.zeros(R, E, dtype=i64, device=dev),
-                "epsilon": self._epsilon_of(self.policy.epsilon)}
+        st = {"traces": torch.zeros(R, E, self.n_states, self.n_actions, dtype=self.dtype, device=dev)}
+        st.update({k: torch.zeros(R, E, dtype=dt or self.dtype, device=dev) for k, dt in ELEMENT_KEYS.items()})
+        return {**st, "epsilon": self._epsilon_of(self.policy.epsilon)}
 
     def relayout(self, st: dict, layout: Layout) -> dict[str, Tensor]:
         """The traces as ``c * T`` with generation tags (fixed) or dense (growing)."""
@@ -320,16 +317,9 @@ class QLambda(StateAgent):
 
     def clear_s(self, st: dict, runs: Tensor) -> None:
         el = runs.reshape(self.runs, 1).to(st["has"].device).expand_as(st["has"])
-        for k in ("has", "s", "a", "r", "s_next", "absorbing", "a_star", "decay_pending"):
+        for k in ELEMENT_KEYS:
             st[k] = st[k].masked_fill(el, 0)
         self._reset_traces(st, el)
-
-    def fit(self, run_mask: Tensor) -> dict[str, Tensor]:
-        info = super().fit(run_mask)
-        if not info:  # no run due: the diagnostics of a fit of nothing
-            zeros = torch.zeros(self.runs, dtype=self.dtype, device=self.q.device)
-            info = {"td_error": zeros, "transitions": zeros.clone()}
-        return info
 
 
 def _fit_rows(update, m: Tensor) -> tuple[Tensor, Tensor]:  # noqa: ANN001

@@ -66,21 +66,12 @@ class Every:
     empty, runs = False, None
 
     def __init__(self, mask: Tensor) -> None:
-        self.mask, self.flat = mask, mask.reshape(-1)
-        self._keep, self._run = {1: self.flat}, None
-
-    @property
-    def run(self) -> Tensor:
-        """Each element's run, made where a store needs it (not a ``cached_property``: dynamo refuses its lock)."""
-        if self._run is None:
-            self._run = torch.arange(self.mask.shape[0]).repeat_interleave(self.mask.shape[1])
-        return self._run
+        self.flat = mask.reshape(-1)
+        self.run = torch.arange(mask.shape[0]).repeat_interleave(mask.shape[1])  # each element's run
 
     def keep(self, x: Tensor) -> Tensor:
         """The mask broadcast over a flat ``[R E, ...]`` entry like ``x``."""
-        if x.dim() not in self._keep:
-            self._keep[x.dim()] = self.flat.reshape(-1, *([1] * (x.dim() - 1)))
-        return self._keep[x.dim()]
+        return self.flat.reshape(-1, *([1] * (x.dim() - 1)))
 
     def take(self, x: Tensor) -> Tensor:
         return x
