@@ -218,15 +218,10 @@ class Runner(MaskedEngine):
         ``on_start(p, runs)`` is called before the runs in ``runs`` start phase ``p``,
         ``on_end(p, runs)`` right after their phase ``p`` ended. The bookkeeping is
         :func:`~hcgl_torch.episodes.advance` with its host branches."""
-        plan = Plan.of(phases)
-        if on_start is not None:
-            on_start(0, torch.ones(self.runs, dtype=torch.bool))
-        td = self._begin_call(phases[0].learning)
+        plan, td, run, phase, out = self._start_call(phases, on_start)
         batch = td.batch_size
         ones = torch.ones(batch, dtype=torch.bool, device=td.device)
         no = ~ones
-        run = start_runs(plan, self.runs, batch, td.device)
-        phase, out = self._start_sums(phases)
         all_live = bool(run["playing"].all())
         live = ones if all_live else run["playing"].reshape(batch)
 
@@ -259,11 +254,18 @@ class Runner(MaskedEngine):
         return self._end_call(out)
 
     # ------------------------------------------------------------------ what both paths share
-    def _start_sums(self, phases: list[Phase]) -> tuple[Tensor, dict[str, Tensor]]:
-        """Each run's phase (all 0) and the call's per-phase sums (``[P, R]`` by
-        :data:`~hcgl_torch.episodes.SUMS` key), on the host."""
+    def _start_call(self, phases: list[Phase], on_start) -> tuple:  # noqa: ANN001
+        """The start of a call on both paths: ``on_start`` of phase 0, :meth:`_begin_call`. Returns
+        the phases' :class:`~hcgl_torch.episodes.Plan`, the reset tensordict, the bookkeeping state
+        (:func:`~hcgl_torch.episodes.start_runs`), each run's phase (all 0) and the call's per-phase
+        sums (``[P, R]`` by :data:`~hcgl_torch.episodes.SUMS` key, on the host)."""
+        plan = Plan.of(phases)
+        if on_start is not None:
+            on_start(0, torch.ones(self.runs, dtype=torch.bool))
+        td = self._begin_call(phases[0].learning)
         self._total_episodes = self.runs * sum(ph.episodes for ph in phases)
-        return (torch.zeros(self.runs, dtype=torch.int64),
+        run = start_runs(plan, self.runs, td.batch_size, td.device)
+        return (plan, td, run, torch.zeros(self.runs, dtype=torch.int64),
                 {k: torch.zeros(len(phases), self.runs, dtype=dt) for k, dt in SUMS.items()})
 
     def _moved_on(self, run: dict, phase: Tensor, out: dict, plan: Plan, on_start, on_end,  # noqa: ANN001

@@ -23,7 +23,7 @@ from hcgl_torch.agents import (
     Tiles,
 )
 from hcgl_torch.agents.distributions import gaussian_grad_log_prob, guarded_mle, weighted_mle
-from hcgl_torch.agents.reps import ETA_MIN, reps_dual, solve_eta
+from hcgl_torch.agents.reps import ETA_MIN, solve_eta
 from hcgl_torch.rng import RunRNG, seeds_for_runs
 
 F64 = torch.float64
@@ -246,11 +246,15 @@ def test_adaptive_step() -> None:
 
 
 # ---------------------------------------------------------------------------- REPS dual
+def _dual(j: np.ndarray, e: float, eps: float) -> float:
+    """The REPS dual ``g(eta)`` of the returns ``j`` (``hcgl_torch.agents.reps``' docstring)."""
+    r = j - j.max()
+    return e * eps + e * np.log(np.mean(np.exp(r / e))) + j.max()
+
+
 def _scipy_eta(j: np.ndarray, eps: float) -> float:
     def dual(e: np.ndarray) -> float:
-        e = e.item()
-        r = j - j.max()
-        return e * eps + e * np.log(np.mean(np.exp(r / e))) + j.max()
+        return _dual(j, e.item(), eps)
 
     def dual_grad(e: np.ndarray) -> np.ndarray:
         e = e.item()
@@ -280,8 +284,7 @@ def test_reps_eta_matches_scipy_and_kl(eps: float) -> None:
         jr = j[r][valid[r]].numpy()
         eta_sp = _scipy_eta(jr, eps)
         np.testing.assert_allclose(eta[r].item(), eta_sp, rtol=2e-3)
-        ours = reps_dual(eta[r : r + 1], j[r : r + 1], valid[r : r + 1], eps).item()
-        theirs = reps_dual(torch.tensor([eta_sp], dtype=F64), j[r : r + 1], valid[r : r + 1], eps).item()
+        ours, theirs = _dual(jr, eta[r].item(), eps), _dual(jr, eta_sp, eps)
         assert ours <= theirs + 1e-9 * abs(theirs)
         w = np.exp((jr - jr.max()) / eta[r].item())
         p = w / w.sum()

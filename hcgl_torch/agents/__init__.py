@@ -5,7 +5,7 @@ Algorithms: :class:`GPOMDP`, :class:`REINFORCE`, :class:`ENAC`, :class:`PGPE`, :
 :class:`TorchRLAgent`. What they are built from: policies, parameter distributions, features
 and step rules. Base classes for writing an agent (``docs/writing_an_agent.md``):
 :class:`Agent` (the protocol, :mod:`hcgl_torch.agents.base`), :class:`BlackBoxAgent`,
-:class:`EpisodicPolicyGradient` and :class:`DeepAgent`. Helpers (dual functions, buffers,
+:class:`EpisodicPolicyGradient` and :class:`DeepAgent`. Helpers (the REPS solver, buffers,
 estimators) stay importable from their modules, e.g. ``hcgl_torch.agents.reps.solve_eta``.
 """
 

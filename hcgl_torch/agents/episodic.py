@@ -16,7 +16,6 @@ import torch
 from torch import Tensor, nn
 
 from hcgl_torch.agents.state import StateAgent, append_slots
-from hcgl_torch.rng import RunRNG
 
 F64 = torch.float64
 
@@ -47,11 +46,6 @@ class EpisodicAgent(StateAgent):
         super().__init__(runs, gamma, dtype)
         self.policy = policy
         self.fit_partial = bool(fit_partial)
-
-    def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
-        if action_dim != self.policy.action_dim:
-            raise ValueError(f"{type(self).__name__}: action_dim {action_dim} != policy's {self.policy.action_dim}")
-        super().setup(obs_dim, action_dim, envs, rng)
 
     # ------------------------------------------------------------------ to override
     def segment_state(self, envs: int, cap: int) -> dict[str, Tensor]:

@@ -32,9 +32,9 @@ counts, one element) never have a segment in flight at a fit, so all of these ag
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from hcgl_torch.agents.policies import DiagonalGaussianPolicy
+from hcgl_torch.agents.policies import DiagonalGaussianPolicy, LearnsGaussianPolicy
 from hcgl_torch.agents.state import Layout, StateAgent, append_slots, normal_where
 from hcgl_torch.agents.step_sums import Gathered, elements, step_sums
 from hcgl_torch.agents.steps import StepRule, as_step, stepped
@@ -48,7 +48,7 @@ RESTART = {"g": 0.0, "t": 0, "disc": 1.0, "s": 0.0}
 SEGMENT_KEYS = ("seg_g", "seg_s", "seg_t")
 
 
-class GPOMDP(StateAgent):
+class GPOMDP(LearnsGaussianPolicy, StateAgent):
     """GPOMDP policy gradient with a per-step baseline and a step rule on ``[W, std]``.
 
     :param policy: the Gaussian policy whose ``[W, std]`` is learned.
@@ -88,17 +88,6 @@ class GPOMDP(StateAgent):
         self.fit_partial = bool(fit_partial)
 
     # ------------------------------------------------------------------ set-up
-    def _rebuild(self, dtype: torch.dtype) -> None:
-        self.policy.build(self.runs, dtype)
-
-    def param_keys(self) -> dict[str, nn.Parameter]:
-        return {"W": self.policy.weights, "std": self.policy.std}
-
-    def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
-        if action_dim != self.policy.action_dim:
-            raise ValueError(f"GPOMDP: action_dim {action_dim} != policy's {self.policy.action_dim}")
-        super().setup(obs_dim, action_dim, envs, rng)
-
     def init_state(self, envs: int) -> dict[str, Tensor]:
         R, E, d, dt = self.runs, envs, self.policy.n_params, self.dtype
         dev = self.policy.weights.device
@@ -252,9 +241,6 @@ class GPOMDP(StateAgent):
 
     def cut_s(self, st: dict, run_mask: Tensor) -> None:
         self._close_segments(st, (st["t"] > 0).reshape(self.runs, -1) & run_mask.reshape(self.runs, 1))
-
-    def parameter_norm(self) -> Tensor:
-        return self.policy.get_flat().norm(dim=-1)
 
     # ------------------------------------------------------------------ helpers
     def _close_segments(self, st: dict, end: Tensor) -> None:

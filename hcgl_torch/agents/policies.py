@@ -26,11 +26,8 @@ class ParametricPolicy(nn.Module):
     :meth:`act_with` (actions from a per-element parameter vector)."""
 
     action_dim: int
-
-    @property
-    def n_params(self) -> int:  # pragma: no cover - abstract
-        """Size of the parameter vector ``theta`` a black-box agent binds."""
-        raise NotImplementedError
+    #: size of the parameter vector ``theta`` a black-box agent binds
+    n_params: int
 
     def build(self, runs: int, dtype: torch.dtype = torch.float32) -> None:
         """(Re)allocate per-run parameters (called by the agent); none by default."""
@@ -52,12 +49,8 @@ class FunctionPolicy(ParametricPolicy):
     def __init__(self, fn: Callable[[Tensor, Tensor], Tensor], n_params: int, action_dim: int = 1) -> None:
         super().__init__()
         self.fn = fn
-        self._n_params = int(n_params)
+        self.n_params = int(n_params)
         self.action_dim = int(action_dim)
-
-    @property
-    def n_params(self) -> int:
-        return self._n_params
 
     def act_with(self, theta: Tensor, obs: Tensor) -> Tensor:
         return self.fn(theta, obs)
@@ -259,6 +252,20 @@ class DiagonalGaussianPolicy(LinearPolicy):
         n_w = self.action_dim * self.n_features
         super().set_flat(flat[:, :n_w])
         self.std.data.copy_(flat[:, n_w:])
+
+
+class LearnsGaussianPolicy:
+    """A mix-in of the agents that learn ``[W, std]`` of a :class:`DiagonalGaussianPolicy`
+    ``self.policy`` (GPOMDP, REINFORCE, eNAC): their parameters, built per run in the agent's dtype."""
+
+    def _rebuild(self, dtype: torch.dtype) -> None:
+        self.policy.build(self.runs, dtype)
+
+    def param_keys(self) -> dict[str, nn.Parameter]:
+        return {"W": self.policy.weights, "std": self.policy.std}
+
+    def parameter_norm(self) -> Tensor:
+        return self.policy.get_flat().norm(dim=-1)
 
 
 class EpsilonGreedy:

@@ -77,7 +77,6 @@ class QLambda(StateAgent):
     :param gamma: discount.
     :param epsilon: exploration probability (float or ``[R]``); settable via ``agent.epsilon``.
     :param trace_rule: ``"reference"`` (default, the original) or ``"watkins"``.
-    :param q_init: initial value of every Q entry.
     :param dtype: dtype of Q, traces and returned actions (default: the environment's, float32 until
         the control graph sets it, :meth:`~hcgl_torch.agents.base.Agent.adopt_dtype`).
     """
@@ -95,7 +94,6 @@ class QLambda(StateAgent):
         gamma: float = 1.0,
         epsilon: float | Tensor = 0.1,
         trace_rule: str = "reference",
-        q_init: float = 0.0,
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__(runs, gamma, dtype)
@@ -105,7 +103,6 @@ class QLambda(StateAgent):
         self.alpha, self.lambda_ = float(alpha), float(lambda_)
         self.trace_rule = trace_rule
         self.policy = EpsilonGreedy(epsilon)
-        self.q_init = float(q_init)
         self._rebuild(self.dtype)
 
     @property
@@ -131,7 +128,7 @@ class QLambda(StateAgent):
 
     # ------------------------------------------------------------------ set-up
     def _rebuild(self, dtype: torch.dtype) -> None:
-        q = torch.full((self.runs, self.n_states, self.n_actions), self.q_init, dtype=dtype)
+        q = torch.zeros(self.runs, self.n_states, self.n_actions, dtype=dtype)
         self.q = nn.Parameter(q, requires_grad=False)
 
     def param_keys(self) -> dict[str, nn.Parameter]:

@@ -36,17 +36,17 @@ subclass writes, and it runs on every engine (``Runner(compile=None | "eager" | 
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from hcgl_torch.agents.episodic import F64, EpisodicAgent
-from hcgl_torch.agents.policies import DiagonalGaussianPolicy
+from hcgl_torch.agents.policies import DiagonalGaussianPolicy, LearnsGaussianPolicy
 from hcgl_torch.agents.state import fit_rows
 from hcgl_torch.agents.step_sums import elements
 from hcgl_torch.agents.steps import StepRule, as_step, stepped
 from hcgl_torch.rng import RunRNG
 
 
-class EpisodicPolicyGradient(EpisodicAgent):
+class EpisodicPolicyGradient(LearnsGaussianPolicy, EpisodicAgent):
     """A likelihood-ratio policy gradient from whole segments ``(S_i, J_i)``: the base of
     :class:`REINFORCE` and :class:`~hcgl_torch.agents.enac.ENAC`.
 
@@ -84,12 +84,6 @@ class EpisodicPolicyGradient(EpisodicAgent):
         self.step = as_step(step)
 
     # ------------------------------------------------------------------ set-up
-    def _rebuild(self, dtype: torch.dtype) -> None:
-        self.policy.build(self.runs, dtype)
-
-    def param_keys(self) -> dict[str, nn.Parameter]:
-        return {"W": self.policy.weights, "std": self.policy.std}
-
     def segment_state(self, envs: int, cap: int) -> dict[str, Tensor]:
         R, d, dev = self.runs, self.policy.n_params, self.policy.weights.device
         return {"score": torch.zeros(R * envs, d, dtype=self.dtype, device=dev),  # S of each element's segment
@@ -140,9 +134,6 @@ class EpisodicPolicyGradient(EpisodicAgent):
         that hold one, the others zero (``None``: every slot; the Runner's batches are never
         padded). Every run given has a segment."""
         raise NotImplementedError
-
-    def parameter_norm(self) -> Tensor:
-        return self.policy.get_flat().norm(dim=-1)
 
     # ------------------------------------------------------------------ helpers
     def _gradient_rows(self, st: dict, do: Tensor) -> tuple[Tensor, Tensor]:

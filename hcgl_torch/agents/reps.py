@@ -29,25 +29,12 @@ EXPANSIONS = 200
 POINTS, ROUNDS = 255, 8
 
 
-def _centre(j: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-    """``Jmax [R]`` over the valid slots and ``r = J - Jmax`` (0 on empty slots)."""
-    j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).max(1).values
-    return j_max, torch.where(valid, j - j_max.unsqueeze(1), torch.zeros_like(j))
-
-
 def _grad_r(eta: Tensor, r: Tensor, valid: Tensor, n: Tensor, eps: float) -> Tensor:
     """``g'(eta)`` from centred returns ``r [R, N]`` (``n [R]`` valid slots per run); with
     ``eta [R, P]``, ``r, valid [R, 1, N]`` and ``n [R, 1]``: at P values per run at once."""
     w = torch.where(valid, torch.exp(r / eta.unsqueeze(-1)), torch.zeros_like(r))
     sum_w = w.sum(-1)
     return eps + torch.log(sum_w / n) - (w * r).sum(-1) / (eta * sum_w)
-
-
-def reps_dual(eta: Tensor, j: Tensor, valid: Tensor, eps: float) -> Tensor:
-    """The dual ``g(eta)`` ``[R]`` for returns ``j [R, N]`` (``valid`` slots)."""
-    j_max, r = _centre(j, valid)
-    w = torch.where(valid, torch.exp(r / eta.unsqueeze(1)), torch.zeros_like(r))
-    return eta * eps + eta * torch.log(w.sum(1) / valid.sum(1)) + j_max
 
 
 def solve_eta(j: Tensor, valid: Tensor, eps: float, sync_free: bool = False) -> Tensor:
@@ -67,7 +54,8 @@ def solve_eta(j: Tensor, valid: Tensor, eps: float, sync_free: bool = False) -> 
     j = j.to(torch.float64)
     has = valid.any(1)
     valid = valid | ~has.unsqueeze(1)  # dummy slot for empty runs (result overwritten)
-    _, r = _centre(j, valid)
+    j_max = torch.where(valid, j, torch.full_like(j, -torch.inf)).max(1).values
+    r = torch.where(valid, j - j_max.unsqueeze(1), torch.zeros_like(j))  # r = J - Jmax, 0 on empty slots
     n = valid.sum(1).to(torch.float64)
 
     def grad(log_eta: Tensor) -> Tensor:

@@ -139,6 +139,9 @@ class StateAgent(Agent):
 
     # ------------------------------------------------------------------ the derived protocol
     def setup(self, obs_dim: int, action_dim: int, envs: int, rng: RunRNG) -> None:
+        policy_dim = getattr(getattr(self, "policy", None), "action_dim", action_dim)  # a policy that has one
+        if action_dim != policy_dim:
+            raise ValueError(f"{type(self).__name__}: action_dim {action_dim} != policy's {policy_dim}")
         super().setup(obs_dim, action_dim, envs, rng)
         self.layout = GROWING
         self.state = self.init_state(envs)

@@ -62,8 +62,6 @@ class LearningBlock(Block):
     frozen:
         a frozen (masked) block acts and collects but never fits (a bool, or a bool ``[R]``
         per run; see :meth:`set_frozen`).
-    check_nan:
-        raise if the agent emits a NaN action (one host sync per cycle).
     """
 
     masks_itself = True
@@ -81,7 +79,6 @@ class LearningBlock(Block):
         episodes_per_fit: int | None = None,
         steps_per_fit: int | None = None,
         frozen: bool | Tensor = False,
-        check_nan: bool = True,
     ) -> None:
         super().__init__(name, in_keys, [out_key, (name, "alarm")], alarm_keys)
         if (episodes_per_fit is None) == (steps_per_fit is None):
@@ -95,7 +92,6 @@ class LearningBlock(Block):
         self.episodes_per_fit = episodes_per_fit
         self.steps_per_fit = steps_per_fit
         self.frozen = frozen
-        self.check_nan = check_nan
         # per-step observations/actions are tracked only for agents that read them
         self._tracks_steps = any(k in agent.transition_keys
                                  for k in ("observation", "action", "next_observation", "duration"))
@@ -291,9 +287,8 @@ class LearningBlock(Block):
             action = where(emit, new_action.to(action.dtype), action)
             if masked:  # the engine reads the flag after the cycle
                 state["rng"] = rng.counter
-                if self.check_nan:
-                    state["nan"] = state["nan"] | torch.isnan(action).any()
-            elif self.check_nan and bool(torch.isnan(action).any()):
+                state["nan"] = state["nan"] | torch.isnan(action).any()
+            elif bool(torch.isnan(action).any()):
                 raise GraphError(f"block '{self.name}' produced a NaN action for key '{key_str(self.out_key)}'")
         self.finish(frame, state, obs, action, held, emit, steps, start, local_last)
 

@@ -73,7 +73,6 @@ class AOTCycle:
 
     :param fn: the cycle; it must be traceable by ``torch.export`` (non-strict) and keep the
         structure of ``S``.
-    :param cache_dir: where compiled packages are kept (``None``: :func:`default_cache_dir`).
     :param reraise: exception types raised by ``fn`` itself (the toolkit's errors), which
         propagate; any other failure to export or compile warns once and falls back to
         ``fallback`` for the rest of the process.
@@ -82,13 +81,12 @@ class AOTCycle:
     :param inductor_configs: inductor options of the packages (``None``: :data:`INDUCTOR_CONFIGS`).
     """
 
-    def __init__(self, fn: Callable[[dict], Tensor], cache_dir: Path | None = None,
-                 reraise: tuple[type[BaseException], ...] = (), fallback: Callable | None = None,
-                 inductor_configs: dict | None = None) -> None:
+    def __init__(self, fn: Callable[[dict], Tensor], reraise: tuple[type[BaseException], ...] = (),
+                 fallback: Callable | None = None, inductor_configs: dict | None = None) -> None:
         self.fn, self.reraise = fn, reraise
         self.inductor_configs = dict(INDUCTOR_CONFIGS if inductor_configs is None else inductor_configs)
         self.fallback = fallback if fallback is not None else fn
-        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        self.cache_dir = default_cache_dir()  # where compiled packages are kept
         # package, its input strides, the leaves it returns and those it computes into their inputs
         self._loaded: dict[Hashable, tuple[Callable, tuple, tuple[int, ...], tuple[int, ...]]] = {}
         # (S, key, nested dicts, leaf slots, output slots with strides, package, outputs to restride)

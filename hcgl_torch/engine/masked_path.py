@@ -28,7 +28,7 @@ from hcgl_torch.engine.agents import masked_agent
 from hcgl_torch.engine.aot import AOTCycle, tensor_leaves
 from hcgl_torch.engine.traced_cond import traced_cond
 from hcgl_torch.env_attrs import env_attribute
-from hcgl_torch.episodes import EpisodeStats, Phase, Plan, advance, start_runs
+from hcgl_torch.episodes import EpisodeStats, Phase, advance
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import Frame, key_str
 
@@ -114,7 +114,7 @@ class MaskedEngine:
                      self.graph.learning if isinstance(self.graph.learning, bool) else "mask"]
         for b in self.graph.learning_blocks:
             frozen = tuple(b.frozen.tolist()) if isinstance(b.frozen, Tensor) else bool(b.frozen)
-            key.append((b.name, frozen, b.check_nan, bool(b.agent.deterministic), b.episodes_per_fit,
+            key.append((b.name, frozen, bool(b.agent.deterministic), b.episodes_per_fit,
                         b.steps_per_fit))
         return tuple(key)
 
@@ -153,16 +153,11 @@ class MaskedEngine:
         hook = getattr(callback, "masked_step", None)
         if callback is not None and hook is None:  # it sees every cycle's data: the event-driven path has it
             return self._event_run_phases(phases, callback, on_start, on_end)
-        plan = Plan.of(phases)
-        env, graph, R = self.env, self.graph, self.runs
-        if on_start is not None:
-            on_start(0, torch.ones(R, dtype=torch.bool))
-        td = self._begin_call(phases[0].learning)  # the first pass creates the state (eagerly)
+        env, graph = self.env, self.graph
+        plan, td, run, phase, out = self._start_call(phases, on_start)  # the first pass creates the state (eagerly)
         batch = td.batch_size
-        self._enter(batch.numel() // R)
+        self._enter(batch.numel() // self.runs)
         self._batch = batch
-        run = start_runs(plan, R, batch)
-        phase, out = self._start_sums(phases)
         # several phases: runs move on inside the cycle and learning is a per-element mask;
         # one phase: neither, and the graph's flag, so that its compiled cycle leaves out the
         # stores and fits it skips. The keys are there either way: the compiled cycles' guards
@@ -310,7 +305,8 @@ class MaskedEngine:
             if torch.compiler.is_dynamo_compiling():  # dense outputs: a held view (a latched observation)
                 part = torch.cond(reset.any(), self._dense_reset_part, _dense_copy_of, (part, reset))
             else:
-                part = traced_cond(reset.any(), self._dense_reset_part, _copy_of, (_dense(part), reset))
+                dense = _map(part, Tensor.contiguous)
+                part = traced_cond(reset.any(), self._dense_reset_part, _dense_copy_of, (dense, reset))
         elif bool(reset.any()):  # eagerly, a host branch (torch.cond would compile itself)
             part = self._reset_part(part, reset)
         for name, (order, held) in buffers.items():  # in their places: the state's structure is fixed
@@ -344,7 +340,7 @@ class MaskedEngine:
         ``torch.cond``, whose outputs must be new tensors, distinct from each other, and
         contiguous as the other branch's are."""
         inputs = [v for _, _, v in tensor_leaves(part)] if branch else []
-        part = _copy_of(part, None, clone=False)
+        part = _map(part, lambda v: v)
         es, out0 = self.env.pure_reset(part["env"], reset)
         frame0 = Frame(self._batch)
         for k, v in out0.items():
@@ -367,19 +363,11 @@ class MaskedEngine:
         return self._reset_part(part, reset, branch=True)
 
 
-def _dense(d: dict) -> dict:
-    """A nested dict of tensors with its non-contiguous tensors replaced by contiguous copies."""
-    return {k: _dense(v) if isinstance(v, dict) else v.contiguous() for k, v in d.items()}
+def _map(d: dict, fn: Callable[[Tensor], Tensor]) -> dict:
+    """A nested dict of tensors as new dicts, with ``fn`` of each tensor."""
+    return {k: _map(v, fn) if isinstance(v, dict) else fn(v) for k, v in d.items()}
 
 
-def _dense_copy_of(d: dict, reset: Tensor | None = None) -> dict:
-    """A copy of a nested dict of tensors as new contiguous tensors (the other branch's layout)."""
-    return {k: _dense_copy_of(v) if isinstance(v, dict) else v.clone(memory_format=torch.contiguous_format)
-            for k, v in d.items()}
-
-
-def _copy_of(d: dict, reset: Tensor | None = None, clone: bool = True) -> dict:
-    """A copy of a nested dict of tensors: new dicts, and new tensors if ``clone`` (a branch of
-    ``torch.cond`` may not return its inputs)."""
-    return {k: _copy_of(v, None, clone) if isinstance(v, dict) else (v.clone() if clone else v)
-            for k, v in d.items()}
+def _dense_copy_of(d: dict, reset: Tensor) -> dict:
+    """The reset pass's other cond branch: new contiguous tensors (a branch may not return its inputs)."""
+    return _map(d, lambda v: v.clone(memory_format=torch.contiguous_format))
