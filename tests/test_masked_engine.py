@@ -82,12 +82,13 @@ def test_masked_compiled_agrees_with_eager():
     from torch._dynamo.utils import counters
 
     eager, comp = (ship_small_h(Runner, 2, 3, "2018", compile=c) for c in ("eager", "dynamo"))
-    torch._dynamo.reset()
+    torch._dynamo.reset()  # it keeps the counters, which earlier tests in this process may have raised
     a = [*eager.run_epochs([1, 2], 6, 3), eager.learn(8)]
+    graphs_before = counters["stats"]["unique_graphs"]
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # an eager fallback would make this test vacuous
         b = [*comp.run_epochs([1, 2], 6, 3), comp.learn(8)]
-    assert counters["stats"]["unique_graphs"] == 2  # one per call (a learn call has its own variant)
+    assert counters["stats"]["unique_graphs"] - graphs_before == 2  # one per call (a learn call has its own)
     for sa, sb in zip(a, b):
         assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)
     assert eager.total_cycles == comp.total_cycles
