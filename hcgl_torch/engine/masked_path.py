@@ -33,21 +33,6 @@ from hcgl_torch.graph import ControlGraph
 from hcgl_torch.keys import Frame, key_str
 
 
-def _distinct_dense(d: dict, seen: set[int] | None = None) -> dict:
-    """A nested dict of tensors as new dicts of contiguous tensors, none appearing twice (a
-    repeat is copied); tensors already so are kept, not copied."""
-    seen = set() if seen is None else seen
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            v = _distinct_dense(v, seen)
-        elif isinstance(v, Tensor):
-            v = v.clone() if id(v) in seen else v.contiguous()
-            seen.add(id(v))
-        out[k] = v
-    return out
-
-
 class MaskedEngine:
     """The compiled path of :class:`~hcgl_torch.runner.Runner` (``compile`` set): its learn /
     evaluate / run_epochs calls run the masked cycle. A base class of the Runner, so that
@@ -366,6 +351,21 @@ class MaskedEngine:
 def _map(d: dict, fn: Callable[[Tensor], Tensor]) -> dict:
     """A nested dict of tensors as new dicts, with ``fn`` of each tensor."""
     return {k: _map(v, fn) if isinstance(v, dict) else fn(v) for k, v in d.items()}
+
+
+def _distinct_dense(d: dict) -> dict:
+    """A nested dict of tensors as new dicts of contiguous tensors, none appearing twice (a
+    repeat is copied); tensors already so are kept, not copied. Other leaves are kept."""
+    seen: set[int] = set()
+
+    def distinct(v: object) -> object:
+        if not isinstance(v, Tensor):
+            return v
+        v = v.clone() if id(v) in seen else v.contiguous()
+        seen.add(id(v))
+        return v
+
+    return _map(d, distinct)
 
 
 def _dense_copy_of(d: dict, reset: Tensor) -> dict:
