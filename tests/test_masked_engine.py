@@ -74,21 +74,30 @@ def test_masked_eager_equals_runner(estimator, frozen, skip_idle_resets):
     assert not torch.equal(ref.graph.block("high").agent.policy.std, torch.full((2, 2), 40.0))  # it learned
 
 
-def test_masked_compiled_agrees_with_eager():
+# a learn call after run_epochs is a second variant: a second compile (~70 s on 2 cores)
+@pytest.mark.parametrize("second", ["epochs", pytest.param("learn", marks=pytest.mark.slow)])
+def test_masked_compiled_agrees_with_eager(second):
     """The compiled cycle plays the same episodes as the eager one, parameters to float
-    rounding: runs at their own pace (the per-element learning mask), then a learn call (its
-    own compiled cycle, on the state keys the first one was specialised on). Each call compiles
-    its cycle once: the first cycle's inputs have the later cycles' layouts and no aliases."""
+    rounding: runs at their own pace (the per-element learning mask), then a second call, of
+    the same variant (which reuses the compiled cycle on the state the first call left) or a
+    learn call (its own compiled cycle, on the state keys the first one was specialised on).
+    Each variant compiles once: the first cycle's inputs have the later cycles' layouts and
+    no aliases."""
     from torch._dynamo.utils import counters
+
+    def play(runner: Runner) -> list:
+        return [*runner.run_epochs([1, 2], 6, 3),
+                *(runner.run_epochs([2, 1], 3, 2) if second == "epochs" else [runner.learn(8)])]
 
     eager, comp = (ship_small_h(Runner, 2, 3, "2018", compile=c) for c in ("eager", "dynamo"))
     torch._dynamo.reset()  # it keeps the counters, which earlier tests in this process may have raised
-    a = [*eager.run_epochs([1, 2], 6, 3), eager.learn(8)]
+    a = play(eager)
     graphs_before = counters["stats"]["unique_graphs"]
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # an eager fallback would make this test vacuous
-        b = [*comp.run_epochs([1, 2], 6, 3), comp.learn(8)]
-    assert counters["stats"]["unique_graphs"] - graphs_before == 2  # one per call (a learn call has its own)
+        b = play(comp)
+    assert counters["stats"]["unique_graphs"] - graphs_before == (1 if second == "epochs" else 2)
+    assert len(a) == len(b) == (4 if second == "epochs" else 3)
     for sa, sb in zip(a, b):
         assert torch.equal(sa.episodes, sb.episodes) and torch.equal(sa.steps, sb.steps)
     assert eager.total_cycles == comp.total_cycles
@@ -148,10 +157,17 @@ def test_after_a_masked_call_the_runner_continues_identically():
     torch.testing.assert_close(learned(ref)[3], learned(mixed)[3], rtol=1e-4, atol=1e-6)
 
 
+class ShortSegway(SegwayLinearMotion):
+    """Segway truncated at 300 steps, not 1500: the learning runs' balancing episodes reach the
+    horizon (both ends of an episode stay covered) in a fifth of the cycles."""
+
+    horizon = 300
+
+
 def segway_h(cls: type, setting: str = "H_RWR_RWR", **kw: object) -> Runner:
     """Segway H_RWR_RWR (both levels RWR) or H_REPS_RWR at 2 runs x 3 envs, the high level
     unfrozen, fits every 4 (high) and 3 (low) episodes; ``rounds`` as the recipe."""
-    env = SegwayLinearMotion(batch_size=[2, 3], seed=0)
+    env = ShortSegway(batch_size=[2, 3], seed=0)
     graph = segway.hierarchical_graph(env, 2, setting)
     graph.block("high").episodes_per_fit, graph.block("low").episodes_per_fit = 4, 3
     graph.block("high").set_frozen(False)
