@@ -18,9 +18,10 @@ import segway as segway_recipe  # noqa: E402
 import ship_steering_big as big_recipe  # noqa: E402
 import ship_steering_small as small_recipe  # noqa: E402
 
-from envs import SegwayLinearMotion, ShipSteering  # noqa: E402
+from envs import ShipSteering  # noqa: E402
 from hcgl_torch import Runner  # noqa: E402
 from hcgl_torch.experiment import read_metrics  # noqa: E402
+from tests.env_steps import ShortSegway  # noqa: E402
 
 ARGS = SimpleNamespace(gpomdp_estimator="2018", accumulator_mode="episode", heading="original", setting="PGPE")
 EPOCHS, EVAL = [0, 1, 2], 1
@@ -40,7 +41,7 @@ def build(kind: str):
         env = ShipSteering(small=False, batch_size=[3, 2], seed=3)
         schedule = big_recipe.EpsilonSchedule(3, EPISODES[kind], hold_epochs=0)  # decays from epoch 1
         return env, big_recipe.ghavamzadeh_graph(env, 3, ARGS), False, schedule.before_epoch, schedule.on_cycle
-    env = SegwayLinearMotion(batch_size=[3, 4], seed=3)  # one learning round of 4 per epoch
+    env = ShortSegway(batch_size=[3, 4], seed=3)  # one learning round of 4 per epoch
     graph = segway_recipe.hierarchical_graph(env, 3, "H_REPS_RWR")
     graph.block("high").episodes_per_fit = 2  # so that the tiny budget fits it (the recipe: 50)
 

@@ -10,13 +10,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from envs import SegwayLinearMotion, ShipSteering
+from envs import ShipSteering
 from hcgl_torch.agents import PGPE, AdaptiveStep, GaussianDiagonalDistribution
 from hcgl_torch.agents.black_box import BlackBoxAgent
 from hcgl_torch.agents.policies import DeterministicPolicy
 from hcgl_torch.blocks import LearningBlock
 from hcgl_torch.graph import ControlGraph
 from hcgl_torch.runner import Runner
+from tests.env_steps import ShortSegway
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 if str(RECIPES) not in sys.path:
@@ -155,13 +156,6 @@ def test_after_a_masked_call_the_runner_continues_identically():
     a, b = ref.learn(6), Runner.learn(mixed, 6)
     assert torch.equal(a.steps, b.steps)
     torch.testing.assert_close(learned(ref)[3], learned(mixed)[3], rtol=1e-4, atol=1e-6)
-
-
-class ShortSegway(SegwayLinearMotion):
-    """Segway truncated at 300 steps, not 1500: the learning runs' balancing episodes reach the
-    horizon (both ends of an episode stay covered) in a fifth of the cycles."""
-
-    horizon = 300
 
 
 def segway_h(cls: type, setting: str = "H_RWR_RWR", **kw: object) -> Runner:

@@ -15,8 +15,9 @@ import segway as segway_recipe  # noqa: E402
 import ship_steering_big as big_recipe  # noqa: E402
 import ship_steering_small as small_recipe  # noqa: E402
 
-from envs import SegwayLinearMotion, ShipSteering  # noqa: E402
+from envs import ShipSteering  # noqa: E402
 from hcgl_torch import Runner  # noqa: E402
+from tests.env_steps import ShortSegway  # noqa: E402
 
 ARGS = SimpleNamespace(gpomdp_estimator="2018", accumulator_mode="episode", heading="original")
 
@@ -28,7 +29,7 @@ def build(kind: str, runs: int, seed: int, envs: int = 1):
     if kind == "ship_big_ghavamzadeh":
         env = ShipSteering(small=False, batch_size=[runs, envs], seed=seed)
         return env, big_recipe.ghavamzadeh_graph(env, runs, ARGS)
-    env = SegwayLinearMotion(batch_size=[runs, envs], seed=seed)
+    env = ShortSegway(batch_size=[runs, envs], seed=seed)
     return env, segway_recipe.hierarchical_graph(env, runs, "H_REPS_RWR")
 
 
