@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -37,22 +38,23 @@ from hcgl_torch.results import t_interval  # noqa: E402
 
 def recipe_args(folder: Path) -> argparse.Namespace:
     """The recipe's parsed options of the run in ``folder``."""
+    parser = small.make_parser()
     saved = json.loads((folder / "config.json").read_text())
-    if saved.get("experiment") != "ship_small" or not small.is_hierarchical(saved.get("setting", "")):
+    options = parser.saved_options(saved)  # what --resume reads back, older folders included
+    if saved.get("experiment") != parser.experiment or not small.is_hierarchical(options.get("setting", "")):
         raise SystemExit(f"{folder}: not a run folder of a hierarchical ship-small setting")
-    args = small.make_parser().parse_args(["--setting", saved["args"]["setting"]])
-    vars(args).update(saved["args"])
+    args = parser.parse_args(["--setting", options["setting"]])
+    vars(args).update(options)
     return args
 
 
-def evaluate(folder: Path, args: argparse.Namespace, deterministic: set[str], episodes: int) -> tuple:
-    """J and L ``[R]`` of ``episodes`` episodes per run from the checkpoint (and its epoch), the
-    blocks in ``deterministic`` acting with their means."""
+def evaluate(ckpt: dict, args: argparse.Namespace, deterministic: set[str], episodes: int) -> tuple[Tensor, Tensor]:
+    """J and L ``[R]`` of ``episodes`` episodes per run from the checkpoint ``ckpt``, the blocks
+    in ``deterministic`` acting with their means."""
     env = ShipSteering(small=True, batch_size=[args.runs, args.envs], seed=args.seed,
                        dtype=env_dtype(args, small.FLOAT64_SETTINGS), compile_step=False)
     graph = small.hierarchical_graph(env, args.runs, args)
     runner = Runner(env, graph, seed=args.seed)
-    ckpt = load_checkpoint(folder / "checkpoint.pt")
     graph.load_state_dict(ckpt["graph"])
     set_env_rng_state(env, ckpt["env_rng"])
     names = {b.name for b in graph.learning_blocks}
@@ -62,7 +64,7 @@ def evaluate(folder: Path, args: argparse.Namespace, deterministic: set[str], ep
     for block in graph.learning_blocks:
         block.agent.deterministic = block.name in deterministic
     stats = runner.evaluate(episodes, log=False)
-    return stats.J.to(torch.float64), stats.L.to(torch.float64), int(ckpt["next_epoch"]) - 1
+    return stats.J.to(torch.float64), stats.L.to(torch.float64)
 
 
 def main() -> None:
@@ -75,9 +77,11 @@ def main() -> None:
     torch.set_num_threads(1)
     args = recipe_args(a.folder)
     episodes = a.episodes or args.eval_episodes
+    ckpt = load_checkpoint(a.folder / "checkpoint.pt")
+    epoch = int(ckpt["next_epoch"]) - 1
     for which in a.deterministic:
         blocks = set() if which == "none" else set(which.split("+"))
-        J, L, epoch = evaluate(a.folder, args, blocks, episodes)
+        J, L = evaluate(ckpt, args, blocks, episodes)
         (jm, jh), (lm, lh) = t_interval(J), t_interval(L)
         print(f"epoch {epoch}, deterministic {which:9s}  J {jm:7.2f} ± {jh:4.2f}  L {lm:6.1f} ± {lh:5.1f}  "
               f"runs {J.min():.1f} … {J.max():.1f}", flush=True)
